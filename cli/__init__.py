@@ -1,0 +1,1 @@
+"""Thin click wrappers: parse flags -> build a config -> call a library step."""

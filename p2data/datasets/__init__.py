@@ -1,0 +1,1 @@
+"""Readers of raw RGB-D sources, one module per source (7-Scenes first)."""

@@ -1,0 +1,372 @@
+"""Reader of Microsoft 7-Scenes (and anything in its layout, e.g. `p2data synth` output).
+
+Layout: ``<root>/<scene>/seq-XX/frame-XXXXXX.{color.png,depth.png,pose.txt}`` plus
+``TrainSplit.txt`` / ``TestSplit.txt``, or the original ``<root>/<scene>.zip``.
+
+Facts this reader relies on (data_manifests/7scenes.json has the numbers and sources):
+- depth is uint16 millimetres, and both 0 and 65535 mean "no measurement";
+- the pose file is the DEPTH camera's camera-to-world 4x4, with a rotation that is only
+  approximately orthonormal;
+- colour and depth are NOT registered: the colour camera has its own intrinsics and sits
+  about 2.5 cm beside the depth camera.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from p2data.datasets.manifest import (
+    Calibration,
+    DatasetManifest,
+    SceneInfo,
+    load_manifest,
+    sequence_name,
+)
+from p2data.datasets.sources import FolderSource, SceneSource, ZipSource, parse_frame_name
+from p2data.errors import DatasetError, SkippedItem
+from p2data.geometry.registration import register_depth
+from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
+
+log = logging.getLogger(__name__)
+
+Split = Literal["train", "test", "all"]
+OnError = Literal["fail", "skip"]
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+FRAME_KINDS = ("color.png", "depth.png", "pose.txt")
+SYNTH_INFO = "synth.json"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D frame with both cameras.
+
+    Attributes:
+        scene, sequence, frame_index: ids (``sequence`` as ``seq-XX``).
+        color: (H, W, 3) uint8 RGB.
+        depth_m: (H, W) float32 metres in the DEPTH camera, 0 = invalid.
+        K_depth, K_color: (3, 3) float64 intrinsics.
+        T_world_depth, T_world_color: (4, 4) float64 camera-to-world poses.
+        T_color_depth: (4, 4) float64 depth-to-colour extrinsics of the calibration.
+        calibration: name of the calibration used.
+        registered: whether depth is registered into the colour camera (calibration
+            ``registered``) or used as is (``raw``).
+
+    ``depth_color_m`` (computed on first use): (H, W) float32 metres registered into the
+    COLOUR camera, 0 = invalid; equal to ``depth_m`` with calibration ``raw``.
+    """
+
+    scene: str
+    sequence: str
+    frame_index: int
+    color: np.ndarray = field(repr=False)
+    depth_m: np.ndarray = field(repr=False)
+    K_depth: np.ndarray = field(repr=False)
+    K_color: np.ndarray = field(repr=False)
+    T_world_depth: np.ndarray = field(repr=False)
+    T_world_color: np.ndarray = field(repr=False)
+    T_color_depth: np.ndarray = field(repr=False)
+    calibration: str = "registered"
+    registered: bool = True
+
+    @property
+    def id(self) -> str:
+        return f"{self.scene}/{self.sequence}/frame-{self.frame_index:06d}"
+
+    @cached_property
+    def depth_color_m(self) -> np.ndarray:
+        if not self.registered:
+            return self.depth_m
+        return register_depth(
+            self.depth_m, self.K_depth, self.K_color, self.T_color_depth, self.color.shape[:2]
+        )
+
+
+def _is_png(data: bytes) -> bool:
+    return data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def decode_png(data: bytes, path: str, flags: int) -> np.ndarray:
+    """Decode PNG bytes, refusing truncated or corrupt files (OpenCV would return None)."""
+    if not _is_png(data):
+        raise DatasetError(path, "corrupt_png", "is not a PNG file", "re-download the frame")
+    # A complete PNG ends with the IEND chunk; a truncated one may still partly decode.
+    if b"IEND" not in data[-16:]:
+        raise DatasetError(path, "corrupt_png", "PNG is truncated", "re-download the frame")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if img is None:
+        raise DatasetError(path, "corrupt_png", "PNG cannot be decoded", "re-download the frame")
+    return img
+
+
+def parse_pose(data: bytes, path: str, max_rotation_deviation: float) -> np.ndarray:
+    """Parse a 7-Scenes pose file into a rigid camera-to-world 4x4.
+
+    Tabs, spaces, trailing separators and CRLF are accepted. The rotation is projected onto
+    the nearest rotation (SVD) when it deviates by at most ``max_rotation_deviation``
+    (max |R^T R - I|); larger deviations, non-finite values or a bad bottom row are errors.
+    """
+    try:
+        values = [float(x) for x in data.decode("ascii").split()]
+    except (UnicodeDecodeError, ValueError):
+        raise DatasetError(
+            path, "invalid_pose", "pose file is not 16 numbers", "restore it from the download"
+        ) from None
+    if len(values) != 16:
+        raise DatasetError(
+            path, "invalid_pose", f"pose file holds {len(values)} numbers, expected 16 (4x4)"
+        )
+    T = np.array(values, dtype=np.float64).reshape(4, 4)
+    if not np.all(np.isfinite(T)):
+        raise DatasetError(
+            path, "invalid_pose", "pose has non-finite values (NaN/inf)", "drop this frame"
+        )
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:
+        raise DatasetError(path, "invalid_pose", f"pose bottom row is {T[3].tolist()}, not 0 0 0 1")
+    dev = rotation_deviation(T[:3, :3])
+    if dev > max_rotation_deviation or np.linalg.det(T[:3, :3]) <= 0:
+        raise DatasetError(
+            path,
+            "invalid_pose",
+            f"rotation is not orthonormal: max|R^T R - I| = {dev:.3g} "
+            f"(limit {max_rotation_deviation:g}), det = {np.linalg.det(T[:3, :3]):.4f}",
+            "drop this frame",
+        )
+    T[:3, :3] = orthonormalize_rotation(T[:3, :3])
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def parse_split(data: bytes, path: str) -> list[str]:
+    """``sequenceN`` lines (CRLF tolerated, blank lines ignored) -> ``seq-NN`` names."""
+    out = []
+    for line in data.decode("ascii", errors="replace").splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        if not line.lower().startswith("sequence") or not line[8:].isdigit():
+            raise DatasetError(path, "bad_split_file", f"line {line!r} is not 'sequenceN'")
+        out.append(sequence_name(int(line[8:])))
+    return out
+
+
+def open_scene(
+    root: str | Path,
+    scene: str,
+    calibration: str = "registered",
+    manifest: DatasetManifest | None = None,
+) -> SevenScenesScene:
+    """Open ``scene`` under ``root`` from ``<root>/<scene>/`` or else ``<root>/<scene>.zip``.
+
+    Raises:
+        DatasetError: the scene is in neither form (the message says where it looked).
+        ValueError: unknown calibration name.
+    """
+    manifest = manifest or load_manifest()
+    root = Path(root)
+    folder, archive = root / scene, root / f"{scene}.zip"
+    if folder.is_dir():
+        source: SceneSource = FolderSource(folder)
+    elif archive.exists():
+        source = ZipSource(archive, scene)
+        source.outer  # noqa: B018 - open now, so "not a zip" is reported here, naming the file
+    else:
+        if not root.is_dir():
+            raise DatasetError(
+                root, "missing_root", "dataset root does not exist",
+                "pass --root, set P2DATA_7SCENES_ROOT, or make one with `p2data synth`",
+            )
+        present = sorted(
+            p.name.removesuffix(".zip") for p in root.iterdir()
+            if p.is_dir() or p.suffix == ".zip"
+        )
+        known = "" if scene in manifest.scenes else (
+            f"unknown scene name {scene!r}; 7-Scenes scenes are {', '.join(manifest.scenes)}; "
+        )
+        raise DatasetError(
+            root, "missing_scene",
+            f"{known}no {scene}/ folder or {scene}.zip here "
+            f"(found: {', '.join(present) or 'nothing'})",
+            "check --scene and --root, or make a scene with `p2data synth`",
+        )
+    return SevenScenesScene(source, scene, manifest.calibration(calibration), manifest)
+
+
+class SevenScenesScene:
+    """One scene of 7-Scenes layout, read from a folder or a zip.
+
+    Args:
+        source: where the bytes come from (see :func:`open_scene`).
+        scene: scene name.
+        calibration: how depth and colour cameras relate.
+        manifest: dataset facts (frame counts, size, limits).
+    """
+
+    def __init__(
+        self,
+        source: SceneSource,
+        scene: str,
+        calibration: Calibration,
+        manifest: DatasetManifest,
+    ) -> None:
+        self.source = source
+        self.scene = scene
+        self.calibration = calibration
+        self.manifest = manifest
+        self.width, self.height = manifest.width, manifest.height
+        self._splits: dict[str, list[str]] = {}
+
+    @property
+    def info(self) -> SceneInfo | None:
+        """Manifest entry when this is a known 7-Scenes scene."""
+        return self.manifest.scenes.get(self.scene)
+
+    def synth_info(self) -> dict | None:
+        """The generator's record when this scene was made by `p2data synth`."""
+        try:
+            return json.loads(self.source.read("", SYNTH_INFO))
+        except DatasetError:
+            return None
+
+    def split(self, which: Split) -> list[str]:
+        """Sequence names of a split, in split-file order (``all``: train then test)."""
+        if which == "all":
+            return self.split("train") + self.split("test")
+        if which not in SPLIT_FILES:
+            raise ValueError(f"split must be train, test or all, got {which!r}")
+        if which not in self._splits:
+            name = SPLIT_FILES[which]
+            path = self.source.path_of("", name)
+            try:
+                data = self.source.read("", name)
+            except DatasetError as e:
+                raise DatasetError(
+                    path, "missing_split_file", "split file is missing",
+                    "restore it from the original download; splits are never guessed "
+                    "from folder names",
+                ) from e
+            self._splits[which] = parse_split(data, path)
+        return list(self._splits[which])
+
+    def split_of(self, sequence: str) -> str:
+        """``train`` or ``test`` for a sequence listed in the split files."""
+        for which in ("train", "test"):
+            if sequence in self.split(which):
+                return which
+        raise ValueError(f"{sequence} is in neither split file of {self.source.describe()}")
+
+    def expected_frames(self, sequence: str) -> int | None:
+        """Frames a sequence should have: generator record, else manifest, else unknown."""
+        synth = self.synth_info()
+        if synth is not None:
+            return int(synth["frames_per_sequence"])
+        return self.info.frames_per_sequence if self.info else None
+
+    def frame_indices(self, sequence: str) -> list[int]:
+        """Indices of frames with at least one file present, ascending."""
+        found = {parse_frame_name(n)[0] for n in self.source.sequence_files(sequence)}
+        return sorted(found)
+
+    def frame_files(self, sequence: str) -> dict[int, set[str]]:
+        """For each frame index present, the kinds of files found."""
+        out: dict[int, set[str]] = {}
+        for n in self.source.sequence_files(sequence):
+            idx, kind = parse_frame_name(n)
+            out.setdefault(idx, set()).add(kind)
+        return out
+
+    def frame_path(self, sequence: str, index: int, kind: str) -> str:
+        return self.source.path_of(sequence, f"frame-{index:06d}.{kind}")
+
+    def read_frame(self, sequence: str, index: int) -> Frame:
+        """Read, check and calibrate one frame.
+
+        Raises:
+            DatasetError: a file is missing, corrupt, the wrong size, the depth has no valid
+                pixel, or the pose is not a finite near-rigid matrix.
+        """
+        name = f"frame-{index:06d}"
+        pose_path = self.source.path_of(sequence, f"{name}.pose.txt")
+        T_world_depth = parse_pose(
+            self.source.read(sequence, f"{name}.pose.txt"),
+            pose_path,
+            self.manifest.max_rotation_deviation,
+        )
+        depth_path = self.source.path_of(sequence, f"{name}.depth.png")
+        raw = decode_png(
+            self.source.read(sequence, f"{name}.depth.png"), depth_path, cv2.IMREAD_UNCHANGED
+        )
+        if raw.dtype != np.uint16 or raw.ndim != 2:
+            raise DatasetError(
+                depth_path, "bad_depth_format",
+                f"depth must be a 16-bit single-channel PNG, got {raw.dtype} with shape "
+                f"{raw.shape}", "re-download the frame",
+            )
+        self._check_size(raw.shape, depth_path)
+        valid = (raw != 0) & (raw != 65535)
+        if not valid.any():
+            raise DatasetError(
+                depth_path, "all_invalid_depth", "depth has no valid pixel (all 0 or 65535)",
+                "drop this frame",
+            )
+        depth_m = np.where(valid, raw.astype(np.float32) / 1000.0, np.float32(0.0))
+
+        color_path = self.source.path_of(sequence, f"{name}.color.png")
+        bgr = decode_png(
+            self.source.read(sequence, f"{name}.color.png"), color_path, cv2.IMREAD_COLOR
+        )
+        self._check_size(bgr.shape, color_path)
+        color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+        cal = self.calibration
+        return Frame(
+            scene=self.scene,
+            sequence=sequence,
+            frame_index=index,
+            color=color,
+            depth_m=depth_m,
+            K_depth=cal.K_depth.copy(),
+            K_color=cal.K_color.copy(),
+            T_world_depth=T_world_depth,
+            T_world_color=T_world_depth @ invert_rigid(cal.T_color_depth),
+            T_color_depth=cal.T_color_depth.copy(),
+            calibration=cal.name,
+            registered=cal.registered,
+        )
+
+    def _check_size(self, shape: tuple[int, ...], path: str) -> None:
+        if shape[:2] != (self.height, self.width):
+            raise DatasetError(
+                path, "wrong_image_size",
+                f"image is {shape[1]}x{shape[0]}, expected {self.width}x{self.height}",
+                "7-Scenes frames are 640x480; re-download or drop this frame",
+            )
+
+    def read_frames(
+        self, sequence: str, indices: Iterable[int], on_error: OnError = "fail"
+    ) -> tuple[list[Frame], list[SkippedItem]]:
+        """Read several frames; with ``on_error="skip"`` bad ones are returned with reasons.
+
+        Returns:
+            (frames read, frames skipped), both in the order of ``indices``.
+        """
+        if on_error not in ("fail", "skip"):
+            raise ValueError(f"on_error must be 'fail' or 'skip', got {on_error!r}")
+        frames, skipped = [], []
+        for index in indices:
+            try:
+                frames.append(self.read_frame(sequence, index))
+            except DatasetError as e:
+                if on_error == "fail":
+                    raise
+                log.warning("skipping %s", e)
+                skipped.append(SkippedItem.from_error(e, self.scene, sequence, index))
+        return frames, skipped

@@ -1,0 +1,57 @@
+"""Errors raised on bad input, and the record of an item skipped instead of raising."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+class DatasetError(Exception):
+    """A problem with an input file or folder.
+
+    The message always names the file and says what to do about it.
+
+    Attributes:
+        path: the offending file or folder (for members of a zip: ``archive.zip!member``).
+        problem: short machine-readable kind, e.g. ``"missing_file"``, ``"corrupt_png"``.
+    """
+
+    def __init__(self, path: str | Path, problem: str, message: str, hint: str = "") -> None:
+        self.path = str(path)
+        self.problem = problem
+        self.message = message
+        self.hint = hint
+        text = f"{self.path}: {message}"
+        if hint:
+            text += f" ({hint})"
+        super().__init__(text)
+
+
+@dataclass(frozen=True)
+class SkippedItem:
+    """One input left out, with why; later stages count and report these.
+
+    Attributes:
+        scene: scene name.
+        sequence: sequence name (``seq-XX``) or ``""`` when the problem is scene-wide.
+        frame_index: frame number, or -1 when not a single frame.
+        path: file that caused the skip.
+        problem: kind of problem (see :class:`DatasetError`).
+        reason: the full, human-readable message.
+    """
+
+    scene: str
+    sequence: str
+    frame_index: int
+    path: str
+    problem: str
+    reason: str
+
+    @classmethod
+    def from_error(
+        cls, err: DatasetError, scene: str, sequence: str = "", frame_index: int = -1
+    ) -> SkippedItem:
+        return cls(scene, sequence, frame_index, err.path, err.problem, str(err))
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,47 @@
+"""Registering a depth map into another camera (e.g. the Kinect's colour camera)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from p2data.geometry.camera import backproject_depth, project_points
+from p2data.geometry.transforms import transform_points
+
+
+def register_depth(
+    depth_m: np.ndarray,
+    K_depth: np.ndarray,
+    K_target: np.ndarray,
+    T_target_depth: np.ndarray,
+    target_shape: tuple[int, int],
+) -> np.ndarray:
+    """Forward-project a depth map into a target camera with a z-buffer.
+
+    Each valid depth pixel is back-projected, moved into the target camera and splatted
+    onto the nearest target pixel; where several land on one pixel the nearest surface wins.
+    Target pixels that receive nothing stay 0 (invalid): no hole filling, so no depth is
+    smeared across depth discontinuities.
+
+    Args:
+        depth_m: (H, W) float depth of the source camera in metres, 0 = invalid.
+        K_depth: (3, 3) source intrinsics.
+        K_target: (3, 3) target intrinsics.
+        T_target_depth: (4, 4) maps source-camera coordinates to target-camera coordinates.
+        target_shape: (H_t, W_t) of the target image.
+
+    Returns:
+        (H_t, W_t) float32 depth in metres along the target's optical axis, 0 = invalid.
+    """
+    h_t, w_t = (int(s) for s in target_shape)
+    points_depth, _ = backproject_depth(depth_m, K_depth)
+    out = np.full(h_t * w_t, np.inf, dtype=np.float64)
+    if len(points_depth):
+        points_target = transform_points(T_target_depth, points_depth)
+        uv, z = project_points(points_target, K_target)
+        col = np.rint(uv[:, 0])
+        row = np.rint(uv[:, 1])
+        ok = (z > 0) & (col >= 0) & (col < w_t) & (row >= 0) & (row < h_t)
+        idx = row[ok].astype(np.int64) * w_t + col[ok].astype(np.int64)
+        np.minimum.at(out, idx, z[ok])
+    out[~np.isfinite(out)] = 0.0
+    return out.reshape(h_t, w_t).astype(np.float32)

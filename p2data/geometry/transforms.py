@@ -1,0 +1,121 @@
+"""Rigid transforms as 4x4 float64 matrices (``T_a_b`` maps frame-b coordinates to frame a)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _check_T(T: np.ndarray, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"{name} must have shape (..., 4, 4), got {T.shape}")
+    return T
+
+
+def rotation_deviation(R: np.ndarray) -> float:
+    """Largest absolute entry of ``R^T R - I``: 0 for an exact rotation.
+
+    Args:
+        R: (3, 3) matrix.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def orthonormalize_rotation(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (Frobenius norm) to ``R``, via SVD.
+
+    Args:
+        R: (3, 3) matrix close to a rotation.
+
+    Returns:
+        (3, 3) float64 with ``R^T R = I`` and ``det = +1``.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transform(s) using the transpose of the rotation.
+
+    Args:
+        T: (..., 4, 4) rigid transforms.
+
+    Returns:
+        (..., 4, 4) float64 inverse.
+    """
+    T = _check_T(T, "T")
+    R = T[..., :3, :3]
+    t = T[..., :3, 3:]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3:] = -Rt @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map (N, 3) points from frame b to frame a.
+
+    Args:
+        T_a_b: (4, 4) transform.
+        points_b: (N, 3) points in frame b.
+
+    Returns:
+        (N, 3) points in frame a, dtype of ``points_b`` if floating, else float64.
+    """
+    T_a_b = _check_T(T_a_b, "T_a_b")
+    points_b = np.asarray(points_b)
+    if points_b.ndim != 2 or points_b.shape[1] != 3:
+        raise ValueError(f"points_b must have shape (N, 3), got {points_b.shape}")
+    dtype = points_b.dtype if np.issubdtype(points_b.dtype, np.floating) else np.float64
+    out = points_b.astype(np.float64) @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    return out.astype(dtype, copy=False)
+
+
+def rigid_error(T: np.ndarray) -> float:
+    """How far a 4x4 matrix is from rigid: max of rotation deviation, |det - 1|, bottom row.
+
+    Args:
+        T: (4, 4) matrix.
+    """
+    T = _check_T(T, "T")
+    if not np.all(np.isfinite(T)):
+        return float("inf")
+    R = T[:3, :3]
+    bottom = np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max()
+    return float(max(rotation_deviation(R), abs(np.linalg.det(R) - 1.0), bottom))
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose of an OpenCV camera (x right, y down, z forward) at ``eye``.
+
+    Args:
+        eye: (3,) camera centre in world.
+        target: (3,) point the optical axis passes through.
+        up: (3,) world direction that appears upwards in the image.
+
+    Returns:
+        (4, 4) float64 ``T_world_camera``.
+    """
+    eye, target, up = (np.asarray(a, dtype=np.float64).reshape(3) for a in (eye, target, up))
+    z = target - eye
+    norm = np.linalg.norm(z)
+    if norm == 0:
+        raise ValueError("look_at: eye and target coincide")
+    z /= norm
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: up is parallel to the viewing direction")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T

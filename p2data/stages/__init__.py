@@ -1,0 +1,1 @@
+"""Build steps: each composes readers, geometry and writers and returns what it wrote."""

@@ -1,0 +1,1 @@
+"""P2-Net model: pixel branch, KPConv point branch, detection score."""

@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# One script, two verbs (the README's quick start):
+#   bash scripts/dev.sh demo   synthesise a scene and run the pipeline on it
+#   bash scripts/dev.sh test   lint and run the test suite
+# Both first bootstrap, idempotently: a venv in .venv, torch==2.13.0 when no torch is
+# installed (a CPU wheel; a bare "torch" would pull a multi-GB CUDA build), this package
+# with its test extra, and Debian's libusb-1.0-0 when open3d cannot import without it.
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+VENV=${P2DATA_VENV:-$ROOT/.venv}
+PYTHON=${PYTHON:-python3}
+PY="$VENV/bin/python"
+cd "$ROOT"
+
+say() { printf '[dev.sh] %s\n' "$*" >&2; }
+
+ensure_open3d_imports() {
+  local err
+  if err=$("$PY" -c "import open3d" 2>&1); then return 0; fi
+  if grep -q "libusb" <<<"$err"; then
+    if [ "$(id -u)" = 0 ]; then
+      say "open3d needs Debian's libusb-1.0-0; installing it"
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+      "$PY" -c "import open3d" && return 0
+    else
+      say "open3d cannot import: it needs Debian's libusb-1.0-0. Run, as root:"
+      say "  apt-get update && apt-get install -y libusb-1.0-0"
+      exit 1
+    fi
+  fi
+  say "open3d cannot import:"; printf '%s\n' "$err" >&2; exit 1
+}
+
+bootstrap() {
+  if [ ! -x "$PY" ]; then
+    say "creating virtual environment $VENV"
+    "$PYTHON" -m venv "$VENV" || {
+      say "could not create a venv; on Debian run: apt-get install -y python3-venv"; exit 1; }
+  fi
+  if ! "$PY" -c "import torch" 2>/dev/null; then
+    say "installing torch==2.13.0 (CPU wheel) first"
+    "$PY" -m pip install -q torch==2.13.0
+  fi
+  local stamp="$VENV/.p2data-installed" want
+  want=$(sha256sum pyproject.toml | cut -c1-16)
+  if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! "$PY" -c "import p2data, cli, pytest" 2>/dev/null; then
+    say "installing p2data (editable) with its test extra"
+    "$PY" -m pip install -q -e ".[test]"
+    echo "$want" >"$stamp"
+  fi
+  ensure_open3d_imports
+}
+
+demo() {
+  local out="$ROOT/out/demo" bin="$VENV/bin"
+  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0
+  "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
+  echo
+  echo "demo outputs:"
+  echo "  synthetic 7-Scenes-layout scene: $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
+}
+
+run_tests() {
+  "$VENV/bin/ruff" check p2data p2net cli tests bench
+  "$PY" -m pytest -q "$@"
+}
+
+case "${1:-}" in
+  demo) bootstrap; demo ;;
+  test) shift; bootstrap; run_tests "$@" ;;
+  *) echo "usage: bash scripts/dev.sh demo|test [pytest args]" >&2; exit 2 ;;
+esac

@@ -1,0 +1,57 @@
+"""Shared fixtures: the real 7-Scenes sample and small synthetic scenes built in code."""
+
+from __future__ import annotations
+
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from p2data.config import SynthConfig
+from p2data.stages.synth import synth_scene
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session")
+def real_root() -> Path:
+    """Read-only root holding the real ``stairs`` sample (do not modify: copy it)."""
+    return DATA / "real_7scenes"
+
+
+@pytest.fixture()
+def real_copy(tmp_path: Path, real_root: Path) -> Path:
+    """A writable copy of the real sample, for tests that break files."""
+    dst = tmp_path / "real"
+    shutil.copytree(real_root, dst)
+    return dst
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """A small synthetic scene ``synth``: 2 sequences x 8 frames, seed 0 (read-only)."""
+    root = tmp_path_factory.mktemp("synth")
+    synth_scene(SynthConfig(out_dir=root, scene="synth", sequences=2, frames=8, seed=0))
+    return root
+
+
+def make_7scenes_zip(scene_dir: Path, out_zip: Path, outer_compression: int) -> Path:
+    """Pack a scene folder the way Microsoft ships it: scene.zip holding scene/seq-XX.zip.
+
+    Inner archives are deflated; the outer archive stores them with ``outer_compression``.
+    """
+    scene = scene_dir.name
+    tmp = out_zip.parent / f".{scene}-inner"
+    tmp.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(out_zip, "w", compression=outer_compression) as outer:
+        for seq in sorted(p for p in scene_dir.iterdir() if p.is_dir()):
+            inner_path = tmp / f"{seq.name}.zip"
+            with zipfile.ZipFile(inner_path, "w", compression=zipfile.ZIP_DEFLATED) as inner:
+                for f in sorted(seq.iterdir()):
+                    inner.write(f, f"{seq.name}/{f.name}")
+            outer.write(inner_path, f"{scene}/{seq.name}.zip")
+        for f in sorted(p for p in scene_dir.iterdir() if p.is_file()):
+            outer.write(f, f"{scene}/{f.name}")
+    shutil.rmtree(tmp)
+    return out_zip

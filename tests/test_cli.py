@@ -1,0 +1,37 @@
+"""Every command has --help; --version works; the trainer placeholders exit 2."""
+
+from __future__ import annotations
+
+import pytest
+from click.testing import CliRunner
+
+import p2data
+from cli.main import main
+from cli.p2net import eval_main, train_main
+
+
+def test_version():
+    r = CliRunner().invoke(main, ["--version"])
+    assert r.exit_code == 0 and p2data.__version__ in r.output
+
+
+@pytest.mark.parametrize("cmd", [[], ["synth"], ["check-dataset"]])
+def test_help(cmd):
+    r = CliRunner().invoke(main, [*cmd, "--help"])
+    assert r.exit_code == 0 and "Usage" in r.output
+
+
+@pytest.mark.parametrize("entry", [train_main, eval_main])
+def test_trainer_commands_exist(entry):
+    assert CliRunner().invoke(entry, ["--help"]).exit_code == 0
+    r = CliRunner().invoke(entry, [])
+    assert r.exit_code == 2 and "not built yet" in r.output
+
+
+def test_synth_cli_writes_a_scene_and_rejects_bad_config(tmp_path):
+    r = CliRunner().invoke(main, ["-q", "synth", "--out", str(tmp_path), "--scene", "tiny",
+                                  "--sequences", "1", "--frames", "2"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "tiny/seq-01/frame-000001.depth.png").exists()
+    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--frames", "0"])
+    assert r.exit_code == 2 and "frames must be >= 1" in r.output

@@ -1,0 +1,111 @@
+"""`p2data synth`: layout, determinism, and the reader's registration against the truth."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from p2data.config import SynthConfig
+from p2data.datasets.sevenscenes import open_scene
+from p2data.geometry.raycast import make_scene, render
+from p2data.stages.synth import synth_scene
+
+
+def test_layout_is_7scenes(synth_root):
+    scene = synth_root / "synth"
+    assert (scene / "TrainSplit.txt").read_bytes() == b"sequence1\r\n"
+    assert (scene / "TestSplit.txt").read_bytes() == b"sequence2\r\n"
+    for seq in ("seq-01", "seq-02"):
+        names = sorted(p.name for p in (scene / seq).iterdir())
+        assert names == sorted(f"frame-{i:06d}.{k}" for i in range(8)
+                               for k in ("color.png", "depth.png", "pose.txt"))
+    assert (scene / "mesh.ply").stat().st_size > 1000
+    info = json.loads((scene / "synth.json").read_text())
+    assert info["frames_per_sequence"] == 8 and info["config"]["seed"] == 0
+    assert (scene / "seq-01/frame-000000.pose.txt").read_bytes().count(b"\t\r\n") == 4
+
+
+def test_depth_has_both_invalid_codes_and_colour_has_texture(synth_root):
+    s = open_scene(synth_root, "synth")
+    raw = cv2.imread(str(synth_root / "synth/seq-01/frame-000003.depth.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and (raw == 0).any()
+    assert (raw[:, -8:] == 0).all()  # the Kinect's right-border band
+    f = s.read_frame("seq-01", 3)
+    assert 0.5 < (f.depth_m > 0).mean() < 0.999
+    # Texture: plenty of local intensity variation (not flat-shaded).
+    gray = f.color.astype(np.float64).mean(axis=2)
+    assert np.abs(np.diff(gray, axis=1)).mean() > 3.0
+
+
+def test_some_depth_is_beyond_range(tmp_path):
+    synth_scene(SynthConfig(out_dir=tmp_path, frames=3, sequences=1, seed=1))
+    codes = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in
+             sorted((tmp_path / "synth/seq-01").glob("*.depth.png"))]
+    assert any((c == 65535).any() for c in codes)
+
+
+def test_deterministic_by_seed(tmp_path):
+    a = synth_scene(SynthConfig(out_dir=tmp_path / "a", frames=2, sequences=1, seed=7))
+    b = synth_scene(SynthConfig(out_dir=tmp_path / "b", frames=2, sequences=1, seed=7))
+    synth_scene(SynthConfig(out_dir=tmp_path / "c", frames=2, sequences=1, seed=8))
+    rel = [p.relative_to(tmp_path / "a") for p in a]
+    assert rel == [p.relative_to(tmp_path / "b") for p in b]
+    for pa, pb in zip(a, b, strict=True):
+        assert pa.read_bytes() == pb.read_bytes(), pa
+    assert (tmp_path / "a/synth/seq-01/frame-000000.color.png").read_bytes() != (
+        tmp_path / "c/synth/seq-01/frame-000000.color.png").read_bytes()
+
+
+def test_rerun_skips_and_other_config_needs_overwrite(tmp_path):
+    cfg = SynthConfig(out_dir=tmp_path, frames=1, sequences=1)
+    synth_scene(cfg)
+    mtime = (tmp_path / "synth/synth.json").stat().st_mtime_ns
+    synth_scene(cfg)
+    assert (tmp_path / "synth/synth.json").stat().st_mtime_ns == mtime
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        synth_scene(SynthConfig(out_dir=tmp_path, frames=2, sequences=1))
+    synth_scene(SynthConfig(out_dir=tmp_path, frames=2, sequences=1, overwrite=True))
+    assert len(list((tmp_path / "synth/seq-01").glob("*.pose.txt"))) == 2
+    assert not list(tmp_path.glob(".synth.tmp-*"))
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="test_sequences"):
+        SynthConfig(out_dir=".", sequences=2, test_sequences=2)
+    assert SynthConfig(out_dir=".", sequences=1).test_sequences == 0
+    with pytest.raises(ValueError, match="frames"):
+        SynthConfig(out_dir=".", frames=0)
+
+
+def test_colour_pose_matches_generator(synth_root):
+    s = open_scene(synth_root, "synth")
+    info = s.synth_info()
+    for seq in ("seq-01", "seq-02"):
+        for i in (0, 7):
+            f = s.read_frame(seq, i)
+            truth = np.array(info["sequences"][seq]["T_world_color"][i])
+            np.testing.assert_allclose(f.T_world_color, truth, atol=1e-6, rtol=0)
+
+
+def test_registered_depth_equals_colour_camera_render(synth_root):
+    s = open_scene(synth_root, "synth")
+    info = s.synth_info()
+    mesh = o3d.io.read_triangle_mesh(str(synth_root / "synth/mesh.ply"))
+    rc = make_scene(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    for seq, i in (("seq-01", 2), ("seq-02", 5)):
+        f = s.read_frame(seq, i)
+        truth = render(rc, f.K_color, np.array(info["sequences"][seq]["T_world_color"][i]),
+                       480, 640).depth_m
+        both = (f.depth_color_m > 0) & (truth > 0)
+        assert both.mean() > 0.6
+        err = np.abs(f.depth_color_m - truth)[both]
+        assert np.median(err) < 0.005
+        assert (err < 0.005).mean() >= 0.95
+        # Without registration (raw), the same comparison is clearly off.
+        raw = open_scene(synth_root, "synth", calibration="raw").read_frame(seq, i)
+        both_raw = (raw.depth_color_m > 0) & (truth > 0)
+        assert (np.abs(raw.depth_color_m - truth)[both_raw] < 0.005).mean() < 0.9
