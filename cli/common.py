@@ -9,6 +9,7 @@ import sys
 import click
 
 from p2data.errors import DatasetError
+from p2data.schema import FormatVersionError
 
 #: Exit code for bad input or usage (1 is "ran, found problems").
 EXIT_BAD_INPUT = 2
@@ -39,7 +40,7 @@ def fail_cleanly(f):
     def wrapper(*args, **kwargs):
         try:
             return f(*args, **kwargs)
-        except (DatasetError, FileExistsError, ValueError) as e:
+        except (DatasetError, FileExistsError, FormatVersionError, ValueError, OSError) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(EXIT_BAD_INPUT)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -10,7 +11,10 @@ import click
 
 import p2data
 from cli.common import fail_cleanly, setup_logging, verbosity_options
-from p2data.config import CheckDatasetConfig, SynthConfig
+from p2data.config import BUILD_PAIRS_PRESETS, BuildPairsConfig, CheckDatasetConfig, SynthConfig
+
+ROOT_ENV = "P2DATA_7SCENES_ROOT"
+DEFAULT_ROOT = Path("data/7scenes")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -64,6 +68,91 @@ def check_dataset(root: Path, scenes: tuple[str, ...], as_json: bool) -> None:
     report = run(CheckDatasetConfig(root=root, scenes=scenes))
     click.echo(json.dumps(report.to_dict(), indent=1) if as_json else format_report(report))
     sys.exit(0 if report.ok else 1)
+
+
+def resolve_root(root: Path | None) -> Path:
+    """--root, else $P2DATA_7SCENES_ROOT, else ./data/7scenes."""
+    if root is not None:
+        return root
+    env = os.environ.get(ROOT_ENV)
+    return Path(env) if env else DEFAULT_ROOT
+
+
+@main.command("build-pairs")
+@click.option("--scene", required=True, help="Scene name (a 7-Scenes scene or any folder in "
+              "its layout, e.g. from `p2data synth`).")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help=f"Dataset root [default: ${ROOT_ENV}, else ./data/7scenes].")
+@click.option("--split", type=click.Choice(["train", "test", "all"]), default="train",
+              show_default=True)
+@click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)), default="p2net",
+              show_default=True, help="Named defaults; the flags below override them.")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/pairs"),
+              show_default=True, help="Output root: OUT/SCENE/*.h5 and OUT/manifest.json.")
+@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Rebuild shards that already exist.")
+@click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail",
+              show_default=True, help="skip: leave bad frames out and record why.")
+@click.option("--fragments", type=click.Choice(["backproject", "tsdf"]), default=None)
+@click.option("--frames-per-fragment", type=int, default=None)
+@click.option("--voxel-size", "voxel_size_m", type=float, default=None,
+              help="Fragment voxel size in metres [preset: 0.015].")
+@click.option("--pairs", type=click.Choice(["own", "cross"]), default=None)
+@click.option("--across-sequences", is_flag=True, default=None,
+              help="cross: also pair with fragments of the split's other sequences.")
+@click.option("--min-overlap", type=float, default=None)
+@click.option("--calibration", type=click.Choice(["registered", "raw"]), default=None)
+@click.option("--min-correspondences", type=int, default=None)
+@click.option("--depth-tolerance", "depth_tolerance_m", type=float, default=None,
+              help="Visibility: largest |z - registered depth| in metres [0.03].")
+@click.option("--border", "border_px", type=float, default=None, help="Border in pixels [5].")
+@click.option("--frames-per-shard", type=int, default=None)
+@fail_cleanly
+def build_pairs(root: Path | None, preset: str, **flags) -> None:
+    """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
+    from p2data.stages.build_pairs import build_pairs as run
+
+    cfg = BuildPairsConfig.from_preset(preset, root=resolve_root(root), **flags)
+    paths = run(cfg)
+    click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
+               f"{paths[-1]}")
+
+
+@main.command()
+@click.argument("shard", type=click.Path(path_type=Path, exists=True, dir_okay=False))
+@click.option("--verify", "do_verify", is_flag=True,
+              help="Check schema, dtypes, bounds, offsets, poses and checksums; exit 1 on "
+              "problems.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--render", "render_pair", type=int, default=None, metavar="PAIR",
+              help="Draw pair PAIR to --out.")
+@click.option("--out", "out_png", type=click.Path(path_type=Path), default=None,
+              help="PNG file for --render.")
+@click.option("--color-by", type=click.Choice(["depth", "residual"]), default="depth",
+              show_default=True, help="What the labelled pixels' colour shows in --render.")
+@fail_cleanly
+def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None,
+            out_png: Path | None, color_by: str) -> None:
+    """Summarise a shard; optionally verify it and draw one pair."""
+    from p2data.stages import inspect as ins
+
+    if render_pair is not None and out_png is None:
+        raise click.UsageError("--render needs --out FILE.png")
+    summary = ins.summarize(shard)
+    problems = ins.verify(shard) if do_verify else None
+    if as_json:
+        click.echo(json.dumps({**summary, "problems": problems}, indent=1))
+    else:
+        click.echo(ins.format_summary(summary))
+        if problems is not None:
+            click.echo("verify      " + ("OK" if not problems else "PROBLEMS"))
+            for p in problems:
+                click.echo(f"  ! {p}")
+    if render_pair is not None:
+        click.echo(f"rendered    {ins.render_pair(shard, render_pair, out_png, color_by)}")
+    if problems:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -79,3 +79,131 @@ class CheckDatasetConfig:
 
     def to_dict(self) -> dict:
         return _to_jsonable(asdict(self))
+
+
+#: Named presets of `p2data build-pairs`; flags given on the command line override them.
+BUILD_PAIRS_PRESETS: dict[str, dict] = {
+    # The data P2-Net trained on: 5-frame back-projected fragments, each image with the
+    # fragment of its own chunk.
+    "p2net": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "own"},
+    # Localisation-like: images against fragments of other chunks (and other sequences).
+    "cross": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "cross",
+              "across_sequences": True, "min_overlap": 0.3},
+    # 3DMatch-style TSDF fragments of 50 frames.
+    "tsdf": {"fragments": "tsdf", "frames_per_fragment": 50, "pairs": "own"},
+}
+
+
+@dataclass(frozen=True)
+class BuildPairsConfig:
+    """`p2data build-pairs`: fragments, pairs and labelled correspondences.
+
+    Attributes:
+        root: dataset root (``<root>/<scene>/`` or ``<root>/<scene>.zip``).
+        scene: scene name.
+        out_dir: output root; shards go to ``out_dir/scene/``.
+        split: ``train``, ``test`` or ``all``.
+        preset: name of the preset the defaults came from (recorded).
+        workers: processes (1 = in this process). Does not change the output.
+        seed: recorded in every output. The build itself draws no random numbers.
+        overwrite: rebuild shards that already exist and validate.
+        on_error: ``fail`` stops at the first bad frame; ``skip`` leaves it out and records
+            why in the shard and the manifest.
+        fragments: ``backproject`` (voxel centroids of back-projected depth) or ``tsdf``
+            (surface of an open3d VoxelBlockGrid).
+        frames_per_fragment: consecutive frames fused into one fragment.
+        voxel_size_m: final voxel size of fragment points (centroids).
+        tsdf_voxel_size_m: TSDF voxel size (``tsdf`` only).
+        tsdf_trunc_voxels: TSDF truncation in voxels (``tsdf`` only).
+        depth_max_m: depth beyond this is not fused.
+        pairs: ``own`` (each frame with its own chunk's fragment) or ``cross`` (fragments
+            that do not contain the frame).
+        across_sequences: with ``cross``, also pair with fragments of the other sequences of
+            the same split (never across train/test).
+        min_overlap: with ``cross``, least overlap (labelled points / fragment points).
+        max_pairs_per_frame: with ``cross``, keep at most this many fragments per frame
+            (highest overlap first).
+        calibration: ``registered`` or ``raw`` (see docs/conventions.md).
+        min_correspondences: pairs with fewer labelled points are dropped (counted).
+        min_fragment_points: fragments with fewer points are dropped (counted).
+        border_px: projections closer than this to the image edge are not labelled.
+        depth_tolerance_m: largest |z - registered depth| of a visible point.
+        safe_radius_px: R_I of the P2-Net loss (stored).
+        safe_radius_m: R_P of the P2-Net loss (stored).
+        frames_per_shard: frames per shard (a multiple of frames_per_fragment); longer
+            sequences are split into parts, which are also the units of parallel work.
+    """
+
+    root: Path
+    scene: str
+    out_dir: Path
+    split: str = "train"
+    preset: str = "p2net"
+    workers: int = 1
+    seed: int = 0
+    overwrite: bool = False
+    on_error: str = "fail"
+    fragments: str = "backproject"
+    frames_per_fragment: int = 5
+    voxel_size_m: float = 0.015
+    tsdf_voxel_size_m: float = 0.01
+    tsdf_trunc_voxels: float = 4.0
+    depth_max_m: float = 4.0
+    pairs: str = "own"
+    across_sequences: bool = False
+    min_overlap: float = 0.3
+    max_pairs_per_frame: int = 3
+    calibration: str = "registered"
+    min_correspondences: int = 128
+    min_fragment_points: int = 128
+    border_px: float = 5.0
+    depth_tolerance_m: float = 0.03
+    safe_radius_px: float = 12.0
+    safe_radius_m: float = 0.015
+    frames_per_shard: int = 200
+
+    #: Fields that do not change what is written (left out of the stored config).
+    RUN_ONLY = ("root", "out_dir", "workers", "overwrite")
+
+    def __post_init__(self) -> None:
+        choices = {"split": ("train", "test", "all"), "on_error": ("fail", "skip"),
+                   "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
+                   "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS)}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
+        positive = ("workers", "frames_per_fragment", "voxel_size_m", "tsdf_voxel_size_m",
+                    "tsdf_trunc_voxels", "depth_max_m", "max_pairs_per_frame",
+                    "depth_tolerance_m", "safe_radius_px", "safe_radius_m", "frames_per_shard")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.frames_per_shard % self.frames_per_fragment:
+            raise ValueError(f"frames_per_shard ({self.frames_per_shard}) must be a multiple of "
+                             f"frames_per_fragment ({self.frames_per_fragment})")
+        if not 0 <= self.min_overlap <= 1:
+            raise ValueError(f"min_overlap must be in [0, 1], got {self.min_overlap}")
+        if self.min_correspondences < 1 or self.min_fragment_points < 1:
+            raise ValueError("min_correspondences and min_fragment_points must be >= 1")
+        if self.border_px < 0:
+            raise ValueError(f"border_px must be >= 0, got {self.border_px}")
+        if self.across_sequences and self.pairs != "cross":
+            raise ValueError("across_sequences needs pairs='cross'")
+
+    @classmethod
+    def from_preset(cls, preset: str = "p2net", **overrides) -> BuildPairsConfig:
+        """Preset values, then every override that is not None."""
+        if preset not in BUILD_PAIRS_PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of "
+                             f"{', '.join(BUILD_PAIRS_PRESETS)}")
+        values = {**BUILD_PAIRS_PRESETS[preset],
+                  **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(preset=preset, **values)
+
+    def to_dict(self) -> dict:
+        return _to_jsonable(asdict(self))
+
+    def data_dict(self) -> dict:
+        """The fields that determine the shards' contents (stored in every shard)."""
+        return {k: v for k, v in self.to_dict().items() if k not in self.RUN_ONLY}

@@ -56,9 +56,15 @@ demo() {
   local out="$ROOT/out/demo" bin="$VENV/bin"
   "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
+  "$bin/p2data" build-pairs --root "$out/7scenes" --scene synth --split all \
+    --out "$out/pairs" --workers 2
+  "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
+    --out "$out/seq-01-pair0.png"
   echo
   echo "demo outputs:"
-  echo "  synthetic 7-Scenes-layout scene: $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
+  echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
+  echo "  shards and manifest:              $out/pairs/synth/*.h5, $out/pairs/manifest.json"
+  echo "  rendered pair:                    $out/seq-01-pair0.png"
 }
 
 run_tests() {

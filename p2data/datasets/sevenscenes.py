@@ -13,6 +13,7 @@ Facts this reader relies on (data_manifests/7scenes.json has the numbers and sou
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Iterable
@@ -59,6 +60,8 @@ class Frame:
         calibration: name of the calibration used.
         registered: whether depth is registered into the colour camera (calibration
             ``registered``) or used as is (``raw``).
+        source_sha256: sha256 over the bytes of the frame's three files (pose, depth,
+            colour), so outputs can record exactly what they were made from.
 
     ``depth_color_m`` (computed on first use): (H, W) float32 metres registered into the
     COLOUR camera, 0 = invalid; equal to ``depth_m`` with calibration ``raw``.
@@ -76,6 +79,7 @@ class Frame:
     T_color_depth: np.ndarray = field(repr=False)
     calibration: str = "registered"
     registered: bool = True
+    source_sha256: str = ""
 
     @property
     def id(self) -> str:
@@ -295,15 +299,11 @@ class SevenScenesScene:
         """
         name = f"frame-{index:06d}"
         pose_path = self.source.path_of(sequence, f"{name}.pose.txt")
-        T_world_depth = parse_pose(
-            self.source.read(sequence, f"{name}.pose.txt"),
-            pose_path,
-            self.manifest.max_rotation_deviation,
-        )
+        pose_bytes = self.source.read(sequence, f"{name}.pose.txt")
+        T_world_depth = parse_pose(pose_bytes, pose_path, self.manifest.max_rotation_deviation)
         depth_path = self.source.path_of(sequence, f"{name}.depth.png")
-        raw = decode_png(
-            self.source.read(sequence, f"{name}.depth.png"), depth_path, cv2.IMREAD_UNCHANGED
-        )
+        depth_bytes = self.source.read(sequence, f"{name}.depth.png")
+        raw = decode_png(depth_bytes, depth_path, cv2.IMREAD_UNCHANGED)
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise DatasetError(
                 depth_path, "bad_depth_format",
@@ -320,9 +320,8 @@ class SevenScenesScene:
         depth_m = np.where(valid, raw.astype(np.float32) / 1000.0, np.float32(0.0))
 
         color_path = self.source.path_of(sequence, f"{name}.color.png")
-        bgr = decode_png(
-            self.source.read(sequence, f"{name}.color.png"), color_path, cv2.IMREAD_COLOR
-        )
+        color_bytes = self.source.read(sequence, f"{name}.color.png")
+        bgr = decode_png(color_bytes, color_path, cv2.IMREAD_COLOR)
         self._check_size(bgr.shape, color_path)
         color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
@@ -340,6 +339,7 @@ class SevenScenesScene:
             T_color_depth=cal.T_color_depth.copy(),
             calibration=cal.name,
             registered=cal.registered,
+            source_sha256=hashlib.sha256(pose_bytes + depth_bytes + color_bytes).hexdigest(),
         )
 
     def _check_size(self, shape: tuple[int, ...], path: str) -> None:

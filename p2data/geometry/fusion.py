@@ -1,0 +1,106 @@
+"""Fusing depth frames into a point-cloud fragment: back-projection or TSDF."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import open3d as o3d
+
+from p2data.geometry.camera import backproject_depth
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.voxel import voxel_downsample
+
+
+def _check_inputs(depths: Sequence[np.ndarray], T_fragment_depth: Sequence[np.ndarray]) -> None:
+    if len(depths) != len(T_fragment_depth):
+        raise ValueError(f"got {len(depths)} depth maps but {len(T_fragment_depth)} poses")
+    for i, d in enumerate(depths):
+        if np.asarray(d).ndim != 2:
+            raise ValueError(f"depths[{i}] must have shape (H, W), got {np.shape(d)}")
+
+
+def backproject_fuse(
+    depths: Sequence[np.ndarray],
+    K_depth: np.ndarray,
+    T_fragment_depth: Sequence[np.ndarray],
+    voxel_size_m: float,
+    depth_max_m: float,
+) -> np.ndarray:
+    """Back-project valid depth of several frames into one frame and voxel-downsample.
+
+    Args:
+        depths: (H, W) float32 depth maps in metres, 0 = invalid.
+        K_depth: (3, 3) depth intrinsics.
+        T_fragment_depth: (4, 4) depth-camera-to-fragment transform of each frame.
+        voxel_size_m: voxel edge; each occupied voxel becomes its points' centroid.
+        depth_max_m: depth beyond this is ignored.
+
+    Returns:
+        (P, 3) float64 points in the fragment frame (P may be 0).
+    """
+    _check_inputs(depths, T_fragment_depth)
+    clouds = []
+    for d, T in zip(depths, T_fragment_depth, strict=True):
+        d = np.where(d <= depth_max_m, d, 0).astype(np.float32)
+        pts, _ = backproject_depth(d, K_depth)
+        clouds.append(transform_points(T, pts))
+    if not clouds:
+        return np.zeros((0, 3))
+    points, _ = voxel_downsample(np.concatenate(clouds), voxel_size_m)
+    return points
+
+
+def tsdf_fuse(
+    depths: Sequence[np.ndarray],
+    K_depth: np.ndarray,
+    T_fragment_depth: Sequence[np.ndarray],
+    tsdf_voxel_size_m: float,
+    trunc_voxels: float,
+    depth_max_m: float,
+    voxel_size_m: float,
+    min_weight: float = 2.0,
+) -> np.ndarray:
+    """Fuse frames in an open3d VoxelBlockGrid and return its surface points.
+
+    (open3d 0.20's legacy ScalableTSDFVolume integrates nothing; the tensor VoxelBlockGrid
+    works.) The extracted zero crossings are voxel-downsampled to ``voxel_size_m``.
+
+    Args:
+        depths: (H, W) float32 metres, 0 = invalid.
+        K_depth: (3, 3) depth intrinsics.
+        T_fragment_depth: (4, 4) depth-camera-to-fragment transform of each frame.
+        tsdf_voxel_size_m: TSDF voxel edge.
+        trunc_voxels: truncation distance in voxels.
+        depth_max_m: depth beyond this is not integrated.
+        voxel_size_m: final downsampling voxel.
+        min_weight: surface voxels observed fewer times are left out.
+
+    Returns:
+        (P, 3) float64 points in the fragment frame.
+    """
+    _check_inputs(depths, T_fragment_depth)
+    device = o3d.core.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"),
+        attr_dtypes=(o3d.core.float32, o3d.core.float32),
+        attr_channels=((1,), (1,)),
+        voxel_size=tsdf_voxel_size_m,
+        block_resolution=8,
+        block_count=40000,
+        device=device,
+    )
+    K = o3d.core.Tensor(np.asarray(K_depth, dtype=np.float64))
+    for d, T in zip(depths, T_fragment_depth, strict=True):
+        depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(d, np.float32)))
+        extrinsic = o3d.core.Tensor(invert_rigid(T))  # fragment -> camera
+        blocks = vbg.compute_unique_block_coordinates(
+            depth_img, K, extrinsic, 1.0, float(depth_max_m), float(trunc_voxels)
+        )
+        vbg.integrate(blocks, depth_img, K, extrinsic, 1.0, float(depth_max_m),
+                      float(trunc_voxels))
+    pcd = vbg.extract_point_cloud(weight_threshold=min_weight)
+    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+        return np.zeros((0, 3))
+    points, _ = voxel_downsample(pcd.point.positions.numpy().astype(np.float64), voxel_size_m)
+    return points

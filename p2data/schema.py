@@ -1,0 +1,515 @@
+"""The shard format: the ONLY place that names HDF5 keys, dtypes, shapes, units and version.
+
+A shard holds the fragments of part of a sequence, the (image, fragment) pairs built on
+them and the pixel-to-point correspondences of each pair. docs/format.md describes the same
+layout for someone who only has h5py; a test checks that it lists every field here.
+
+Conventions: pixel (u, v) = (column, row) with the centre of pixel (col, row) at (col, row);
+poses are 4x4 float64 camera-to-world; points in metres; depth float32 metres, 0 = invalid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT = "p2data.shard"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Field:
+    """One dataset of the shard.
+
+    Attributes:
+        name: HDF5 path.
+        dtype: numpy dtype (``str`` for variable-length UTF-8 strings).
+        shape: symbolic shape; first entry is the row count symbol.
+        unit: physical unit or meaning of the values.
+        doc: one line of description.
+    """
+
+    name: str
+    dtype: str
+    shape: tuple[str, ...]
+    unit: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class Attr:
+    """One root attribute of the shard."""
+
+    name: str
+    kind: str
+    doc: str
+
+
+# Row-count symbols: P points, F fragments, N pairs, M correspondences.
+FIELDS: tuple[Field, ...] = (
+    Field("fragments/points", "float32", ("P", "3"), "m",
+          "fragment points in the fragment frame (first fused depth camera), fragments "
+          "concatenated"),
+    Field("fragments/colors", "uint8", ("P", "3"), "RGB",
+          "mean colour of each point over the chunk frames that see it (0 if none)"),
+    Field("fragments/offsets", "int64", ("F+1",), "row",
+          "fragment f owns points[offsets[f]:offsets[f+1]]"),
+    Field("fragments/T_world_fragment", "float64", ("F", "4", "4"), "m",
+          "fragment-to-world pose (= T_world_depth of the first fused frame)"),
+    Field("fragments/source_frames", "int32", ("F", "2"), "frame index",
+          "first and last frame fused, inclusive"),
+    Field("fragments/sequence", "str", ("F",), "name",
+          "sequence the fragment was fused from (differs from the shard's in cross-sequence "
+          "pairs)"),
+    Field("pairs/frame", "int32", ("N",), "frame index",
+          "frame of the shard's sequence the image comes from"),
+    Field("pairs/fragment", "int32", ("N",), "row", "row in fragments/ of the paired fragment"),
+    Field("pairs/K", "float64", ("N", "3", "3"), "px", "colour camera intrinsics"),
+    Field("pairs/T_world_camera", "float64", ("N", "4", "4"), "m",
+          "colour camera-to-world pose"),
+    Field("pairs/image", "uint8", ("N", "H", "W", "3"), "RGB", "colour image, lossless"),
+    Field("pairs/depth", "float32", ("N", "H", "W"), "m",
+          "depth registered into the colour camera (z-depth), 0 = invalid"),
+    Field("pairs/overlap", "float32", ("N",), "fraction",
+          "labelled points / fragment points"),
+    Field("pairs/corr_offsets", "int64", ("N+1",), "row",
+          "pair n owns corr rows corr_offsets[n]:corr_offsets[n+1]"),
+    Field("corr/pixel", "float32", ("M", "2"), "px", "sub-pixel (u, v) of the point in the image"),
+    Field("corr/point", "int32", ("M",), "row",
+          "index of the point within its pair's fragment (local, 0-based)"),
+    Field("corr/depth_residual", "float32", ("M",), "m",
+          "point z in the colour camera minus registered depth at its pixel"),
+)
+
+ATTRS: tuple[Attr, ...] = (
+    Attr("format", "str", f'always "{FORMAT}"'),
+    Attr("format_version", "int", f"layout version, {FORMAT_VERSION} here"),
+    Attr("dataset", "str", 'source dataset, e.g. "7scenes"'),
+    Attr("scene", "str", "scene name"),
+    Attr("sequence", "str", "sequence of the images, e.g. seq-01"),
+    Attr("split", "str", "train or test"),
+    Attr("part", "int", "index of this shard within its sequence (0-based)"),
+    Attr("frame_range", "int[2]", "first and last+1 frame index covered by this shard"),
+    Attr("config", "json", "the resolved build config that made the shard"),
+    Attr("seed", "int", "seed of the build"),
+    Attr("created_with", "str", 'package and version, e.g. "p2data 0.1.0"'),
+    Attr("safe_radius_px", "float", "R_I of the P2-Net loss, pixels"),
+    Attr("safe_radius_m", "float", "R_P of the P2-Net loss, metres"),
+    Attr("calibration", "json", "intrinsics and depth-to-colour extrinsics used"),
+    Attr("dropped", "json", "items left out while building this shard, with reasons"),
+    Attr("input_digest", "str", "sha256 over the input files read for this shard"),
+)
+
+FIELD_BY_NAME = {f.name: f for f in FIELDS}
+_JSON_ATTRS = {a.name for a in ATTRS if a.kind == "json"}
+_STR = h5py.string_dtype("utf-8")
+
+
+def _dtype(f: Field):
+    return _STR if f.dtype == "str" else np.dtype(f.dtype)
+
+
+def _tail_shape(f: Field, image_hw: tuple[int, int]) -> tuple[int, ...]:
+    sizes = {"H": image_hw[0], "W": image_hw[1]}
+    return tuple(int(sizes.get(s, s)) for s in f.shape[1:])
+
+
+class ShardWriter:
+    """Append fragments and pairs to a new shard, then ``close()``.
+
+    Datasets are chunked, compressed (gzip + shuffle) and checksummed (fletcher32), so a
+    flipped byte in stored data is reported on read. Nothing is held in memory beyond the
+    current item: peak memory does not grow with the shard.
+
+    Args:
+        path: file to create (the caller renames it into place when complete).
+        attrs: root attributes (see :data:`ATTRS`); ``format`` and ``format_version`` are set
+            here.
+        image_hw: (H, W) of the images.
+    """
+
+    def __init__(self, path: Path, attrs: dict, image_hw: tuple[int, int]) -> None:
+        self.path = Path(path)
+        self.image_hw = image_hw
+        self.f = h5py.File(self.path, "w", track_order=True)
+        self.f.attrs["format"] = FORMAT
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        for k, v in attrs.items():
+            self.set_attr(k, v)
+        for fld in FIELDS:
+            tail = _tail_shape(fld, image_hw)
+            rows = 1 if fld.name in ("fragments/offsets", "pairs/corr_offsets") else 0
+            if fld.name.endswith("/image") or fld.name.endswith("/depth"):
+                chunks = (1, *tail)
+            else:
+                chunks = (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
+            # Variable-length strings cannot be filtered; everything else is compressed
+            # and checksummed.
+            filters = {} if fld.dtype == "str" else {
+                "compression": "gzip", "compression_opts": 1, "shuffle": True,
+                "fletcher32": True}
+            self.f.create_dataset(
+                fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
+                chunks=chunks, track_times=False, **filters,
+            )
+        self.n_fragments = 0
+        self.n_points = 0
+        self.n_pairs = 0
+        self.n_corr = 0
+
+    def _append(self, name: str, values: np.ndarray) -> None:
+        ds = self.f[name]
+        n = ds.shape[0]
+        ds.resize(n + len(values), axis=0)
+        ds[n:] = values
+
+    def add_fragment(self, points: np.ndarray, colors: np.ndarray, T_world_fragment: np.ndarray,
+                     source_frames: tuple[int, int], sequence: str) -> int:
+        """Append one fragment; returns its row."""
+        points = np.asarray(points, np.float32).reshape(-1, 3)
+        colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+        if len(points) != len(colors):
+            raise ValueError(f"points ({len(points)}) and colors ({len(colors)}) differ in length")
+        self._append("fragments/points", points)
+        self._append("fragments/colors", colors)
+        self.n_points += len(points)
+        self._append("fragments/offsets", np.array([self.n_points], np.int64))
+        self._append("fragments/T_world_fragment", np.asarray(T_world_fragment, np.float64)[None])
+        self._append("fragments/source_frames", np.array([source_frames], np.int32))
+        self._append("fragments/sequence", np.array([sequence], dtype=object))
+        self.n_fragments += 1
+        return self.n_fragments - 1
+
+    def add_pair(self, frame: int, fragment: int, K: np.ndarray, T_world_camera: np.ndarray,
+                 image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
+                 point: np.ndarray, depth_residual: np.ndarray) -> int:
+        """Append one pair with its correspondences; returns its row."""
+        if not 0 <= fragment < self.n_fragments:
+            raise ValueError(f"fragment {fragment} not written yet (have {self.n_fragments})")
+        m = len(point)
+        if pixel.shape != (m, 2) or depth_residual.shape != (m,):
+            raise ValueError(f"pixel {pixel.shape} / depth_residual {depth_residual.shape} do "
+                             f"not match point ({m},)")
+        self._append("pairs/frame", np.array([frame], np.int32))
+        self._append("pairs/fragment", np.array([fragment], np.int32))
+        self._append("pairs/K", np.asarray(K, np.float64)[None])
+        self._append("pairs/T_world_camera", np.asarray(T_world_camera, np.float64)[None])
+        self._append("pairs/image", np.asarray(image, np.uint8)[None])
+        self._append("pairs/depth", np.asarray(depth, np.float32)[None])
+        self._append("pairs/overlap", np.array([overlap], np.float32))
+        self._append("corr/pixel", np.asarray(pixel, np.float32))
+        self._append("corr/point", np.asarray(point, np.int32))
+        self._append("corr/depth_residual", np.asarray(depth_residual, np.float32))
+        self.n_corr += m
+        self._append("pairs/corr_offsets", np.array([self.n_corr], np.int64))
+        self.n_pairs += 1
+        return self.n_pairs - 1
+
+    def set_attr(self, name: str, value) -> None:
+        """Set a root attribute; the JSON ones (config, calibration, dropped) are encoded."""
+        self.f.attrs[name] = json.dumps(value, sort_keys=True) if name in _JSON_ATTRS else value
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def read_attrs(f: h5py.File) -> dict:
+    """Root attributes with JSON ones decoded."""
+    out = {}
+    for k, v in f.attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        if k in _JSON_ATTRS and isinstance(v, str):
+            v = json.loads(v)
+        elif isinstance(v, np.generic):
+            v = v.item()
+        elif isinstance(v, np.ndarray):
+            v = v.tolist()
+        out[k] = v
+    return out
+
+
+class FormatVersionError(ValueError):
+    """The shard was written in a layout version this code does not read."""
+
+
+@dataclass(frozen=True)
+class PairData:
+    """One pair read from a shard (see :data:`FIELDS` for meanings and units)."""
+
+    frame: int
+    fragment: int
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image: np.ndarray
+    depth: np.ndarray
+    overlap: float
+    pixel: np.ndarray
+    point: np.ndarray
+    depth_residual: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    T_world_fragment: np.ndarray
+
+
+class ShardReader:
+    """Read a shard lazily: ``len(reader)`` pairs, ``reader[i]`` -> :class:`PairData`.
+
+    The file is opened on first access (so a reader made before a DataLoader forks opens
+    its own handle in each worker) and refused when its format or version differ.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._f: h5py.File | None = None
+        self._offsets: np.ndarray | None = None
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
+
+    @property
+    def file(self) -> h5py.File:
+        if self._f is None:
+            f = h5py.File(self.path, "r")
+            check_format(f, self.path)
+            self._f = f
+        return self._f
+
+    @property
+    def attrs(self) -> dict:
+        return read_attrs(self.file)
+
+    def __len__(self) -> int:
+        return int(self.file["pairs/frame"].shape[0])
+
+    def fragment_points(self, fragment: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (P, 3) float32 in the fragment frame, colours (P, 3) uint8)."""
+        off = self.file["fragments/offsets"]
+        a, b = int(off[fragment]), int(off[fragment + 1])
+        return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
+
+    def __getitem__(self, i: int) -> PairData:
+        f = self.file
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"pair {i} out of range for {self.path} ({n} pairs)")
+        i %= n
+        co = f["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        frag = int(f["pairs/fragment"][i])
+        points, colors = self.fragment_points(frag)
+        return PairData(
+            frame=int(f["pairs/frame"][i]),
+            fragment=frag,
+            K=f["pairs/K"][i],
+            T_world_camera=f["pairs/T_world_camera"][i],
+            image=f["pairs/image"][i],
+            depth=f["pairs/depth"][i],
+            overlap=float(f["pairs/overlap"][i]),
+            pixel=f["corr/pixel"][a:b],
+            point=f["corr/point"][a:b],
+            depth_residual=f["corr/depth_residual"][a:b],
+            points=points,
+            colors=colors,
+            T_world_fragment=f["fragments/T_world_fragment"][frag],
+        )
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def check_format(f: h5py.File, path: str | Path) -> None:
+    """Raise FormatVersionError unless ``f`` is a shard of this layout version."""
+    fmt = f.attrs.get("format")
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    if fmt != FORMAT:
+        raise FormatVersionError(f"{path}: not a p2data shard (format attribute is {fmt!r})")
+    version = int(f.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise FormatVersionError(
+            f"{path}: shard format_version {version}, this p2data reads version "
+            f"{FORMAT_VERSION}; rebuild the shard with `p2data build-pairs --overwrite` or use "
+            "the p2data release that wrote it"
+        )
+
+
+def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
+    R = T[:, :3, :3]
+    dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).reshape(len(T), -1).max(axis=1)
+    bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
+    return np.isfinite(T).reshape(len(T), -1).all(1) & (dev < tol) & (bottom < tol) & (
+        np.linalg.det(R) > 0)
+
+
+def validate(path: str | Path, full: bool = True) -> list[str]:
+    """Check a shard against this schema; returns the problems found (empty = valid).
+
+    Checks attributes, presence, dtypes and shapes of every field, consistent row counts,
+    monotone offsets, index bounds and rigid poses. With ``full`` every dataset is read
+    completely, so HDF5's fletcher32 checksums catch flipped bytes in stored data.
+    """
+    problems: list[str] = []
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return [f"{path}: cannot be opened as HDF5 ({e})"]
+    with f:
+        try:
+            check_format(f, path)
+        except FormatVersionError as e:
+            return [str(e)]
+        for a in ATTRS:
+            if a.name not in f.attrs:
+                problems.append(f"missing root attribute {a.name!r}")
+        try:
+            attrs = read_attrs(f)
+        except (ValueError, UnicodeDecodeError) as e:
+            problems.append(f"attributes cannot be decoded: {e}")
+            attrs = {}
+        sizes: dict[str, int] = {}
+        arrays: dict[str, np.ndarray] = {}
+        for fld in FIELDS:
+            if fld.name not in f:
+                problems.append(f"missing dataset {fld.name}")
+                continue
+            ds = f[fld.name]
+            want = _dtype(fld)
+            if fld.dtype == "str":
+                if h5py.check_string_dtype(ds.dtype) is None:
+                    problems.append(f"{fld.name}: dtype {ds.dtype}, expected utf-8 string")
+            elif ds.dtype != want:
+                problems.append(f"{fld.name}: dtype {ds.dtype}, expected {want}")
+            sym = fld.shape[0]
+            n = ds.shape[0] - (1 if sym.endswith("+1") else 0)
+            base = sym.removesuffix("+1")
+            if base in sizes and sizes[base] != n:
+                problems.append(f"{fld.name}: {ds.shape[0]} rows, inconsistent with {base} = "
+                                f"{sizes[base]}")
+            sizes.setdefault(base, n)
+            tail = ds.shape[1:]
+            if len(tail) != len(fld.shape) - 1 or any(
+                    s.isdigit() and int(s) != t for s, t in zip(fld.shape[1:], tail, strict=False)):
+                problems.append(f"{fld.name}: shape {ds.shape}, expected "
+                                f"({', '.join(fld.shape)})")
+                continue
+            if full or fld.name not in ("pairs/image", "pairs/depth"):
+                try:
+                    arrays[fld.name] = ds[()]
+                except OSError as e:
+                    problems.append(f"{fld.name}: stored data is corrupt ({e})")
+            elif len(ds):
+                try:
+                    ds[0]
+                except OSError as e:
+                    problems.append(f"{fld.name}: stored data is corrupt ({e})")
+        if problems:
+            return problems
+        if f["pairs/image"].shape[1:3] != f["pairs/depth"].shape[1:3]:
+            problems.append("pairs/image and pairs/depth differ in image size")
+        problems += _check_indices(arrays, sizes, f["pairs/image"].shape[1:3])
+        sr = attrs.get("safe_radius_px")
+        if not isinstance(sr, float | int) or sr <= 0:
+            problems.append(f"safe_radius_px must be a positive number, got {sr!r}")
+        sm = attrs.get("safe_radius_m")
+        if not isinstance(sm, float | int) or sm <= 0:
+            problems.append(f"safe_radius_m must be a positive number, got {sm!r}")
+    return problems
+
+
+def _check_indices(a: dict[str, np.ndarray], sizes: dict[str, int],
+                   image_hw: tuple[int, int]) -> list[str]:
+    problems = []
+    for name, total in (("fragments/offsets", sizes["P"]), ("pairs/corr_offsets", sizes["M"])):
+        off = a[name]
+        if len(off) == 0 or off[0] != 0 or off[-1] != total or np.any(np.diff(off) < 0):
+            problems.append(f"{name} must rise monotonically from 0 to {total}")
+    if problems:
+        return problems
+    frag = a["pairs/fragment"]
+    if len(frag) and (frag.min() < 0 or frag.max() >= sizes["F"]):
+        problems.append(f"pairs/fragment outside [0, {sizes['F']})")
+        return problems
+    sf = a["fragments/source_frames"]
+    if len(sf) and np.any(sf[:, 1] < sf[:, 0]):
+        problems.append("fragments/source_frames: last frame before first")
+    for name in ("fragments/T_world_fragment", "pairs/T_world_camera"):
+        bad = np.nonzero(~_rigid_ok(a[name]))[0]
+        if len(bad):
+            problems.append(f"{name}: rows {bad[:10].tolist()} are not rigid transforms")
+    K = a["pairs/K"]
+    if len(K) and not (np.all(K[:, 0, 0] > 0) and np.all(K[:, 1, 1] > 0)):
+        problems.append("pairs/K: non-positive focal length")
+    # Correspondences: local point index within the pair's fragment, pixel inside the image.
+    co = a["pairs/corr_offsets"]
+    counts = np.diff(co)
+    n_pts = np.diff(a["fragments/offsets"])[frag] if len(frag) else np.zeros(0, np.int64)
+    limit = np.repeat(n_pts, counts)
+    pt = a["corr/point"]
+    if len(pt) and (pt.min() < 0 or np.any(pt >= limit)):
+        problems.append("corr/point: index outside its pair's fragment")
+    pair_of = np.repeat(np.arange(len(counts)), counts)
+    if len(pt):
+        key = pair_of.astype(np.int64) * (int(limit.max()) + 1) + pt
+        if len(np.unique(key)) != len(key):
+            problems.append("corr/point: a point appears twice in one pair")
+    px = a["corr/pixel"]
+    if len(px):
+        h, w = image_hw
+        if not np.all(np.isfinite(px)) or px.min() < -0.5 or np.any(px[:, 0] >= w - 0.5) or \
+                np.any(px[:, 1] >= h - 0.5):
+            problems.append("corr/pixel: outside the image")
+    ov = a["pairs/overlap"]
+    if len(ov) and (np.any(ov < 0) or np.any(ov > 1)):
+        problems.append("pairs/overlap outside [0, 1]")
+    return problems
+
+
+def iter_content(path: str | Path) -> Iterator[tuple[str, bytes]]:
+    """(name, bytes) of every attribute and dataset, in sorted name order."""
+    with h5py.File(path, "r") as f:
+        for k in sorted(f.attrs):
+            v = f.attrs[k]
+            yield f"@{k}", (v.encode() if isinstance(v, str) else np.asarray(v).tobytes())
+        names: list[str] = []
+        f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        for n in sorted(names):
+            ds = f[n]
+            if h5py.check_string_dtype(ds.dtype) is not None:
+                data = "\x00".join(x.decode() if isinstance(x, bytes) else x
+                                   for x in ds[()]).encode()
+            else:
+                data = np.ascontiguousarray(ds[()]).tobytes()
+            yield n, f"{ds.dtype}{ds.shape}".encode() + data
+
+
+def content_hash(path: str | Path) -> str:
+    """sha256 over all attributes and datasets (names, dtypes, shapes, values).
+
+    Independent of HDF5's byte layout; shards store no timestamps, so two builds of the
+    same inputs and config have the same content hash.
+    """
+    h = hashlib.sha256()
+    for name, data in iter_content(path):
+        h.update(name.encode() + b"\x00")
+        h.update(hashlib.sha256(data).digest())
+    return h.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of the file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,493 @@
+"""`p2data build-pairs`: fragments, (image, fragment) pairs and pixel-to-point labels.
+
+Work is split into units, one per shard: a sequence, or a part of ``frames_per_shard``
+frames of a long one. Units are independent (``cross`` pairs first fuse every fragment they
+may need, in a first parallel pass), so the output does not depend on ``workers``. Each
+shard is written under a temporary name and renamed when complete; a re-run keeps shards
+that validate and were made with the same config, so an interrupted build resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import platform
+import time
+import uuid
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import open3d as o3d
+from tqdm import tqdm
+
+import p2data
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.datasets.sevenscenes import Frame, SevenScenesScene, open_scene
+from p2data.errors import DatasetError
+from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
+from p2data.geometry.transforms import invert_rigid
+from p2data.geometry.visibility import Visible, visible_points
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "p2data.manifest"
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One shard's worth of work: frames [start, stop) of a sequence."""
+
+    sequence: str
+    split: str
+    part: int
+    start: int
+    stop: int
+    n_parts: int
+
+    @property
+    def filename(self) -> str:
+        return f"{self.sequence}.h5" if self.n_parts == 1 else \
+            f"{self.sequence}-part{self.part:03d}.h5"
+
+
+@dataclass
+class Fragment:
+    """A fused fragment (points in its own frame: the first fused depth camera)."""
+
+    sequence: str
+    source_frames: tuple[int, int]
+    T_world_fragment: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    frame_indices: tuple[int, ...] = ()
+
+
+@dataclass
+class UnitResult:
+    """What a unit wrote (or found already written)."""
+
+    path: str
+    sequence: str
+    split: str
+    part: int
+    frame_range: tuple[int, int]
+    n_fragments: int
+    n_pairs: int
+    n_correspondences: int
+    input_digest: str
+    dropped: dict = field(default_factory=dict)
+    skipped_existing: bool = False
+
+
+# ---------------------------------------------------------------------------------------
+# Pure steps: fragments and labels
+# ---------------------------------------------------------------------------------------
+
+
+def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame: Frame,
+               cfg: BuildPairsConfig) -> Visible:
+    """Correspondences between a fragment and a frame's colour image.
+
+    Fragment points are moved into the colour camera (``frame.T_world_color``) and kept
+    when visible: in front, inside the image by ``border_px``, and agreeing with the
+    colour-registered depth within ``depth_tolerance_m`` with no nearer surface around
+    their projection (see :func:`p2data.geometry.visibility.visible_points`).
+    """
+    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
+    return visible_points(points_fragment, T_camera_fragment, frame.K_color,
+                          frame.depth_color_m, cfg.border_px, cfg.depth_tolerance_m)
+
+
+def point_colors(points_fragment: np.ndarray, T_world_fragment: np.ndarray,
+                 frames: list[Frame], cfg: BuildPairsConfig) -> np.ndarray:
+    """Mean colour of each point over the frames whose colour camera sees it (0 if none)."""
+    sums = np.zeros((len(points_fragment), 3))
+    counts = np.zeros(len(points_fragment))
+    for fr in frames:
+        T = invert_rigid(fr.T_world_color) @ T_world_fragment
+        vis = visible_points(points_fragment, T, fr.K_color, fr.depth_color_m, 0.0,
+                             cfg.depth_tolerance_m)
+        col = np.rint(vis.pixel).astype(np.int64)
+        sums[vis.index] += fr.color[col[:, 1], col[:, 0]]
+        counts[vis.index] += 1
+    out = np.zeros((len(points_fragment), 3), np.uint8)
+    seen = counts > 0
+    out[seen] = np.rint(sums[seen] / counts[seen, None]).astype(np.uint8)
+    return out
+
+
+def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
+    """Fuse a chunk of frames into a fragment in the first frame's depth camera."""
+    T_world_fragment = frames[0].T_world_depth
+    T_fragment_world = invert_rigid(T_world_fragment)
+    T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
+    depths = [f.depth_m for f in frames]
+    if cfg.fragments == "backproject":
+        points = backproject_fuse(depths, frames[0].K_depth, T_fd, cfg.voxel_size_m,
+                                  cfg.depth_max_m)
+    else:
+        points = tsdf_fuse(depths, frames[0].K_depth, T_fd, cfg.tsdf_voxel_size_m,
+                           cfg.tsdf_trunc_voxels, cfg.depth_max_m, cfg.voxel_size_m)
+    points = points.astype(np.float32)
+    colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg)
+    return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
+                    T_world_fragment, points, colors,
+                    tuple(f.frame_index for f in frames))
+
+
+# ---------------------------------------------------------------------------------------
+# Units
+# ---------------------------------------------------------------------------------------
+
+_SCENES: dict[tuple, SevenScenesScene] = {}
+
+
+def _scene(cfg: BuildPairsConfig) -> SevenScenesScene:
+    """The scene reader of this process (opened once per worker)."""
+    key = (str(cfg.root), cfg.scene, cfg.calibration)
+    if key not in _SCENES:
+        _SCENES[key] = open_scene(cfg.root, cfg.scene, cfg.calibration)
+    return _SCENES[key]
+
+
+def plan_units(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[Unit]:
+    """Split every sequence of the split into shard-sized units."""
+    units = []
+    for split in (("train", "test") if cfg.split == "all" else (cfg.split,)):
+        for seq in scene.split(split):
+            indices = scene.frame_indices(seq)
+            if not indices:
+                raise DatasetError(
+                    scene.source.path_of(seq, ""), "missing_sequence",
+                    f"{seq} is listed in the {split} split but has no frames",
+                    "restore it from the original download or fix the split file",
+                )
+            expected = scene.expected_frames(seq)
+            if expected is not None and len(indices) != expected:
+                log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
+                            scene.scene, seq, len(indices), expected)
+            end = indices[-1] + 1
+            n_parts = -(-end // cfg.frames_per_shard)
+            for p in range(n_parts):
+                a = p * cfg.frames_per_shard
+                units.append(Unit(seq, split, p, a, min(end, a + cfg.frames_per_shard), n_parts))
+    return units
+
+
+def _chunks(scene: SevenScenesScene, seq: str, start: int, stop: int, step: int):
+    present = [i for i in scene.frame_indices(seq) if start <= i < stop]
+    for a in range(start, stop, step):
+        idx = [i for i in present if a <= i < a + step]
+        if idx:
+            yield a, idx
+
+
+def _read_chunk(scene, seq, idx, cfg, dropped, digest):
+    frames, skipped = scene.read_frames(seq, idx, on_error=cfg.on_error)
+    for s in skipped:
+        dropped["frames"].append(s.to_dict())
+    for f in frames:
+        digest.update(f"{f.id}:{f.source_sha256}\n".encode())
+    return frames
+
+
+def _new_dropped() -> dict:
+    return {"frames": [], "fragments": [], "pairs": []}
+
+
+def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop: int
+                               ) -> tuple[list[Fragment], dict]:
+    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass)."""
+    scene = _scene(cfg)
+    dropped = _new_dropped()
+    out = []
+    for a, idx in _chunks(scene, seq, start, stop, cfg.frames_per_fragment):
+        frames = _read_chunk(scene, seq, idx, cfg, dropped, hashlib.sha256())
+        frag = _fragment_or_drop(frames, seq, a, cfg, dropped)
+        if frag is not None:
+            out.append(frag)
+    return out, dropped
+
+
+def _fragment_or_drop(frames, seq, a, cfg, dropped) -> Fragment | None:
+    if not frames:
+        dropped["fragments"].append({"sequence": seq, "first_frame": a,
+                                     "reason": "no_readable_frames"})
+        return None
+    frag = fuse_fragment(frames, cfg)
+    if len(frag.points) < cfg.min_fragment_points:
+        dropped["fragments"].append({"sequence": seq, "first_frame": a,
+                                     "reason": "too_few_points", "points": len(frag.points)})
+        return None
+    return frag
+
+
+def _cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float:
+    """Overlap estimated on at most 512 evenly spaced points (to skip hopeless pairs)."""
+    step = max(1, len(frag.points) // 512)
+    sub = frag.points[::step].astype(np.float64)
+    return len(label_pair(sub, frag.T_world_fragment, frame, cfg)) / max(1, len(sub))
+
+
+def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
+             foreign: list[Fragment] | None = None) -> UnitResult:
+    """Build one shard. ``foreign``: candidate fragments for ``cross`` pairs."""
+    scene = _scene(cfg)
+    final = out_scene / unit.filename
+    tmp = out_scene / f".{unit.filename}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
+    dropped = _new_dropped()
+    digest = hashlib.sha256()
+    pair_drops: Counter = Counter()
+    attrs = {
+        "dataset": "7scenes" if scene.info and scene.synth_info() is None else "7scenes-layout",
+        "scene": cfg.scene, "sequence": unit.sequence, "split": unit.split, "part": unit.part,
+        "frame_range": np.array([unit.start, unit.stop], np.int64),
+        "config": cfg.data_dict(), "seed": cfg.seed,
+        "created_with": f"p2data {p2data.__version__}",
+        "safe_radius_px": float(cfg.safe_radius_px), "safe_radius_m": float(cfg.safe_radius_m),
+        "calibration": scene.calibration.to_dict(),
+    }
+    writer = None
+    try:
+        writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
+        frag_rows: dict[tuple[str, int], int] = {}
+
+        def fragment_row(frag: Fragment) -> int:
+            key = (frag.sequence, frag.source_frames[0])
+            if key not in frag_rows:
+                frag_rows[key] = writer.add_fragment(frag.points, frag.colors,
+                                                     frag.T_world_fragment, frag.source_frames,
+                                                     frag.sequence)
+            return frag_rows[key]
+
+        def add_pair(frame: Frame, frag: Fragment, vis: Visible) -> None:
+            if len(vis) < cfg.min_correspondences:
+                pair_drops["too_few_correspondences"] += 1
+                return
+            writer.add_pair(
+                frame.frame_index, fragment_row(frag), frame.K_color, frame.T_world_color,
+                frame.color, frame.depth_color_m, len(vis) / len(frag.points),
+                vis.pixel.astype(np.float32), vis.index.astype(np.int32),
+                vis.depth_residual.astype(np.float32))
+
+        for a, idx in _chunks(scene, unit.sequence, unit.start, unit.stop,
+                              cfg.frames_per_fragment):
+            frames = _read_chunk(scene, unit.sequence, idx, cfg, dropped, digest)
+            if cfg.pairs == "own":
+                frag = _fragment_or_drop(frames, unit.sequence, a, cfg, dropped)
+                if frag is None:
+                    pair_drops["fragment_dropped"] += len(frames)
+                    continue
+                for fr in frames:
+                    add_pair(fr, frag, label_pair(frag.points.astype(np.float64),
+                                                  frag.T_world_fragment, fr, cfg))
+                continue
+            for fr in frames:
+                scored = []
+                for k, frag in enumerate(foreign or []):
+                    if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
+                        continue  # never with a fragment that contains the frame
+                    if _cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
+                        continue
+                    vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment,
+                                     fr, cfg)
+                    overlap = len(vis) / len(frag.points)
+                    if overlap < cfg.min_overlap:
+                        pair_drops["low_overlap"] += 1
+                        continue
+                    scored.append((-overlap, k, vis))
+                scored.sort(key=lambda s: (s[0], s[1]))
+                pair_drops["over_max_pairs_per_frame"] += max(
+                    0, len(scored) - cfg.max_pairs_per_frame)
+                if not scored:
+                    pair_drops["no_fragment_overlaps"] += 1
+                for _, k, vis in scored[: cfg.max_pairs_per_frame]:
+                    add_pair(fr, foreign[k], vis)
+        dropped["pairs"] = [{"reason": r, "count": c} for r, c in sorted(pair_drops.items())
+                            if c]
+        writer.set_attr("dropped", dropped)
+        writer.set_attr("input_digest", digest.hexdigest())
+        n = (writer.n_fragments, writer.n_pairs, writer.n_corr)
+        writer.close()
+        os.replace(tmp, final)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
+                      *n, digest.hexdigest(), dropped)
+
+
+def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult | None:
+    """The summary of a complete shard made with this config, else None (rebuild it)."""
+    if not path.exists():
+        return None
+    problems = schema.validate(path, full=False)
+    if problems:
+        log.warning("%s is incomplete or invalid (%s); rebuilding it", path, problems[0])
+        return None
+    with h5py.File(path, "r") as f:
+        a = schema.read_attrs(f)
+        if a.get("config") != cfg.data_dict() or list(a.get("frame_range", [])) != [
+                unit.start, unit.stop]:
+            log.info("%s was made with another config; rebuilding it", path)
+            return None
+        return UnitResult(str(path), unit.sequence, unit.split, unit.part,
+                          (unit.start, unit.stop), f["fragments/T_world_fragment"].shape[0],
+                          f["pairs/frame"].shape[0], f["corr/point"].shape[0],
+                          a["input_digest"], a["dropped"], skipped_existing=True)
+
+
+# ---------------------------------------------------------------------------------------
+# The step
+# ---------------------------------------------------------------------------------------
+
+
+def _pool(workers: int):
+    # spawn, not fork: open3d and OpenMP do not survive fork reliably.
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+
+
+def _map(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str) -> list:
+    """Run ``fn(*job)`` for every job, in order of jobs, with a pool when workers > 1."""
+    if not jobs:
+        return []
+    if cfg.workers == 1 or len(jobs) == 1:
+        return [fn(*j) for j in tqdm(jobs, desc=desc, disable=None, leave=False)]
+    with _pool(min(cfg.workers, len(jobs))) as pool:
+        futures = [pool.submit(fn, *j) for j in jobs]
+        return [f.result() for f in tqdm(futures, desc=desc, disable=None, leave=False)]
+
+
+def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
+    """Build the shards and manifest described by ``cfg``.
+
+    Returns:
+        Paths of all shards of the build (new and kept), then the manifest.
+
+    Raises:
+        DatasetError: bad input with ``on_error="fail"``, or no data where ``root`` points.
+    """
+    t0 = time.time()
+    log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+    scene = _scene(cfg)
+    units = plan_units(scene, cfg)
+    out_scene = Path(cfg.out_dir) / cfg.scene
+    out_scene.mkdir(parents=True, exist_ok=True)
+    for stale in out_scene.glob(".*.tmp"):
+        stale.unlink()  # left by a killed run
+    results: dict[Unit, UnitResult] = {}
+    todo = []
+    for u in units:
+        r = None if cfg.overwrite else existing_result(out_scene / u.filename, cfg, u)
+        if r is None:
+            todo.append(u)
+        else:
+            results[u] = r
+    log.info("%d shards to build, %d already complete", len(todo), len(results))
+
+    foreign_by_split: dict[str, list[Fragment]] = {}
+    cross_drops = _new_dropped()
+    if cfg.pairs == "cross" and todo:
+        needed = sorted({u.sequence for u in todo} if not cfg.across_sequences else
+                        {u.sequence for u in units if u.split in {t.split for t in todo}})
+        jobs = [(cfg, u.sequence, u.start, u.stop) for u in units if u.sequence in needed]
+        fused = _map(cfg, fragments_of_sequence_part, jobs, "fragments")
+        for (_, seq, _, _), (frags, drops) in zip(jobs, fused, strict=True):
+            split = scene.split_of(seq)
+            foreign_by_split.setdefault(split, []).extend(frags)
+            cross_drops["fragments"].extend(drops["fragments"])
+
+    def candidates(u: Unit) -> list[Fragment] | None:
+        if cfg.pairs != "cross":
+            return None
+        frags = foreign_by_split.get(u.split, [])
+        return frags if cfg.across_sequences else [f for f in frags if f.sequence == u.sequence]
+
+    built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards")
+    results.update(zip(todo, built, strict=True))
+    ordered = [results[u] for u in units]
+    manifest = write_manifest(cfg, scene, ordered, cross_drops, time.time() - t0)
+    log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
+             len(ordered), sum(r.n_pairs for r in ordered),
+             sum(r.n_correspondences for r in ordered), manifest)
+    return [Path(r.path) for r in ordered] + [manifest]
+
+
+def _versions() -> dict:
+    return {"p2data": p2data.__version__, "python": platform.python_version(),
+            "numpy": np.__version__, "open3d": o3d.__version__, "opencv": cv2.__version__,
+            "h5py": h5py.__version__}
+
+
+def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list[UnitResult],
+                   cross_drops: dict, seconds: float) -> Path:
+    """Write ``<out>/manifest.json`` atomically (shards of other scenes are kept)."""
+    out = Path(cfg.out_dir)
+    path = out / MANIFEST
+    old = {}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            old = {}
+    digest = hashlib.sha256()
+    for split in ("train", "test"):
+        try:
+            digest.update(scene.source.read("", f"{split.title()}Split.txt"))
+        except DatasetError:
+            pass
+    for r in results:
+        digest.update(r.input_digest.encode())
+    dropped_counts: Counter = Counter()
+    items = []
+    for r in results:
+        for f in r.dropped.get("frames", []):
+            dropped_counts[f"frame:{f['problem']}"] += 1
+            items.append({"kind": "frame", "shard": Path(r.path).name, **f})
+        for f in r.dropped.get("fragments", []):
+            dropped_counts[f"fragment:{f['reason']}"] += 1
+            items.append({"kind": "fragment", "shard": Path(r.path).name, **f})
+        for p in r.dropped.get("pairs", []):
+            dropped_counts[f"pair:{p['reason']}"] += p["count"]
+    for f in cross_drops.get("fragments", []):
+        dropped_counts[f"fragment:{f['reason']}"] += 1
+        items.append({"kind": "fragment", "shard": None, **f})
+    shards = [{
+        "path": os.path.relpath(r.path, out), "sha256": schema.file_sha256(r.path),
+        "sequence": r.sequence, "split": r.split, "part": r.part,
+        "frame_range": list(r.frame_range), "fragments": r.n_fragments, "pairs": r.n_pairs,
+        "correspondences": r.n_correspondences, "input_digest": r.input_digest,
+    } for r in results]
+    scenes = old.get("scenes", {}) if old.get("format") == MANIFEST_FORMAT else {}
+    scenes[cfg.scene] = {
+        "config": cfg.data_dict(), "run": {k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
+        "source": scene.source.describe(), "input_digest": digest.hexdigest(),
+        "shards": shards,
+        "totals": {"shards": len(shards), "fragments": sum(s["fragments"] for s in shards),
+                   "pairs": sum(s["pairs"] for s in shards),
+                   "correspondences": sum(s["correspondences"] for s in shards)},
+        "dropped_counts": dict(sorted(dropped_counts.items())),
+        "dropped": items,
+        "seconds": round(seconds, 2),
+    }
+    manifest = {"format": MANIFEST_FORMAT, "format_version": 1,
+                "shard_format_version": schema.FORMAT_VERSION,
+                "created_with": f"p2data {p2data.__version__}",
+                "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "versions": _versions(), "scenes": scenes}
+    tmp = path.with_name(f".{MANIFEST}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,202 @@
+"""build-pairs: labels judged against the synthetic ground truth, real data, determinism,
+resume after kill -9, bad input reported in the manifest."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.stages.build_pairs import build_pairs
+from tests.label_truth import judge_shard
+
+
+def cfg(root, out, **kw) -> BuildPairsConfig:
+    base = {"root": root, "scene": kw.pop("scene", "synth"), "out_dir": out}
+    return BuildPairsConfig.from_preset(kw.pop("preset", "p2net"), **base, **kw)
+
+
+@pytest.fixture(scope="module")
+def synth_pairs(synth_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("pairs")
+    build_pairs(cfg(synth_root, out, split="all"))
+    return out
+
+
+def test_layout_and_manifest(synth_pairs):
+    m = json.loads((synth_pairs / "manifest.json").read_text())
+    s = m["scenes"]["synth"]
+    assert [x["path"] for x in s["shards"]] == ["synth/seq-01.h5", "synth/seq-02.h5"]
+    assert [x["split"] for x in s["shards"]] == ["train", "test"]
+    for x in s["shards"]:
+        assert x["sha256"] == schema.file_sha256(synth_pairs / x["path"])
+        assert x["pairs"] == 8 and x["fragments"] == 2  # 8 frames, chunks of 5 -> 5 + 3
+    assert set(m["versions"]) >= {"numpy", "open3d", "opencv", "h5py"}
+    assert s["config"]["depth_tolerance_m"] == 0.03 and len(s["input_digest"]) == 64
+    with h5py.File(synth_pairs / "synth/seq-01.h5") as f:
+        a = schema.read_attrs(f)
+        assert a["format"] == "p2data.shard" and a["format_version"] == 1
+        assert a["safe_radius_px"] == 12.0 and a["safe_radius_m"] == 0.015
+        assert a["config"]["calibration"] == "registered" and a["split"] == "train"
+        np.testing.assert_array_equal(f["fragments/source_frames"][()], [[0, 4], [5, 7]])
+        assert f["pairs/image"].shape == (8, 480, 640, 3)
+        assert f["pairs/depth"].dtype == np.float32
+    assert schema.validate(synth_pairs / "synth/seq-01.h5") == []
+
+
+def test_labels_agree_with_the_true_mesh(synth_pairs, synth_root):
+    j = judge_shard(synth_pairs / "synth/seq-01.h5", synth_root / "synth")
+    assert len(j["dist_m"]) > 100_000
+    assert (j["dist_m"] < 0.01).mean() >= 0.99
+    assert np.median(j["reproj_px"]) <= 0.5
+    assert j["occluded"].mean() < 0.005
+
+
+def test_raw_calibration_shows_its_misalignment(synth_root, tmp_path):
+    build_pairs(cfg(synth_root, tmp_path, calibration="raw"))
+    j = judge_shard(tmp_path / "synth/seq-01.h5", synth_root / "synth")
+    # One K = 585 and the depth camera's pose for the colour image: labels land far off.
+    assert np.median(j["reproj_px"]) > 5.0
+    assert (j["dist_m"] < 0.01).mean() < 0.5
+
+
+def test_no_point_twice_and_pixels_inside_border(synth_pairs):
+    r = schema.ShardReader(synth_pairs / "synth/seq-02.h5")
+    for i in range(len(r)):
+        p = r[i]
+        assert len(np.unique(p.point)) == len(p.point)
+        assert p.pixel.min() >= 5.0 and p.pixel[:, 0].max() <= 639 - 5 and \
+            p.pixel[:, 1].max() <= 479 - 5
+        assert np.abs(p.depth_residual).max() <= 0.03 + 1e-6
+
+
+def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
+    build_pairs(cfg(synth_root, tmp_path, preset="tsdf", frames_per_fragment=4,
+                    frames_per_shard=8))
+    with h5py.File(tmp_path / "synth/seq-01.h5") as f:
+        off = f["fragments/offsets"][()]
+        assert len(off) == 3 and np.all(np.diff(off) > 1000)
+    j = judge_shard(tmp_path / "synth/seq-01.h5", synth_root / "synth")
+    # TSDF zero crossings round corners off (truncation 4 cm): measured 98.5 % within 1 cm.
+    assert (j["dist_m"] < 0.01).mean() >= 0.97
+    assert np.median(j["dist_m"]) < 0.005
+
+
+def test_cross_pairs_never_use_their_own_fragment(synth_root, tmp_path):
+    build_pairs(cfg(synth_root, tmp_path, preset="cross", across_sequences=False,
+                    frames_per_fragment=2, min_overlap=0.1))
+    with h5py.File(tmp_path / "synth/seq-01.h5") as f:
+        frames = f["pairs/frame"][()]
+        src = f["fragments/source_frames"][()][f["pairs/fragment"][()]]
+        assert len(frames) > 0
+        assert not np.any((src[:, 0] <= frames) & (frames <= src[:, 1]))
+        assert np.all(f["pairs/overlap"][()] >= 0.1)
+
+
+def test_real_sample_cross_sequence_residual(real_root, tmp_path):
+    build_pairs(cfg(real_root, tmp_path, scene="stairs", preset="cross", split="train",
+                    min_overlap=0.05))
+    res = []
+    for seq, other in (("seq-02", b"seq-03"), ("seq-03", b"seq-02")):
+        with h5py.File(tmp_path / f"stairs/{seq}.h5") as f:
+            assert f["pairs/frame"].shape[0] == 3  # every frame paired across sequences
+            assert list(f["fragments/sequence"][()]) == [other]
+            res.append(f["corr/depth_residual"][()])
+    res = np.concatenate(res)
+    assert len(res) > 5000
+    assert np.median(np.abs(res)) < 0.015
+
+
+def test_real_sample_own_pairs_build_and_verify(real_root, tmp_path):
+    paths = build_pairs(cfg(real_root, tmp_path, scene="stairs", split="all"))
+    assert [p.name for p in paths] == ["seq-02.h5", "seq-03.h5", "seq-01.h5", "manifest.json"]
+    for p in paths[:-1]:
+        assert schema.validate(p) == []
+        with h5py.File(p) as f:
+            assert f["pairs/frame"].shape[0] == 3
+
+
+def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
+    a = build_pairs(cfg(synth_root, tmp_path / "w1", split="all", frames_per_shard=5))
+    b = build_pairs(cfg(synth_root, tmp_path / "w2", split="all", frames_per_shard=5,
+                        workers=2))
+    assert [p.name for p in a] == [p.name for p in b]
+    assert len(a) == 5  # two parts per sequence + manifest
+    for pa, pb in zip(a[:-1], b[:-1], strict=True):
+        assert schema.content_hash(pa) == schema.content_hash(pb)
+
+
+def test_rerun_skips_complete_shards_and_overwrite_rebuilds(synth_root, tmp_path):
+    c = cfg(synth_root, tmp_path)
+    p = build_pairs(c)[0]
+    t = p.stat().st_mtime_ns
+    build_pairs(c)
+    assert p.stat().st_mtime_ns == t
+    build_pairs(cfg(synth_root, tmp_path, overwrite=True))
+    assert p.stat().st_mtime_ns != t
+    # A different config is not mistaken for a finished shard.
+    build_pairs(cfg(synth_root, tmp_path, border_px=20.0))
+    with h5py.File(p) as f:
+        assert schema.read_attrs(f)["config"]["border_px"] == 20.0
+
+
+def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
+    clean = build_pairs(cfg(synth_root, tmp_path / "clean", split="all", frames_per_shard=5))
+    out = tmp_path / "killed"
+    script = (
+        "from p2data.config import BuildPairsConfig as B;"
+        "from p2data.stages.build_pairs import build_pairs;"
+        f"build_pairs(B.from_preset('p2net', root={str(synth_root)!r}, scene='synth', "
+        f"out_dir={str(out)!r}, split='all', frames_per_shard=5))"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env)
+    # Kill -9 once the first shard is complete and another is being written.
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "synth/seq-01-part000.h5").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (out / "synth/seq-01-part000.h5").exists()
+    assert not (out / "manifest.json").exists()
+    resumed = build_pairs(cfg(synth_root, out, split="all", frames_per_shard=5))
+    assert not list((out / "synth").glob(".*.tmp"))
+    for pa, pb in zip(clean[:-1], resumed[:-1], strict=True):
+        assert schema.content_hash(pa) == schema.content_hash(pb)
+    sa = json.loads(clean[-1].read_text())["scenes"]["synth"]["shards"]
+    sb = json.loads(resumed[-1].read_text())["scenes"]["synth"]["shards"]
+    assert [s["input_digest"] for s in sa] == [s["input_digest"] for s in sb]
+
+
+def test_bad_frames_are_reported_in_the_manifest(synth_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    (root / "synth/seq-01/frame-000001.pose.txt").write_text("nan " * 16)
+    (root / "synth/seq-01/frame-000006.depth.png").write_bytes(b"broken")
+    with pytest.raises(Exception, match="frame-000001.pose.txt"):
+        build_pairs(cfg(root, tmp_path / "fail"))
+    build_pairs(cfg(root, tmp_path / "skip", on_error="skip"))
+    s = json.loads((tmp_path / "skip/manifest.json").read_text())["scenes"]["synth"]
+    assert s["dropped_counts"] == {"frame:corrupt_png": 1, "frame:invalid_pose": 1}
+    paths = sorted(d["path"] for d in s["dropped"])
+    assert paths[0].endswith("frame-000001.pose.txt") and paths[1].endswith(
+        "frame-000006.depth.png")
+    with h5py.File(tmp_path / "skip/synth/seq-01.h5") as f:
+        assert sorted(f["pairs/frame"][()]) == [0, 2, 3, 4, 5, 7]
+
+
+def test_missing_root_suggests_synth(tmp_path):
+    with pytest.raises(Exception, match=r"dataset root does not exist.*p2data synth"):
+        build_pairs(cfg(tmp_path / "nowhere", tmp_path / "out"))
