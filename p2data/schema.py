@@ -123,7 +123,7 @@ def _tail_shape(f: Field, image_hw: tuple[int, int]) -> tuple[int, ...]:
 class ShardWriter:
     """Append fragments and pairs to a new shard, then ``close()``.
 
-    Datasets are chunked, compressed (gzip + shuffle) and checksummed (fletcher32), so a
+    Datasets are chunked, compressed (lzf + shuffle) and checksummed (fletcher32), so a
     flipped byte in stored data is reported on read. Nothing is held in memory beyond the
     current item: peak memory does not grow with the shard.
 
@@ -151,9 +151,10 @@ class ShardWriter:
                 chunks = (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
             # Variable-length strings cannot be filtered; everything else is compressed
             # and checksummed.
+            # lzf (built into h5py) compresses images and depth twice as fast as gzip -1 at
+            # 25 % more bytes: writing is most of a build's cost.
             filters = {} if fld.dtype == "str" else {
-                "compression": "gzip", "compression_opts": 1, "shuffle": True,
-                "fletcher32": True}
+                "compression": "lzf", "shuffle": True, "fletcher32": True}
             self.f.create_dataset(
                 fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
                 chunks=chunks, track_times=False, **filters,

@@ -36,6 +36,19 @@ def synth_root(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def synth_pairs(synth_root, tmp_path_factory) -> Path:
+    """build-pairs (preset p2net, split all) on ``synth_root``: synth/seq-01.h5 (train),
+    synth/seq-02.h5 (test), manifest.json (read-only)."""
+    from p2data.config import BuildPairsConfig
+    from p2data.stages.build_pairs import build_pairs
+
+    out = tmp_path_factory.mktemp("pairs")
+    build_pairs(BuildPairsConfig.from_preset("p2net", root=synth_root, scene="synth",
+                                             out_dir=out, split="all"))
+    return out
+
+
 def make_7scenes_zip(scene_dir: Path, out_zip: Path, outer_compression: int) -> Path:
     """Pack a scene folder the way Microsoft ships it: scene.zip holding scene/seq-XX.zip.
 

@@ -27,13 +27,6 @@ def cfg(root, out, **kw) -> BuildPairsConfig:
     return BuildPairsConfig.from_preset(kw.pop("preset", "p2net"), **base, **kw)
 
 
-@pytest.fixture(scope="module")
-def synth_pairs(synth_root, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("pairs")
-    build_pairs(cfg(synth_root, out, split="all"))
-    return out
-
-
 def test_layout_and_manifest(synth_pairs):
     m = json.loads((synth_pairs / "manifest.json").read_text())
     s = m["scenes"]["synth"]

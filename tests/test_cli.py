@@ -15,17 +15,20 @@ def test_version():
     assert r.exit_code == 0 and p2data.__version__ in r.output
 
 
-@pytest.mark.parametrize("cmd", [[], ["synth"], ["check-dataset"]])
+@pytest.mark.parametrize("cmd", [[], ["synth"], ["check-dataset"], ["build-pairs"],
+                                 ["inspect"]])
 def test_help(cmd):
     r = CliRunner().invoke(main, [*cmd, "--help"])
     assert r.exit_code == 0 and "Usage" in r.output
 
 
 @pytest.mark.parametrize("entry", [train_main, eval_main])
-def test_trainer_commands_exist(entry):
-    assert CliRunner().invoke(entry, ["--help"]).exit_code == 0
+def test_trainer_commands_help_version_and_usage(entry):
+    r = CliRunner().invoke(entry, ["--help"])
+    assert r.exit_code == 0 and "--shards" in r.output
+    assert p2data.__version__ in CliRunner().invoke(entry, ["--version"]).output
     r = CliRunner().invoke(entry, [])
-    assert r.exit_code == 2 and "not built yet" in r.output
+    assert r.exit_code == 2 and "Missing option" in r.output
 
 
 def test_synth_cli_writes_a_scene_and_rejects_bad_config(tmp_path):

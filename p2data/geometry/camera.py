@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from p2data.geometry.transforms import apply_linear
+
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """(3, 3) float64 pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
@@ -92,6 +94,6 @@ def pixel_rays(K: np.ndarray, T_world_camera: np.ndarray, height: int, width: in
     d_cam = np.stack(
         [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
     )
-    d_world = d_cam @ T[:3, :3].T
+    d_world = apply_linear(T[:3, :3], d_cam)
     origin = np.broadcast_to(T[:3, 3], d_world.shape)
     return np.concatenate([origin, d_world], axis=-1).astype(np.float32)

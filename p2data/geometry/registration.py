@@ -42,6 +42,13 @@ def register_depth(
         row = np.rint(uv[:, 1])
         ok = (z > 0) & (col >= 0) & (col < w_t) & (row >= 0) & (row < h_t)
         idx = row[ok].astype(np.int64) * w_t + col[ok].astype(np.int64)
-        np.minimum.at(out, idx, z[ok])
+        z = z[ok]
+        # z-buffer: scatter, then re-scatter the points nearer than their pixel's winner
+        # until none is left. Same result as np.minimum.at, several times faster since few
+        # points share a pixel.
+        while len(idx):
+            out[idx] = z
+            nearer = z < out[idx]
+            idx, z = idx[nearer], z[nearer]
     out[~np.isfinite(out)] = 0.0
     return out.reshape(h_t, w_t).astype(np.float32)

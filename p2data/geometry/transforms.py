@@ -61,6 +61,22 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def apply_linear(M: np.ndarray, v: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+    """``v @ M.T + offset`` for (N, 3) rows and a (3, 3) matrix, as float64.
+
+    Written out per column: with OpenCV imported, numpy's BLAS matmul on tall (N, 3) arrays
+    was measured 10x slower here (thread contention), and this form needs no BLAS at all.
+    """
+    v = np.asarray(v)
+    out = np.empty(v.shape[:-1] + (3,), dtype=np.float64)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    for i in range(3):
+        out[..., i] = x * M[i, 0] + y * M[i, 1] + z * M[i, 2]
+        if offset is not None:
+            out[..., i] += offset[i]
+    return out
+
+
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Map (N, 3) points from frame b to frame a.
 
@@ -76,8 +92,7 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     if points_b.ndim != 2 or points_b.shape[1] != 3:
         raise ValueError(f"points_b must have shape (N, 3), got {points_b.shape}")
     dtype = points_b.dtype if np.issubdtype(points_b.dtype, np.floating) else np.float64
-    out = points_b.astype(np.float64) @ T_a_b[:3, :3].T + T_a_b[:3, 3]
-    return out.astype(dtype, copy=False)
+    return apply_linear(T_a_b[:3, :3], points_b, T_a_b[:3, 3]).astype(dtype, copy=False)
 
 
 def rigid_error(T: np.ndarray) -> float:

@@ -1,0 +1,150 @@
+"""Benchmark `p2data build-pairs` against the I/O floor measured in the same run.
+
+    python bench/build_pairs.py [--frames 300] [--work DIR]
+
+Makes (once, cached in --work) a synthetic sequence of --frames frames, then builds it with
+the p2net preset in fresh processes with 1 and 2 workers, and on a prefix of a third of
+the frames (to see whether memory grows with sequence length). Prints, side by side:
+pairs/s, ms per pair per worker, peak RSS of the main process and of the workers, and the
+I/O floor: reading + decoding the same input files and writing the same shard bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHILD = r"""
+import json, resource, sys, time
+# A forked child starts with its parent's peak RSS; reset it (Linux) so we measure the build.
+try:
+    open("/proc/self/clear_refs", "w").write("5")
+except OSError:
+    pass
+from p2data.config import BuildPairsConfig
+from p2data.stages.build_pairs import build_pairs
+root, scene, out, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+t = time.perf_counter()
+paths = build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
+                                                 workers=workers, overwrite=True))
+dt = time.perf_counter() - t
+m = json.load(open(paths[-1]))["scenes"][scene]["totals"]
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
+print(json.dumps({"seconds": dt, "pairs": m["pairs"], "rss_main_mb": int(hwm) / 1024,
+                  "rss_workers_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+"""
+
+
+def make_scene(work: Path, frames: int) -> tuple[Path, str]:
+    from p2data.config import SynthConfig
+    from p2data.stages.synth import synth_scene
+
+    root = work / "7scenes"
+    scene = f"bench{frames}"
+    synth_scene(SynthConfig(out_dir=root, scene=scene, sequences=1, frames=frames, seed=3))
+    return root, scene
+
+
+def prefix_scene(root: Path, scene: str, frames: int) -> str:
+    """A scene holding the first ``frames`` frames of ``scene`` (symlinks, no copies)."""
+    name = f"{scene}-first{frames}"
+    dst = root / name
+    if dst.exists():
+        shutil.rmtree(dst)
+    (dst / "seq-01").mkdir(parents=True)
+    for f in sorted((root / scene / "seq-01").iterdir()):
+        if int(f.name[6:12]) < frames:
+            (dst / "seq-01" / f.name).symlink_to(f)
+    for n in ("TrainSplit.txt", "TestSplit.txt", "mesh.ply"):
+        (dst / n).symlink_to(root / scene / n)
+    info = json.loads((root / scene / "synth.json").read_text())
+    info["frames_per_sequence"] = frames
+    (dst / "synth.json").write_text(json.dumps(info))
+    return name
+
+
+def build(root: Path, scene: str, out: Path, workers: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-c", CHILD, str(root), scene, str(out), str(workers)],
+                       capture_output=True, text=True, env=env, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def io_floor(root: Path, scene: str, out: Path) -> dict:
+    """Read + decode every input file of the build; write the shards' bytes again."""
+    seq = root / scene / "seq-01"
+    t = time.perf_counter()
+    n = 0
+    for pose in sorted(seq.glob("*.pose.txt")):
+        stem = pose.name[: -len(".pose.txt")]
+        pose.read_bytes()
+        for kind, flag in (("depth", cv2.IMREAD_UNCHANGED), ("color", cv2.IMREAD_COLOR)):
+            data = np.frombuffer((seq / f"{stem}.{kind}.png").read_bytes(), np.uint8)
+            cv2.imdecode(data, flag)
+        n += 1
+    read_s = time.perf_counter() - t
+    shards = sorted((out / scene).glob("*.h5"))
+    write_s, size = 0.0, 0
+    with tempfile.TemporaryDirectory(dir=out) as d:
+        for i, s in enumerate(shards):  # one shard in memory at a time
+            blob = s.read_bytes()
+            t = time.perf_counter()
+            with open(Path(d) / f"{i}.h5", "wb") as fh:
+                fh.write(blob)
+            write_s += time.perf_counter() - t
+            size += len(blob)
+    return {"frames": n, "read_decode_s": read_s, "write_s": write_s, "shard_mb": size / 1e6}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "p2data-bench")
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    root, scene = make_scene(args.work, args.frames)
+    print(f"scene {scene}: {args.frames} frames ({time.perf_counter() - t:.0f} s to make or "
+          f"find)")
+    short = prefix_scene(root, scene, args.frames // 3)
+    rows = []
+    runs = ((short, 1), (scene, 1), (scene, 2))
+    for name, workers in runs:  # all builds first, while this process is still small
+        r = build(root, name, args.work / f"out-{name}-w{workers}", workers)
+        rows.append({**r, "scene": name, "workers": workers})
+    for r in rows:
+        r.update(io_floor(root, r["scene"], args.work / f"out-{r['scene']}-w{r['workers']}"))
+    head = (f"{'scene':<16} {'frames':>6} {'workers':>7} {'pairs':>5} {'s':>7} {'pairs/s':>8} "
+            f"{'ms/pair/worker':>15} {'floor ms/pair':>14} {'ratio':>6} {'RSS main MB':>12} "
+            f"{'RSS worker MB':>14} {'shard MB':>9}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        ms = 1000 * r["seconds"] * r["workers"] / r["pairs"]
+        floor_ms = 1000 * (r["read_decode_s"] + r["write_s"]) / r["pairs"]
+        workers_rss = "-" if r["workers"] == 1 else f"{r['rss_workers_mb']:.0f}"
+        print(f"{r['scene']:<16} {r['frames']:>6} {r['workers']:>7} {r['pairs']:>5} "
+              f"{r['seconds']:>7.1f} {r['pairs'] / r['seconds']:>8.2f} {ms:>15.1f} "
+              f"{floor_ms:>14.1f} {ms / floor_ms:>6.1f} {r['rss_main_mb']:>12.0f} "
+              f"{workers_rss:>14} {r['shard_mb']:>9.0f}")
+    print("\nfloor = read + decode the same PNG/pose files + write the same shard bytes, "
+          "measured in this run; ratio = ms/pair/worker / floor ms/pair")
+    print(f"peak RSS of this process: "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

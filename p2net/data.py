@@ -1,0 +1,309 @@
+"""A torch Dataset over p2data shards, the KPConv pyramid built in the workers, and collate.
+
+Shards are read only through :mod:`p2data.schema`. HDF5 files are opened lazily in each
+worker: the Dataset only counts pairs (opening and closing each file) when it is made.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from p2data import schema
+from p2net.pyramid import PyramidConfig, build_pyramid
+
+#: Image normalisation (ImageNet statistics, as usual for RGB CNNs).
+MEAN_RGB = np.array([0.485, 0.456, 0.406], np.float32)
+STD_RGB = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+def resolve_shards(paths: list[str | Path]) -> list[Path]:
+    """Shard files from files, folders (searched recursively), globs or a manifest.json.
+
+    Raises:
+        FileNotFoundError: a path matches nothing (the message names it).
+    """
+    out: list[Path] = []
+    for p in map(str, paths):
+        path = Path(p)
+        if path.is_dir():
+            found = sorted(path.rglob("*.h5"))
+        elif path.name.endswith(".json") and path.is_file():
+            m = json.loads(path.read_text())
+            found = [path.parent / s["path"] for sc in m.get("scenes", {}).values()
+                     for s in sc.get("shards", [])]
+        elif path.is_file():
+            found = [path]
+        else:
+            found = sorted(Path(x) for x in glob.glob(p, recursive=True))
+        if not found:
+            raise FileNotFoundError(f"{p}: no shards there (give .h5 files, folders, globs or "
+                                    "a build manifest.json; make shards with p2data build-pairs)")
+        out += found
+    seen, unique = set(), []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            unique.append(p)
+    return unique
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What each item holds.
+
+    Attributes:
+        num_correspondences: C, correspondences sampled per item.
+        crop_px: square random crop size (None: full image). A crop keeps the
+            correspondences inside it and, with ``crop_points``, only the fragment points
+            in its view frustum (which is what makes CPU training affordable).
+        crop_points: with a crop, drop fragment points outside the crop's view.
+        resize: image scale factor applied before cropping (1 = none).
+        jitter_sigma_m: std of zero-mean Gaussian jitter added to points (0 = none).
+        pyramid: KPConv pyramid geometry.
+        seed: base seed; item randomness is seeded from (seed, epoch, index).
+    """
+
+    num_correspondences: int = 128
+    crop_px: int | None = None
+    resize: float = 1.0
+    jitter_sigma_m: float = 0.0
+    crop_points: bool = True
+    pyramid: PyramidConfig = PyramidConfig()
+    seed: int = 0
+
+
+class ShardPairDataset(Dataset):
+    """(image, fragment) pairs of one or more shards as training items.
+
+    Args:
+        shards: shard paths (see :func:`resolve_shards` for other forms).
+        cfg: item options.
+
+    An item (see :meth:`__getitem__`) is a dict of numpy arrays; :func:`collate` batches
+    them into tensors.
+    """
+
+    def __init__(self, shards: list[str | Path], cfg: DataConfig = DataConfig()) -> None:
+        self.paths = resolve_shards(shards)
+        self.cfg = cfg
+        self.epoch = 0
+        counts = []
+        for p in self.paths:
+            with h5py.File(p, "r") as f:  # closed again before any DataLoader forks
+                schema.check_format(f, p)
+                counts.append(int(f["pairs/frame"].shape[0]))
+        self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._readers: dict[int, schema.ShardReader] = {}
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Items of another epoch draw other samples (same seed: same draws)."""
+        self.epoch = int(epoch)
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(shard number, pair within shard) of a global index."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range ({len(self)} items)")
+        s = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        return s, int(index - self.offsets[s])
+
+    def reader(self, s: int) -> schema.ShardReader:
+        if s not in self._readers:
+            self._readers[s] = schema.ShardReader(self.paths[s])
+        return self._readers[s]
+
+    def __getstate__(self) -> dict:
+        d = dict(self.__dict__)
+        d["_readers"] = {}  # each worker opens its own handles
+        return d
+
+    def __getitem__(self, index: int) -> dict:
+        """One item.
+
+        Returns:
+            image: (3, H, W) float32 normalised RGB; pixel: (C, 2) float32 (u, v) in the
+            (cropped/resized) image; point_index: (C,) int64 into ``points``; points:
+            (N, 3) float32 fragment points (fragment frame, jittered if asked);
+            pyramid: KPConv input (see :func:`p2net.pyramid.build_pyramid`); K: (3, 3);
+            T_world_camera, T_world_fragment: (4, 4); depth: (H, W) float32;
+            safe_radius_px, safe_radius_m: floats from the shard; index: int.
+        """
+        s, j = self.locate(index)
+        r = self.reader(s)
+        pair = r[j]
+        attrs = r.attrs
+        cfg = self.cfg
+        rng = np.random.default_rng([cfg.seed, self.epoch, index])
+        image, depth, K = pair.image, pair.depth, pair.K.copy()
+        pixel = pair.pixel.astype(np.float64)
+        point = pair.point.astype(np.int64)
+        if cfg.resize != 1.0:
+            image, depth, K, pixel = _resize(image, depth, K, pixel, cfg.resize)
+        if cfg.crop_px is not None:
+            image, depth, K, pixel, keep = _random_crop(image, depth, K, pixel, cfg.crop_px,
+                                                        rng)
+            point = point[keep]
+        n = len(point)
+        c = cfg.num_correspondences
+        if n >= c:
+            pick = rng.choice(n, size=c, replace=False)
+        elif n > 0:
+            pick = np.concatenate([rng.permutation(n), rng.choice(n, size=c - n)])
+        else:
+            raise ValueError(f"{self.paths[s]}: pair {j} has no correspondence inside the "
+                             f"crop of {cfg.crop_px} px; use a larger --crop")
+        points = pair.points.astype(np.float32)
+        if cfg.crop_px is not None and cfg.crop_points:
+            in_view = _in_view(points, pair.T_world_camera, pair.T_world_fragment, K,
+                               image.shape[:2])
+            in_view[point[pick]] = True  # labelled points are in view; keep them regardless
+            new_index = np.cumsum(in_view) - 1
+            points = points[in_view]
+            point = new_index[point]
+        if cfg.jitter_sigma_m > 0:
+            points = points + rng.normal(0, cfg.jitter_sigma_m, points.shape).astype(np.float32)
+        img = (image.astype(np.float32) / 255.0 - MEAN_RGB) / STD_RGB
+        return {
+            "image": np.ascontiguousarray(img.transpose(2, 0, 1)),
+            "depth": depth.astype(np.float32),
+            "pixel": pixel[pick].astype(np.float32),
+            "point_index": point[pick],
+            "points": points,
+            "pyramid": build_pyramid(points, cfg.pyramid),
+            "K": K,
+            "T_world_camera": pair.T_world_camera,
+            "T_world_fragment": pair.T_world_fragment,
+            "safe_radius_px": float(attrs["safe_radius_px"]),
+            "safe_radius_m": float(attrs["safe_radius_m"]),
+            "index": index,
+        }
+
+
+def _in_view(points, T_world_camera, T_world_fragment, K, hw) -> np.ndarray:
+    """(N,) bool: points in front of the camera that project inside an (H, W) image."""
+    from p2data.geometry.camera import project_points
+    from p2data.geometry.transforms import invert_rigid, transform_points
+
+    cam = transform_points(invert_rigid(T_world_camera) @ T_world_fragment, points)
+    uv, z = project_points(cam, K)
+    h, w = hw
+    with np.errstate(invalid="ignore"):
+        return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (
+            uv[:, 1] < h - 0.5)
+
+
+def _resize(image, depth, K, pixel, scale):
+    import cv2
+
+    h, w = image.shape[:2]
+    nh, nw = round(h * scale), round(w * scale)
+    sx, sy = nw / w, nh / h
+    image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
+    S = np.diag([sx, sy, 1.0])
+    # Pixel centres at integers: u' = (u + 0.5) * s - 0.5.
+    K = S @ K
+    K[0, 2] += 0.5 * sx - 0.5
+    K[1, 2] += 0.5 * sy - 0.5
+    pixel = (pixel + 0.5) * [sx, sy] - 0.5
+    return image, depth, K, pixel
+
+
+def _random_crop(image, depth, K, pixel, size, rng):
+    h, w = image.shape[:2]
+    if size > min(h, w):
+        raise ValueError(f"crop of {size} px is larger than the image ({w}x{h})")
+    # Centre the crop on a random correspondence, so most crops hold labels.
+    if len(pixel):
+        cu, cv = pixel[rng.integers(len(pixel))]
+        x0 = int(np.clip(round(cu - size / 2 + rng.uniform(-size / 4, size / 4)), 0, w - size))
+        y0 = int(np.clip(round(cv - size / 2 + rng.uniform(-size / 4, size / 4)), 0, h - size))
+    else:
+        x0, y0 = int(rng.integers(0, w - size + 1)), int(rng.integers(0, h - size + 1))
+    image = image[y0:y0 + size, x0:x0 + size]
+    depth = depth[y0:y0 + size, x0:x0 + size]
+    K = K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    pixel = pixel - [x0, y0]
+    keep = (pixel[:, 0] >= 0) & (pixel[:, 0] <= size - 1) & (pixel[:, 1] >= 0) & (
+        pixel[:, 1] <= size - 1)
+    return image, depth, K, pixel[keep], keep
+
+
+def collate(items: list[dict]) -> dict:
+    """Batch items: images stacked; point clouds stacked with lengths per level.
+
+    Neighbour, pooling and upsampling indices are shifted into the stacked clouds; the
+    shadow index of every level becomes the total point count of that level (all items'
+    shadows map to the same shadow point). ``point_index`` is shifted into the stacked
+    level-0 points.
+    """
+    L = len(items[0]["pyramid"]["points"])
+    lengths = [[len(it["pyramid"]["points"][lvl]) for it in items] for lvl in range(L)]
+    starts = [np.concatenate([[0], np.cumsum(n)[:-1]]) for n in lengths]
+    totals = [int(sum(n)) for n in lengths]
+
+    def shift(arr: np.ndarray, b: int, target_level: int) -> np.ndarray:
+        n_own = lengths[target_level][b]
+        out = arr + starts[target_level][b]
+        out[arr >= n_own] = totals[target_level]  # shadow
+        return out
+
+    batch: dict = {
+        "image": torch.from_numpy(np.stack([it["image"] for it in items])),
+        "depth": torch.from_numpy(np.stack([it["depth"] for it in items])),
+        "pixel": torch.from_numpy(np.stack([it["pixel"] for it in items])),
+        "point_index": torch.from_numpy(np.stack([
+            it["point_index"] + starts[0][b] for b, it in enumerate(items)])),
+        "K": torch.from_numpy(np.stack([it["K"] for it in items])),
+        "T_world_camera": torch.from_numpy(np.stack([it["T_world_camera"] for it in items])),
+        "T_world_fragment": torch.from_numpy(np.stack([it["T_world_fragment"]
+                                                       for it in items])),
+        "safe_radius_px": torch.tensor([it["safe_radius_px"] for it in items]),
+        "safe_radius_m": torch.tensor([it["safe_radius_m"] for it in items]),
+        "index": torch.tensor([it["index"] for it in items]),
+        "points": [], "neighbors": [], "pools": [], "upsamples": [],
+        "lengths": [torch.tensor(n) for n in lengths],
+    }
+    for lvl in range(L):
+        batch["points"].append(torch.from_numpy(np.concatenate(
+            [it["pyramid"]["points"][lvl] for it in items])))
+        batch["neighbors"].append(torch.from_numpy(np.concatenate(
+            [shift(it["pyramid"]["neighbors"][lvl], b, lvl) for b, it in enumerate(items)])))
+        if lvl + 1 < L:
+            batch["pools"].append(torch.from_numpy(np.concatenate(
+                [shift(it["pyramid"]["pools"][lvl], b, lvl) for b, it in enumerate(items)])))
+            batch["upsamples"].append(torch.from_numpy(np.concatenate(
+                [shift(it["pyramid"]["upsamples"][lvl], b, lvl + 1)
+                 for b, it in enumerate(items)])))
+    return batch
+
+
+class EpochSampler(Sampler[int]):
+    """A seeded permutation per epoch, optionally starting part-way (for exact resume)."""
+
+    def __init__(self, n: int, seed: int, epoch: int = 0, start: int = 0,
+                 shuffle: bool = True) -> None:
+        self.n, self.seed, self.epoch, self.start, self.shuffle = n, seed, epoch, start, shuffle
+
+    def order(self) -> np.ndarray:
+        if not self.shuffle:
+            return np.arange(self.n)
+        return np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
+
+    def __iter__(self):
+        return iter(self.order()[self.start:].tolist())
+
+    def __len__(self) -> int:
+        return max(0, self.n - self.start)

@@ -1,0 +1,291 @@
+"""The P2-Net training loop: one plain loop, no framework.
+
+Adam with exponential learning-rate decay per epoch, mixed precision on CUDA only, steps with
+a non-finite gradient skipped and counted, validation on separate shards, metrics appended
+to RUN_DIR/metrics.jsonl, atomic checkpoints (``last.pt``, ``best.pt``, ``init.pt``) that
+``--resume`` continues from bit for bit on CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+import p2data
+from p2data import schema
+from p2net.data import DataConfig, EpochSampler, ShardPairDataset, collate
+from p2net.losses import LossConfig, p2_loss
+from p2net.model.p2net import ModelConfig, P2Net
+from p2net.pyramid import PyramidConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`p2net-train`.
+
+    Attributes:
+        shards: training shards (files, folders, globs or a manifest.json).
+        out_dir: run folder (checkpoints, metrics.jsonl, config.json).
+        val_shards: validation shards (must not overlap the training ones).
+        epochs: passes over the data; steps: stop after this many optimiser steps (None:
+            run all epochs).
+        batch_size, lr, lr_decay (per epoch), weight_decay.
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        seed: seeds the weights, the data order and every sample.
+        resume: continue from out_dir/last.pt.
+        crop_px: square crop (None: full 480x640 images). width: point-branch first width.
+        num_correspondences: C per item. workers: DataLoader processes.
+        det_weight: lambda of the detector loss (0: descriptor-only).
+        log_every: steps between metrics lines; val_every_epochs: validation interval.
+        fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
+            them: a debugging / overfitting mode.
+    """
+
+    shards: tuple[str, ...]
+    out_dir: Path
+    val_shards: tuple[str, ...] = ()
+    epochs: int = 10
+    steps: int | None = None
+    batch_size: int = 1
+    lr: float = 1e-4
+    lr_decay: float = 0.95
+    weight_decay: float = 0.0
+    device: str = "auto"
+    seed: int = 0
+    resume: bool = False
+    crop_px: int | None = None
+    width: int = 128
+    pixel_channels: tuple[int, ...] = (32, 32, 64, 64, 128, 128, 128, 128, 128)
+    num_correspondences: int = 128
+    workers: int = 0
+    det_weight: float = 1.0
+    det_negatives: str = "sampled"
+    jitter_sigma_m: float = 0.0
+    log_every: int = 1
+    val_every_epochs: int = 1
+    fixed_samples: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.shards:
+            raise ValueError("give at least one training shard (--shards)")
+        for name in ("epochs", "batch_size", "num_correspondences", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["out_dir"] = str(self.out_dir)
+        d["shards"], d["val_shards"] = list(self.shards), list(self.val_shards)
+        d["pixel_channels"] = list(self.pixel_channels)
+        return d
+
+    def model_config(self) -> ModelConfig:
+        return ModelConfig(point_width=self.width, pixel_channels=tuple(self.pixel_channels),
+                           descriptor_dim=self.pixel_channels[-1])
+
+    def data_config(self, train: bool) -> DataConfig:
+        return DataConfig(num_correspondences=self.num_correspondences, crop_px=self.crop_px,
+                          jitter_sigma_m=self.jitter_sigma_m if train else 0.0,
+                          pyramid=PyramidConfig(), seed=self.seed if train else self.seed + 1)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda, but no CUDA device is available")
+    return torch.device(name)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v.to(device)
+        elif isinstance(v, list):
+            out[k] = [x.to(device) for x in v]
+        else:
+            out[k] = v
+    return out
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary name, then rename: a checkpoint is whole or absent."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, map_location="cpu") -> dict:
+    """Load a checkpoint of ours (tensors, numbers, strings, dicts only: weights_only)."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no checkpoint there") from None
+
+
+def build_model(cfg: TrainConfig | ModelConfig, seed: int) -> P2Net:
+    torch.manual_seed(seed)
+    mcfg = cfg.model_config() if isinstance(cfg, TrainConfig) else cfg
+    return P2Net(mcfg)
+
+
+def _grads_finite(model: torch.nn.Module) -> bool:
+    return all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+@torch.no_grad()
+def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: LossConfig
+             ) -> dict:
+    """Mean loss, d_pos, d_neg and accuracy over a loader."""
+    model.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    for batch in loader:
+        batch = to_device(batch, device)
+        out = p2_loss(model(batch), batch, loss_cfg)
+        for k, v in out.items():
+            sums[k] = sums.get(k, 0.0) + float(v)
+        n += 1
+    model.train()
+    return {f"val_{k}": v / max(n, 1) for k, v in sums.items()}
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Train; returns the path of the last checkpoint."""
+    # Gradients of gathers accumulate with index_put; only its deterministic kernel makes
+    # runs (and resumed runs) repeat bit for bit on CPU. Restored afterwards.
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        return _train(cfg)
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def _train(cfg: TrainConfig) -> Path:
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = pick_device(cfg.device)
+    train_ds = ShardPairDataset(list(cfg.shards), cfg.data_config(train=True))
+    val_ds = ShardPairDataset(list(cfg.val_shards), cfg.data_config(train=False)) \
+        if cfg.val_shards else None
+    if val_ds is not None:
+        overlap = {p.resolve() for p in train_ds.paths} & {p.resolve() for p in val_ds.paths}
+        if overlap:
+            raise ValueError(f"validation shards are also training shards: "
+                             f"{', '.join(map(str, sorted(overlap)))}")
+    loss_cfg = LossConfig(det_weight=cfg.det_weight, det_negatives=cfg.det_negatives)
+    model = build_model(cfg, cfg.seed).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
+    use_amp = device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    with_format = {"shard_format_version": schema.FORMAT_VERSION,
+                   "created_with": f"p2data {p2data.__version__}"}
+    state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "skipped_steps": 0,
+             "best_val": math.inf}
+    if cfg.resume:
+        ck = load_checkpoint(out / "last.pt")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        state.update(ck["state"])
+        log.info("resumed from %s at step %d", out / "last.pt", state["step"])
+    else:
+        (out / "metrics.jsonl").unlink(missing_ok=True)
+        save_checkpoint(out / "init.pt", {"model": model.state_dict(), "config": cfg.to_dict(),
+                                          "model_config": cfg.model_config().to_dict(),
+                                          **with_format})
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    log.info("train config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+
+    def checkpoint(name: str) -> None:
+        save_checkpoint(out / name, {
+            "model": model.state_dict(), "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(), "state": dict(state), "config": cfg.to_dict(),
+            "model_config": cfg.model_config().to_dict(), **with_format})
+
+    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
+                            num_workers=cfg.workers, collate_fn=collate) if val_ds else None
+    total = cfg.steps if cfg.steps is not None else cfg.epochs * math.ceil(
+        len(train_ds) / cfg.batch_size)
+    bar = tqdm(total=total, initial=state["step"], desc="train", disable=None)
+    metrics_f = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - closed below
+    model.train()
+    try:
+        while state["epoch"] < cfg.epochs and (cfg.steps is None or state["step"] < cfg.steps):
+            train_ds.set_epoch(0 if cfg.fixed_samples else state["epoch"])
+            start = state["batch_in_epoch"] * cfg.batch_size
+            sampler = EpochSampler(len(train_ds), cfg.seed, state["epoch"], start)
+            loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler,
+                                num_workers=cfg.workers, collate_fn=collate,
+                                persistent_workers=False)
+            for batch in loader:
+                batch = to_device(batch, device)
+                opt.zero_grad(set_to_none=True)
+                with torch.autocast(device.type, enabled=use_amp):
+                    res = p2_loss(model(batch), batch, loss_cfg)
+                scaler.scale(res["loss"]).backward()
+                scaler.unscale_(opt)
+                finite = _grads_finite(model) and torch.isfinite(res["loss"])
+                if finite:
+                    scaler.step(opt)
+                else:
+                    state["skipped_steps"] += 1
+                    log.warning("step %d: non-finite gradient, step skipped", state["step"])
+                scaler.update()
+                state["step"] += 1
+                state["batch_in_epoch"] += 1
+                row = {"step": state["step"], "epoch": state["epoch"],
+                       "lr": opt.param_groups[0]["lr"], "skipped_steps": state["skipped_steps"],
+                       **{k: float(v.detach()) for k, v in res.items()}}
+                if state["step"] % cfg.log_every == 0:
+                    metrics_f.write(json.dumps(row) + "\n")
+                    metrics_f.flush()
+                bar.update(1)
+                bar.set_postfix(loss=f"{row['loss']:.3f}", d_pos=f"{row['d_pos']:.3f}",
+                                d_neg=f"{row['d_neg']:.3f}", acc=f"{row['accuracy']:.2f}")
+                if cfg.steps is not None and state["step"] >= cfg.steps:
+                    break
+            else:
+                state["epoch"] += 1
+                state["batch_in_epoch"] = 0
+                sched.step()
+                if val_loader is not None and state["epoch"] % cfg.val_every_epochs == 0:
+                    v = validate(model, val_loader, device, loss_cfg)
+                    metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"],
+                                                **v}) + "\n")
+                    metrics_f.flush()
+                    log.info("epoch %d: %s", state["epoch"], v)
+                    if v["val_loss"] < state["best_val"]:
+                        state["best_val"] = v["val_loss"]
+                        checkpoint("best.pt")
+            checkpoint("last.pt")
+    finally:
+        metrics_f.close()
+        bar.close()
+    if state["skipped_steps"]:
+        log.warning("%d steps skipped for non-finite gradients", state["skipped_steps"])
+    return out / "last.pt"
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The rows of RUN_DIR/metrics.jsonl."""
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text()
+            .splitlines() if line.strip()]
+

@@ -1,0 +1,111 @@
+"""The shard Dataset: determinism per seed, 2 workers, crops, shard resolution, versions."""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from p2data.geometry.camera import project_points
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.schema import FormatVersionError
+from p2net.data import DataConfig, EpochSampler, ShardPairDataset, collate, resolve_shards
+
+
+def reprojection_error(item) -> float:
+    cam = transform_points(invert_rigid(item["T_world_camera"]) @ item["T_world_fragment"],
+                           item["points"][item["point_index"]].astype(np.float64))
+    uv, _ = project_points(cam, item["K"])
+    return float(np.abs(uv - item["pixel"]).max())
+
+
+def test_items_shapes_and_labels_reproject(synth_pairs):
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"])
+    assert len(ds) == 8
+    it = ds[3]
+    assert it["image"].shape == (3, 480, 640) and it["image"].dtype == np.float32
+    assert it["pixel"].shape == (128, 2) and it["point_index"].shape == (128,)
+    assert len(np.unique(it["point_index"])) == 128  # without replacement
+    assert it["safe_radius_px"] == 12.0 and it["safe_radius_m"] == 0.015
+    assert reprojection_error(it) < 1e-3
+    assert len(it["pyramid"]["points"]) == 5
+
+
+def test_deterministic_per_seed_epoch_and_index(synth_pairs):
+    a = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(seed=1, crop_px=128))
+    b = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(seed=1, crop_px=128))
+    c = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(seed=2, crop_px=128))
+    np.testing.assert_array_equal(a[2]["pixel"], b[2]["pixel"])
+    np.testing.assert_array_equal(a[2]["image"], b[2]["image"])
+    assert not np.array_equal(a[2]["pixel"], c[2]["pixel"])
+    b.set_epoch(1)
+    assert not np.array_equal(a[2]["pixel"], b[2]["pixel"])
+
+
+def test_crop_keeps_inside_labels_and_view_points(synth_pairs):
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(crop_px=96, seed=3))
+    for i in range(4):
+        it = ds[i]
+        assert it["image"].shape == (3, 96, 96) and it["depth"].shape == (96, 96)
+        assert it["pixel"].min() >= 0 and it["pixel"].max() <= 95
+        assert reprojection_error(it) < 1e-3
+        assert len(it["points"]) < 30000  # only the crop's view frustum
+
+
+def test_jitter_is_zero_mean_noise(synth_pairs):
+    a = ShardPairDataset([synth_pairs / "synth/seq-01.h5"])[0]["points"]
+    b = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                         DataConfig(jitter_sigma_m=0.005))[0]["points"]
+    d = b - a
+    assert abs(d.mean()) < 2e-4 and 0.004 < d.std() < 0.006
+
+
+def test_two_workers_give_the_same_batches(synth_pairs):
+    ds = ShardPairDataset([synth_pairs / "synth"], DataConfig(crop_px=96))
+    def batches(workers):
+        dl = DataLoader(ds, batch_size=2, sampler=EpochSampler(len(ds), 0), collate_fn=collate,
+                        num_workers=workers)
+        return [(b["index"], b["pixel"], b["points"][0], b["neighbors"][2]) for b in dl]
+    one, two = batches(0), batches(2)
+    assert len(one) == 8
+    for x, y in zip(one, two, strict=True):
+        for p, q in zip(x, y, strict=True):
+            torch.testing.assert_close(p, q)
+
+
+def test_collate_offsets_and_shadows(synth_pairs):
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(crop_px=96))
+    a, b = ds[0], ds[1]
+    batch = collate([a, b])
+    n0a, n0 = len(a["points"]), len(a["points"]) + len(b["points"])
+    assert batch["points"][0].shape == (n0, 3)
+    assert int(batch["neighbors"][0].max()) == n0  # shadow of the stacked level
+    np.testing.assert_array_equal(batch["point_index"][1].numpy(), b["point_index"] + n0a)
+    nb_b = batch["neighbors"][0][n0a:].numpy()
+    own = b["pyramid"]["neighbors"][0]
+    np.testing.assert_array_equal(nb_b[own < len(b["points"])], own[own < len(b["points"])]
+                                  + n0a)
+
+
+def test_resolve_shards_forms(synth_pairs):
+    files = sorted((synth_pairs / "synth").glob("*.h5"))
+    assert resolve_shards([synth_pairs / "synth"]) == files
+    assert resolve_shards([str(synth_pairs / "synth" / "*.h5")]) == files
+    assert [p.name for p in resolve_shards([synth_pairs / "manifest.json"])] == [
+        f.name for f in files]
+    assert resolve_shards([files[0], files[0]]) == [files[0]]
+    with pytest.raises(FileNotFoundError, match="no shards there"):
+        resolve_shards([synth_pairs / "nope*.h5"])
+
+
+def test_other_format_version_is_refused(synth_pairs, tmp_path):
+    p = tmp_path / "x.h5"
+    shutil.copy(synth_pairs / "synth/seq-01.h5", p)
+    with h5py.File(p, "r+") as f:
+        f.attrs["format_version"] = 99
+    with pytest.raises(FormatVersionError, match="format_version 99.*rebuild"):
+        ShardPairDataset([p])
