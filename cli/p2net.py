@@ -29,6 +29,7 @@ CTX = {"help_option_names": ["-h", "--help"]}
               show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
+@click.option("--overwrite", is_flag=True, help="Start again in a folder that holds a run.")
 @click.option("--crop", "crop_px", type=int, default=None,
               help="Random square crops of SIZE px [default: full image].")
 @click.option("--width", default=128, show_default=True,

@@ -42,7 +42,8 @@ class TrainConfig:
         batch_size, lr, lr_decay (per epoch), weight_decay.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         seed: seeds the weights, the data order and every sample.
-        resume: continue from out_dir/last.pt.
+        resume: continue from out_dir/last.pt. overwrite: start again in a folder that
+            holds a run (otherwise refused, so a run is never replaced by accident).
         crop_px: square crop (None: full 480x640 images). width: point-branch first width.
         num_correspondences: C per item. workers: DataLoader processes.
         det_weight: lambda of the detector loss (0: descriptor-only).
@@ -63,6 +64,7 @@ class TrainConfig:
     device: str = "auto"
     seed: int = 0
     resume: bool = False
+    overwrite: bool = False
     crop_px: int | None = None
     width: int = 128
     pixel_channels: tuple[int, ...] = (32, 32, 64, 64, 128, 128, 128, 128, 128)
@@ -83,6 +85,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite exclude each other")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -179,6 +183,9 @@ def train(cfg: TrainConfig) -> Path:
 
 def _train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out_dir)
+    if not cfg.resume and not cfg.overwrite and (out / "last.pt").exists():
+        raise FileExistsError(f"{out}: holds a training run; pass --resume to continue it or "
+                              "--overwrite to start again")
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.device)
     train_ds = ShardPairDataset(list(cfg.shards), cfg.data_config(train=True))

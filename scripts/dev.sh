@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One script, two verbs (the README's quick start):
-#   bash scripts/dev.sh demo   synthesise a scene and run the pipeline on it
+#   bash scripts/dev.sh demo   synth -> check-dataset -> build-pairs -> inspect -> train -> eval
 #   bash scripts/dev.sh test   lint and run the test suite
 # Both first bootstrap, idempotently: a venv in .venv, torch==2.13.0 when no torch is
 # installed (a CPU wheel; a bare "torch" would pull a multi-GB CUDA build), this package
@@ -60,11 +60,21 @@ demo() {
     --out "$out/pairs" --workers 2
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
     --out "$out/seq-01-pair0.png"
+  # A short CPU run: narrow widths, 128 px crops, on the train sequence (seq-01) ...
+  "$bin/p2net-train" --shards "$out/pairs/synth/seq-01.h5" --out "$out/run" \
+    --steps "${P2_DEMO_STEPS:-150}" --epochs 1000 --crop 128 --width 16 --pixel-width 16 \
+    --lr 1e-3 --lr-decay 1.0 --overwrite
+  # ... evaluated on the held-out test sequence (seq-02), beside the untrained network.
+  "$bin/p2net-eval" --shards "$out/pairs/synth/seq-02.h5" --checkpoint "$out/run/last.pt" \
+    --keypoints 2000 --max-pairs "${P2_DEMO_EVAL_PAIRS:-10}" --compare-untrained \
+    --out "$out/eval.json"
   echo
   echo "demo outputs:"
   echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
   echo "  shards and manifest:              $out/pairs/synth/*.h5, $out/pairs/manifest.json"
   echo "  rendered pair:                    $out/seq-01-pair0.png"
+  echo "  training run:                     $out/run (last.pt, metrics.jsonl, config.json)"
+  echo "  evaluation:                       $out/eval.json"
 }
 
 run_tests() {

@@ -47,6 +47,8 @@ def test_overfit_one_pair(one_pair, tmp_path):
     ck = load_checkpoint(tmp_path / "last.pt")  # weights_only=True inside
     assert ck["state"]["step"] == 100 and ck["shard_format_version"] == 1
     assert set(ck) >= {"model", "optimizer", "scheduler", "config", "model_config"}
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(cfg)
 
 
 def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
