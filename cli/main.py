@@ -99,8 +99,9 @@ def resolve_root(root: Path | None) -> Path:
 @click.option("--voxel-size", "voxel_size_m", type=float, default=None,
               help="Fragment voxel size in metres [preset: 0.015].")
 @click.option("--pairs", type=click.Choice(["own", "cross"]), default=None)
-@click.option("--across-sequences", is_flag=True, default=None,
-              help="cross: also pair with fragments of the split's other sequences.")
+@click.option("--across-sequences/--within-sequence", default=None,
+              help="cross: also pair with fragments of the split's other sequences "
+                   "[preset cross: across].")
 @click.option("--min-overlap", type=float, default=None)
 @click.option("--calibration", type=click.Choice(["registered", "raw"]), default=None)
 @click.option("--min-correspondences", type=int, default=None)

@@ -38,3 +38,27 @@ def test_synth_cli_writes_a_scene_and_rejects_bad_config(tmp_path):
     assert (tmp_path / "tiny/seq-01/frame-000001.depth.png").exists()
     r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--frames", "0"])
     assert r.exit_code == 2 and "frames must be >= 1" in r.output
+
+
+def test_build_pairs_flags_override_the_preset(monkeypatch, tmp_path):
+    import p2data.stages.build_pairs as bp
+
+    seen = {}
+
+    def fake(cfg):
+        seen["cfg"] = cfg
+        return [tmp_path / "manifest.json"]
+
+    monkeypatch.setattr(bp, "build_pairs", fake)
+    monkeypatch.setenv("P2DATA_7SCENES_ROOT", str(tmp_path))
+    args = ["build-pairs", "--scene", "x", "--preset", "cross"]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    c = seen["cfg"]
+    assert (c.pairs, c.across_sequences, c.min_overlap, c.root) == ("cross", True, 0.3, tmp_path)
+    assert CliRunner().invoke(main, [*args, "--within-sequence", "--min-overlap", "0.5",
+                                     "--root", "/data"]).exit_code == 0
+    c = seen["cfg"]
+    assert (c.across_sequences, c.min_overlap, str(c.root)) == (False, 0.5, "/data")
+    monkeypatch.delenv("P2DATA_7SCENES_ROOT")
+    assert CliRunner().invoke(main, ["build-pairs", "--scene", "x"]).exit_code == 0
+    assert str(seen["cfg"].root) == "data/7scenes"

@@ -131,3 +131,24 @@ def test_register_depth_nearest_surface_wins_and_holes_stay_invalid():
     assert out[5, 5] == pytest.approx(1.0)  # the nearer surface
     assert (out > 0).sum() == 2 and out[5, 4] == pytest.approx(2.0)
     assert out[0, 0] == 0  # nothing splatted there: stays invalid, no filling
+
+
+def test_voxel_downsample_centroids_by_hand_and_order_free():
+    from p2data.geometry.voxel import voxel_downsample
+
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01], [0.12, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    cen, mean = voxel_downsample(pts, 0.1, values=np.array([[1.0], [3.0], [5.0], [np.nan]]))
+    np.testing.assert_allclose(cen, [[0.04 / 3, 0.02 / 3, 0.02 / 3], [0.12, 0, 0]])
+    np.testing.assert_allclose(mean, [[2.0], [5.0]])  # NaN rows left out of the mean
+    rng = np.random.default_rng(0)
+    big = rng.uniform(0, 20.0, size=(5000, 3))  # > 1024 voxels per axis: the int64 path
+    a, _ = voxel_downsample(big, 0.015)
+    b, _ = voxel_downsample(big[rng.permutation(5000)], 0.015)
+    np.testing.assert_allclose(a, b)
+    small = rng.uniform(0, 2.0, size=(5000, 3))
+    c, _ = voxel_downsample(small, 0.015)
+    assert len(c) <= 5000 and np.all(np.diff(np.floor(c / 0.015) @ [1e8, 1e4, 1]) > 0)
+    empty, _ = voxel_downsample(np.zeros((0, 3)), 0.015)
+    assert empty.shape == (0, 3)
+    with pytest.raises(ValueError, match="voxel_size_m"):
+        voxel_downsample(small, 0.0)

@@ -44,6 +44,7 @@ OnError = Literal["fail", "skip"]
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 FRAME_KINDS = ("color.png", "depth.png", "pose.txt")
 SYNTH_INFO = "synth.json"
+_UNREAD = object()
 
 
 @dataclass(frozen=True)
@@ -227,6 +228,7 @@ class SevenScenesScene:
         self.manifest = manifest
         self.width, self.height = manifest.width, manifest.height
         self._splits: dict[str, list[str]] = {}
+        self._synth_info: dict | None | object = _UNREAD
 
     @property
     def info(self) -> SceneInfo | None:
@@ -234,11 +236,13 @@ class SevenScenesScene:
         return self.manifest.scenes.get(self.scene)
 
     def synth_info(self) -> dict | None:
-        """The generator's record when this scene was made by `p2data synth`."""
-        try:
-            return json.loads(self.source.read("", SYNTH_INFO))
-        except DatasetError:
-            return None
+        """The generator's record when this scene was made by `p2data synth` (read once)."""
+        if self._synth_info is _UNREAD:
+            try:
+                self._synth_info = json.loads(self.source.read("", SYNTH_INFO))
+            except DatasetError:
+                self._synth_info = None
+        return self._synth_info
 
     def split(self, which: Split) -> list[str]:
         """Sequence names of a split, in split-file order (``all``: train then test)."""

@@ -40,9 +40,15 @@ def voxel_downsample(
     # One int64 key per cell (21 bits per axis, lexicographic in x, y, z): a 1-D unique is
     # an order of magnitude faster than np.unique(axis=0).
     cells -= cells.min(axis=0)
-    if cells.max() >= 1 << 21:
+    span = int(cells.max())
+    if span < 1 << 10:
+        # 10 bits per axis fit an int32 key, whose unique() is about twice as fast.
+        c = cells.astype(np.int32)
+        keys = (c[:, 0] << 20) | (c[:, 1] << 10) | c[:, 2]
+    elif span < 1 << 21:
+        keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    else:
         raise ValueError(f"points span more than {2 ** 21} voxels of {voxel_size_m} m on an axis")
-    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     n = len(counts)
     centroids = np.stack(
