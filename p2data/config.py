@@ -160,7 +160,7 @@ class BuildPairsConfig:
     depth_tolerance_m: float = 0.03
     safe_radius_px: float = 12.0
     safe_radius_m: float = 0.015
-    frames_per_shard: int = 200
+    frames_per_shard: int = 100
 
     #: Fields that do not change what is written (left out of the stored config).
     RUN_ONLY = ("root", "out_dir", "workers", "overwrite")

@@ -163,8 +163,30 @@ class ShardWriter:
         self.n_points = 0
         self.n_pairs = 0
         self.n_corr = 0
+        self._buffers: dict[str, list[np.ndarray]] = {f.name: [] for f in FIELDS}
+        self._buffered: dict[str, int] = {f.name: 0 for f in FIELDS}
+
+    #: Written at once (one image per chunk); everything else is buffered, so that chunks are
+    #: compressed once instead of being rewritten on every small append (measured: 15 ms
+    #: per pair for the one-row datasets alone).
+    _DIRECT = ("pairs/image", "pairs/depth")
+    _FLUSH_ROWS = 1 << 18
 
     def _append(self, name: str, values: np.ndarray) -> None:
+        if name in self._DIRECT:
+            self._write(name, values)
+            return
+        self._buffers[name].append(values)
+        self._buffered[name] += len(values)
+        if self._buffered[name] >= self._FLUSH_ROWS:
+            self._flush(name)
+
+    def _flush(self, name: str) -> None:
+        if self._buffers[name]:
+            self._write(name, np.concatenate(self._buffers[name]))
+            self._buffers[name], self._buffered[name] = [], 0
+
+    def _write(self, name: str, values: np.ndarray) -> None:
         ds = self.f[name]
         n = ds.shape[0]
         ds.resize(n + len(values), axis=0)
@@ -217,7 +239,11 @@ class ShardWriter:
         self.f.attrs[name] = json.dumps(value, sort_keys=True) if name in _JSON_ATTRS else value
 
     def close(self) -> None:
-        self.f.close()
+        """Write what is buffered and close the file."""
+        if self.f.id.valid:
+            for name in self._buffers:
+                self._flush(name)
+            self.f.close()
 
 
 def read_attrs(f: h5py.File) -> dict:

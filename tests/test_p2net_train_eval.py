@@ -157,5 +157,6 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     assert set(res["summary"]) == {"trained", "trained (random keypoints)", "untrained",
                                    "untrained (random keypoints)"}
     assert res["summary"]["trained"]["synth"]["pairs"] == 1
-    r = CliRunner().invoke(train_main, ["--shards", str(tmp_path / "none"), "--out", str(run)])
+    r = CliRunner().invoke(train_main, ["--shards", str(tmp_path / "none"), "--out",
+                                        str(tmp_path / "run2")])
     assert r.exit_code == 2 and "no shards there" in r.output

@@ -34,6 +34,7 @@ from p2data.datasets.manifest import (
 )
 from p2data.datasets.sources import FolderSource, SceneSource, ZipSource, parse_frame_name
 from p2data.errors import DatasetError, SkippedItem
+from p2data.geometry.camera import backproject_depth
 from p2data.geometry.registration import register_depth
 from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
 
@@ -64,8 +65,9 @@ class Frame:
         source_sha256: sha256 over the bytes of the frame's three files (pose, depth,
             colour), so outputs can record exactly what they were made from.
 
-    ``depth_color_m`` (computed on first use): (H, W) float32 metres registered into the
-    COLOUR camera, 0 = invalid; equal to ``depth_m`` with calibration ``raw``.
+    Computed on first use: ``depth_color_m``, (H, W) float32 metres registered into the
+    COLOUR camera, 0 = invalid (equal to ``depth_m`` with calibration ``raw``), and
+    ``points_depth``, the valid depth back-projected in the depth camera.
     """
 
     scene: str
@@ -87,11 +89,17 @@ class Frame:
         return f"{self.scene}/{self.sequence}/frame-{self.frame_index:06d}"
 
     @cached_property
+    def points_depth(self) -> np.ndarray:
+        """(N, 3) float64 valid depth pixels back-projected in the depth camera (row-major)."""
+        return backproject_depth(self.depth_m, self.K_depth)[0]
+
+    @cached_property
     def depth_color_m(self) -> np.ndarray:
         if not self.registered:
             return self.depth_m
         return register_depth(
-            self.depth_m, self.K_depth, self.K_color, self.T_color_depth, self.color.shape[:2]
+            self.depth_m, self.K_depth, self.K_color, self.T_color_depth, self.color.shape[:2],
+            points_depth=self.points_depth,
         )
 
 

@@ -7,7 +7,6 @@ from collections.abc import Sequence
 import numpy as np
 import open3d as o3d
 
-from p2data.geometry.camera import backproject_depth
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
 
@@ -21,30 +20,31 @@ def _check_inputs(depths: Sequence[np.ndarray], T_fragment_depth: Sequence[np.nd
 
 
 def backproject_fuse(
-    depths: Sequence[np.ndarray],
-    K_depth: np.ndarray,
+    points_depth: Sequence[np.ndarray],
     T_fragment_depth: Sequence[np.ndarray],
     voxel_size_m: float,
     depth_max_m: float,
 ) -> np.ndarray:
-    """Back-project valid depth of several frames into one frame and voxel-downsample.
+    """Fuse the back-projected depth of several frames in one frame and voxel-downsample.
 
     Args:
-        depths: (H, W) float32 depth maps in metres, 0 = invalid.
-        K_depth: (3, 3) depth intrinsics.
+        points_depth: per frame, (N_i, 3) valid depth pixels back-projected in the depth
+            camera (:func:`p2data.geometry.camera.backproject_depth`).
         T_fragment_depth: (4, 4) depth-camera-to-fragment transform of each frame.
         voxel_size_m: voxel edge; each occupied voxel becomes its points' centroid.
-        depth_max_m: depth beyond this is ignored.
+        depth_max_m: points deeper than this are ignored.
 
     Returns:
         (P, 3) float64 points in the fragment frame (P may be 0).
     """
-    _check_inputs(depths, T_fragment_depth)
+    if len(points_depth) != len(T_fragment_depth):
+        raise ValueError(f"got {len(points_depth)} clouds but {len(T_fragment_depth)} poses")
     clouds = []
-    for d, T in zip(depths, T_fragment_depth, strict=True):
-        d = np.where(d <= depth_max_m, d, 0).astype(np.float32)
-        pts, _ = backproject_depth(d, K_depth)
-        clouds.append(transform_points(T, pts))
+    for pts, T in zip(points_depth, T_fragment_depth, strict=True):
+        pts = np.asarray(pts)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points_depth entries must have shape (N, 3), got {pts.shape}")
+        clouds.append(transform_points(T, pts[pts[:, 2] <= depth_max_m]))
     if not clouds:
         return np.zeros((0, 3))
     points, _ = voxel_downsample(np.concatenate(clouds), voxel_size_m)

@@ -14,6 +14,7 @@ def register_depth(
     K_target: np.ndarray,
     T_target_depth: np.ndarray,
     target_shape: tuple[int, int],
+    points_depth: np.ndarray | None = None,
 ) -> np.ndarray:
     """Forward-project a depth map into a target camera with a z-buffer.
 
@@ -28,12 +29,15 @@ def register_depth(
         K_target: (3, 3) target intrinsics.
         T_target_depth: (4, 4) maps source-camera coordinates to target-camera coordinates.
         target_shape: (H_t, W_t) of the target image.
+        points_depth: ``backproject_depth(depth_m, K_depth)[0]`` when the caller has it
+            already (saves recomputing it).
 
     Returns:
         (H_t, W_t) float32 depth in metres along the target's optical axis, 0 = invalid.
     """
     h_t, w_t = (int(s) for s in target_shape)
-    points_depth, _ = backproject_depth(depth_m, K_depth)
+    if points_depth is None:
+        points_depth, _ = backproject_depth(depth_m, K_depth)
     out = np.full(h_t * w_t, np.inf, dtype=np.float64)
     if len(points_depth):
         points_target = transform_points(T_target_depth, points_depth)

@@ -131,13 +131,13 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
     T_world_fragment = frames[0].T_world_depth
     T_fragment_world = invert_rigid(T_world_fragment)
     T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
-    depths = [f.depth_m for f in frames]
     if cfg.fragments == "backproject":
-        points = backproject_fuse(depths, frames[0].K_depth, T_fd, cfg.voxel_size_m,
+        points = backproject_fuse([f.points_depth for f in frames], T_fd, cfg.voxel_size_m,
                                   cfg.depth_max_m)
     else:
-        points = tsdf_fuse(depths, frames[0].K_depth, T_fd, cfg.tsdf_voxel_size_m,
-                           cfg.tsdf_trunc_voxels, cfg.depth_max_m, cfg.voxel_size_m)
+        points = tsdf_fuse([f.depth_m for f in frames], frames[0].K_depth, T_fd,
+                           cfg.tsdf_voxel_size_m, cfg.tsdf_trunc_voxels, cfg.depth_max_m,
+                           cfg.voxel_size_m)
     points = points.astype(np.float32)
     colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg)
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
