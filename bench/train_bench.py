@@ -78,39 +78,44 @@ def main() -> None:
     ap.add_argument("--train-minutes", type=float, default=15.0)
     ap.add_argument("--eval-pairs", type=int, default=20)
     ap.add_argument("--skip-learning", action="store_true")
+    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--point-features", default="ones", choices=["ones", "ones+rgb"])
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     shard_dir, _ = make_data(args.work)
     train_shards = sorted(p for p in shard_dir.glob("seq-0[12].h5"))
     test_shards = [shard_dir / "seq-03.h5"]
 
-    print("loader (128 px crops, KPConv pyramid built in the workers)")
-    for w in (0, 2):
-        label = "1 (in process)" if w == 0 else f"{w} workers"
-        print(f"  {label:<16} {loader_rate(train_shards, w):6.2f} samples/s")
-
-    print("\nstep time on this CPU (batch 1, forward + backward + Adam)")
     narrow = ModelConfig(point_width=NARROW["width"], pixel_channels=NARROW["pixel_channels"])
-    paper = ModelConfig()
-    for name, crop, mcfg in (("narrow, 128 px crop", 128, narrow),
-                             ("narrow, 480x640", None, narrow),
-                             ("paper widths, 128 px crop", 128, paper)):
-        print(f"  {name:<28} {step_time(train_shards, crop, mcfg):7.2f} s/step")
-    print(f"  threads: {torch.get_num_threads()}; GPU: "
-          f"{'yes' if torch.cuda.is_available() else 'none on this machine'}")
+    if not args.skip_speed:
+        print("loader (128 px crops, KPConv pyramid built in the workers)")
+        for w in (0, 2):
+            label = "1 (in process)" if w == 0 else f"{w} workers"
+            print(f"  {label:<16} {loader_rate(train_shards, w):6.2f} samples/s")
+        print("\nstep time on this CPU (batch 1, forward + backward + Adam)")
+        paper = ModelConfig()
+        for name, crop, mcfg in (("narrow, 128 px crop", 128, narrow),
+                                 ("narrow, 480x640", None, narrow),
+                                 ("paper widths, 128 px crop", 128, paper),
+                                 ("paper widths, 480x640", None, paper)):
+            print(f"  {name:<28} {step_time(train_shards, crop, mcfg, steps=2):7.2f} s/step")
+        print(f"  threads: {torch.get_num_threads()}; GPU: "
+              f"{'yes' if torch.cuda.is_available() else 'none on this machine'}")
 
     if args.skip_learning:
         return
-    run = args.work / "run"
+    run = args.work / f"run-{args.point_features}"
     # Measure steps per second first, then size the run to the time budget.
     probe = step_time(train_shards, 128, narrow, steps=3)
     steps = max(20, int(args.train_minutes * 60 / (probe * 1.15)))
-    print(f"\nlearning effect: {steps} steps (~{args.train_minutes:.0f} CPU min) on "
+    print(f"\nlearning effect, point features {args.point_features}: {steps} steps "
+          f"(~{args.train_minutes:.0f} CPU min) on "
           f"{', '.join(p.name for p in train_shards)}; evaluation on held-out "
           f"{test_shards[0].name}")
     t = time.perf_counter()
     train(TrainConfig(shards=tuple(map(str, train_shards)), out_dir=run, epochs=10_000,
-                      steps=steps, crop_px=128, lr=1e-3, lr_decay=1.0, **NARROW))
+                      steps=steps, crop_px=128, lr=1e-3, lr_decay=1.0, overwrite=True,
+                      point_features=args.point_features, **NARROW))
     print(f"  trained in {(time.perf_counter() - t) / 60:.1f} min")
     res = evaluate(EvalConfig(shards=tuple(map(str, test_shards)), checkpoint=run / "last.pt",
                               keypoints=2000, compare_untrained=True,

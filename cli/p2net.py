@@ -38,6 +38,8 @@ CTX = {"help_option_names": ["-h", "--help"]}
               help="Scale the pixel branch: channels 32,32,64,64,128... times W/32 "
                    "(descriptor stays 128) [default: the paper's].")
 @click.option("--correspondences", "num_correspondences", default=128, show_default=True)
+@click.option("--point-features", type=click.Choice(["ones", "ones+rgb"]), default="ones",
+              show_default=True, help="Point-branch input: the paper's constant, or with colour.")
 @click.option("--workers", default=0, show_default=True, help="DataLoader processes.")
 @click.option("--det-weight", default=1.0, show_default=True,
               help="lambda of the detector loss; 0 = descriptor-only.")

@@ -65,6 +65,8 @@ class DataConfig:
             correspondences inside it and, with ``crop_points``, only the fragment points
             in its view frustum (which is what makes CPU training affordable).
         crop_points: with a crop, drop fragment points outside the crop's view.
+        point_features: input feature of each point: ``ones`` (the paper: geometry only)
+            or ``ones+rgb`` (a constant 1 and the point's colour in [0, 1]).
         resize: image scale factor applied before cropping (1 = none).
         jitter_sigma_m: std of zero-mean Gaussian jitter added to points (0 = none).
         pyramid: KPConv pyramid geometry.
@@ -76,8 +78,18 @@ class DataConfig:
     resize: float = 1.0
     jitter_sigma_m: float = 0.0
     crop_points: bool = True
+    point_features: str = "ones"
     pyramid: PyramidConfig = PyramidConfig()
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.point_features not in POINT_FEATURES:
+            raise ValueError(f"point_features must be one of {', '.join(POINT_FEATURES)}, got "
+                             f"{self.point_features!r}")
+
+
+#: Input channels of the point branch per choice of point features.
+POINT_FEATURES = {"ones": 1, "ones+rgb": 4}
 
 
 class ShardPairDataset(Dataset):
@@ -133,7 +145,8 @@ class ShardPairDataset(Dataset):
         Returns:
             image: (3, H, W) float32 normalised RGB; pixel: (C, 2) float32 (u, v) in the
             (cropped/resized) image; point_index: (C,) int64 into ``points``; points:
-            (N, 3) float32 fragment points (fragment frame, jittered if asked);
+            (N, 3) float32 fragment points (fragment frame, jittered if asked); features:
+            (N, F) float32 input features of the point branch;
             pyramid: KPConv input (see :func:`p2net.pyramid.build_pyramid`); K: (3, 3);
             T_world_camera, T_world_fragment: (4, 4); depth: (H, W) float32;
             safe_radius_px, safe_radius_m: floats from the shard; index: int.
@@ -163,22 +176,27 @@ class ShardPairDataset(Dataset):
             raise ValueError(f"{self.paths[s]}: pair {j} has no correspondence inside the "
                              f"crop of {cfg.crop_px} px; use a larger --crop")
         points = pair.points.astype(np.float32)
+        colors = pair.colors
         if cfg.crop_px is not None and cfg.crop_points:
             in_view = _in_view(points, pair.T_world_camera, pair.T_world_fragment, K,
                                image.shape[:2])
             in_view[point[pick]] = True  # labelled points are in view; keep them regardless
             new_index = np.cumsum(in_view) - 1
-            points = points[in_view]
+            points, colors = points[in_view], colors[in_view]
             point = new_index[point]
         if cfg.jitter_sigma_m > 0:
             points = points + rng.normal(0, cfg.jitter_sigma_m, points.shape).astype(np.float32)
         img = (image.astype(np.float32) / 255.0 - MEAN_RGB) / STD_RGB
+        features = np.ones((len(points), 1), np.float32)
+        if cfg.point_features == "ones+rgb":
+            features = np.concatenate([features, colors.astype(np.float32) / 255.0], axis=1)
         return {
             "image": np.ascontiguousarray(img.transpose(2, 0, 1)),
             "depth": depth.astype(np.float32),
             "pixel": pixel[pick].astype(np.float32),
             "point_index": point[pick],
             "points": points,
+            "features": features,
             "pyramid": build_pyramid(points, cfg.pyramid),
             "K": K,
             "T_world_camera": pair.T_world_camera,
@@ -273,6 +291,7 @@ def collate(items: list[dict]) -> dict:
         "safe_radius_px": torch.tensor([it["safe_radius_px"] for it in items]),
         "safe_radius_m": torch.tensor([it["safe_radius_m"] for it in items]),
         "index": torch.tensor([it["index"] for it in items]),
+        "features": torch.from_numpy(np.concatenate([it["features"] for it in items])),
         "points": [], "neighbors": [], "pools": [], "upsamples": [],
         "lengths": [torch.tensor(n) for n in lengths],
     }

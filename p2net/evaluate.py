@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2net.data import DataConfig, ShardPairDataset, collate
+from p2net.data import POINT_FEATURES, DataConfig, ShardPairDataset, collate
 from p2net.model.kpconv import gather_with_shadow
 from p2net.model.p2net import ModelConfig, P2Net
 from p2net.train import build_model, load_checkpoint, pick_device, to_device
@@ -322,7 +322,8 @@ def evaluate(cfg: EvalConfig) -> dict:
     model = P2Net(mcfg)
     model.load_state_dict(ck["model"])
     model.to(device)
-    ds = ShardPairDataset(list(cfg.shards), DataConfig())
+    features = {v: k for k, v in POINT_FEATURES.items()}[mcfg.point_in_channels]
+    ds = ShardPairDataset(list(cfg.shards), DataConfig(point_features=features))
     rows = evaluate_model(model, ds, cfg, device, "trained")
     if cfg.compare_untrained:
         init = build_model(mcfg, int(ck["config"].get("seed", 0))).to(device)

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 import p2data
 from p2data import schema
-from p2net.data import DataConfig, EpochSampler, ShardPairDataset, collate
+from p2net.data import POINT_FEATURES, DataConfig, EpochSampler, ShardPairDataset, collate
 from p2net.losses import LossConfig, p2_loss
 from p2net.model.p2net import ModelConfig, P2Net
 from p2net.pyramid import PyramidConfig
@@ -45,6 +45,7 @@ class TrainConfig:
         resume: continue from out_dir/last.pt. overwrite: start again in a folder that
             holds a run (otherwise refused, so a run is never replaced by accident).
         crop_px: square crop (None: full 480x640 images). width: point-branch first width.
+        point_features: ``ones`` (the paper) or ``ones+rgb`` (adds the points' colours).
         num_correspondences: C per item. workers: DataLoader processes.
         det_weight: lambda of the detector loss (0: descriptor-only).
         log_every: steps between metrics lines; val_every_epochs: validation interval.
@@ -73,6 +74,7 @@ class TrainConfig:
     det_weight: float = 1.0
     det_negatives: str = "sampled"
     jitter_sigma_m: float = 0.0
+    point_features: str = "ones"
     log_every: int = 1
     val_every_epochs: int = 1
     fixed_samples: bool = False
@@ -99,11 +101,13 @@ class TrainConfig:
 
     def model_config(self) -> ModelConfig:
         return ModelConfig(point_width=self.width, pixel_channels=tuple(self.pixel_channels),
-                           descriptor_dim=self.pixel_channels[-1])
+                           descriptor_dim=self.pixel_channels[-1],
+                           point_in_channels=POINT_FEATURES[self.point_features])
 
     def data_config(self, train: bool) -> DataConfig:
         return DataConfig(num_correspondences=self.num_correspondences, crop_px=self.crop_px,
                           jitter_sigma_m=self.jitter_sigma_m if train else 0.0,
+                          point_features=self.point_features,
                           pyramid=PyramidConfig(), seed=self.seed if train else self.seed + 1)
 
 

@@ -109,3 +109,20 @@ def test_other_format_version_is_refused(synth_pairs, tmp_path):
         f.attrs["format_version"] = 99
     with pytest.raises(FormatVersionError, match="format_version 99.*rebuild"):
         ShardPairDataset([p])
+
+
+def test_rgb_point_features(synth_pairs):
+    from p2net.model.p2net import ModelConfig, P2Net
+
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                          DataConfig(crop_px=64, point_features="ones+rgb"))
+    it = ds[0]
+    f = it["features"]
+    assert f.shape == (len(it["points"]), 4) and np.all(f[:, 0] == 1)
+    assert 0 <= f[:, 1:].min() and f[:, 1:].max() <= 1 and f[:, 1:].std() > 0.01
+    net = P2Net(ModelConfig(point_width=16, pixel_channels=(8,) * 8 + (32,), descriptor_dim=32,
+                            point_in_channels=4))
+    out = net(collate([it]))
+    assert out["desc_3d"].shape == (len(it["points"]), 32)
+    with pytest.raises(ValueError, match="point_features"):
+        DataConfig(point_features="xyz")

@@ -189,10 +189,13 @@ class PointBranch(nn.Module):
         self.out_channels = out_channels
 
     def forward(self, batch: dict) -> torch.Tensor:
-        """Keys: points, neighbors (per level), pools, upsamples (per level but the last).
+        """Keys: points, neighbors (per level), pools, upsamples (per level but the last),
+        optionally features (N_0, in_channels) (default: ones).
         Returns (N_0, out_channels) raw features of the stacked level-0 points."""
         pts, nb = batch["points"], batch["neighbors"]
-        x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
+        x = batch.get("features")
+        if x is None:  # the paper's input: a constant 1 per point
+            x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
         x = self.enc_first(pts[0], pts[0], nb[0], x)
         x = self.enc_res0(pts[0], pts[0], nb[0], x)
         skips = [x]

@@ -21,6 +21,7 @@ class ModelConfig:
         pixel_channels: per-layer channels of the pixel branch (last = descriptor size).
         descriptor_dim: shared descriptor size.
         num_levels, first_voxel_m, conv_radius_voxels, kp_extent_voxels: KPConv geometry.
+        point_in_channels: input features per point (1: the paper's constant; 4 with rgb).
     """
 
     point_width: int = 128
@@ -30,6 +31,7 @@ class ModelConfig:
     first_voxel_m: float = 0.015
     conv_radius_voxels: float = 2.5
     kp_extent_voxels: float = 2.0
+    point_in_channels: int = 1
 
     def __post_init__(self) -> None:
         if self.pixel_channels[-1] != self.descriptor_dim:
@@ -57,7 +59,7 @@ class P2Net(nn.Module):
         self.pixel = PixelBranch(3, cfg.pixel_channels)
         self.point = PointBranch(cfg.point_width, cfg.descriptor_dim, cfg.num_levels,
                                  cfg.first_voxel_m, cfg.conv_radius_voxels,
-                                 cfg.kp_extent_voxels)
+                                 cfg.kp_extent_voxels, cfg.point_in_channels)
 
     def forward(self, batch: dict) -> dict:
         """Keys read: image (B, 3, H, W); points, neighbors, pools, upsamples (pyramid).
