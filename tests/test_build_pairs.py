@@ -118,6 +118,11 @@ def test_real_sample_own_pairs_build_and_verify(real_root, tmp_path):
         assert schema.validate(p) == []
         with h5py.File(p) as f:
             assert f["pairs/frame"].shape[0] == 3
+    # The sample is 3 of stairs' 500 frames per sequence: the manifest says so.
+    counts = json.loads(paths[-1].read_text())["scenes"]["stairs"]["frame_counts"]
+    assert [(c["sequence"], c["frames_found"], c["frames_expected"], c["complete"])
+            for c in counts] == [("seq-02", 3, 500, False), ("seq-03", 3, 500, False),
+                                 ("seq-01", 3, 500, False)]
 
 
 def test_same_content_for_one_and_two_workers(synth_root, tmp_path):

@@ -160,10 +160,29 @@ def _scene(cfg: BuildPairsConfig) -> SevenScenesScene:
     return _SCENES[key]
 
 
+def _splits(cfg: BuildPairsConfig) -> tuple[str, ...]:
+    return ("train", "test") if cfg.split == "all" else (cfg.split,)
+
+
+def frame_counts(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[dict]:
+    """Frames found vs expected (manifest or generator record) for each sequence built."""
+    out = []
+    for split in _splits(cfg):
+        for seq in scene.split(split):
+            found, expected = len(scene.frame_indices(seq)), scene.expected_frames(seq)
+            if expected is not None and found != expected:
+                log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
+                            scene.scene, seq, found, expected)
+            out.append({"sequence": seq, "split": split, "frames_found": found,
+                        "frames_expected": expected,
+                        "complete": expected is None or found == expected})
+    return out
+
+
 def plan_units(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[Unit]:
     """Split every sequence of the split into shard-sized units."""
     units = []
-    for split in (("train", "test") if cfg.split == "all" else (cfg.split,)):
+    for split in _splits(cfg):
         for seq in scene.split(split):
             indices = scene.frame_indices(seq)
             if not indices:
@@ -172,10 +191,6 @@ def plan_units(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[Unit]:
                     f"{seq} is listed in the {split} split but has no frames",
                     "restore it from the original download or fix the split file",
                 )
-            expected = scene.expected_frames(seq)
-            if expected is not None and len(indices) != expected:
-                log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
-                            scene.scene, seq, len(indices), expected)
             end = indices[-1] + 1
             n_parts = -(-end // cfg.frames_per_shard)
             for p in range(n_parts):
@@ -418,7 +433,8 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards")
     results.update(zip(todo, built, strict=True))
     ordered = [results[u] for u in units]
-    manifest = write_manifest(cfg, scene, ordered, cross_drops, time.time() - t0)
+    manifest = write_manifest(cfg, scene, ordered, cross_drops, frame_counts(scene, cfg),
+                              time.time() - t0)
     log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
@@ -432,7 +448,7 @@ def _versions() -> dict:
 
 
 def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list[UnitResult],
-                   cross_drops: dict, seconds: float) -> Path:
+                   cross_drops: dict, counts: list[dict], seconds: float) -> Path:
     """Write ``<out>/manifest.json`` atomically (shards of other scenes are kept)."""
     out = Path(cfg.out_dir)
     path = out / MANIFEST
@@ -474,6 +490,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list
     scenes[cfg.scene] = {
         "config": cfg.data_dict(), "run": {k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
         "source": scene.source.describe(), "input_digest": digest.hexdigest(),
+        "frame_counts": counts,
         "shards": shards,
         "totals": {"shards": len(shards), "fragments": sum(s["fragments"] for s in shards),
                    "pairs": sum(s["pairs"] for s in shards),
