@@ -79,6 +79,8 @@ def main() -> None:
     ap.add_argument("--eval-pairs", type=int, default=20)
     ap.add_argument("--skip-learning", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="Train exactly this many steps instead of sizing to --train-minutes.")
     ap.add_argument("--point-features", default="ones", choices=["ones", "ones+rgb"])
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -107,7 +109,7 @@ def main() -> None:
     run = args.work / f"run-{args.point_features}"
     # Measure steps per second first, then size the run to the time budget.
     probe = step_time(train_shards, 128, narrow, steps=3)
-    steps = max(20, int(args.train_minutes * 60 / (probe * 1.15)))
+    steps = args.steps or max(20, int(args.train_minutes * 60 / (probe * 1.15)))
     print(f"\nlearning effect, point features {args.point_features}: {steps} steps "
           f"(~{args.train_minutes:.0f} CPU min) on "
           f"{', '.join(p.name for p in train_shards)}; evaluation on held-out "
