@@ -295,7 +295,7 @@ class ShardReader:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._f: h5py.File | None = None
-        self._offsets: np.ndarray | None = None
+        self._attrs: dict | None = None
 
     def __getstate__(self) -> dict:
         return {"path": self.path}
@@ -313,7 +313,10 @@ class ShardReader:
 
     @property
     def attrs(self) -> dict:
-        return read_attrs(self.file)
+        """Root attributes, JSON decoded (read once per open file)."""
+        if self._attrs is None:
+            self._attrs = read_attrs(self.file)
+        return self._attrs
 
     def __len__(self) -> int:
         return int(self.file["pairs/frame"].shape[0])
@@ -323,6 +326,12 @@ class ShardReader:
         off = self.file["fragments/offsets"]
         a, b = int(off[fragment]), int(off[fragment + 1])
         return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
+
+    def correspondences(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(pixel (M, 2) float32, point (M,) int32) of pair i, without reading its image."""
+        co = self.file["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        return self.file["corr/pixel"][a:b], self.file["corr/point"][a:b]
 
     def __getitem__(self, i: int) -> PairData:
         f = self.file
@@ -353,7 +362,7 @@ class ShardReader:
     def close(self) -> None:
         if self._f is not None:
             self._f.close()
-            self._f = None
+            self._f, self._attrs = None, None
 
 
 def check_format(f: h5py.File, path: str | Path) -> None:

@@ -256,7 +256,7 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
         out = model(batch)
         depth = item["depth"]
         s, j = ds.locate(i)
-        pair = ds.reader(s)[j]
+        _, gt_points = ds.reader(s).correspondences(j)
         scene = ds.reader(s).attrs["scene"]
         T_cf = invert_rigid(item["T_world_camera"]) @ item["T_world_fragment"]
         valid = torch.from_numpy(depth > 0).to(device)
@@ -274,7 +274,7 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
             b = d3[torch.as_tensor(k3, device=device)]
             m = mutual_nn(a.cpu(), b.cpu()).numpy()
             row = pair_metrics(k2, k3, m, depth, item["K"], T_cf, item["points"].astype(
-                np.float64), pair.point.astype(np.int64), cfg.thresholds)
+                np.float64), gt_points.astype(np.int64), cfg.thresholds)
             row.update(scene=scene, shard=str(ds.paths[s]), pair=j)
             rows[key].append(row)
     return rows
