@@ -160,11 +160,10 @@ def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
     )
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
     proc = subprocess.Popen([sys.executable, "-c", script], env=env)
-    # Kill -9 once the first shard is complete and another is being written.
+    # Kill -9 as soon as the first of four shards is complete (the next one is under way).
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "synth/seq-01-part000.h5").exists():
-        time.sleep(0.05)
-    time.sleep(0.3)
+        time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (out / "synth/seq-01-part000.h5").exists()
