@@ -397,6 +397,7 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     t0 = time.time()
     log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     scene = _scene(cfg)
+    counts = frame_counts(scene, cfg)  # warns about incomplete sequences before the work
     units = plan_units(scene, cfg)
     out_scene = Path(cfg.out_dir) / cfg.scene
     out_scene.mkdir(parents=True, exist_ok=True)
@@ -433,8 +434,7 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards")
     results.update(zip(todo, built, strict=True))
     ordered = [results[u] for u in units]
-    manifest = write_manifest(cfg, scene, ordered, cross_drops, frame_counts(scene, cfg),
-                              time.time() - t0)
+    manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
     log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
