@@ -17,6 +17,8 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from p2data import schema
+from p2data.geometry.camera import in_image, project_points
+from p2data.geometry.transforms import invert_rigid, transform_points
 from p2net.pyramid import PyramidConfig, build_pyramid
 
 #: Image normalisation (ImageNet statistics, as usual for RGB CNNs).
@@ -209,15 +211,9 @@ class ShardPairDataset(Dataset):
 
 def _in_view(points, T_world_camera, T_world_fragment, K, hw) -> np.ndarray:
     """(N,) bool: points in front of the camera that project inside an (H, W) image."""
-    from p2data.geometry.camera import project_points
-    from p2data.geometry.transforms import invert_rigid, transform_points
-
     cam = transform_points(invert_rigid(T_world_camera) @ T_world_fragment, points)
     uv, z = project_points(cam, K)
-    h, w = hw
-    with np.errstate(invalid="ignore"):
-        return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (
-            uv[:, 1] < h - 0.5)
+    return in_image(uv, z, *hw)
 
 
 def _resize(image, depth, K, pixel, scale):

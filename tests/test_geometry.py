@@ -152,3 +152,12 @@ def test_voxel_downsample_centroids_by_hand_and_order_free():
     assert empty.shape == (0, 3)
     with pytest.raises(ValueError, match="voxel_size_m"):
         voxel_downsample(small, 0.0)
+
+
+def test_in_image_uses_integer_pixel_centres():
+    from p2data.geometry.camera import in_image
+
+    uv = np.array([[-0.5, 0.0], [-0.51, 0.0], [639.49, 479.49], [639.5, 0.0], [np.nan, 1.0],
+                   [10.0, 10.0]])
+    z = np.array([1.0, 1.0, 1.0, 1.0, 1.0, -1.0])
+    assert in_image(uv, z, 480, 640).tolist() == [True, False, True, False, False, False]

@@ -74,6 +74,18 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, n
     return np.stack([u, v], axis=1), z
 
 
+def in_image(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N,) bool: in front of the camera (z > 0) and inside the image, whose pixels span
+    u in [-0.5, W - 0.5), v in [-0.5, H - 0.5) (integer centres).
+
+    Args:
+        uv: (N, 2) projections (NaN allowed); z: (N,) depths.
+    """
+    with np.errstate(invalid="ignore"):
+        return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5) & (
+            uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5)
+
+
 def pixel_rays(K: np.ndarray, T_world_camera: np.ndarray, height: int, width: int) -> np.ndarray:
     """Rays through every pixel centre, scaled so that the ray parameter is the z-depth.
 

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from p2data import schema
-from p2data.geometry.camera import project_points
+from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 
 
@@ -140,9 +140,7 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
     # Right: the whole fragment projected, nearest point per pixel, drawn in its colour.
     right = np.full((h, w, 3), 40, np.uint8)
     uv, z = project_points(pts_cam, p.K)
-    with np.errstate(invalid="ignore"):
-        ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (
-            uv[:, 1] < h - 0.5)
+    ok = in_image(uv, z, h, w)
     c, rr = np.rint(uv[ok, 0]).astype(np.int64), np.rint(uv[ok, 1]).astype(np.int64)
     order = np.argsort(-z[ok], kind="stable")  # far first, near overwrite
     for dr, dc in ((1, 1), (1, 0), (0, 1), (0, 0)):  # 2x2 dots, so sparse clouds read well
