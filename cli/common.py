@@ -16,13 +16,27 @@ EXIT_BAD_INPUT = 2
 
 
 def setup_logging(verbose: int, quiet: int) -> None:
-    """-v: debug, default: info, -q: warnings only, -qq: errors only."""
+    """-v: debug, default: info, -q: warnings only, -qq: errors only.
+
+    Counts given to a group and to its subcommand add up (``p2data -q build-pairs ...`` and
+    ``p2data build-pairs ... -q`` are the same); a later call replaces the set-up.
+    """
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        root = ctx.find_root()
+        counts = root.meta.setdefault("p2data.verbosity", [0, 0])
+        if ctx is not root or not ctx.meta.get("p2data.verbosity.seen"):
+            counts[0] += verbose
+            counts[1] += quiet
+            ctx.meta["p2data.verbosity.seen"] = True
+        verbose, quiet = counts
     level = logging.INFO - 10 * verbose + 10 * quiet
     logging.basicConfig(
         level=max(logging.DEBUG, min(level, logging.CRITICAL)),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
         stream=sys.stderr,
+        force=True,
     )
 
 
@@ -31,6 +45,46 @@ def verbosity_options(f):
     f = click.option("-q", "--quiet", count=True, help="Less logging (repeatable).")(f)
     f = click.option("-v", "--verbose", count=True, help="More logging (repeatable).")(f)
     return f
+
+
+def subcommand_verbosity(f):
+    """-v/-q on a subcommand too (``p2data build-pairs ... -q``), added to the group's."""
+
+    @functools.wraps(f)
+    def wrapper(*args, verbose: int = 0, quiet: int = 0, **kwargs):
+        if verbose or quiet:
+            setup_logging(verbose, quiet)
+        return f(*args, **kwargs)
+
+    return verbosity_options(wrapper)
+
+
+class MultiValueOption(click.Option):
+    """A repeatable option that also takes every following value up to the next option.
+
+    ``--shards a.h5 b.h5 c.h5`` (what a shell glob such as ``--shards out/*.h5`` expands
+    to) gives the same tuple as ``--shards a.h5 --shards b.h5 --shards c.h5``. Only for
+    commands without positional arguments.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs["multiple"] = True
+        super().__init__(*args, **kwargs)
+
+    def add_to_parser(self, parser, ctx) -> None:
+        super().add_to_parser(parser, ctx)
+        for name in self.opts:
+            opt = parser._long_opt.get(name) or parser._short_opt.get(name)
+            if opt is None:
+                continue
+            single = opt.process
+
+            def process(value, state, single=single):
+                single(value, state)
+                while state.rargs and not state.rargs[0].startswith("-"):
+                    single(state.rargs.pop(0), state)
+
+            opt.process = process
 
 
 def fail_cleanly(f):

@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 import p2data
-from cli.common import fail_cleanly, setup_logging, verbosity_options
+from cli.common import fail_cleanly, setup_logging, subcommand_verbosity, verbosity_options
 from p2data.config import BUILD_PAIRS_PRESETS, BuildPairsConfig, CheckDatasetConfig, SynthConfig
 
 ROOT_ENV = "P2DATA_7SCENES_ROOT"
@@ -39,6 +39,7 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--objects", "n_objects", default=10, show_default=True,
               help="Objects in the middle of the room.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")
+@subcommand_verbosity
 @fail_cleanly
 def synth(**kwargs) -> None:
     """Write a synthetic scene in the exact 7-Scenes layout (plus its true mesh)."""
@@ -56,6 +57,7 @@ def synth(**kwargs) -> None:
 @click.option("--scene", "scenes", multiple=True,
               help="Scene to check (repeatable) [default: all].")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@subcommand_verbosity
 @fail_cleanly
 def check_dataset(root: Path, scenes: tuple[str, ...], as_json: bool) -> None:
     """Report frames found vs expected, broken files, bad poses and invalid depth.
@@ -109,6 +111,7 @@ def resolve_root(root: Path | None) -> Path:
               help="Visibility: largest |z - registered depth| in metres [0.03].")
 @click.option("--border", "border_px", type=float, default=None, help="Border in pixels [5].")
 @click.option("--frames-per-shard", type=int, default=None)
+@subcommand_verbosity
 @fail_cleanly
 def build_pairs(root: Path | None, preset: str, **flags) -> None:
     """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
@@ -132,6 +135,7 @@ def build_pairs(root: Path | None, preset: str, **flags) -> None:
               help="PNG file for --render.")
 @click.option("--color-by", type=click.Choice(["depth", "residual"]), default="depth",
               show_default=True, help="What the labelled pixels' colour shows in --render.")
+@subcommand_verbosity
 @fail_cleanly
 def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None,
             out_png: Path | None, color_by: str) -> None:

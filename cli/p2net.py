@@ -8,62 +8,100 @@ from pathlib import Path
 import click
 
 import p2data
-from cli.common import fail_cleanly, setup_logging, verbosity_options
+from cli.common import MultiValueOption, fail_cleanly, setup_logging, verbosity_options
 
 CTX = {"help_option_names": ["-h", "--help"]}
 
 
+#: p2net-train flags that set fields of the composed configs (flag dest -> config key).
+#: Their defaults live in the configs (shown in --help as "[config]"), never here.
+TRAIN_FLAGS = {
+    "width": "model.point_width", "first_voxel": "model.first_voxel_m", "norm": "model.norm",
+    "decoder": "model.decoder",
+    "num_correspondences": "data.num_correspondences", "spacing": "data.spacing",
+    "crop_px": "data.crop_px", "crop_points": "data.crop_points", "resize": "data.resize",
+    "jitter": "data.jitter_sigma_m", "point_features": "data.point_features",
+    "det_weight": "loss.det_weight", "det_negatives": "loss.det_negatives",
+}
+
+
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-train")
-@click.option("--shards", multiple=True, required=True,
-              help="Training shards: .h5 files, folders, globs or a manifest.json (repeatable).")
+@click.option("--shards", cls=MultiValueOption, required=True,
+              help="Training shards: .h5 files, folders, globs or a manifest.json (several "
+                   "after one --shards, or repeated).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json.")
-@click.option("--val-shards", multiple=True, help="Validation shards (never the training ones).")
-@click.option("--epochs", default=10, show_default=True)
+@click.option("--val-shards", cls=MultiValueOption,
+              help="Validation shards (never the training ones).")
+@click.option("--preset", type=click.Choice(["cpu", "paper"]), default=None,
+              help="Named recipe (cpu: <= 20 min on 2 cores; paper: the full recipe for a "
+                   "GPU); flags override it; every value goes to config.json.")
+@click.option("--epochs", type=int, default=None)
 @click.option("--steps", type=int, default=None, help="Stop after N optimiser steps.")
-@click.option("--batch-size", default=1, show_default=True)
-@click.option("--lr", default=1e-4, show_default=True)
-@click.option("--lr-decay", default=0.95, show_default=True, help="Per-epoch factor.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
-@click.option("--seed", default=0, show_default=True)
+@click.option("--batch-size", type=int, default=None)
+@click.option("--lr", type=float, default=None)
+@click.option("--lr-decay-steps", type=int, default=None,
+              help="lr x 0.1 over this many steps (exponential, per step).")
+@click.option("--constant-lr", is_flag=True, help="No learning-rate decay.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
+@click.option("--seed", type=int, default=None)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @click.option("--overwrite", is_flag=True, help="Start again in a folder that holds a run.")
+@click.option("--workers", type=int, default=None, help="DataLoader processes.")
 @click.option("--crop", "crop_px", type=int, default=None,
-              help="Random square crops of SIZE px [default: full image].")
-@click.option("--width", default=128, show_default=True,
+              help="Random square image crops of SIZE px (the fragment stays whole).")
+@click.option("--crop-points/--whole-fragment", default=None,
+              help="With --crop, also cut the fragment to the crop's view.")
+@click.option("--resize", type=float, default=None,
+              help="Image scale before cropping (0.5 = half resolution, K scaled).")
+@click.option("--width", type=int, default=None,
               help="First feature width of the point branch (doubling per level).")
 @click.option("--pixel-width", type=int, default=None,
               help="Scale the pixel branch: channels 32,32,64,64,128... times W/32 "
-                   "(descriptor stays 128) [default: the paper's].")
-@click.option("--correspondences", "num_correspondences", default=128, show_default=True)
-@click.option("--point-features", type=click.Choice(["ones", "ones+rgb"]), default="ones",
-              show_default=True, help="Point-branch input: the paper's constant, or with colour.")
-@click.option("--workers", default=0, show_default=True, help="DataLoader processes.")
-@click.option("--det-weight", default=1.0, show_default=True,
+                   "(the descriptor stays 128).")
+@click.option("--first-voxel", type=float, default=None,
+              help="First pyramid voxel in metres (must equal the shards' voxel size).")
+@click.option("--norm", type=click.Choice(["batch", "instance", "group"]), default=None,
+              help="Point-branch normalisation.")
+@click.option("--decoder", type=click.Choice(["kpfcnn", "halving"]), default=None,
+              help="Point-branch decoder (halving: the earlier layout, for ablations).")
+@click.option("--correspondences", "num_correspondences", type=int, default=None)
+@click.option("--spacing", type=float, default=None,
+              help="Sampled correspondences at least this many safe radii apart (0: "
+                   "uniform).")
+@click.option("--jitter", type=float, default=None, help="Point jitter sigma in metres.")
+@click.option("--point-features", type=click.Choice(["ones", "ones+rgb"]), default=None,
+              help="Point-branch input: the paper's constant, or with colour.")
+@click.option("--det-weight", type=float, default=None,
               help="lambda of the detector loss; 0 = descriptor-only.")
-@click.option("--det-negatives", type=click.Choice(["sampled", "full"]), default="sampled",
-              show_default=True)
+@click.option("--det-negatives", type=click.Choice(["sampled", "full"]), default=None)
 @verbosity_options
 @fail_cleanly
-def train_main(verbose: int, quiet: int, pixel_width: int | None, **kw) -> None:
+def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | None,
+               constant_lr: bool, **kw) -> None:
     """Train P2-Net from p2data shards."""
     setup_logging(verbose, quiet)
     from p2net.model.pixel import CHANNELS
     from p2net.train import TrainConfig, train
 
+    overrides = {TRAIN_FLAGS.get(k, k): v for k, v in kw.items()
+                 if v is not None and v != ()}
     if pixel_width is not None:
-        kw["pixel_channels"] = tuple(max(1, c * pixel_width // 32) for c in CHANNELS[:-1]) + (
-            CHANNELS[-1],)
-    kw["shards"], kw["val_shards"] = tuple(kw["shards"]), tuple(kw["val_shards"])
-    last = train(TrainConfig(**kw))
+        overrides["model.pixel_channels"] = tuple(
+            max(1, c * pixel_width // 32) for c in CHANNELS[:-1]) + (CHANNELS[-1],)
+    if constant_lr:
+        overrides["lr_decay_steps"] = None
+    overrides["shards"] = tuple(kw["shards"])
+    overrides["val_shards"] = tuple(kw["val_shards"] or ())
+    last = train(TrainConfig.from_preset(preset, **overrides))
     click.echo(f"checkpoint: {last}")
 
 
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-eval")
-@click.option("--shards", multiple=True, required=True, help="Evaluation shards (repeatable).")
+@click.option("--shards", cls=MultiValueOption, required=True,
+              help="Evaluation shards (several after one --shards, or repeated).")
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False),
               required=True, help="A *.pt written by p2net-train.")
 @click.option("--keypoints", default=10000, show_default=True, help="K per image/fragment.")
@@ -73,6 +111,8 @@ def train_main(verbose: int, quiet: int, pixel_width: int | None, **kw) -> None:
 @click.option("--compare-untrained", is_flag=True,
               help="Also evaluate the same network with its initial weights.")
 @click.option("--max-pairs", type=int, default=None, help="Evaluate at most N pairs.")
+@click.option("--resize", type=float, default=None,
+              help="Image scale [default: the one the checkpoint was trained at].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @verbosity_options
 @fail_cleanly

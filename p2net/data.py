@@ -19,6 +19,7 @@ from torch.utils.data import Dataset, Sampler
 from p2data import schema
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.model.p2net import ModelConfig
 from p2net.pyramid import PyramidConfig, build_pyramid
 
 #: Image normalisation (ImageNet statistics, as usual for RGB CNNs).
@@ -63,31 +64,40 @@ class DataConfig:
 
     Attributes:
         num_correspondences: C, correspondences sampled per item.
+        spacing: sampled correspondences are at least ``spacing`` safe radii apart, both
+            in the image (R_I, px) and in the fragment (R_P, m), as the paper samples over
+            the whole image: every other sample is then a true negative. 0 = uniform
+            sampling (samples may crowd inside one another's safe radius).
         crop_px: square random crop size (None: full image). A crop keeps the
-            correspondences inside it and, with ``crop_points``, only the fragment points
-            in its view frustum (which is what makes CPU training affordable).
-        crop_points: with a crop, drop fragment points outside the crop's view.
+            correspondences inside it.
+        crop_points: with a crop, also drop the fragment points outside the crop's view
+            frustum (cheaper, but KPConv then sees a cut fragment; evaluation never crops).
+        resize: image scale factor applied before cropping (1 = none); K, the labels and
+            the pixel safe radius are scaled with it.
+        jitter_sigma_m: std of zero-mean Gaussian jitter added to points (0 = none).
         point_features: input feature of each point: ``ones`` (the paper: geometry only)
             or ``ones+rgb`` (a constant 1 and the point's colour in [0, 1]).
-        resize: image scale factor applied before cropping (1 = none).
-        jitter_sigma_m: std of zero-mean Gaussian jitter added to points (0 = none).
-        pyramid: KPConv pyramid geometry.
         seed: base seed; item randomness is seeded from (seed, epoch, index).
     """
 
     num_correspondences: int = 128
+    spacing: float = 1.0
     crop_px: int | None = None
+    crop_points: bool = False
     resize: float = 1.0
-    jitter_sigma_m: float = 0.0
-    crop_points: bool = True
+    jitter_sigma_m: float = 0.005
     point_features: str = "ones"
-    pyramid: PyramidConfig = PyramidConfig()
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.point_features not in POINT_FEATURES:
             raise ValueError(f"point_features must be one of {', '.join(POINT_FEATURES)}, got "
                              f"{self.point_features!r}")
+        if self.num_correspondences < 1:
+            raise ValueError(f"num_correspondences must be >= 1, got {self.num_correspondences}")
+        if self.spacing < 0 or self.jitter_sigma_m < 0 or not self.resize > 0:
+            raise ValueError(f"spacing and jitter_sigma_m must be >= 0 and resize > 0, got "
+                             f"{self.spacing}, {self.jitter_sigma_m}, {self.resize}")
 
 
 #: Input channels of the point branch per choice of point features.
@@ -105,15 +115,18 @@ class ShardPairDataset(Dataset):
     them into tensors.
     """
 
-    def __init__(self, shards: list[str | Path], cfg: DataConfig = DataConfig()) -> None:
+    def __init__(self, shards: list[str | Path], cfg: DataConfig = DataConfig(),
+                 pyramid: PyramidConfig | None = None) -> None:
         self.paths = resolve_shards(shards)
         self.cfg = cfg
+        self.pyramid = pyramid if pyramid is not None else ModelConfig().pyramid()
         self.epoch = 0
         counts = []
         for p in self.paths:
             with h5py.File(p, "r") as f:  # closed again before any DataLoader forks
                 schema.check_format(f, p)
                 counts.append(int(f["pairs/frame"].shape[0]))
+                check_voxel_size(p, schema.read_attrs(f), self.pyramid.first_voxel_m)
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._readers: dict[int, schema.ShardReader] = {}
 
@@ -151,7 +164,8 @@ class ShardPairDataset(Dataset):
             (N, F) float32 input features of the point branch;
             pyramid: KPConv input (see :func:`p2net.pyramid.build_pyramid`); K: (3, 3);
             T_world_camera, T_world_fragment: (4, 4); depth: (H, W) float32;
-            safe_radius_px, safe_radius_m: floats from the shard; index: int.
+            safe_radius_px (scaled by ``resize``), safe_radius_m: the shard's safe radii;
+            index: int.
         """
         s, j = self.locate(index)
         r = self.reader(s)
@@ -168,15 +182,13 @@ class ShardPairDataset(Dataset):
             image, depth, K, pixel, keep = _random_crop(image, depth, K, pixel, cfg.crop_px,
                                                         rng)
             point = point[keep]
-        n = len(point)
-        c = cfg.num_correspondences
-        if n >= c:
-            pick = rng.choice(n, size=c, replace=False)
-        elif n > 0:
-            pick = np.concatenate([rng.permutation(n), rng.choice(n, size=c - n)])
-        else:
+        if len(point) == 0:
             raise ValueError(f"{self.paths[s]}: pair {j} has no correspondence inside the "
                              f"crop of {cfg.crop_px} px; use a larger --crop")
+        safe_px = float(attrs["safe_radius_px"]) * cfg.resize
+        safe_m = float(attrs["safe_radius_m"])
+        pick = sample_spaced(pixel, pair.points[point], cfg.num_correspondences,
+                             cfg.spacing * safe_px, cfg.spacing * safe_m, rng)
         points = pair.points.astype(np.float32)
         colors = pair.colors
         if cfg.crop_px is not None and cfg.crop_points:
@@ -199,14 +211,83 @@ class ShardPairDataset(Dataset):
             "point_index": point[pick],
             "points": points,
             "features": features,
-            "pyramid": build_pyramid(points, cfg.pyramid),
+            "pyramid": build_pyramid(points, self.pyramid),
             "K": K,
             "T_world_camera": pair.T_world_camera,
             "T_world_fragment": pair.T_world_fragment,
-            "safe_radius_px": float(attrs["safe_radius_px"]),
-            "safe_radius_m": float(attrs["safe_radius_m"]),
+            "safe_radius_px": safe_px,
+            "safe_radius_m": safe_m,
             "index": index,
         }
+
+
+def check_voxel_size(path: str | Path, attrs: dict, first_voxel_m: float) -> None:
+    """Refuse a shard whose fragments were voxelised at another size than the network's
+    first pyramid level (KPConv's radii and kernel extents are in those voxels)."""
+    built = (attrs.get("config") or {}).get("voxel_size_m")
+    if built is None:
+        raise ValueError(f"{path}: its build config records no voxel_size_m; rebuild it with "
+                         "p2data build-pairs --overwrite")
+    if abs(float(built) - first_voxel_m) > 1e-9:
+        raise ValueError(
+            f"{path}: fragments were built with voxel_size_m = {float(built):g} but the "
+            f"network's first voxel (first_voxel_m) is {first_voxel_m:g}; train with "
+            f"--first-voxel {float(built):g}, or rebuild the shards with --voxel-size "
+            f"{first_voxel_m:g}")
+
+
+def sample_spaced(pixel: np.ndarray, xyz: np.ndarray, c: int, min_px: float, min_m: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """C correspondence indices, farther apart than min_px in the image and min_m in 3D.
+
+    Candidates are visited in a random order and accepted when no accepted one lies within
+    either radius (a grid of cell = radius finds the few to compare). When fewer than C
+    can be spaced, the accepted ones are repeated (a repeat is never a negative of its
+    twin: it lies inside the safe radii). ``min_px = min_m = 0``: C draws without
+    replacement (with replacement beyond the candidates).
+
+    Args:
+        pixel: (M, 2) (u, v) of the candidates; xyz: (M, 3) their points (any frame).
+        c: samples wanted; min_px, min_m: spacing radii (px, m).
+
+    Returns:
+        (c,) int64 indices into the candidates.
+    """
+    n = len(pixel)
+    if n == 0:
+        raise ValueError("no candidates to sample correspondences from")
+    if min_px <= 0 and min_m <= 0:
+        if n >= c:
+            return rng.choice(n, size=c, replace=False)
+        return np.concatenate([rng.permutation(n), rng.choice(n, size=c - n)])
+    order = rng.permutation(n)
+    cell2, cell3 = max(min_px, 1e-9), max(min_m, 1e-12)
+    g2 = np.floor(pixel[order] / cell2).astype(np.int64)
+    g3 = np.floor(xyz[order] / cell3).astype(np.int64)
+    p2, p3 = pixel[order].astype(np.float64), xyz[order].astype(np.float64)
+    grid2: dict[tuple, list[int]] = {}
+    grid3: dict[tuple, list[int]] = {}
+    offs2 = [(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)]
+    offs3 = [(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)]
+    r2, r3 = min_px * min_px, min_m * min_m
+    accepted: list[int] = []
+    for i in range(n):
+        k2, k3 = tuple(g2[i]), tuple(g3[i])
+        if min_px > 0 and any(((p2[a] - p2[i]) ** 2).sum() <= r2
+                              for o in offs2 for a in grid2.get((k2[0] + o[0], k2[1] + o[1]), ())):
+            continue
+        if min_m > 0 and any(((p3[a] - p3[i]) ** 2).sum() <= r3 for o in offs3
+                             for a in grid3.get((k3[0] + o[0], k3[1] + o[1], k3[2] + o[2]), ())):
+            continue
+        accepted.append(i)
+        grid2.setdefault(k2, []).append(i)
+        grid3.setdefault(k3, []).append(i)
+        if len(accepted) == c:
+            break
+    pick = order[np.asarray(accepted, np.int64)]
+    if len(pick) < c:
+        pick = np.concatenate([pick, rng.choice(pick, size=c - len(pick))])
+    return pick
 
 
 def _in_view(points, T_world_camera, T_world_fragment, K, hw) -> np.ndarray:

@@ -229,6 +229,7 @@ class EvalConfig:
         keypoints: K per image and per fragment. out: JSON file for the results.
         compare_untrained: also evaluate the same architecture with its initial weights.
         max_pairs: evaluate at most this many pairs (None: all). seed: random baseline.
+        resize: image scale (None: the one the checkpoint was trained with).
     """
 
     shards: tuple[str, ...]
@@ -239,6 +240,7 @@ class EvalConfig:
     compare_untrained: bool = False
     max_pairs: int | None = None
     seed: int = 0
+    resize: float | None = None
     thresholds: Thresholds = field(default_factory=Thresholds)
 
 
@@ -323,13 +325,19 @@ def evaluate(cfg: EvalConfig) -> dict:
     model.load_state_dict(ck["model"])
     model.to(device)
     features = {v: k for k, v in POINT_FEATURES.items()}[mcfg.point_in_channels]
-    ds = ShardPairDataset(list(cfg.shards), DataConfig(point_features=features))
+    # Images at the scale the network was trained at; whole fragments, no jitter.
+    trained_resize = float(ck["config"].get("data", {}).get("resize", 1.0))
+    resize = trained_resize if cfg.resize is None else cfg.resize
+    ds = ShardPairDataset(list(cfg.shards), DataConfig(point_features=features, resize=resize,
+                                                       jitter_sigma_m=0.0, crop_points=False),
+                          mcfg.pyramid())
     rows = evaluate_model(model, ds, cfg, device, "trained")
     if cfg.compare_untrained:
         init = build_model(mcfg, int(ck["config"].get("seed", 0))).to(device)
         rows.update(evaluate_model(init, ds, cfg, device, "untrained"))
     results = {
         "checkpoint": str(cfg.checkpoint), "step": ck.get("state", {}).get("step"),
+        "resize": resize,
         "shards": [str(p) for p in ds.paths], "keypoints": cfg.keypoints,
         "thresholds": asdict(cfg.thresholds),
         "summary": {k: summarize(v) for k, v in rows.items()},

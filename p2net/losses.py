@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from p2net.model.pixel import sample_bilinear
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -66,21 +68,12 @@ def circle_loss(sim: torch.Tensor, neg_mask: torch.Tensor, zeta: float, m: float
     return F.softplus(logit_p + lse_n)
 
 
-def sample_bilinear(maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
-    """Values of (C, H, W) maps at (N, 2) sub-pixel (u, v), integer centres -> (N, C)."""
-    _, h, w = maps.shape
-    grid = torch.stack([2 * pixel[:, 0] / max(w - 1, 1) - 1,
-                        2 * pixel[:, 1] / max(h - 1, 1) - 1], dim=-1)
-    out = F.grid_sample(maps[None], grid[None, None].to(maps.dtype), mode="bilinear",
-                        align_corners=True)
-    return out[0, :, 0].T
-
-
 def p2_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig()) -> dict:
     """Loss and logs for a batch.
 
     Args:
-        out: model output (desc_2d, score_2d, desc_3d, score_3d).
+        out: model output (desc_2d, desc_3d and either the dense score_2d, score_3d or the
+            sampled score_2d_at, score_3d_at).
         batch: collated batch (pixel, point_index, points, safe radii).
 
     Returns:
@@ -88,16 +81,21 @@ def p2_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig()) -> dict:
         (mean positive / hardest-negative descriptor distance), accuracy (fraction of
         correspondences whose nearest sampled candidate is the true one, both directions).
     """
-    B = out["desc_2d"].shape[0]
+    sampled = "desc_2d_at" in out  # the model evaluated only the sampled correspondences
+    B = len(out["desc_2d_at"] if sampled else out["desc_2d"])
     pts0 = batch["points"][0]
     desc_l, det_l, d_pos, d_neg, acc = [], [], [], [], []
     for b in range(B):
-        pix = batch["pixel"][b].to(out["desc_2d"].dtype)
+        pix = batch["pixel"][b].to(out["desc_3d"].dtype)
         pidx = batch["point_index"][b]
-        X = F.normalize(sample_bilinear(out["desc_2d"][b], pix), dim=1)  # (C, D)
+        if sampled:
+            X = out["desc_2d_at"][b]  # (C, D)
+            xi_x, xi_y = out["score_2d_at"][b], out["score_3d_at"][b]
+        else:
+            X = F.normalize(sample_bilinear(out["desc_2d"][b], pix), dim=1)  # (C, D)
+            xi_x = sample_bilinear(out["score_2d"][b][None], pix)[:, 0]
+            xi_y = out["score_3d"][pidx]
         Y = out["desc_3d"][pidx]  # (C, D)
-        xi_x = sample_bilinear(out["score_2d"][b][None], pix)[:, 0]
-        xi_y = out["score_3d"][pidx]
         sim = X @ Y.T  # (C, C): pixel i vs point j
         p3 = pts0[pidx]
         far_3d = torch.cdist(p3, p3) > float(batch["safe_radius_m"][b])  # point j far from Y_i
@@ -115,8 +113,9 @@ def p2_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig()) -> dict:
             all3 = out["desc_3d"][_item_slice(batch, b)]
             far = torch.cdist(p3, pts0[_item_slice(batch, b)]) > float(batch["safe_radius_m"][b])
             hard_x = (X @ all3.T).masked_fill(~far, -2).max(dim=1).values
-            d2 = out["desc_2d"][b].flatten(1)  # (D, HW)
-            h, w = out["desc_2d"].shape[2:]
+            d2 = out["desc_2d"][b] if not sampled else F.normalize(out["feat_2d"][b], dim=0)
+            h, w = d2.shape[1:]
+            d2 = d2.flatten(1)  # (D, HW)
             vv, uu = torch.meshgrid(torch.arange(h, device=pix.device),
                                     torch.arange(w, device=pix.device), indexing="ij")
             grid = torch.stack([uu.flatten(), vv.flatten()], 1).to(pix.dtype)

@@ -29,17 +29,20 @@ DEFAULT_NEIGHBOR_LIMITS = (40, 40, 40, 40, 40)
 class PyramidConfig:
     """Geometry of the KPConv U-Net input.
 
+    Made from the network's config (:meth:`p2net.model.p2net.ModelConfig.pyramid`), which
+    holds the defaults; no value is repeated here.
+
     Attributes:
-        num_levels: number of levels (the paper's network: 5).
-        first_voxel_m: voxel size of level 0 (1.5 cm).
-        conv_radius_voxels: neighbourhood radius in voxels of the level (2.5).
+        num_levels: number of levels.
+        first_voxel_m: voxel size of level 0 (= the shards' fragment voxel size).
+        conv_radius_voxels: neighbourhood radius in voxels of the level.
         neighbor_limits: cap on neighbours per level (nearest kept).
     """
 
-    num_levels: int = 5
-    first_voxel_m: float = 0.015
-    conv_radius_voxels: float = 2.5
-    neighbor_limits: tuple[int, ...] = DEFAULT_NEIGHBOR_LIMITS
+    num_levels: int
+    first_voxel_m: float
+    conv_radius_voxels: float
+    neighbor_limits: tuple[int, ...]
 
     def __post_init__(self) -> None:
         if len(self.neighbor_limits) != self.num_levels:

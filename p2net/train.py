@@ -1,7 +1,8 @@
 """The P2-Net training loop: one plain loop, no framework.
 
-Adam with exponential learning-rate decay per epoch, mixed precision on CUDA only, steps with
-a non-finite gradient skipped and counted, validation on separate shards, metrics appended
+Adam with exponential learning-rate decay per step (the official code's schedule), point
+gradients clipped by value, mixed precision on CUDA only, steps with a non-finite gradient
+skipped and counted, validation on separate shards, metrics appended
 to RUN_DIR/metrics.jsonl, atomic checkpoints (``last.pt``, ``best.pt``, ``init.pt``) that
 ``--resume`` continues from bit for bit on CPU.
 """
@@ -12,7 +13,7 @@ import json
 import logging
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -24,30 +25,47 @@ from p2data import schema
 from p2net.data import POINT_FEATURES, DataConfig, EpochSampler, ShardPairDataset, collate
 from p2net.losses import LossConfig, p2_loss
 from p2net.model.p2net import ModelConfig, P2Net
-from p2net.pyramid import PyramidConfig
 
 log = logging.getLogger(__name__)
 
 
+#: Named recipes of `p2net-train`: every field they set is printed in config.json and any
+#: flag overrides it. Dotted keys set fields of the composed configs.
+TRAIN_PRESETS: dict[str, dict] = {
+    # The paper's network and regime, for a GPU: full widths, full 480x640 images, whole
+    # fragments, Adam 1e-4 with the official code's decay, 5 mm jitter, 20 epochs.
+    "paper": {},
+    # What a laptop runs in <= 20 minutes on 2 cores: half-resolution images (K scaled),
+    # whole fragments, narrow branches, a larger learning rate for the short run.
+    "cpu": {"model.point_width": 32, "model.pixel_channels": (16, 16, 32, 32, 64, 64, 64, 64,
+                                                               128),
+            "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 500},
+}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """`p2net-train`.
+    """`p2net-train`: the model, data and loss configs plus the optimisation.
 
     Attributes:
         shards: training shards (files, folders, globs or a manifest.json).
         out_dir: run folder (checkpoints, metrics.jsonl, config.json).
         val_shards: validation shards (must not overlap the training ones).
+        model, data, loss: the composed configs (each holds its own defaults; the Dataset's
+            pyramid derives from ``model``).
+        preset: the recipe the values came from (recorded only).
         epochs: passes over the data; steps: stop after this many optimiser steps (None:
             run all epochs).
-        batch_size, lr, lr_decay (per epoch), weight_decay.
+        batch_size, lr, weight_decay.
+        lr_decay_steps: the learning rate decays exponentially per step by 0.1 over this many
+            steps (the official code: 240,000); None keeps it constant.
+        grad_clip_value: point-branch gradients clipped to +-this (the official code: 100;
+            0 = off).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         seed: seeds the weights, the data order and every sample.
         resume: continue from out_dir/last.pt. overwrite: start again in a folder that
             holds a run (otherwise refused, so a run is never replaced by accident).
-        crop_px: square crop (None: full 480x640 images). width: point-branch first width.
-        point_features: ``ones`` (the paper) or ``ones+rgb`` (adds the points' colours).
-        num_correspondences: C per item. workers: DataLoader processes.
-        det_weight: lambda of the detector loss (0: descriptor-only).
+        workers: DataLoader processes.
         log_every: steps between metrics lines; val_every_epochs: validation interval.
         fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
             them: a debugging / overfitting mode.
@@ -56,25 +74,22 @@ class TrainConfig:
     shards: tuple[str, ...]
     out_dir: Path
     val_shards: tuple[str, ...] = ()
-    epochs: int = 10
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    loss: LossConfig = LossConfig()
+    preset: str | None = None
+    epochs: int = 20
     steps: int | None = None
     batch_size: int = 1
     lr: float = 1e-4
-    lr_decay: float = 0.95
+    lr_decay_steps: int | None = 240000
     weight_decay: float = 0.0
+    grad_clip_value: float = 100.0
     device: str = "auto"
     seed: int = 0
     resume: bool = False
     overwrite: bool = False
-    crop_px: int | None = None
-    width: int = 128
-    pixel_channels: tuple[int, ...] = (32, 32, 64, 64, 128, 128, 128, 128, 128)
-    num_correspondences: int = 128
     workers: int = 0
-    det_weight: float = 1.0
-    det_negatives: str = "sampled"
-    jitter_sigma_m: float = 0.0
-    point_features: str = "ones"
     log_every: int = 1
     val_every_epochs: int = 1
     fixed_samples: bool = False
@@ -82,33 +97,63 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not self.shards:
             raise ValueError("give at least one training shard (--shards)")
-        for name in ("epochs", "batch_size", "num_correspondences", "log_every"):
+        for name in ("epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        for name in ("steps", "lr_decay_steps"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.resume and self.overwrite:
             raise ValueError("--resume and --overwrite exclude each other")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if POINT_FEATURES[self.data.point_features] != self.model.point_in_channels:
+            raise ValueError(f"point_features {self.data.point_features!r} gives "
+                             f"{POINT_FEATURES[self.data.point_features]} input channels, the "
+                             f"model takes {self.model.point_in_channels}")
+
+    @classmethod
+    def from_preset(cls, name: str | None, **overrides) -> TrainConfig:
+        """A preset's values, then ``overrides`` (flat fields or dotted ``model.x`` keys).
+
+        ``data.point_features`` also sets the model's input channels.
+        """
+        if name is not None and name not in TRAIN_PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of "
+                             f"{', '.join(TRAIN_PRESETS)}")
+        values = {**(TRAIN_PRESETS[name] if name else {}), **overrides}
+        nested: dict[str, dict] = {"model": {}, "data": {}, "loss": {}}
+        flat = {"preset": name}
+        for k, v in values.items():
+            head, _, tail = k.partition(".")
+            if tail:
+                if head not in nested:
+                    raise ValueError(f"unknown config group {head!r} in {k!r}")
+                nested[head][tail] = v
+            else:
+                flat[k] = v
+        if "point_features" in nested["data"]:
+            nested["model"].setdefault("point_in_channels",
+                                       POINT_FEATURES[nested["data"]["point_features"]])
+        return cls(model=ModelConfig(**nested["model"]), data=DataConfig(**nested["data"]),
+                   loss=LossConfig(**nested["loss"]), **flat)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["out_dir"] = str(self.out_dir)
         d["shards"], d["val_shards"] = list(self.shards), list(self.val_shards)
-        d["pixel_channels"] = list(self.pixel_channels)
+        d["model"] = self.model.to_dict()
         return d
 
     def model_config(self) -> ModelConfig:
-        return ModelConfig(point_width=self.width, pixel_channels=tuple(self.pixel_channels),
-                           descriptor_dim=self.pixel_channels[-1],
-                           point_in_channels=POINT_FEATURES[self.point_features])
+        return self.model
 
     def data_config(self, train: bool) -> DataConfig:
-        return DataConfig(num_correspondences=self.num_correspondences, crop_px=self.crop_px,
-                          jitter_sigma_m=self.jitter_sigma_m if train else 0.0,
-                          point_features=self.point_features,
-                          pyramid=PyramidConfig(), seed=self.seed if train else self.seed + 1)
+        """The training items (seeded by ``seed``), or validation items: no jitter, another
+        seed."""
+        if train:
+            return replace(self.data, seed=self.seed)
+        return replace(self.data, seed=self.seed + 1, jitter_sigma_m=0.0)
 
 
 def pick_device(name: str) -> torch.device:
@@ -165,7 +210,7 @@ def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: L
     n = 0
     for batch in loader:
         batch = to_device(batch, device)
-        out = p2_loss(model(batch), batch, loss_cfg)
+        out = p2_loss(model(batch, scores="sampled"), batch, loss_cfg)
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + float(v)
         n += 1
@@ -192,18 +237,20 @@ def _train(cfg: TrainConfig) -> Path:
                               "--overwrite to start again")
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.device)
-    train_ds = ShardPairDataset(list(cfg.shards), cfg.data_config(train=True))
-    val_ds = ShardPairDataset(list(cfg.val_shards), cfg.data_config(train=False)) \
+    pyramid = cfg.model.pyramid()
+    train_ds = ShardPairDataset(list(cfg.shards), cfg.data_config(train=True), pyramid)
+    val_ds = ShardPairDataset(list(cfg.val_shards), cfg.data_config(train=False), pyramid) \
         if cfg.val_shards else None
     if val_ds is not None:
         overlap = {p.resolve() for p in train_ds.paths} & {p.resolve() for p in val_ds.paths}
         if overlap:
             raise ValueError(f"validation shards are also training shards: "
                              f"{', '.join(map(str, sorted(overlap)))}")
-    loss_cfg = LossConfig(det_weight=cfg.det_weight, det_negatives=cfg.det_negatives)
+    loss_cfg = cfg.loss
     model = build_model(cfg, cfg.seed).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
+    gamma = 1.0 if cfg.lr_decay_steps is None else 0.1 ** (1.0 / cfg.lr_decay_steps)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)  # stepped per step
     use_amp = device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     with_format = {"shard_format_version": schema.FORMAT_VERSION,
@@ -250,12 +297,16 @@ def _train(cfg: TrainConfig) -> Path:
                 batch = to_device(batch, device)
                 opt.zero_grad(set_to_none=True)
                 with torch.autocast(device.type, enabled=use_amp):
-                    res = p2_loss(model(batch), batch, loss_cfg)
+                    res = p2_loss(model(batch, scores="sampled"), batch, loss_cfg)
                 scaler.scale(res["loss"]).backward()
                 scaler.unscale_(opt)
                 finite = _grads_finite(model) and torch.isfinite(res["loss"])
                 if finite:
+                    if cfg.grad_clip_value > 0:
+                        torch.nn.utils.clip_grad_value_(model.point.parameters(),
+                                                        cfg.grad_clip_value)
                     scaler.step(opt)
+                    sched.step()
                 else:
                     state["skipped_steps"] += 1
                     log.warning("step %d: non-finite gradient, step skipped", state["step"])
@@ -276,7 +327,6 @@ def _train(cfg: TrainConfig) -> Path:
             else:
                 state["epoch"] += 1
                 state["batch_in_epoch"] = 0
-                sched.step()
                 if val_loader is not None and state["epoch"] % cfg.val_every_epochs == 0:
                     v = validate(model, val_loader, device, loss_cfg)
                     metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"],

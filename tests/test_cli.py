@@ -62,3 +62,21 @@ def test_build_pairs_flags_override_the_preset(monkeypatch, tmp_path):
     monkeypatch.delenv("P2DATA_7SCENES_ROOT")
     assert CliRunner().invoke(main, ["build-pairs", "--scene", "x"]).exit_code == 0
     assert str(seen["cfg"].root) == "data/7scenes"
+
+
+def test_verbosity_after_the_subcommand(monkeypatch, tmp_path):
+    """``p2data build-pairs ... -q`` is accepted and sets the same level as ``p2data -q``."""
+    import logging
+
+    import p2data.stages.build_pairs as bp
+
+    monkeypatch.setattr(bp, "build_pairs", lambda cfg: [tmp_path / "manifest.json"])
+    args = ["build-pairs", "--scene", "x", "--root", str(tmp_path)]
+    for argv in (["-q", *args], [*args, "-q"], [*args, "--quiet"]):
+        r = CliRunner().invoke(main, argv)
+        assert r.exit_code == 0, r.output
+        assert logging.getLogger().level == logging.WARNING, argv
+    assert CliRunner().invoke(main, ["-q", *args, "-q"]).exit_code == 0
+    assert logging.getLogger().level == logging.ERROR  # they add up
+    assert CliRunner().invoke(main, [*args, "-v"]).exit_code == 0
+    assert logging.getLogger().level == logging.DEBUG

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import h5py
@@ -13,7 +14,15 @@ from torch.utils.data import DataLoader
 from p2data.geometry.camera import project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.schema import FormatVersionError
-from p2net.data import DataConfig, EpochSampler, ShardPairDataset, collate, resolve_shards
+from p2net.data import (
+    DataConfig,
+    EpochSampler,
+    ShardPairDataset,
+    collate,
+    resolve_shards,
+    sample_spaced,
+)
+from p2net.model.p2net import ModelConfig, P2Net
 
 
 def reprojection_error(item) -> float:
@@ -23,8 +32,11 @@ def reprojection_error(item) -> float:
     return float(np.abs(uv - item["pixel"]).max())
 
 
+EXACT = DataConfig(jitter_sigma_m=0.0)  # no jitter: labels reproject exactly
+
+
 def test_items_shapes_and_labels_reproject(synth_pairs):
-    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"])
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], EXACT)
     assert len(ds) == 8
     it = ds[3]
     assert it["image"].shape == (3, 480, 640) and it["image"].dtype == np.float32
@@ -47,17 +59,61 @@ def test_deterministic_per_seed_epoch_and_index(synth_pairs):
 
 
 def test_crop_keeps_inside_labels_and_view_points(synth_pairs):
-    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], DataConfig(crop_px=96, seed=3))
+    whole = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                             DataConfig(crop_px=96, seed=3, jitter_sigma_m=0.0))
+    cut = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                           DataConfig(crop_px=96, seed=3, jitter_sigma_m=0.0, crop_points=True))
     for i in range(4):
-        it = ds[i]
+        it, ic = whole[i], cut[i]
         assert it["image"].shape == (3, 96, 96) and it["depth"].shape == (96, 96)
         assert it["pixel"].min() >= 0 and it["pixel"].max() <= 95
-        assert reprojection_error(it) < 1e-3
-        assert len(it["points"]) < 30000  # only the crop's view frustum
+        assert reprojection_error(it) < 1e-3 and reprojection_error(ic) < 1e-3
+        # By default KPConv sees the whole fragment, as in evaluation; crop_points cuts it
+        # to the crop's view frustum.
+        frag = whole.reader(0)[i].points
+        assert len(it["points"]) == len(frag) and len(ic["points"]) < len(frag) / 2
+
+
+def test_sampled_correspondences_are_spaced_by_the_safe_radii(synth_pairs):
+    ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], EXACT)
+    uniform = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                               DataConfig(jitter_sigma_m=0.0, spacing=0.0))
+    half = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
+                            DataConfig(jitter_sigma_m=0.0, resize=0.5))
+    for i in range(3):
+        it = ds[i]
+        d2 = np.linalg.norm(it["pixel"][:, None] - it["pixel"][None], axis=2)
+        p3 = it["points"][it["point_index"]]
+        d3 = np.linalg.norm(p3[:, None] - p3[None], axis=2)
+        off = ~np.eye(len(d2), dtype=bool)
+        assert d2[off].min() > it["safe_radius_px"] and d3[off].min() > it["safe_radius_m"]
+        u = uniform[i]
+        du = np.linalg.norm(u["pixel"][:, None] - u["pixel"][None], axis=2)
+        assert du[off].min() < u["safe_radius_px"]  # negative control: uniform crowds
+        h = half[i]
+        assert h["image"].shape == (3, 240, 320) and h["safe_radius_px"] == 6.0
+        assert reprojection_error(h) < 1e-3
+        dh = np.linalg.norm(h["pixel"][:, None] - h["pixel"][None], axis=2)
+        assert dh[off].min() > 6.0
+
+
+def test_sample_spaced_small_cases():
+    rng = np.random.default_rng(0)
+    pix = np.array([[0.0, 0], [1, 0], [50, 0], [100, 0]])
+    xyz = np.array([[0.0, 0, 1], [0, 0, 1.001], [1, 0, 1], [0.0, 0, 1.005]])
+    # 0 and 1 are 1 px apart, 3 is 4-5 mm from both in 3D; 2 is far from everything. So
+    # the spaced sets are {2} plus exactly one of 0, 1, 3; repeats fill up to 8.
+    for seed in range(20):
+        pick = sample_spaced(pix, xyz, 8, 12.0, 0.015, np.random.default_rng(seed))
+        assert pick.shape == (8,)
+        chosen = set(pick.tolist())
+        assert 2 in chosen and len(chosen) == 2, chosen
+    with pytest.raises(ValueError, match="no candidates"):
+        sample_spaced(pix[:0], xyz[:0], 8, 12.0, 0.015, rng)
 
 
 def test_jitter_is_zero_mean_noise(synth_pairs):
-    a = ShardPairDataset([synth_pairs / "synth/seq-01.h5"])[0]["points"]
+    a = ShardPairDataset([synth_pairs / "synth/seq-01.h5"], EXACT)[0]["points"]
     b = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
                          DataConfig(jitter_sigma_m=0.005))[0]["points"]
     d = b - a
@@ -111,9 +167,22 @@ def test_other_format_version_is_refused(synth_pairs, tmp_path):
         ShardPairDataset([p])
 
 
-def test_rgb_point_features(synth_pairs):
-    from p2net.model.p2net import ModelConfig, P2Net
+def test_voxel_size_mismatch_is_refused(synth_pairs, tmp_path):
+    """A shard built with --voxel-size 0.01 must not train silently on a 1.5 cm pyramid."""
+    p = tmp_path / "fine.h5"
+    shutil.copy(synth_pairs / "synth/seq-01.h5", p)
+    with h5py.File(p, "r+") as f:
+        cfg = json.loads(f.attrs["config"])
+        cfg["voxel_size_m"] = 0.01
+        f.attrs["config"] = json.dumps(cfg)
+    with pytest.raises(ValueError, match=r"fine\.h5: fragments were built with voxel_size_m "
+                                         r"= 0\.01 but .* first_voxel_m\) is 0\.015"):
+        ShardPairDataset([p])
+    # A network whose pyramid starts at 1 cm takes it.
+    assert len(ShardPairDataset([p], pyramid=ModelConfig(first_voxel_m=0.01).pyramid())) == 8
 
+
+def test_rgb_point_features(synth_pairs):
     ds = ShardPairDataset([synth_pairs / "synth/seq-01.h5"],
                           DataConfig(crop_px=64, point_features="ones+rgb"))
     it = ds[0]

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from p2net.model.detection import score_2d, score_3d
-from p2net.model.kpconv import KPConv, PointBranch, kernel_points
+from p2net.model.detection import neighbour_mean, score_2d, score_2d_at, score_3d
+from p2net.model.kpconv import KPConv, PointBranch, PointNorm, kernel_points
 from p2net.model.p2net import ModelConfig, P2Net
-from p2net.model.pixel import PixelBranch
+from p2net.model.pixel import PixelBranch, sample_bilinear
 from p2net.pyramid import PyramidConfig, build_pyramid, calibrate_neighbor_limits, radius_neighbors
 
 NARROW = ModelConfig(point_width=8, pixel_channels=(4, 4, 8, 8, 16, 16, 16, 16, 32),
@@ -86,7 +86,8 @@ def test_radius_neighbors_against_brute_force():
 
 def test_pyramid_levels_pools_and_upsamples():
     pts = tiny_cloud(2000, seed=3)
-    cfg = PyramidConfig(num_levels=3, first_voxel_m=0.02, neighbor_limits=(20, 20, 20))
+    cfg = PyramidConfig(num_levels=3, first_voxel_m=0.02, conv_radius_voxels=2.5,
+                        neighbor_limits=(20, 20, 20))
     pyr = build_pyramid(pts, cfg)
     sizes = [len(p) for p in pyr["points"]]
     assert sizes[0] == 2000 and sizes[0] > sizes[1] > sizes[2]
@@ -107,7 +108,7 @@ def test_pyramid_levels_pools_and_upsamples():
 
 def test_point_branch_and_p2net_shapes():
     pts = tiny_cloud(800, seed=4)
-    pyr = build_pyramid(pts, PyramidConfig(first_voxel_m=0.015))
+    pyr = build_pyramid(pts, NARROW.pyramid())
     batch = {k: [torch.from_numpy(x) for x in v] for k, v in pyr.items()}
     batch["image"] = torch.zeros(1, 3, 24, 32)
     net = P2Net(NARROW)
@@ -117,7 +118,8 @@ def test_point_branch_and_p2net_shapes():
     torch.testing.assert_close(out["desc_3d"].norm(dim=1), torch.ones(800))
     torch.testing.assert_close(out["desc_2d"].norm(dim=1), torch.ones(1, 24, 32))
     assert all(v.dtype == torch.float32 for v in out.values())
-    assert PointBranch(width=128).enc_res[-1].unary2.lin.out_features == 2048  # paper widths
+    paper = P2Net(ModelConfig()).point
+    assert paper.enc_res[-1].unary2.out_features == 2048  # paper widths
 
 
 def test_detection_scores_by_hand():
@@ -125,12 +127,92 @@ def test_detection_scores_by_hand():
     f[0, 0, 1, 1] = 2.0
     s = score_2d(f)
     sp = torch.nn.functional.softplus
-    # Centre: channel 0 is 2, its 3x3 mean 2/9; channel mean at the centre 1.
-    want = sp(torch.tensor(2 - 2 / 9)) * sp(torch.tensor(1.0))
+    # Scaled by the map's maximum (2) first: channel 0 is 1 at the centre, its 3x3 mean
+    # 1/9; the channel mean at the centre 1/2.
+    want = sp(torch.tensor(1 - 1 / 9)) * sp(torch.tensor(0.5))
     torch.testing.assert_close(s[0, 1, 1], want)
-    feats = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    torch.testing.assert_close(score_2d(10 * f), s)  # invariant to the feature scale
+    feats = torch.tensor([[2.0, 0.0], [0.0, 0.0]])
     nb = torch.tensor([[0, 1], [1, 2]])  # point 1 has one real neighbour (itself) + shadow
     s3 = score_3d(feats, nb)
     want0 = torch.maximum(sp(torch.tensor(0.5)) * sp(torch.tensor(0.5)),
                           sp(torch.tensor(0.0)) * sp(torch.tensor(-0.5)))
     torch.testing.assert_close(s3[0], want0)
+    torch.testing.assert_close(score_3d(feats, nb, at=torch.tensor([1, 0])), s3[[1, 0]])
+    # Two stacked clouds are scaled each by its own maximum.
+    two = score_3d(torch.cat([feats, 3 * feats]), torch.cat([nb, torch.where(nb == 2, 4, nb + 2)]),
+                   torch.tensor([0, 0, 1, 1]))
+    torch.testing.assert_close(two[:2], two[2:])
+
+
+def test_sampled_scores_equal_the_dense_map_sampled():
+    torch.manual_seed(0)
+    f = torch.randn(2, 8, 13, 17)
+    pix = torch.stack([torch.rand(2, 50) * 16, torch.rand(2, 50) * 12], -1)
+    pix[0, 0], pix[0, 1], pix[1, 2] = torch.tensor([16.0, 12.0]), 0.0, torch.tensor([3.0, 5.0])
+    dense = score_2d(f)
+    want = torch.stack([sample_bilinear(dense[i][None], pix[i])[:, 0] for i in range(2)])
+    torch.testing.assert_close(score_2d_at(f, pix), want)
+    x = torch.randn(6, 3)
+    nb = torch.tensor([[0, 1, 6], [1, 0, 2], [2, 1, 6], [3, 6, 6], [4, 5, 6], [5, 4, 3]])
+    want = torch.stack([x[[j for j in row if j < 6]].mean(0) for row in nb.tolist()])
+    torch.testing.assert_close(neighbour_mean(x, nb), want)
+
+
+def test_decoder_widths_and_head_at_every_width():
+    for width in (8, 16, 32, 128):
+        pb = PointBranch(width, 128, 5, 0.015, 2.5, 2.0, 1)
+        widths = [width * 2**lvl for lvl in range(5)]
+        # KPFCNN: unaries to widths[3], widths[2], widths[1]; level 0 concatenates the
+        # upsampled level-1 features with the level-0 skip into a linear head.
+        assert [d.lin.out_features for d in pb.dec] == widths[3:0:-1]
+        assert [d.lin.in_features for d in pb.dec] == [widths[4] + widths[3],
+                                                       widths[3] + widths[2],
+                                                       widths[2] + widths[1]]
+        assert isinstance(pb.head, torch.nn.Linear) and pb.head.out_features == 128
+        assert pb.head.in_features == pb.head_in_channels == widths[1] + widths[0]
+    assert PointBranch(128, 128, 5, 0.015, 2.5, 2.0, 1).head_in_channels == 384 >= 128
+    old = PointBranch(16, 128, 5, 0.015, 2.5, 2.0, 1, decoder="halving")
+    assert old.head_in_channels == 8  # the layout this issue replaced
+
+
+def test_point_descriptors_have_high_rank_at_init():
+    """At the paper's width the head sees 384 channels: descriptors of a random cloud span
+    far more than the 64 dimensions of the earlier decoder (rank by a brute-force SVD)."""
+    pts = np.random.default_rng(7).uniform(0, 0.6, size=(3000, 3))
+
+    def rank(decoder: str) -> int:
+        torch.manual_seed(0)
+        cfg = ModelConfig(decoder=decoder)
+        net = P2Net(cfg).point.eval()
+        pyr = build_pyramid(pts, cfg.pyramid())
+        batch = {k: [torch.from_numpy(x) for x in v] for k, v in pyr.items()}
+        with torch.no_grad():
+            f = net(batch).double()
+        assert f.shape == (3000, 128)
+        sv = torch.linalg.svdvals(f - f.mean(0))
+        return int((sv > sv[0] * 1e-6).sum())
+
+    assert rank("kpfcnn") > 64  # measured: 128, the full descriptor
+    assert rank("halving") <= 64  # negative control: its head sees 64 channels
+
+
+def test_point_norms_normalise_each_channel_over_points():
+    torch.manual_seed(0)
+    x = torch.randn(50, 8) * torch.arange(1, 9) + 5
+    seg = torch.tensor([0] * 20 + [1] * 30)
+    for kind in ("batch", "instance"):
+        y = PointNorm(kind, 8)(x, seg)
+        parts = [y] if kind == "batch" else [y[:20], y[20:]]
+        for part in parts:
+            torch.testing.assert_close(part.mean(0), torch.zeros(8), atol=1e-5, rtol=0)
+            torch.testing.assert_close(part.std(0, unbiased=False), torch.ones(8), atol=1e-3,
+                                       rtol=0)
+    bn = PointNorm("batch", 8)
+    bn(x)  # updates the running statistics
+    one = bn(x[:1])  # one point in training: normalised with the running statistics
+    assert torch.isfinite(one).all() and not torch.allclose(one, torch.zeros_like(one))
+    inst = PointNorm("instance", 8)(x[:1], torch.zeros(1, dtype=torch.long))
+    assert torch.isfinite(inst).all()
+    with pytest.raises(ValueError, match="norm must be one of"):
+        PointNorm("layer", 8)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 import torch
@@ -19,7 +20,11 @@ from p2data.stages.synth import synth_scene
 from p2net.evaluate import Thresholds, detect_2d, detect_3d, mutual_nn, pair_metrics
 from p2net.train import TrainConfig, load_checkpoint, read_metrics, train
 
-NARROW = {"width": 16, "pixel_channels": (8, 8, 16, 16, 32, 32, 32, 32, 64)}
+NARROW = {"model.point_width": 16, "model.pixel_channels": (8, 8, 16, 16, 32, 32, 32, 32, 64)}
+
+
+def config(**kw) -> TrainConfig:
+    return TrainConfig.from_preset(None, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -33,14 +38,21 @@ def one_pair(tmp_path_factory) -> Path:
 
 
 def test_overfit_one_pair(one_pair, tmp_path):
-    cfg = TrainConfig(shards=(str(one_pair),), out_dir=tmp_path, epochs=1000, steps=100,
-                      crop_px=64, lr=1e-3, lr_decay=1.0, fixed_samples=True, **NARROW)
+    # A 64 px crop of one pair with its fragment cut to the crop; uniform samples (128
+    # spaced ones do not fit in 64 px).
+    cfg = config(shards=(str(one_pair),), out_dir=tmp_path, epochs=1000, steps=100,
+                 lr=1e-3, lr_decay_steps=None, fixed_samples=True,
+                 **{"data.crop_px": 64, "data.crop_points": True, "data.spacing": 0.0},
+                 **NARROW)
     train(cfg)
     rows = read_metrics(tmp_path)
     loss = [r["loss"] for r in rows if "loss" in r]
     assert len(loss) == 100 and all(np.isfinite(loss))
-    assert np.mean(loss[-10:]) <= (2 / 3) * loss[0]
-    assert np.mean([r["accuracy"] for r in rows[-10:]]) > rows[0]["accuracy"]
+    # Measured with the KPFCNN decoder and batch norm: loss 16.0 -> 5.4 (ratio 0.33) and
+    # accuracy 0.01 -> 0.83 among the 128 samples; the earlier decoder with GroupNorm
+    # reached 0.45 and 0.19 here, so these bars fail for it.
+    assert np.mean(loss[-10:]) <= 0.4 * loss[0]
+    assert np.mean([r["accuracy"] for r in rows[-10:]]) >= 0.5
     assert {"d_pos", "d_neg", "det_loss", "desc_loss", "lr"} <= set(rows[0])
     for name in ("init.pt", "last.pt", "config.json", "metrics.jsonl"):
         assert (tmp_path / name).exists()
@@ -52,12 +64,13 @@ def test_overfit_one_pair(one_pair, tmp_path):
 
 
 def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
-    base = {"shards": (str(synth_pairs / "synth/seq-01.h5"),), "epochs": 2, "crop_px": 64,
-            "lr": 1e-3, "lr_decay": 0.5, **NARROW}
-    train(TrainConfig(out_dir=tmp_path / "a", **base))  # 2 epochs of 8 steps
-    train(TrainConfig(out_dir=tmp_path / "b", steps=5, **base))  # stop mid-epoch
-    train(TrainConfig(out_dir=tmp_path / "b", steps=11, resume=True, **base))  # past the epoch
-    train(TrainConfig(out_dir=tmp_path / "b", resume=True, **base))  # to the end
+    base = {"shards": (str(synth_pairs / "synth/seq-01.h5"),), "epochs": 2,
+            "data.crop_px": 64, "data.crop_points": True, "lr": 1e-3, "lr_decay_steps": 10,
+            **NARROW}
+    train(config(out_dir=tmp_path / "a", **base))  # 2 epochs of 8 steps
+    train(config(out_dir=tmp_path / "b", steps=5, **base))  # stop mid-epoch
+    train(config(out_dir=tmp_path / "b", steps=11, resume=True, **base))  # past the epoch
+    train(config(out_dir=tmp_path / "b", resume=True, **base))  # to the end
     a = [r["loss"] for r in read_metrics(tmp_path / "a")]
     b = [r["loss"] for r in read_metrics(tmp_path / "b")]
     assert len(a) == 16
@@ -69,16 +82,16 @@ def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
 
 
 def test_validation_and_best_checkpoint(synth_pairs, tmp_path):
-    train(TrainConfig(shards=(str(synth_pairs / "synth/seq-01.h5"),),
-                      val_shards=(str(synth_pairs / "synth/seq-02.h5"),), out_dir=tmp_path,
-                      epochs=1, crop_px=64, **NARROW))
+    train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
+                 val_shards=(str(synth_pairs / "synth/seq-02.h5"),), out_dir=tmp_path,
+                 epochs=1, **{"data.crop_px": 64, "data.crop_points": True}, **NARROW))
     val = [r for r in read_metrics(tmp_path) if "val_loss" in r]
     assert len(val) == 1 and np.isfinite(val[0]["val_loss"])
     assert (tmp_path / "best.pt").exists()
     with pytest.raises(ValueError, match="also training shards"):
-        train(TrainConfig(shards=(str(synth_pairs / "synth"),),
-                          val_shards=(str(synth_pairs / "synth/seq-02.h5"),),
-                          out_dir=tmp_path / "x", **NARROW))
+        train(config(shards=(str(synth_pairs / "synth"),),
+                     val_shards=(str(synth_pairs / "synth/seq-02.h5"),),
+                     out_dir=tmp_path / "x", **NARROW))
 
 
 def hand_case():
@@ -143,8 +156,14 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     run = tmp_path / "run"
     r = CliRunner().invoke(train_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-01.h5"), "--out", str(run),
-        "--steps", "2", "--crop", "64", "--width", "16", "--pixel-width", "8"])
+        "--preset", "cpu", "--steps", "2", "--crop", "64", "--crop-points", "--width", "8",
+        "--pixel-width", "8"])
     assert r.exit_code == 0, r.output
+    cfg = json.loads((run / "config.json").read_text())
+    # The preset's values, overridden by the flags, all recorded.
+    assert cfg["preset"] == "cpu" and cfg["steps"] == 2 and cfg["model"]["point_width"] == 8
+    assert cfg["data"]["resize"] == 0.5 and cfg["data"]["crop_px"] == 64
+    assert cfg["model"]["first_voxel_m"] == 0.015 and cfg["lr"] == 1e-3
     out = tmp_path / "eval.json"
     r = CliRunner().invoke(eval_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-02.h5"), "--checkpoint",
@@ -160,3 +179,33 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     r = CliRunner().invoke(train_main, ["--shards", str(tmp_path / "none"), "--out",
                                         str(tmp_path / "run2")])
     assert r.exit_code == 2 and "no shards there" in r.output
+
+
+def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
+    """``--shards out/pairs/synth/*.h5`` as a shell expands it: several values, one flag."""
+    from cli.common import MultiValueOption
+
+    seen = {}
+
+    @click.command()
+    @click.option("--shards", cls=MultiValueOption, required=True)
+    @click.option("--val-shards", cls=MultiValueOption)
+    @click.option("--steps", type=int)
+    def cmd(**kw):
+        seen.update(kw)
+
+    r = CliRunner().invoke(cmd, ["--shards", "a.h5", "b.h5", "c.h5", "--steps", "3",
+                                 "--val-shards", "d.h5", "e.h5", "--shards", "f.h5"])
+    assert r.exit_code == 0, r.output
+    assert seen == {"shards": ("a.h5", "b.h5", "c.h5", "f.h5"), "val_shards": ("d.h5", "e.h5"),
+                    "steps": 3}
+    a, b = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
+    r = CliRunner().invoke(train_main, [
+        "--shards", str(a), str(b), "--out", str(tmp_path / "run"), "--steps", "1",
+        "--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8", "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "run/config.json").read_text())["shards"] == [str(a), str(b)]
+    r = CliRunner().invoke(eval_main, [
+        "--shards", str(a), str(b), "--checkpoint", str(tmp_path / "run/last.pt"),
+        "--keypoints", "100", "--max-pairs", "1", "--json"])
+    assert r.exit_code == 0, r.output

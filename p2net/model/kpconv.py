@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -56,113 +57,173 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
         self.in_channels, self.out_channels = in_channels, out_channels
 
-    def forward(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
-                x: torch.Tensor) -> torch.Tensor:
-        """(M, 3) queries, (N, 3) supports, (M, H) neighbour indices, (N, C) features
-        -> (M, out_channels)."""
+    def influence(self, q_points: torch.Tensor, s_points: torch.Tensor,
+                  neighbors: torch.Tensor) -> torch.Tensor:
+        """(M, H, K) kernel point influences max(0, 1 - |y - x - p_k| / sigma); geometry only,
+        so convolutions with the same points, neighbours, radius and sigma can share it."""
         s = gather_with_shadow(s_points, neighbors, 1e6)  # (M, H, 3); shadow far away
         rel = s - q_points[:, None, :]  # (M, H, 3)
         # |rel - p_k|^2 expanded, so no (M, H, K, 3) tensor is formed.
         kp = self.kernel_points
         d2 = (rel * rel).sum(-1, keepdim=True) - 2 * rel @ kp.T + (kp * kp).sum(-1)
-        w = torch.clamp(1.0 - torch.sqrt(d2.clamp(min=0)) / self.sigma, min=0.0)  # (M, H, K)
+        return torch.clamp(1.0 - torch.sqrt(d2.clamp(min=0)) / self.sigma, min=0.0)
+
+    def forward(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
+                x: torch.Tensor, influence: torch.Tensor | None = None) -> torch.Tensor:
+        """(M, 3) queries, (N, 3) supports, (M, H) neighbour indices, (N, C) features
+        -> (M, out_channels). ``influence``: a precomputed :meth:`influence` to reuse."""
+        w = self.influence(q_points, s_points, neighbors) if influence is None else influence
         f = gather_with_shadow(x, neighbors, 0.0)  # (M, H, C)
         weighted = torch.einsum("mhk,mhc->mkc", w, f)  # (M, K, C)
         out = torch.einsum("mkc,kco->mo", weighted, self.weights)
-        n_valid = (f.abs().sum(-1) > 0).sum(-1).clamp(min=1)
+        n_valid = (f != 0).any(-1).sum(-1).clamp(min=1)
         return out / n_valid[:, None].to(out.dtype)
 
 
-def point_norm(channels: int) -> nn.Module:
-    """Group normalisation per point: up to 8 groups of at least 4 channels each.
+#: Normalisations of the point branch (``ModelConfig.norm``).
+NORMS = ("batch", "instance", "group")
 
-    The official KPConv uses BatchNorm over the stacked points; with small crops the
-    coarsest level can hold a single point, where BatchNorm fails in training, and its
-    statistics would depend on the batch. GroupNorm works for any cloud and batch size.
+
+class PointNorm(nn.Module):
+    """Per-channel normalisation of stacked point features (N, C), with a learned affine.
+
+    ``batch``: each channel over all points of the batch (the official KPConv's BatchNorm),
+    running statistics in eval; in training a level holding a single point is normalised
+    with the running statistics instead (BatchNorm cannot estimate a variance from one
+    value). ``instance``: each channel over the points of each cloud (``segments`` gives
+    the cloud of every point); a cloud of one point keeps only the affine bias.
+    ``group``: the earlier GroupNorm over groups of >= 4 channels of each point (kept for
+    the ablation in docs/p2net.md: it normalises across channels, not points).
     """
-    # A group of one channel would normalise every point's value to 0.
-    groups = next(g for g in (8, 4, 2, 1) if channels % g == 0 and (channels // g >= 4 or g == 1))
-    return nn.GroupNorm(groups, channels)
+
+    def __init__(self, kind: str, channels: int, momentum: float = 0.02,
+                 eps: float = 1e-5) -> None:
+        super().__init__()
+        if kind not in NORMS:
+            raise ValueError(f"norm must be one of {', '.join(NORMS)}, got {kind!r}")
+        self.kind, self.eps, self.momentum = kind, eps, momentum
+        if kind == "group":
+            groups = next(g for g in (8, 4, 2, 1)
+                          if channels % g == 0 and (channels // g >= 4 or g == 1))
+            self.gn = nn.GroupNorm(groups, channels, eps=eps)
+            return
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        if kind == "batch":
+            self.register_buffer("running_mean", torch.zeros(channels))
+            self.register_buffer("running_var", torch.ones(channels))
+
+    def forward(self, x: torch.Tensor, segments: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, C) features; segments: (N,) int64 cloud index of each point (instance only)."""
+        if self.kind == "group":
+            return self.gn(x)
+        if self.kind == "batch":
+            train = self.training and len(x) > 1
+            return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
+                                training=train, momentum=self.momentum, eps=self.eps)
+        if segments is None:
+            segments = torch.zeros(len(x), dtype=torch.long, device=x.device)
+        n_seg = int(segments.max()) + 1 if len(x) else 0
+        count = torch.bincount(segments, minlength=n_seg).clamp(min=1).to(x.dtype)[:, None]
+        mean = x.new_zeros(n_seg, x.shape[1]).index_add_(0, segments, x) / count
+        xc = x - mean[segments]
+        var = x.new_zeros(n_seg, x.shape[1]).index_add_(0, segments, xc * xc) / count
+        return xc * torch.rsqrt(var[segments] + self.eps) * self.weight + self.bias
 
 
 class UnaryBlock(nn.Module):
-    """Linear + GroupNorm + LeakyReLU(0.1) (``relu=False``: linear + bias only)."""
+    """Linear + norm + LeakyReLU(0.1)."""
 
-    def __init__(self, c_in: int, c_out: int, relu: bool = True) -> None:
+    def __init__(self, c_in: int, c_out: int, norm: str) -> None:
         super().__init__()
-        self.lin = nn.Linear(c_in, c_out, bias=not relu)
-        self.norm = point_norm(c_out) if relu else None
-        self.act = nn.LeakyReLU(0.1) if relu else None
+        self.lin = nn.Linear(c_in, c_out, bias=False)
+        self.norm = PointNorm(norm, c_out)
+        self.act = nn.LeakyReLU(0.1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.lin(x)
-        if self.norm is not None:
-            x = self.act(self.norm(x))
-        return x
+    def forward(self, x: torch.Tensor, seg: torch.Tensor | None = None) -> torch.Tensor:
+        return self.act(self.norm(self.lin(x), seg))
 
 
 class SimpleBlock(nn.Module):
-    """KPConv + GroupNorm + LeakyReLU: the first layer."""
+    """KPConv + norm + LeakyReLU: the first layer."""
 
-    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float) -> None:
+    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, norm: str) -> None:
         super().__init__()
         self.conv = KPConv(c_in, c_out, radius, sigma)
-        self.norm = point_norm(c_out)
+        self.norm = PointNorm(norm, c_out)
         self.act = nn.LeakyReLU(0.1)
 
-    def forward(self, q, s, neighbors, x):
-        return self.act(self.norm(self.conv(q, s, neighbors, x)))
+    def forward(self, q, s, neighbors, x, seg=None, influence=None):
+        return self.act(self.norm(self.conv(q, s, neighbors, x, influence), seg))
 
 
 class ResnetBottleneck(nn.Module):
-    """KPConv ResNet bottleneck: unary (out/4), KPConv (out/4), unary (out), + shortcut.
+    """KPConv ResNet bottleneck: unary (out/4), KPConv (out/4), linear (out) + norm,
+    + shortcut, LeakyReLU.
 
     Strided (pooling) when queries are the next level's points: the shortcut then max-pools
     the input features over each query's neighbours.
     """
 
-    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, strided: bool
-                 ) -> None:
+    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, strided: bool,
+                 norm: str) -> None:
         super().__init__()
         mid = max(1, c_out // 4)
         self.strided = strided
-        self.unary1 = UnaryBlock(c_in, mid) if c_in != mid else nn.Identity()
+        self.unary1 = UnaryBlock(c_in, mid, norm) if c_in != mid else None
         self.conv = KPConv(mid, mid, radius, sigma)
-        self.norm = point_norm(mid)
-        self.unary2 = UnaryBlock(mid, c_out, relu=False)
-        self.norm2 = point_norm(c_out)
-        self.shortcut = UnaryBlock(c_in, c_out, relu=False) if c_in != c_out else nn.Identity()
+        self.norm = PointNorm(norm, mid)
+        self.unary2 = nn.Linear(mid, c_out, bias=False)
+        self.norm2 = PointNorm(norm, c_out)
+        self.shortcut = None
+        if c_in != c_out:
+            self.shortcut = nn.Linear(c_in, c_out, bias=False)
+            self.norm_sc = PointNorm(norm, c_out)
         self.act = nn.LeakyReLU(0.1)
 
-    def forward(self, q, s, neighbors, x):
-        h = self.unary1(x)
-        h = self.act(self.norm(self.conv(q, s, neighbors, h)))
-        h = self.norm2(self.unary2(h))
+    def forward(self, q, s, neighbors, x, seg_q=None, seg_s=None, influence=None):
+        """seg_q / seg_s: cloud index of each query / support point (instance norm);
+        influence: precomputed kernel influences of the convolution."""
+        h = self.unary1(x, seg_s) if self.unary1 is not None else x
+        h = self.act(self.norm(self.conv(q, s, neighbors, h, influence), seg_q))
+        h = self.norm2(self.unary2(h), seg_q)
         sc = x
         if self.strided:
             sc = gather_with_shadow(x, neighbors, 0.0).max(dim=1).values
-        return self.act(h + self.shortcut(sc))
+        if self.shortcut is not None:
+            sc = self.norm_sc(self.shortcut(sc), seg_q)
+        return self.act(h + sc)
 
 
 class PointBranch(nn.Module):
     """KPFCNN U-Net: 5 levels, widths ``width * 2**l`` (paper: 128 ... 2048), 128-D head.
 
     Encoder: level 0: simple + resnet block; level l > 0: strided resnet (pooling from level
-    l - 1) + resnet. Decoder: nearest upsampling, concatenation with the encoder's skip
-    features, unary; last a linear head.
+    l - 1) + resnet. Decoder (as KPFCNN): at levels L-2 ... 1 nearest upsampling from the
+    level above, concatenation with the encoder's skip features and a unary to
+    ``widths[l]``; at level 0 the upsampled features concatenated with the level-0 skip go
+    through a plain linear head (no norm, no activation), so the head sees
+    ``widths[1] + widths[0]`` channels (384 at the paper's width).
+
+    ``decoder="halving"`` is the layout before this decoder (every unary to
+    ``widths[l] // 2``, a unary at level 0 and the head on ``widths[0] // 2`` channels),
+    kept only so the ablation in docs/p2net.md can be re-run.
 
     Args:
         width: first feature width.
         out_channels: descriptor dimension.
         num_levels: levels of the pyramid.
-        first_voxel_m: level-0 voxel; radius 2.5 and extent 2 voxels per level.
+        first_voxel_m: level-0 voxel; radius and kernel extent in voxels per level.
+        norm: see :class:`PointNorm`.
     """
 
-    def __init__(self, width: int = 128, out_channels: int = 128, num_levels: int = 5,
-                 first_voxel_m: float = 0.015, conv_radius_voxels: float = 2.5,
-                 kp_extent_voxels: float = 2.0, in_channels: int = 1) -> None:
+    def __init__(self, width: int, out_channels: int, num_levels: int, first_voxel_m: float,
+                 conv_radius_voxels: float, kp_extent_voxels: float, in_channels: int,
+                 norm: str = "batch", decoder: str = "kpfcnn") -> None:
         super().__init__()
-        self.num_levels = num_levels
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {decoder!r}")
+        self.num_levels, self.decoder = num_levels, decoder
         widths = [width * 2**lvl for lvl in range(num_levels)]
 
         def r(lvl):
@@ -171,39 +232,64 @@ class PointBranch(nn.Module):
         def sg(lvl):
             return kp_extent_voxels * first_voxel_m * 2**lvl
 
-        self.enc_first = SimpleBlock(in_channels, widths[0], r(0), sg(0))
-        self.enc_res0 = ResnetBottleneck(widths[0], widths[0], r(0), sg(0), strided=False)
+        self.enc_first = SimpleBlock(in_channels, widths[0], r(0), sg(0), norm)
+        self.enc_res0 = ResnetBottleneck(widths[0], widths[0], r(0), sg(0), False, norm)
         self.enc_strided = nn.ModuleList()
         self.enc_res = nn.ModuleList()
         for lvl in range(1, num_levels):
             # Pooling convolves level l-1 features at level l queries with level l-1's radius.
             self.enc_strided.append(ResnetBottleneck(widths[lvl - 1], widths[lvl], r(lvl - 1),
-                                                     sg(lvl - 1), strided=True))
+                                                     sg(lvl - 1), True, norm))
             self.enc_res.append(ResnetBottleneck(widths[lvl], widths[lvl], r(lvl), sg(lvl),
-                                                 strided=False))
+                                                 False, norm))
         self.dec = nn.ModuleList()
-        for lvl in range(num_levels - 2, -1, -1):
-            c_up = widths[lvl + 1] if lvl == num_levels - 2 else widths[lvl + 1] // 2
-            self.dec.append(UnaryBlock(c_up + widths[lvl], widths[lvl] // 2))
-        self.head = UnaryBlock(widths[0] // 2, out_channels, relu=False)
+        c_up = widths[-1]
+        last = 1 if decoder == "kpfcnn" else 0
+        for lvl in range(num_levels - 2, last - 1, -1):
+            c_out = widths[lvl] if decoder == "kpfcnn" else widths[lvl] // 2
+            self.dec.append(UnaryBlock(c_up + widths[lvl], c_out, norm))
+            c_up = c_out
+        self.head_in_channels = c_up + widths[0] if decoder == "kpfcnn" else c_up
+        self.head = nn.Linear(self.head_in_channels, out_channels)
         self.out_channels = out_channels
 
     def forward(self, batch: dict) -> torch.Tensor:
         """Keys: points, neighbors (per level), pools, upsamples (per level but the last),
-        optionally features (N_0, in_channels) (default: ones).
+        optionally features (N_0, in_channels) (default: ones) and lengths (per level, (B,)
+        points per cloud; needed by instance norm).
         Returns (N_0, out_channels) raw features of the stacked level-0 points."""
         pts, nb = batch["points"], batch["neighbors"]
+        seg = _segments(batch)
         x = batch.get("features")
         if x is None:  # the paper's input: a constant 1 per point
             x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
-        x = self.enc_first(pts[0], pts[0], nb[0], x)
-        x = self.enc_res0(pts[0], pts[0], nb[0], x)
+        # Both level-0 convolutions have the same points, neighbours, radius and extent.
+        w0 = self.enc_first.conv.influence(pts[0], pts[0], nb[0])
+        x = self.enc_first(pts[0], pts[0], nb[0], x, seg[0], w0)
+        x = self.enc_res0(pts[0], pts[0], nb[0], x, seg[0], seg[0], w0)
         skips = [x]
         for lvl in range(1, self.num_levels):
-            x = self.enc_strided[lvl - 1](pts[lvl], pts[lvl - 1], batch["pools"][lvl - 1], x)
-            x = self.enc_res[lvl - 1](pts[lvl], pts[lvl], nb[lvl], x)
+            x = self.enc_strided[lvl - 1](pts[lvl], pts[lvl - 1], batch["pools"][lvl - 1], x,
+                                          seg[lvl], seg[lvl - 1])
+            x = self.enc_res[lvl - 1](pts[lvl], pts[lvl], nb[lvl], x, seg[lvl], seg[lvl])
             skips.append(x)
-        for i, lvl in enumerate(range(self.num_levels - 2, -1, -1)):
+        levels = list(range(self.num_levels - 2, -1, -1))
+        for i, lvl in enumerate(levels):
             up = gather_with_shadow(x, batch["upsamples"][lvl][:, 0], 0.0)
-            x = self.dec[i](torch.cat([up, skips[lvl]], dim=1))
+            x = torch.cat([up, skips[lvl]], dim=1)
+            if i < len(self.dec):
+                x = self.dec[i](x, seg[lvl])
         return self.head(x)
+
+
+#: Decoder layouts of the point branch (``ModelConfig.decoder``).
+DECODERS = ("kpfcnn", "halving")
+
+
+def _segments(batch: dict) -> list[torch.Tensor | None]:
+    """Per level, the cloud index of every stacked point (None without ``lengths``)."""
+    lengths = batch.get("lengths")
+    if lengths is None:
+        return [None] * len(batch["points"])
+    return [torch.repeat_interleave(torch.arange(len(n), device=p.device), n.to(p.device))
+            for n, p in zip(lengths, batch["points"], strict=True)]

@@ -4,36 +4,60 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import torch
 import torch.nn.functional as F
 from torch import nn
 
-from p2net.model.detection import score_2d, score_3d
-from p2net.model.kpconv import PointBranch
-from p2net.model.pixel import CHANNELS, PixelBranch
+from p2net.model.detection import score_2d, score_2d_at, score_3d
+from p2net.model.kpconv import DECODERS, NORMS, PointBranch, _segments
+from p2net.model.pixel import CHANNELS, PixelBranch, sample_bilinear
+from p2net.pyramid import DEFAULT_NEIGHBOR_LIMITS, PyramidConfig
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network sizes. Defaults are the paper's; narrow ``point_width`` for CPU runs.
+    """Network sizes and geometry: the one source of truth for both.
+
+    Defaults are the paper's; narrow ``point_width`` / ``pixel_channels`` for CPU runs. The
+    KPConv input pyramid the data workers build (:meth:`pyramid`) derives from the same
+    fields, and the Dataset checks every shard's voxel size against ``first_voxel_m``.
 
     Attributes:
         point_width: first feature width of the point branch (doubling per level).
         pixel_channels: per-layer channels of the pixel branch (last = descriptor size).
-        descriptor_dim: shared descriptor size.
-        num_levels, first_voxel_m, conv_radius_voxels, kp_extent_voxels: KPConv geometry.
+        descriptor_dim: shared descriptor size (None: the pixel branch's last width).
+        num_levels, first_voxel_m, conv_radius_voxels, kp_extent_voxels: KPConv geometry
+            (first_voxel_m must equal the shards' fragment voxel size).
+        neighbor_limits: neighbour caps per pyramid level.
         point_in_channels: input features per point (1: the paper's constant; 4 with rgb).
+        norm: point-branch normalisation (``batch``, ``instance`` or ``group``; see
+            :class:`p2net.model.kpconv.PointNorm`).
+        decoder: ``kpfcnn`` (the paper's) or ``halving`` (the earlier layout, ablation only).
     """
 
     point_width: int = 128
     pixel_channels: tuple[int, ...] = CHANNELS
-    descriptor_dim: int = 128
+    descriptor_dim: int | None = None
     num_levels: int = 5
     first_voxel_m: float = 0.015
     conv_radius_voxels: float = 2.5
     kp_extent_voxels: float = 2.0
+    neighbor_limits: tuple[int, ...] = DEFAULT_NEIGHBOR_LIMITS
     point_in_channels: int = 1
+    norm: str = "batch"
+    decoder: str = "kpfcnn"
 
     def __post_init__(self) -> None:
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {', '.join(NORMS)}, got {self.norm!r}")
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got "
+                             f"{self.decoder!r}")
+        if len(self.neighbor_limits) != self.num_levels:
+            raise ValueError(f"neighbor_limits needs {self.num_levels} entries (num_levels), "
+                             f"got {len(self.neighbor_limits)}")
+        if self.descriptor_dim is None:
+            object.__setattr__(self, "descriptor_dim", self.pixel_channels[-1])
         if self.pixel_channels[-1] != self.descriptor_dim:
             raise ValueError(f"pixel branch ends with {self.pixel_channels[-1]} channels, "
                              f"descriptor_dim is {self.descriptor_dim}")
@@ -41,13 +65,22 @@ class ModelConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["pixel_channels"] = list(self.pixel_channels)
+        d["neighbor_limits"] = list(self.neighbor_limits)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         d = dict(d)
-        d["pixel_channels"] = tuple(d["pixel_channels"])
+        for k in ("pixel_channels", "neighbor_limits"):
+            if k in d:
+                d[k] = tuple(d[k])
         return cls(**d)
+
+    def pyramid(self) -> PyramidConfig:
+        """The KPConv input geometry this network expects."""
+        return PyramidConfig(num_levels=self.num_levels, first_voxel_m=self.first_voxel_m,
+                             conv_radius_voxels=self.conv_radius_voxels,
+                             neighbor_limits=tuple(self.neighbor_limits))
 
 
 class P2Net(nn.Module):
@@ -59,20 +92,41 @@ class P2Net(nn.Module):
         self.pixel = PixelBranch(3, cfg.pixel_channels)
         self.point = PointBranch(cfg.point_width, cfg.descriptor_dim, cfg.num_levels,
                                  cfg.first_voxel_m, cfg.conv_radius_voxels,
-                                 cfg.kp_extent_voxels, cfg.point_in_channels)
+                                 cfg.kp_extent_voxels, cfg.point_in_channels, cfg.norm,
+                                 cfg.decoder)
 
-    def forward(self, batch: dict) -> dict:
-        """Keys read: image (B, 3, H, W); points, neighbors, pools, upsamples (pyramid).
+    def forward(self, batch: dict, scores: str = "dense") -> dict:
+        """Keys read: image (B, 3, H, W); points, neighbors, pools, upsamples (pyramid);
+        lengths (per level, points per cloud) when several clouds are stacked.
+
+        Args:
+            scores: ``dense`` (score maps for every pixel and point, for detection) or
+                ``sampled`` (only at the batch's sampled correspondences, ``pixel`` (B, C, 2)
+                and ``point_index`` (B, C): what the loss needs, at a fraction of the cost).
 
         Returns:
-            desc_2d: (B, D, H, W) L2-normalised pixel descriptors; score_2d: (B, H, W);
-            desc_3d: (N_0, D) L2-normalised point descriptors; score_3d: (N_0,).
+            desc_3d: (N_0, D) L2-normalised point descriptors; dense: desc_2d (B, D, H, W)
+            L2-normalised pixel descriptors, score_2d (B, H, W), score_3d (N_0,); sampled:
+            desc_2d_at (B, C, D) (the raw map interpolated at the pixels, then normalised),
+            score_2d_at (B, C), score_3d_at (B, C), and feat_2d (B, D, H, W) the raw map.
         """
+        if scores not in ("dense", "sampled"):
+            raise ValueError(f"scores must be dense or sampled, got {scores!r}")
         f2 = self.pixel(batch["image"])
         f3 = self.point(batch)
-        return {
-            "desc_2d": F.normalize(f2, dim=1),
-            "score_2d": score_2d(f2),
-            "desc_3d": F.normalize(f3, dim=1),
-            "score_3d": score_3d(f3, batch["neighbors"][0]),
-        }
+        out = {"desc_3d": F.normalize(f3, dim=1)}
+        seg = _segments(batch)[0]
+        if scores == "dense":
+            out["desc_2d"] = F.normalize(f2, dim=1)
+            out["score_2d"] = score_2d(f2)
+            out["score_3d"] = score_3d(f3, batch["neighbors"][0], seg)
+        else:
+            pidx = batch["point_index"]
+            pix = batch["pixel"].to(f2.dtype)
+            out["feat_2d"] = f2
+            out["desc_2d_at"] = F.normalize(torch.stack([
+                sample_bilinear(f2[b], pix[b]) for b in range(len(f2))]), dim=2)
+            out["score_2d_at"] = score_2d_at(f2, pix)
+            out["score_3d_at"] = score_3d(f3, batch["neighbors"][0], seg,
+                                          at=pidx.flatten()).view(pidx.shape)
+        return out

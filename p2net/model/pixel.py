@@ -8,6 +8,7 @@ the first six is followed by LeakyReLU(0.1), the last three are linear.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 CHANNELS = (32, 32, 64, 64, 128, 128, 128, 128, 128)
@@ -44,3 +45,13 @@ class PixelBranch(nn.Module):
         if image.ndim != 4:
             raise ValueError(f"image must have shape (B, 3, H, W), got {tuple(image.shape)}")
         return self.net(image)
+
+
+def sample_bilinear(maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
+    """Values of (C, H, W) maps at (N, 2) sub-pixel (u, v), integer centres -> (N, C)."""
+    _, h, w = maps.shape
+    grid = torch.stack([2 * pixel[:, 0] / max(w - 1, 1) - 1,
+                        2 * pixel[:, 1] / max(h - 1, 1) - 1], dim=-1)
+    out = F.grid_sample(maps[None], grid[None, None].to(maps.dtype), mode="bilinear",
+                        align_corners=True)
+    return out[0, :, 0].T

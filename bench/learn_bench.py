@@ -1,0 +1,133 @@
+"""Does P2-Net learn to match? Train on the earlier frames of a real sequence, evaluate on
+the later frames it never saw, beside the untrained network and random keypoints.
+
+    python bench/learn_bench.py --root DATA/7scenes --scene redkitchen --sequence seq-01 \
+        --test-from 40 [--work DIR] [--variants cpu,halving,group,uniform,crop] [--steps N]
+
+The scene is read with the 7-Scenes reader (layout ``ROOT/SCENE/seq-XX/frame-*``, split
+files listing the sequence). Frames with index < --test-from are the training pairs, the
+rest the held-out test pairs (shards of 10 frames, so the cut falls between shards).
+
+Each variant trains the ``cpu`` preset of p2net-train with a few overrides and is scored by
+p2net-eval on the test pairs; the untrained network (same architecture, same seed) and
+random keypoints on the same descriptors are evaluated in the same run. Variants:
+
+- ``cpu``: the preset as shipped (KPFCNN decoder, batch norm, spaced samples over
+  half-resolution full images, whole fragments);
+- ``halving``: the earlier decoder (unaries to widths/2, head on width/2 channels);
+- ``group``: GroupNorm over channels instead of per-channel normalisation over points;
+- ``uniform``: correspondences drawn uniformly (no spacing);
+- ``crop``: the earlier regime: 128 px crops of the full-resolution image with the
+  fragment cut to the crop's view, uniform sampling.
+
+Prints one table (markdown) and writes WORK/learn_bench.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.stages.build_pairs import build_pairs
+from p2net.data import resolve_shards
+from p2net.evaluate import EvalConfig, evaluate
+from p2net.train import TrainConfig, train
+
+VARIANTS: dict[str, dict] = {
+    "cpu": {},
+    "halving": {"model.decoder": "halving"},
+    "group": {"model.norm": "group"},
+    "uniform": {"data.spacing": 0.0},
+    "crop": {"data.resize": 1.0, "data.crop_px": 128, "data.crop_points": True,
+             "data.spacing": 0.0},
+}
+METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
+           "registration_recall")
+
+
+def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Path
+                 ) -> tuple[list[Path], list[Path]]:
+    """Build (or reuse) 10-frame shards of the sequence; split them at frame test_from."""
+    out = work / "pairs"
+    build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
+                                             split="all", frames_per_shard=10, workers=2))
+    train_s, test_s = [], []
+    for p in resolve_shards([out / scene]):
+        r = schema.ShardReader(p)
+        attrs = r.attrs
+        r.close()
+        if attrs["sequence"] != sequence:
+            continue
+        (test_s if attrs["frame_range"][0] >= test_from else train_s).append(p)
+    if not train_s or not test_s:
+        raise SystemExit(f"--test-from {test_from} leaves no train or no test shards")
+    return train_s, test_s
+
+
+def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
+                steps: int | None, keypoints: int) -> dict:
+    run = work / f"run-{name}"
+    over = dict(VARIANTS[name])
+    if steps is not None:
+        over["steps"] = steps
+    cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
+                                  overwrite=True, **over)
+    t = time.process_time()
+    wall = time.perf_counter()
+    train(cfg)
+    train_s_cpu, train_wall = time.process_time() - t, time.perf_counter() - wall
+    res = evaluate(EvalConfig(shards=tuple(map(str, test_s)), checkpoint=run / "last.pt",
+                              keypoints=keypoints, compare_untrained=True,
+                              out=run / "eval.json"))
+    return {"variant": name, "overrides": over, "steps": cfg.steps,
+            "train_wall_s": train_wall, "train_cpu_s": train_s_cpu,
+            "summary": {k: v["all"] for k, v in res["summary"].items()}}
+
+
+def table(results: list[dict]) -> str:
+    head = ("| variant | model | pairs | IR | FMR | KRep | Recall | RR |\n"
+            "|---|---|---|---|---|---|---|---|")
+    rows = [head]
+    for r in results:
+        for model, m in r["summary"].items():
+            rows.append(f"| {r['variant']} ({r['steps']} steps, {r['train_wall_s'] / 60:.1f} "
+                        f"min) | {model} | {m['pairs']} | "
+                        + " | ".join(f"{m[k]:.3f}" for k in METRICS) + " |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", type=Path, required=True)
+    ap.add_argument("--scene", default="redkitchen")
+    ap.add_argument("--sequence", default="seq-01")
+    ap.add_argument("--test-from", type=int, default=40)
+    ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--variants", default="cpu")
+    ap.add_argument("--steps", type=int, default=None, help="Override the preset's steps.")
+    ap.add_argument("--keypoints", type=int, default=2000)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
+    train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work)
+    print(f"train shards: {[p.name for p in train_s]}\ntest shards: {[p.name for p in test_s]}")
+    results = []
+    for name in args.variants.split(","):
+        if name not in VARIANTS:
+            raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
+        results.append(run_variant(name, train_s, test_s, work, args.steps, args.keypoints))
+        print(table(results[-1:]), flush=True)
+        (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
+    print("\n" + table(results))
+    print(f"\nresults: {work / 'learn_bench.json'}")
+
+
+if __name__ == "__main__":
+    main()
