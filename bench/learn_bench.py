@@ -12,8 +12,9 @@ Each variant trains the ``cpu`` preset of p2net-train with a few overrides and i
 p2net-eval on the test pairs; the untrained network (same architecture, same seed) and
 random keypoints on the same descriptors are evaluated in the same run. Variants:
 
-- ``cpu``: the preset as shipped (KPFCNN decoder, batch norm, spaced samples over
+- ``cpu``: the preset as shipped (KPFCNN decoder, instance norm, spaced samples over
   half-resolution full images, whole fragments);
+- ``batch``: BatchNorm with running statistics for evaluation;
 - ``halving``: the earlier decoder (unaries to widths/2, head on width/2 channels);
 - ``group``: GroupNorm over channels instead of per-channel normalisation over points;
 - ``uniform``: correspondences drawn uniformly (no spacing);
@@ -42,6 +43,7 @@ from p2net.train import TrainConfig, train
 
 VARIANTS: dict[str, dict] = {
     "cpu": {},
+    "batch": {"model.norm": "batch"},
     "halving": {"model.decoder": "halving"},
     "group": {"model.norm": "group"},
     "uniform": {"data.spacing": 0.0},
@@ -72,7 +74,7 @@ def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Pa
 
 
 def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
-                steps: int | None, keypoints: int) -> dict:
+                steps: int | None, keypoints: int, untrained: bool) -> dict:
     run = work / f"run-{name}"
     over = dict(VARIANTS[name])
     if steps is not None:
@@ -84,7 +86,7 @@ def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
     train(cfg)
     train_s_cpu, train_wall = time.process_time() - t, time.perf_counter() - wall
     res = evaluate(EvalConfig(shards=tuple(map(str, test_s)), checkpoint=run / "last.pt",
-                              keypoints=keypoints, compare_untrained=True,
+                              keypoints=keypoints, compare_untrained=untrained,
                               out=run / "eval.json"))
     return {"variant": name, "overrides": over, "steps": cfg.steps,
             "train_wall_s": train_wall, "train_cpu_s": train_s_cpu,
@@ -119,10 +121,14 @@ def main() -> None:
     train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work)
     print(f"train shards: {[p.name for p in train_s]}\ntest shards: {[p.name for p in test_s]}")
     results = []
-    for name in args.variants.split(","):
+    for i, name in enumerate(args.variants.split(",")):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
-        results.append(run_variant(name, train_s, test_s, work, args.steps, args.keypoints))
+        # The untrained network is the same for every variant of one architecture: it is
+        # evaluated with the first variant (and with any that changes the architecture).
+        untrained = i == 0 or any(k.startswith("model.") for k in VARIANTS[name])
+        results.append(run_variant(name, train_s, test_s, work, args.steps, args.keypoints,
+                                   untrained))
         print(table(results[-1:]), flush=True)
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
     print("\n" + table(results))

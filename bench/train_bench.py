@@ -1,20 +1,20 @@
-"""Benchmark the P2-Net trainer on the CPU and measure what training buys.
+"""Speed of the P2-Net trainer: loader throughput and step time per recipe.
 
-    python bench/train_bench.py [--work DIR] [--train-minutes 15] [--skip-learning]
+    python bench/train_bench.py [--work DIR] [--device auto]
 
-1. Loader: samples/s of the shard Dataset with the KPConv pyramid, 1 and 2 workers
-   (the same items, measured in this run).
-2. Step time (forward + backward + Adam) at a 128 px crop and at 480x640, for the narrow
-   CPU widths and, at 128 px, for the paper's widths.
-3. Learning effect: a synthetic scene with a held-out test sequence; train on the train
-   sequences for --train-minutes of CPU time, then p2net-eval's inlier ratio and FMR for the
-   trained model beside the same network untrained (and random keypoints).
+1. Loader: samples/s of the shard Dataset (items of the ``cpu`` preset: half-resolution
+   images, whole fragments, the KPConv pyramid built in the workers), in process and with
+   2 workers, over the same items.
+2. Step time (forward + backward + Adam, batch 1) for the ``cpu`` preset, the ``paper``
+   preset (480x640, full widths) and the earlier regime (128 px crops with the fragment cut
+   to the crop), on the device given (CUDA uses mixed precision, as the trainer does).
+
+What training buys is measured by bench/learn_bench.py (real frames, held-out evaluation).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -25,27 +25,37 @@ from torch.utils.data import DataLoader
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.synth import synth_scene
-from p2net.data import DataConfig, EpochSampler, ShardPairDataset, collate
-from p2net.evaluate import EvalConfig, evaluate, format_table
+from p2net.data import EpochSampler, ShardPairDataset, collate
 from p2net.losses import p2_loss
-from p2net.model.p2net import ModelConfig, P2Net
-from p2net.train import TrainConfig, train
+from p2net.train import TrainConfig, build_model, pick_device, to_device
 
-NARROW = {"width": 16, "pixel_channels": (16, 16, 32, 32, 64, 64, 64, 64, 128)}
+RECIPES = {
+    "cpu preset (half-res image, whole fragment)": ("cpu", {}),
+    "paper preset (480x640, full widths)": ("paper", {}),
+    "earlier regime (128 px crop, cut fragment)": (
+        "cpu", {"data.resize": 1.0, "data.crop_px": 128, "data.crop_points": True,
+                "data.spacing": 0.0}),
+}
 
 
-def make_data(work: Path) -> tuple[Path, Path]:
+def make_data(work: Path) -> list[Path]:
     root = work / "7scenes"
-    synth_scene(SynthConfig(out_dir=root, scene="benchtrain", sequences=3, frames=60, seed=11,
-                            test_sequences=1))
+    if not (root / "benchtrain").exists():
+        synth_scene(SynthConfig(out_dir=root, scene="benchtrain", sequences=1, frames=30,
+                                seed=11, test_sequences=0))
     out = work / "pairs"
     build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene="benchtrain",
                                              out_dir=out, split="all", workers=2))
-    return out / "benchtrain", out / "manifest.json"
+    return sorted((out / "benchtrain").glob("*.h5"))
 
 
-def loader_rate(shards: list[Path], workers: int, n: int = 24) -> float:
-    ds = ShardPairDataset(shards, DataConfig(crop_px=128))
+def config(shards: list[Path], preset: str, over: dict) -> TrainConfig:
+    return TrainConfig.from_preset(preset, shards=tuple(map(str, shards)), out_dir="unused",
+                                   **over)
+
+
+def loader_rate(cfg: TrainConfig, workers: int, n: int = 12) -> float:
+    ds = ShardPairDataset(list(cfg.shards), cfg.data_config(True), cfg.model.pyramid())
     dl = DataLoader(ds, batch_size=1, sampler=EpochSampler(len(ds), 0), num_workers=workers,
                     collate_fn=collate)
     it = iter(dl)
@@ -56,77 +66,47 @@ def loader_rate(shards: list[Path], workers: int, n: int = 24) -> float:
     return n / (time.perf_counter() - t)
 
 
-def step_time(shards: list[Path], crop: int | None, mcfg: ModelConfig, steps: int = 3) -> float:
-    ds = ShardPairDataset(shards, DataConfig(crop_px=crop))
-    torch.manual_seed(0)
-    model = P2Net(mcfg)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    batches = [collate([ds[i]]) for i in range(steps + 1)]
+def step_time(cfg: TrainConfig, device: torch.device, steps: int) -> float:
+    ds = ShardPairDataset(list(cfg.shards), cfg.data_config(True), cfg.model.pyramid())
+    model = build_model(cfg, 0).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    amp = device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
     times = []
-    for b in batches:
+    for i in range(steps + 1):
+        b = to_device(collate([ds[i % len(ds)]]), device)
         t = time.perf_counter()
         opt.zero_grad()
-        p2_loss(model(b), b)["loss"].backward()
-        opt.step()
+        with torch.autocast(device.type, enabled=amp):
+            loss = p2_loss(model(b, scores="sampled"), b, cfg.loss)["loss"]
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
+        if amp:
+            torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
-    return sum(times[1:]) / steps  # first step warms up allocators
+    return sum(times[1:]) / steps  # the first step warms up allocators
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "p2net-bench")
-    ap.add_argument("--train-minutes", type=float, default=15.0)
-    ap.add_argument("--eval-pairs", type=int, default=20)
-    ap.add_argument("--skip-learning", action="store_true")
-    ap.add_argument("--skip-speed", action="store_true")
-    ap.add_argument("--steps", type=int, default=None,
-                    help="Train exactly this many steps instead of sizing to --train-minutes.")
-    ap.add_argument("--point-features", default="ones", choices=["ones", "ones+rgb"])
+    ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    ap.add_argument("--steps", type=int, default=3, help="Timed steps per recipe.")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    shard_dir, _ = make_data(args.work)
-    train_shards = sorted(p for p in shard_dir.glob("seq-0[12].h5"))
-    test_shards = [shard_dir / "seq-03.h5"]
-
-    narrow = ModelConfig(point_width=NARROW["width"], pixel_channels=NARROW["pixel_channels"])
-    if not args.skip_speed:
-        print("loader (128 px crops, KPConv pyramid built in the workers)")
-        for w in (0, 2):
-            label = "1 (in process)" if w == 0 else f"{w} workers"
-            print(f"  {label:<16} {loader_rate(train_shards, w):6.2f} samples/s")
-        print("\nstep time on this CPU (batch 1, forward + backward + Adam)")
-        paper = ModelConfig()
-        for name, crop, mcfg in (("narrow, 128 px crop", 128, narrow),
-                                 ("narrow, 480x640", None, narrow),
-                                 ("paper widths, 128 px crop", 128, paper),
-                                 ("paper widths, 480x640", None, paper)):
-            print(f"  {name:<28} {step_time(train_shards, crop, mcfg, steps=2):7.2f} s/step")
-        print(f"  threads: {torch.get_num_threads()}; GPU: "
-              f"{'yes' if torch.cuda.is_available() else 'none on this machine'}")
-
-    if args.skip_learning:
-        return
-    run = args.work / f"run-{args.point_features}"
-    # Measure steps per second first, then size the run to the time budget.
-    probe = step_time(train_shards, 128, narrow, steps=3)
-    steps = args.steps or max(20, int(args.train_minutes * 60 / (probe * 1.15)))
-    print(f"\nlearning effect, point features {args.point_features}: {steps} steps "
-          f"(~{args.train_minutes:.0f} CPU min) on "
-          f"{', '.join(p.name for p in train_shards)}; evaluation on held-out "
-          f"{test_shards[0].name}")
-    t = time.perf_counter()
-    train(TrainConfig(shards=tuple(map(str, train_shards)), out_dir=run, epochs=10_000,
-                      steps=steps, crop_px=128, lr=1e-3, lr_decay=1.0, overwrite=True,
-                      point_features=args.point_features, **NARROW))
-    print(f"  trained in {(time.perf_counter() - t) / 60:.1f} min")
-    res = evaluate(EvalConfig(shards=tuple(map(str, test_shards)), checkpoint=run / "last.pt",
-                              keypoints=2000, compare_untrained=True,
-                              max_pairs=args.eval_pairs, out=run / "eval.json"))
-    print(format_table(res))
-    s = res["summary"]
-    print(json.dumps({k: {m: round(v["all"][m], 3) for m in ("inlier_ratio",
-                                                             "feature_matching_recall")}
-                      for k, v in s.items()}))
+    shards = make_data(args.work)
+    device = pick_device(args.device)
+    cpu_cfg = config(shards, "cpu", {})
+    print("| loader (cpu preset items) | samples/s |\n|---|---|")
+    for w in (0, 2):
+        print(f"| {'in process' if w == 0 else f'{w} workers'} | {loader_rate(cpu_cfg, w):.2f} |")
+    print("\n| recipe | device | s/step |\n|---|---|---|")
+    for name, (preset, over) in RECIPES.items():
+        t = step_time(config(shards, preset, over), device, args.steps)
+        print(f"| {name} | {device} | {t:.2f} |", flush=True)
+    print(f"\nthreads: {torch.get_num_threads()}; GPU: "
+          f"{torch.cuda.get_device_name() if torch.cuda.is_available() else 'none'}")
 
 
 if __name__ == "__main__":

@@ -104,10 +104,10 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
               help="Evaluation shards (several after one --shards, or repeated).")
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False),
               required=True, help="A *.pt written by p2net-train.")
-@click.option("--keypoints", default=10000, show_default=True, help="K per image/fragment.")
+@click.option("--keypoints", type=int, default=None,
+              help="K per image/fragment [config: 10000].")
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON results.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
 @click.option("--compare-untrained", is_flag=True,
               help="Also evaluate the same network with its initial weights.")
 @click.option("--max-pairs", type=int, default=None, help="Evaluate at most N pairs.")
@@ -122,5 +122,6 @@ def eval_main(verbose: int, quiet: int, as_json: bool, **kw) -> None:
     from p2net.evaluate import EvalConfig, evaluate, format_table
 
     kw["shards"] = tuple(kw["shards"])
-    res = evaluate(EvalConfig(**kw))
+    # Defaults live in EvalConfig: only the flags given are passed.
+    res = evaluate(EvalConfig(**{k: v for k, v in kw.items() if v is not None}))
     click.echo(json.dumps(res["summary"], indent=1) if as_json else format_table(res))

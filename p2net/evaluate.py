@@ -266,10 +266,13 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
         kp2 = detect_2d(d2, out["score_2d"][0], valid, cfg.keypoints,
                         cfg.thresholds.edge_ratio).cpu().numpy()
         kp3 = detect_3d(d3, out["score_3d"], batch["neighbors"][0], cfg.keypoints).cpu().numpy()
+        # The random baseline draws as many keypoints per side as the detector kept
+        # (repeatability and recall depend on the count, so only equal counts compare
+        # detectors), uniformly among the same candidates (valid-depth pixels, all points).
         vv, uu = np.nonzero(depth > 0)
-        r2 = rng.choice(len(uu), size=min(cfg.keypoints, len(uu)), replace=False)
+        r2 = rng.choice(len(uu), size=min(len(kp2), len(uu)), replace=False)
         rkp2 = np.stack([uu[r2], vv[r2]], 1)
-        rkp3 = rng.choice(len(d3), size=min(cfg.keypoints, len(d3)), replace=False)
+        rkp3 = rng.choice(len(d3), size=min(len(kp3), len(d3)), replace=False)
         for key, (k2, k3) in ((name, (kp2, kp3)),
                               (f"{name} (random keypoints)", (rkp2, rkp3))):
             a = d2[:, k2[:, 1], k2[:, 0]].T if len(k2) else d2.new_zeros((0, d2.shape[0]))

@@ -39,7 +39,7 @@ TRAIN_PRESETS: dict[str, dict] = {
     # whole fragments, narrow branches, a larger learning rate for the short run.
     "cpu": {"model.point_width": 32, "model.pixel_channels": (16, 16, 32, 32, 64, 64, 64, 64,
                                                                128),
-            "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 500},
+            "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320},
 }
 
 
@@ -165,12 +165,15 @@ def pick_device(name: str) -> torch.device:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
+    """Move a collated batch's tensors (and lists of tensors) to ``device``; non-blocking
+    from pinned memory on CUDA."""
+    nb = device.type == "cuda"
     out = {}
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
-            out[k] = v.to(device)
+            out[k] = v.to(device, non_blocking=nb)
         elif isinstance(v, list):
-            out[k] = [x.to(device) for x in v]
+            out[k] = [x.to(device, non_blocking=nb) for x in v]
         else:
             out[k] = v
     return out
@@ -278,8 +281,10 @@ def _train(cfg: TrainConfig) -> Path:
             "scheduler": sched.state_dict(), "state": dict(state), "config": cfg.to_dict(),
             "model_config": cfg.model_config().to_dict(), **with_format})
 
+    pin = device.type == "cuda"  # page-locked batches copy to the GPU asynchronously
     val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
-                            num_workers=cfg.workers, collate_fn=collate) if val_ds else None
+                            num_workers=cfg.workers, collate_fn=collate,
+                            pin_memory=pin) if val_ds else None
     total = cfg.steps if cfg.steps is not None else cfg.epochs * math.ceil(
         len(train_ds) / cfg.batch_size)
     bar = tqdm(total=total, initial=state["step"], desc="train", disable=None)
@@ -292,7 +297,7 @@ def _train(cfg: TrainConfig) -> Path:
             sampler = EpochSampler(len(train_ds), cfg.seed, state["epoch"], start)
             loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler,
                                 num_workers=cfg.workers, collate_fn=collate,
-                                persistent_workers=False)
+                                persistent_workers=False, pin_memory=pin)
             for batch in loader:
                 batch = to_device(batch, device)
                 opt.zero_grad(set_to_none=True)

@@ -48,8 +48,8 @@ def test_overfit_one_pair(one_pair, tmp_path):
     rows = read_metrics(tmp_path)
     loss = [r["loss"] for r in rows if "loss" in r]
     assert len(loss) == 100 and all(np.isfinite(loss))
-    # Measured with the KPFCNN decoder and batch norm: loss 16.0 -> 5.4 (ratio 0.33) and
-    # accuracy 0.01 -> 0.83 among the 128 samples; the earlier decoder with GroupNorm
+    # Measured with the KPFCNN decoder and instance norm: loss 16.0 -> 5.35 (ratio 0.33)
+    # and accuracy 0.01 -> 0.81 among the 128 samples; the earlier decoder with GroupNorm
     # reached 0.45 and 0.19 here, so these bars fail for it.
     assert np.mean(loss[-10:]) <= 0.4 * loss[0]
     assert np.mean([r["accuracy"] for r in rows[-10:]]) >= 0.5
@@ -176,6 +176,10 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     assert set(res["summary"]) == {"trained", "trained (random keypoints)", "untrained",
                                    "untrained (random keypoints)"}
     assert res["summary"]["trained"]["synth"]["pairs"] == 1
+    for model in ("trained", "untrained"):  # the random baseline draws as many keypoints
+        det, rnd = res["pairs"][model][0], res["pairs"][f"{model} (random keypoints)"][0]
+        assert (det["keypoints_2d"], det["keypoints_3d"]) == (rnd["keypoints_2d"],
+                                                              rnd["keypoints_3d"])
     r = CliRunner().invoke(train_main, ["--shards", str(tmp_path / "none"), "--out",
                                         str(tmp_path / "run2")])
     assert r.exit_code == 2 and "no shards there" in r.output

@@ -87,11 +87,15 @@ NORMS = ("batch", "instance", "group")
 class PointNorm(nn.Module):
     """Per-channel normalisation of stacked point features (N, C), with a learned affine.
 
-    ``batch``: each channel over all points of the batch (the official KPConv's BatchNorm),
-    running statistics in eval; in training a level holding a single point is normalised
-    with the running statistics instead (BatchNorm cannot estimate a variance from one
-    value). ``instance``: each channel over the points of each cloud (``segments`` gives
-    the cloud of every point); a cloud of one point keeps only the affine bias.
+    ``instance`` (the default): each channel over the points of each cloud (``segments``
+    gives the cloud of every point), in training and evaluation alike; a cloud of one point
+    keeps only the affine bias. At batch size 1 this is what BatchNorm computes in
+    training. ``batch``: each channel over all points of the batch (the official KPConv's
+    BatchNorm), running statistics in eval; in training a level holding a single point is
+    normalised with the running statistics instead (BatchNorm cannot estimate a variance
+    from one value). Short runs leave the running statistics behind the weights: on real
+    frames a 380-step checkpoint scored inlier ratio 0.06 with them and 0.29 with the
+    item's own statistics (docs/p2net.md), hence the default.
     ``group``: the earlier GroupNorm over groups of >= 4 channels of each point (kept for
     the ablation in docs/p2net.md: it normalises across channels, not points).
     """
@@ -121,9 +125,12 @@ class PointNorm(nn.Module):
             train = self.training and len(x) > 1
             return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                 training=train, momentum=self.momentum, eps=self.eps)
-        if segments is None:
-            segments = torch.zeros(len(x), dtype=torch.long, device=x.device)
-        n_seg = int(segments.max()) + 1 if len(x) else 0
+        if segments is None or len(x) == 0 or bool((segments == segments[0]).all()):
+            # One cloud (batch size 1, as the official code trains): plain statistics.
+            mean = x.mean(0, keepdim=True)
+            var = x.var(0, unbiased=False, keepdim=True) if len(x) > 1 else torch.zeros_like(mean)
+            return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+        n_seg = int(segments.max()) + 1
         count = torch.bincount(segments, minlength=n_seg).clamp(min=1).to(x.dtype)[:, None]
         mean = x.new_zeros(n_seg, x.shape[1]).index_add_(0, segments, x) / count
         xc = x - mean[segments]

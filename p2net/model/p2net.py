@@ -30,7 +30,7 @@ class ModelConfig:
             (first_voxel_m must equal the shards' fragment voxel size).
         neighbor_limits: neighbour caps per pyramid level.
         point_in_channels: input features per point (1: the paper's constant; 4 with rgb).
-        norm: point-branch normalisation (``batch``, ``instance`` or ``group``; see
+        norm: point-branch normalisation (``instance``, ``batch`` or ``group``; see
             :class:`p2net.model.kpconv.PointNorm`).
         decoder: ``kpfcnn`` (the paper's) or ``halving`` (the earlier layout, ablation only).
     """
@@ -44,7 +44,7 @@ class ModelConfig:
     kp_extent_voxels: float = 2.0
     neighbor_limits: tuple[int, ...] = DEFAULT_NEIGHBOR_LIMITS
     point_in_channels: int = 1
-    norm: str = "batch"
+    norm: str = "instance"
     decoder: str = "kpfcnn"
 
     def __post_init__(self) -> None:
