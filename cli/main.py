@@ -36,6 +36,8 @@ def main(verbose: int, quiet: int) -> None:
               help="Sequences held out in TestSplit.txt [default: 1 if several].")
 @click.option("--depth-noise", "depth_noise_sigma_m", default=0.0, show_default=True,
               help="Depth noise sigma in metres at 1 m (grows with z^2).")
+@click.option("--clutter", "n_clutter", default=SynthConfig.n_clutter, show_default=True,
+              help="Small objects on the floor and reliefs on the walls.")
 @click.option("--objects", "n_objects", default=10, show_default=True,
               help="Objects in the middle of the room.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")

@@ -27,6 +27,8 @@ class SynthConfig:
             there are several, else 0).
         depth_noise_sigma_m: depth noise at 1 m (grows with z^2); 0 = noiseless.
         n_objects: central objects in the room.
+        n_clutter: small objects on the floor and reliefs on the walls (local geometric
+            detail for geometry-only point descriptors).
         step_m: camera travel per frame.
         overwrite: replace an existing scene.
     """
@@ -39,6 +41,7 @@ class SynthConfig:
     test_sequences: int | None = None
     depth_noise_sigma_m: float = 0.0
     n_objects: int = 10
+    n_clutter: int = 0
     step_m: float = 0.015
     overwrite: bool = False
 

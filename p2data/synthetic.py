@@ -81,15 +81,20 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
-def build_scene(rng: np.random.Generator, n_objects: int = 10) -> SynthScene:
+def build_scene(rng: np.random.Generator, n_objects: int = 10, n_clutter: int = 0
+                ) -> SynthScene:
     """Build a furnished room.
 
     A room box, a cluster of boxes, spheres and cylinders around its centre (they occlude
-    each other and the walls, which gives depth edges), and cabinets against the walls.
+    each other and the walls, which gives depth edges), cabinets against the walls and,
+    with ``n_clutter``, small objects on the floor and relief on the walls: local
+    geometric detail, without which geometry-only point descriptors cannot tell the points
+    of one plane apart.
 
     Args:
         rng: source of all randomness.
         n_objects: number of central objects.
+        n_clutter: number of small objects and wall reliefs.
     """
     size = np.array([rng.uniform(5.0, 6.0), rng.uniform(4.5, 5.5), rng.uniform(2.6, 3.0)])
     meshes: list[o3d.geometry.TriangleMesh] = []
@@ -135,6 +140,7 @@ def build_scene(rng: np.random.Generator, n_objects: int = 10) -> SynthScene:
             x0 = 0.0 if wall == 2 else size[0] - d
             lo, hi = np.array([x0, y - w / 2, 0]), np.array([x0 + d, y + w / 2, h])
         meshes.append(_box(lo, hi))
+    meshes += _clutter(rng, size, n_clutter)
 
     verts, tris, mats = [], [], []
     offset = 0
@@ -156,6 +162,49 @@ def build_scene(rng: np.random.Generator, n_objects: int = 10) -> SynthScene:
     )
 
 
+def _clutter(rng: np.random.Generator, size: np.ndarray, n: int
+             ) -> list[o3d.geometry.TriangleMesh]:
+    """Small boxes, spheres and cylinders on the floor (5-30 cm, lower than any camera) and
+    thin relief boxes on the walls (1-6 cm deep, so the orbit never reaches them)."""
+    out = []
+    for _ in range(n):
+        kind = rng.choice(["box", "sphere", "cylinder", "relief", "relief"])
+        if kind == "relief":
+            wall = rng.integers(4)
+            w, h, d = rng.uniform(0.08, 0.45), rng.uniform(0.08, 0.45), rng.uniform(0.01, 0.06)
+            z = rng.uniform(0.1, size[2] - h - 0.1)
+            if wall < 2:
+                x = rng.uniform(0.1, size[0] - w - 0.1)
+                y0 = 0.0 if wall == 0 else size[1] - d
+                out.append(_box(np.array([x, y0, z]), np.array([x + w, y0 + d, z + h])))
+            else:
+                y = rng.uniform(0.1, size[1] - w - 0.1)
+                x0 = 0.0 if wall == 2 else size[0] - d
+                out.append(_box(np.array([x0, y, z]), np.array([x0 + d, y + w, z + h])))
+            continue
+        x, y = rng.uniform(0.2, size[0] - 0.2), rng.uniform(0.2, size[1] - 0.2)
+        if kind == "box":
+            ext = rng.uniform([0.05, 0.05, 0.05], [0.3, 0.3, 0.3])
+            m = _box(np.array([x - ext[0] / 2, y - ext[1] / 2, 0]),
+                     np.array([x + ext[0] / 2, y + ext[1] / 2, ext[2]]))
+            m.rotate(_rot_z(rng.uniform(0, np.pi)), center=(x, y, 0))
+        elif kind == "sphere":
+            rad = rng.uniform(0.03, 0.15)
+            m = o3d.geometry.TriangleMesh.create_sphere(rad, resolution=12)
+            m.translate([x, y, rad])
+        else:
+            rad, h = rng.uniform(0.02, 0.1), rng.uniform(0.05, 0.3)
+            m = o3d.geometry.TriangleMesh.create_cylinder(rad, h, resolution=16)
+            m.translate([x, y, h / 2])
+        out.append(m)
+    return out
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _hash01(cells: np.ndarray, salt: int) -> np.ndarray:
     """Deterministic pseudo-random value in [0, 1) per integer 3-D cell."""
     c = cells.astype(np.int64) & 0xFFFFF
@@ -166,15 +215,21 @@ def _hash01(cells: np.ndarray, salt: int) -> np.ndarray:
     return (h & 0xFFFF).astype(np.float64) / 65536.0
 
 
+#: Direction of the room's diffuse light (world frame, unit): from above, slightly oblique.
+LIGHT_DIR = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+
+
 def shade(scene: SynthScene, points: np.ndarray, triangle_ids: np.ndarray,
-          cos_incidence: np.ndarray) -> np.ndarray:
-    """Procedural colour of surface points: sinusoids + checker + value noise, Lambert-lit.
+          normals: np.ndarray) -> np.ndarray:
+    """Procedural colour of surface points: sinusoids + checker + value noise, lit by a fixed
+    diffuse light (Lambert with |n . l|), so a point has the same colour from every view,
+    as in a static room (a light at the camera would change it with the viewpoint).
 
     Args:
         scene: the scene (for materials).
         points: (N, 3) world points.
         triangle_ids: (N,) hit triangles, -1 for misses (shaded black).
-        cos_incidence: (N,) |cos| between view ray and normal.
+        normals: (N, 3) unit surface normals (world frame; orientation may be either way).
 
     Returns:
         (N, 3) uint8 RGB.
@@ -195,7 +250,7 @@ def shade(scene: SynthScene, points: np.ndarray, triangle_ids: np.ndarray,
         noise = _hash01(np.floor(q / m.noise_cell_m), int(m_id))
         val[sel] = 0.45 * wave + 0.25 * checker + 0.30 * noise
         base[sel] = m.base_rgb
-    light = 0.55 + 0.45 * cos_incidence[hit]
+    light = 0.55 + 0.45 * np.abs(normals[hit] @ LIGHT_DIR)
     out[hit] = base * (0.35 + 0.65 * val)[:, None] * light[:, None]
     return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
 
@@ -293,5 +348,5 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
     depth_mm = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m)
     c = render(rc, K_color, T_world_color, height, width)
     rgb = shade(scene, c.points_world.reshape(-1, 3), c.triangle_ids.reshape(-1),
-                c.cos_incidence.reshape(-1)).reshape(height, width, 3)
+                c.normals_world.reshape(-1, 3)).reshape(height, width, 3)
     return RenderedFrame(rgb, depth_mm, T_world_depth, T_world_color)

@@ -54,19 +54,21 @@ bootstrap() {
 
 demo() {
   local out="$ROOT/out/demo" bin="$VENV/bin"
-  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0
+  # Clutter and wall relief give the geometry-only point branch local detail to learn from.
+  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0 \
+    --clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
   "$bin/p2data" build-pairs --root "$out/7scenes" --scene synth --split all \
     --out "$out/pairs" --workers 2
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
     --out "$out/seq-01-pair0.png"
-  # A short CPU run: narrow widths, 128 px crops, on the train sequence (seq-01) ...
-  "$bin/p2net-train" --shards "$out/pairs/synth/seq-01.h5" --out "$out/run" \
-    --steps "${P2_DEMO_STEPS:-150}" --epochs 1000 --crop 128 --width 16 --pixel-width 16 \
-    --lr 1e-3 --lr-decay 1.0 --overwrite
+  # A short run of the cpu recipe (half-resolution images, whole fragments) on the train
+  # sequence (seq-01) ...
+  "$bin/p2net-train" --preset cpu --shards "$out/pairs/synth/seq-01.h5" --out "$out/run" \
+    --steps "${P2_DEMO_STEPS:-120}" --overwrite
   # ... evaluated on the held-out test sequence (seq-02), beside the untrained network.
   "$bin/p2net-eval" --shards "$out/pairs/synth/seq-02.h5" --checkpoint "$out/run/last.pt" \
-    --keypoints 2000 --max-pairs "${P2_DEMO_EVAL_PAIRS:-10}" --compare-untrained \
+    --keypoints 1000 --max-pairs "${P2_DEMO_EVAL_PAIRS:-10}" --compare-untrained \
     --out "$out/eval.json"
   echo
   echo "demo outputs:"

@@ -109,3 +109,36 @@ def test_registered_depth_equals_colour_camera_render(synth_root):
         raw = open_scene(synth_root, "synth", calibration="raw").read_frame(seq, i)
         both_raw = (raw.depth_color_m > 0) & (truth > 0)
         assert (np.abs(raw.depth_color_m - truth)[both_raw] < 0.005).mean() < 0.9
+
+
+def test_clutter_adds_small_objects_and_wall_relief():
+    from p2data.synthetic import build_scene
+
+    plain = build_scene(np.random.default_rng(3), n_objects=4)
+    busy = build_scene(np.random.default_rng(3), n_objects=4, n_clutter=30)
+    assert len(busy.materials) == len(plain.materials) + 30
+    extra = busy.triangle_material >= len(plain.materials)
+    v = busy.vertices[np.unique(busy.triangles[extra])]
+    size = busy.room_size_m
+    # Inside the room; floor objects stay far below the cameras (>= 1 m up), reliefs hug a
+    # wall (within 6 cm of it).
+    assert (v >= -1e-6).all() and (v <= size + 1e-6).all()
+    for m in range(len(plain.materials), len(busy.materials)):
+        pts = busy.vertices[np.unique(busy.triangles[busy.triangle_material == m])]
+        near_wall = min(pts[:, 0].min(), pts[:, 1].min(), size[0] - pts[:, 0].max(),
+                        size[1] - pts[:, 1].max()) < 1e-6
+        low = pts[:, 2].max() <= 0.31
+        assert near_wall and np.ptp(pts[:, :2], axis=0).min() <= 0.061 or low, m
+
+
+def test_colour_does_not_depend_on_the_viewpoint(synth_root):
+    """A fixed diffuse light: the same surface seen from two poses has the same colour."""
+    from p2data.synthetic import build_scene, shade
+
+    scene = build_scene(np.random.default_rng(0), n_objects=2)
+    pts = np.array([[1.0, 1.0, 0.0], [2.0, 1.5, 0.0]])
+    tri = np.nonzero(scene.triangle_material == 0)[0][:1].repeat(2)  # the floor
+    up = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])  # either orientation
+    c = shade(scene, pts, tri, up)
+    assert c.shape == (2, 3) and c.dtype == np.uint8
+    np.testing.assert_array_equal(shade(scene, pts[:1], tri[:1], up[1:]), c[:1])

@@ -76,7 +76,7 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     manifest = load_manifest()
     cal = manifest.calibration("registered")
     rng = np.random.default_rng(cfg.seed)
-    scene = build_scene(rng, n_objects=cfg.n_objects)
+    scene = build_scene(rng, n_objects=cfg.n_objects, n_clutter=cfg.n_clutter)
     rc = scene.raycasting_scene()
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{cfg.scene}.tmp-", dir=out))
