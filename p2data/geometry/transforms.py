@@ -134,3 +134,34 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
     return T
+
+
+def quaternion_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (x, y, z, w), any norm > 0 -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise ValueError(f"q_xyzw must have shape (..., 4), got {q.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(n > 0):
+        raise ValueError("q_xyzw holds a zero quaternion")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def slerp(q0_xyzw: np.ndarray, q1_xyzw: np.ndarray, t: float) -> np.ndarray:
+    """Spherical linear interpolation between two (4,) quaternions, t in [0, 1], along the
+    shorter arc; returns a unit (4,) quaternion (x, y, z, w)."""
+    q0 = np.asarray(q0_xyzw, np.float64) / np.linalg.norm(q0_xyzw)
+    q1 = np.asarray(q1_xyzw, np.float64) / np.linalg.norm(q1_xyzw)
+    d = float(q0 @ q1)
+    if d < 0:  # q and -q are the same rotation: take the shorter way
+        q1, d = -q1, -d
+    if d > 0.9995:  # nearly parallel: linear, renormalised
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(d)
+    return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)
