@@ -73,14 +73,15 @@ def score_2d_at(features: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
 
 
 def neighbour_mean(x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
-    """Mean of (N, C) features over each point's (N, H) neighbours (shadow entries = N
-    skipped), as a sparse (N, N) product: no (N, H, C) tensor is formed."""
-    n, h = neighbors.shape
-    valid = neighbors < n
-    rows = torch.arange(n, device=x.device).repeat_interleave(h).view(n, h)[valid]
+    """Mean of (N, C) features over each query's (M, H) neighbours (indices into x; the
+    shadow index N is skipped), as a sparse (M, N) product: no (M, H, C) tensor is formed.
+    Queries may be all the points (M = N) or any subset of their neighbour rows."""
+    m, h = neighbors.shape
+    valid = neighbors < len(x)
+    rows = torch.arange(m, device=x.device).repeat_interleave(h).view(m, h)[valid]
     cols = neighbors[valid]
     count = valid.sum(1).clamp(min=1).to(x.dtype)
-    A = torch.sparse_coo_tensor(torch.stack([rows, cols]), (1.0 / count)[rows], (n, n),
+    A = torch.sparse_coo_tensor(torch.stack([rows, cols]), (1.0 / count)[rows], (m, len(x)),
                                 dtype=x.dtype, device=x.device, check_invariants=False)
     return torch.sparse.mm(A, x)
 
@@ -103,11 +104,7 @@ def score_3d(features: torch.Tensor, neighbors: torch.Tensor,
     scale = scale.scatter_reduce(0, segments, per_point, reduce="amax").clamp(min=_EPS)
     f = features / scale[segments, None]
     if at is not None:
-        nb = neighbors[at]  # (S, H)
-        valid = (nb < len(f)).to(f.dtype)
-        gathered = torch.cat([f, f.new_zeros(1, f.shape[1])])[nb]  # (S, H, C)
-        local_mean = (gathered * valid[..., None]).sum(1) / valid.sum(1, keepdim=True).clamp(
-            min=1)
+        local_mean = neighbour_mean(f, neighbors[at])
         f = f[at]
     else:
         local_mean = neighbour_mean(f, neighbors)

@@ -266,7 +266,7 @@ class PointBranch(nn.Module):
         points per cloud; needed by instance norm).
         Returns (N_0, out_channels) raw features of the stacked level-0 points."""
         pts, nb = batch["points"], batch["neighbors"]
-        seg = _segments(batch)
+        seg = cloud_segments(batch)
         x = batch.get("features")
         if x is None:  # the paper's input: a constant 1 per point
             x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
@@ -293,7 +293,7 @@ class PointBranch(nn.Module):
 DECODERS = ("kpfcnn", "halving")
 
 
-def _segments(batch: dict) -> list[torch.Tensor | None]:
+def cloud_segments(batch: dict) -> list[torch.Tensor | None]:
     """Per level, the cloud index of every stacked point (None without ``lengths``)."""
     lengths = batch.get("lengths")
     if lengths is None:

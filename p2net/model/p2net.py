@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from p2net.model.detection import score_2d, score_2d_at, score_3d
-from p2net.model.kpconv import DECODERS, NORMS, PointBranch, _segments
+from p2net.model.kpconv import DECODERS, NORMS, PointBranch, cloud_segments
 from p2net.model.pixel import CHANNELS, PixelBranch, sample_bilinear
 from p2net.pyramid import DEFAULT_NEIGHBOR_LIMITS, PyramidConfig
 
@@ -115,7 +115,7 @@ class P2Net(nn.Module):
         f2 = self.pixel(batch["image"])
         f3 = self.point(batch)
         out = {"desc_3d": F.normalize(f3, dim=1)}
-        seg = _segments(batch)[0]
+        seg = cloud_segments(batch)[0]
         if scores == "dense":
             out["desc_2d"] = F.normalize(f2, dim=1)
             out["score_2d"] = score_2d(f2)
