@@ -5,7 +5,8 @@ Per pair (full image, full fragment):
   in its neighbourhood: 3x3 pixels / first-level radius neighbours; for images also the
   SIFT-like edge elimination on that channel), then the top K by detection score. Image
   keypoints are restricted to pixels with valid registered depth (else they cannot be
-  judged). A random-keypoint baseline draws K pixels / points uniformly instead.
+  judged), point keypoints to points with a near-full radius neighbourhood (not on the
+  fragment's cut). A random-keypoint baseline draws K pixels / points uniformly instead.
 - matching: mutual nearest neighbours in descriptor space.
 - metrics (thresholds are arguments and are written with the results):
   inlier ratio (a match is correct when the pixel, back-projected with the registered depth
@@ -58,6 +59,11 @@ class Thresholds:
     pnp_reprojection_px: float = 8.0
     pnp_iterations: int = 2000
     edge_ratio: float = 10.0
+    #: 3D candidates need >= this fraction of the cloud's median radius-neighbour count
+    #: (points on the fragment's cut are left out). 0.9 was chosen on TRAINING pairs
+    #: (demo seq-01, redkitchen frames 8-27): repeatability 0.107 / 0.208 against 0.086 /
+    #: 0.130 with every point a candidate (docs/benchmarks.md).
+    min_neighbor_fraction: float = 0.9
 
 
 # ---------------------------------------------------------------------------------------
@@ -100,12 +106,16 @@ def detect_2d(desc: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: i
     return torch.stack([u[order], v[order]], dim=1)
 
 
-def detect_3d(desc: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, k: int
-              ) -> torch.Tensor:
+def detect_3d(desc: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, k: int,
+              min_neighbor_fraction: float = 0.0) -> torch.Tensor:
     """Hard detection on a cloud: arg-max channel is a maximum among the radius neighbours.
 
     Args:
         desc: (N, D); score: (N,); neighbors: (N, H) level-0 indices (shadow = N).
+        min_neighbor_fraction: points with fewer radius neighbours than this fraction of
+            the cloud's median count are not candidates: they lie on the fragment's cut,
+            where a truncated neighbourhood gives extreme features that no other view
+            repeats (the 3D counterpart of leaving out image borders). 0 keeps every point.
 
     Returns:
         (K',) int64 point indices by descending score.
@@ -115,6 +125,9 @@ def detect_3d(desc: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, 
     nb = gather_with_shadow(desc, neighbors, -torch.inf)  # (N, H, D)
     nb_c = nb.gather(2, cstar[:, None, None].expand(-1, nb.shape[1], 1))[..., 0]
     keep = own >= nb_c.max(dim=1).values
+    if min_neighbor_fraction > 0:
+        count = (neighbors < len(desc)).sum(dim=1).float()
+        keep &= count >= min_neighbor_fraction * count.median()
     idx = torch.nonzero(keep)[:, 0]
     order = torch.argsort(score[idx], descending=True, stable=True)[:k]
     return idx[order]
@@ -265,7 +278,8 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
         d2, d3 = out["desc_2d"][0], out["desc_3d"]
         kp2 = detect_2d(d2, out["score_2d"][0], valid, cfg.keypoints,
                         cfg.thresholds.edge_ratio).cpu().numpy()
-        kp3 = detect_3d(d3, out["score_3d"], batch["neighbors"][0], cfg.keypoints).cpu().numpy()
+        kp3 = detect_3d(d3, out["score_3d"], batch["neighbors"][0], cfg.keypoints,
+                        cfg.thresholds.min_neighbor_fraction).cpu().numpy()
         # The random baseline draws as many keypoints per side as the detector kept
         # (repeatability and recall depend on the count, so only equal counts compare
         # detectors), uniformly among the same candidates (valid-depth pixels, all points).

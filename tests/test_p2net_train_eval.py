@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from scipy.spatial import cKDTree
 
 from cli.p2net import eval_main, train_main
 from p2data.config import BuildPairsConfig, SynthConfig
@@ -150,6 +151,29 @@ def test_mutual_nn_and_detectors_by_hand():
     nb = torch.tensor([[0, 1], [1, 0], [2, 3]])
     idx = detect_3d(desc3, torch.tensor([0.2, 0.9, 0.5]), nb, 5)
     assert idx.tolist() == [2, 0]  # point 1 is not a local max of its channel
+
+
+def test_detect_3d_leaves_out_the_fragment_cut():
+    # A 30 x 30 grid, 1 cm apart, neighbours within 2.5 cm: interior points have 21,
+    # points on the cut (edges, corners) 11-17. Descriptors peak on the border points, as
+    # a truncated neighbourhood makes them do in KPConv.
+    g = np.stack(np.meshgrid(np.arange(30), np.arange(30), indexing="ij"), -1).reshape(-1, 2)
+    pts = np.c_[g * 0.01, np.zeros(len(g))]
+    nbrs = cKDTree(pts).query_ball_point(pts, 0.025)
+    H = max(len(n) for n in nbrs)
+    nb = torch.full((len(pts), H), len(pts), dtype=torch.long)
+    for i, n in enumerate(nbrs):
+        nb[i, :len(n)] = torch.tensor(n)
+    count = (nb < len(pts)).sum(1)
+    border = (g.min(1) <= 1) | (g.max(1) >= 28)
+    rng = np.random.default_rng(0)
+    desc = torch.from_numpy(rng.random((len(pts), 4)) + 5.0 * border[:, None]).float()
+    score = torch.from_numpy(rng.random(len(pts))).float()
+    every = detect_3d(desc, score, nb, 1000).numpy()
+    inner = detect_3d(desc, score, nb, 1000, min_neighbor_fraction=0.9).numpy()
+    assert border[every].mean() > 1.5 * border.mean()  # without the rule the cut is favoured
+    assert len(inner) > 0 and not border[inner].any()
+    assert (count[inner] >= 0.9 * count.float().median()).all()
 
 
 def test_cli_train_then_eval(synth_pairs, tmp_path):
