@@ -61,7 +61,7 @@ class Thresholds:
     edge_ratio: float = 10.0
     #: 3D candidates need >= this fraction of the cloud's median radius-neighbour count
     #: (points on the fragment's cut are left out). 0.9 was chosen on TRAINING pairs
-    #: (demo seq-01, redkitchen frames 8-27): repeatability 0.107 / 0.208 against 0.086 /
+    #: (demo seq-01, redkitchen frames 10-19): repeatability 0.107 / 0.208 against 0.086 /
     #: 0.130 with every point a candidate (docs/benchmarks.md).
     min_neighbor_fraction: float = 0.9
 
