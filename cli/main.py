@@ -11,7 +11,14 @@ import click
 
 import p2data
 from cli.common import fail_cleanly, setup_logging, subcommand_verbosity, verbosity_options
-from p2data.config import BUILD_PAIRS_PRESETS, BuildPairsConfig, CheckDatasetConfig, SynthConfig
+from p2data.config import (
+    BUILD_PAIRS_PRESETS,
+    DATASETS,
+    SYNTH_LAYOUTS,
+    BuildPairsConfig,
+    CheckDatasetConfig,
+    SynthConfig,
+)
 
 ROOT_ENV = "P2DATA_7SCENES_ROOT"
 DEFAULT_ROOT = Path("data/7scenes")
@@ -40,28 +47,48 @@ def main(verbose: int, quiet: int) -> None:
               help="Small objects on the floor and reliefs on the walls.")
 @click.option("--objects", "n_objects", default=10, show_default=True,
               help="Objects in the middle of the room.")
+@click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="7scenes",
+              show_default=True, help="Source layout to write (12scenes: one room; scannet, "
+              "scannet-sens: one scan SCENE_NN per sequence).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")
 @subcommand_verbosity
 @fail_cleanly
 def synth(**kwargs) -> None:
-    """Write a synthetic scene in the exact 7-Scenes layout (plus its true mesh)."""
+    """Write a synthetic scene in the exact layout of a source (plus its true mesh)."""
     from p2data.stages.synth import synth_scene
 
     cfg = SynthConfig(**kwargs)
     files = synth_scene(cfg)
-    click.echo(f"{Path(cfg.out_dir) / cfg.scene}: {len(files)} files "
-               f"({cfg.sequences} sequences x {cfg.frames} frames)")
+    folders = sorted({p.relative_to(cfg.out_dir).parts[0] for p in files})
+    click.echo(f"{', '.join(str(Path(cfg.out_dir) / n) for n in folders)}: {len(files)} files "
+               f"({cfg.sequences} sequences x {cfg.frames} frames, {cfg.layout} layout)")
+
+
+def _dataset_option(f):
+    return click.option("--dataset", type=click.Choice(DATASETS), default="7scenes",
+                        show_default=True,
+                        help="The source's layout (docs/sources.md).")(f)
+
+
+def _sequence_list(ctx, param, value: str | None) -> tuple[str, ...]:
+    if not value:
+        return ()
+    names = tuple(v.strip() for v in value.split(",") if v.strip())
+    if not names:
+        raise click.BadParameter("give sequence names separated by commas, e.g. seq-01,seq-02")
+    return names
 
 
 @main.command("check-dataset")
 @click.option("--root", type=click.Path(path_type=Path), required=True,
-              help="Folder holding <scene>/ folders or <scene>.zip downloads.")
+              help="Folder holding the scenes (7-Scenes: <scene>/ folders or <scene>.zip).")
+@_dataset_option
 @click.option("--scene", "scenes", multiple=True,
               help="Scene to check (repeatable) [default: all].")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @subcommand_verbosity
 @fail_cleanly
-def check_dataset(root: Path, scenes: tuple[str, ...], as_json: bool) -> None:
+def check_dataset(root: Path, dataset: str, scenes: tuple[str, ...], as_json: bool) -> None:
     """Report frames found vs expected, broken files, bad poses and invalid depth.
 
     Exit status: 0 when everything is in order, 1 when problems were found.
@@ -69,15 +96,18 @@ def check_dataset(root: Path, scenes: tuple[str, ...], as_json: bool) -> None:
     from p2data.stages.check_dataset import check_dataset as run
     from p2data.stages.check_dataset import format_report
 
-    report = run(CheckDatasetConfig(root=root, scenes=scenes))
+    report = run(CheckDatasetConfig(root=root, scenes=scenes, dataset=dataset))
     click.echo(json.dumps(report.to_dict(), indent=1) if as_json else format_report(report))
     sys.exit(0 if report.ok else 1)
 
 
-def resolve_root(root: Path | None) -> Path:
-    """--root, else $P2DATA_7SCENES_ROOT, else ./data/7scenes."""
+def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
+    """--root, else (7-Scenes only) $P2DATA_7SCENES_ROOT, else ./data/7scenes."""
     if root is not None:
         return root
+    if dataset != "7scenes":
+        raise click.UsageError(f"--dataset {dataset} needs --root (the folder holding its "
+                               "scenes)")
     env = os.environ.get(ROOT_ENV)
     return Path(env) if env else DEFAULT_ROOT
 
@@ -86,9 +116,13 @@ def resolve_root(root: Path | None) -> Path:
 @click.option("--scene", required=True, help="Scene name (a 7-Scenes scene or any folder in "
               "its layout, e.g. from `p2data synth`).")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
-              help=f"Dataset root [default: ${ROOT_ENV}, else ./data/7scenes].")
+              help=f"Dataset root [7scenes default: ${ROOT_ENV}, else ./data/7scenes].")
+@_dataset_option
 @click.option("--split", type=click.Choice(["train", "test", "all"]), default="train",
-              show_default=True)
+              show_default=True, help="Sources without a train/test split (tum, scannet, "
+              "folder) need --split all.")
+@click.option("--sequences", callback=_sequence_list, default=None, metavar="A,B",
+              help="Only these sequences of the split (comma separated).")
 @click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)), default="p2net",
               show_default=True, help="Named defaults; the flags below override them.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/pairs"),
@@ -115,11 +149,12 @@ def resolve_root(root: Path | None) -> Path:
 @click.option("--frames-per-shard", type=int, default=None)
 @subcommand_verbosity
 @fail_cleanly
-def build_pairs(root: Path | None, preset: str, **flags) -> None:
+def build_pairs(root: Path | None, dataset: str, preset: str, **flags) -> None:
     """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
     from p2data.stages.build_pairs import build_pairs as run
 
-    cfg = BuildPairsConfig.from_preset(preset, root=resolve_root(root), **flags)
+    cfg = BuildPairsConfig.from_preset(preset, root=resolve_root(root, dataset),
+                                       dataset=dataset, **flags)
     paths = run(cfg)
     click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
                f"{paths[-1]}")

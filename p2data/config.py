@@ -8,9 +8,17 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+#: The sources ``--dataset`` names (readers in p2data/datasets/; 7scenes is the default).
+DATASETS = ("7scenes", "tum", "12scenes", "scannet", "folder")
+
+
+#: Layouts `p2data synth --layout` writes.
+SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens")
+
 
 def _to_jsonable(d: dict) -> dict:
-    return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
+    return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+            for k, v in d.items()}
 
 
 @dataclass(frozen=True)
@@ -30,6 +38,11 @@ class SynthConfig:
         n_clutter: small objects on the floor and reliefs on the walls (local geometric
             detail for geometry-only point descriptors).
         step_m: camera travel per frame.
+        layout: the source layout written: ``7scenes`` (default), ``12scenes`` (one room:
+            info.txt, split.txt, data/; 1296x968 JPEG colour beside 640x480 depth),
+            ``scannet`` (exported scans ``<scene>_NN/``: color/, depth/, pose/, intrinsic/)
+            or ``scannet-sens`` (scans ``<scene>_NN/<scene>_NN.sens``), one scan per
+            sequence.
         overwrite: replace an existing scene.
     """
 
@@ -43,6 +56,7 @@ class SynthConfig:
     n_objects: int = 10
     n_clutter: int = 0
     step_m: float = 0.015
+    layout: str = "7scenes"
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -61,6 +75,12 @@ class SynthConfig:
             raise ValueError(f"depth_noise_sigma_m must be >= 0, got {self.depth_noise_sigma_m}")
         if not self.scene or "/" in self.scene or self.scene.startswith("."):
             raise ValueError(f"scene must be a plain folder name, got {self.scene!r}")
+        if self.layout not in SYNTH_LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(SYNTH_LAYOUTS)}, got "
+                             f"{self.layout!r}")
+        if self.layout == "12scenes" and self.sequences > 1 and self.test_sequences != 1:
+            raise ValueError("the 12-Scenes layout holds exactly one test sequence (the first "
+                             "of split.txt): use test_sequences=1")
 
     def to_dict(self) -> dict:
         return _to_jsonable(asdict(self))
@@ -74,11 +94,18 @@ class CheckDatasetConfig:
         root: dataset root holding ``<scene>/`` folders or ``<scene>.zip`` files.
         scenes: scenes to check; empty = every scene found under root.
         calibration: calibration name (only affects what is read, not what is checked).
+        dataset: the source (see :data:`DATASETS`).
     """
 
     root: Path
     scenes: tuple[str, ...] = ()
     calibration: str = "registered"
+    dataset: str = "7scenes"
+
+    def __post_init__(self) -> None:
+        if self.dataset not in DATASETS:
+            raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got "
+                             f"{self.dataset!r}")
 
     def to_dict(self) -> dict:
         return _to_jsonable(asdict(self))
@@ -104,6 +131,9 @@ class BuildPairsConfig:
     Attributes:
         root: dataset root (``<root>/<scene>/`` or ``<root>/<scene>.zip``).
         scene: scene name.
+        dataset: the source (see :data:`DATASETS`).
+        sequences: build only these sequences of the split (empty: all of them); a
+            selection, so it is not stored in the shards (a shard does not depend on it).
         out_dir: output root; shards go to ``out_dir/scene/``.
         split: ``train``, ``test`` or ``all``.
         preset: name of the preset the defaults came from (recorded).
@@ -140,6 +170,8 @@ class BuildPairsConfig:
     root: Path
     scene: str
     out_dir: Path
+    dataset: str = "7scenes"
+    sequences: tuple[str, ...] = ()
     split: str = "train"
     preset: str = "p2net"
     workers: int = 1
@@ -166,12 +198,13 @@ class BuildPairsConfig:
     frames_per_shard: int = 100
 
     #: Fields that do not change what is written (left out of the stored config).
-    RUN_ONLY = ("root", "out_dir", "workers", "overwrite")
+    RUN_ONLY = ("root", "out_dir", "workers", "overwrite", "sequences")
 
     def __post_init__(self) -> None:
         choices = {"split": ("train", "test", "all"), "on_error": ("fail", "skip"),
                    "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
-                   "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS)}
+                   "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS),
+                   "dataset": DATASETS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "

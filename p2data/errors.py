@@ -27,6 +27,13 @@ class DatasetError(Exception):
         super().__init__(text)
 
 
+class UnusableFrame(DatasetError):
+    """A frame the source itself marks as having no usable data (a pose of inf/NaN in
+    12-Scenes or ScanNet, a TUM frame outside the ground truth or without a depth frame
+    within 0.02 s). Not a broken file: always a recorded skip, also with
+    ``on_error="fail"``."""
+
+
 @dataclass(frozen=True)
 class SkippedItem:
     """One input left out, with why; later stages count and report these.

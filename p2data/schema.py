@@ -20,7 +20,10 @@ import h5py
 import numpy as np
 
 FORMAT = "p2data.shard"
+#: Major version: a reader refuses any other. Minor versions only add fields, so a reader
+#: of minor n reads every minor <= n (fields newer than the file read as their default).
 FORMAT_VERSION = 1
+FORMAT_MINOR = 1
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,7 @@ class Field:
         shape: symbolic shape; first entry is the row count symbol.
         unit: physical unit or meaning of the values.
         doc: one line of description.
+        since_minor: the minor version that added the field (older shards lack it).
     """
 
     name: str
@@ -40,6 +44,7 @@ class Field:
     shape: tuple[str, ...]
     unit: str
     doc: str
+    since_minor: int = 0
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,12 @@ FIELDS: tuple[Field, ...] = (
           "depth registered into the colour camera (z-depth), 0 = invalid"),
     Field("pairs/overlap", "float32", ("N",), "fraction",
           "labelled points / fragment points"),
+    Field("pairs/image_name", "str", ("N",), "path",
+          "the colour image's file inside the scene, e.g. seq-01/frame-000123.color.png or "
+          "rgb/1305031102.175304.png", since_minor=1),
+    Field("pairs/timestamp", "float64", ("N",), "s",
+          "capture time of the colour image (NaN: the source has no timestamps)",
+          since_minor=1),
     Field("pairs/corr_offsets", "int64", ("N+1",), "row",
           "pair n owns corr rows corr_offsets[n]:corr_offsets[n+1]"),
     Field("corr/pixel", "float32", ("M", "2"), "px", "sub-pixel (u, v) of the point in the image"),
@@ -90,6 +101,8 @@ FIELDS: tuple[Field, ...] = (
 ATTRS: tuple[Attr, ...] = (
     Attr("format", "str", f'always "{FORMAT}"'),
     Attr("format_version", "int", f"layout version, {FORMAT_VERSION} here"),
+    Attr("format_minor", "int", f"minor version, {FORMAT_MINOR} here (absent: 0); minor "
+         "versions only add fields"),
     Attr("dataset", "str", 'source dataset, e.g. "7scenes"'),
     Attr("scene", "str", "scene name"),
     Attr("sequence", "str", "sequence of the images, e.g. seq-01"),
@@ -140,6 +153,7 @@ class ShardWriter:
         self.f = h5py.File(self.path, "w", track_order=True)
         self.f.attrs["format"] = FORMAT
         self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["format_minor"] = FORMAT_MINOR
         for k, v in attrs.items():
             self.set_attr(k, v)
         for fld in FIELDS:
@@ -211,7 +225,8 @@ class ShardWriter:
 
     def add_pair(self, frame: int, fragment: int, K: np.ndarray, T_world_camera: np.ndarray,
                  image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
-                 point: np.ndarray, depth_residual: np.ndarray) -> int:
+                 point: np.ndarray, depth_residual: np.ndarray, image_name: str = "",
+                 timestamp_s: float = float("nan")) -> int:
         """Append one pair with its correspondences; returns its row."""
         if not 0 <= fragment < self.n_fragments:
             raise ValueError(f"fragment {fragment} not written yet (have {self.n_fragments})")
@@ -226,6 +241,8 @@ class ShardWriter:
         self._append("pairs/image", np.asarray(image, np.uint8)[None])
         self._append("pairs/depth", np.asarray(depth, np.float32)[None])
         self._append("pairs/overlap", np.array([overlap], np.float32))
+        self._append("pairs/image_name", np.array([image_name], dtype=object))
+        self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
         self._append("corr/pixel", np.asarray(pixel, np.float32))
         self._append("corr/point", np.asarray(point, np.int32))
         self._append("corr/depth_residual", np.asarray(depth_residual, np.float32))
@@ -283,6 +300,8 @@ class PairData:
     points: np.ndarray
     colors: np.ndarray
     T_world_fragment: np.ndarray
+    image_name: str = ""
+    timestamp_s: float = float("nan")
 
 
 class ShardReader:
@@ -357,7 +376,17 @@ class ShardReader:
             points=points,
             colors=colors,
             T_world_fragment=f["fragments/T_world_fragment"][frag],
+            image_name=self.image_name(i),
+            timestamp_s=float(f["pairs/timestamp"][i]) if "pairs/timestamp" in f else
+            float("nan"),
         )
+
+    def image_name(self, i: int) -> str:
+        """The colour image's name inside the scene ("" in shards older than minor 1)."""
+        if "pairs/image_name" not in self.file:
+            return ""
+        v = self.file["pairs/image_name"][i]
+        return v.decode() if isinstance(v, bytes) else str(v)
 
     def close(self) -> None:
         if self._f is not None:
@@ -405,8 +434,9 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
             check_format(f, path)
         except FormatVersionError as e:
             return [str(e)]
+        minor = int(f.attrs.get("format_minor", 0))
         for a in ATTRS:
-            if a.name not in f.attrs:
+            if a.name not in f.attrs and not (a.name == "format_minor" and minor == 0):
                 problems.append(f"missing root attribute {a.name!r}")
         try:
             attrs = read_attrs(f)
@@ -416,6 +446,8 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
         sizes: dict[str, int] = {}
         arrays: dict[str, np.ndarray] = {}
         for fld in FIELDS:
+            if fld.since_minor > minor:
+                continue  # an older shard: the field did not exist yet
             if fld.name not in f:
                 problems.append(f"missing dataset {fld.name}")
                 continue

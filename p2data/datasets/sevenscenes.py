@@ -17,14 +17,12 @@ import hashlib
 import json
 import logging
 from collections.abc import Iterable
-from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
 
+from p2data.datasets.base import Frame, OnError, Split, read_frames
 from p2data.datasets.manifest import (
     Calibration,
     DatasetManifest,
@@ -34,73 +32,16 @@ from p2data.datasets.manifest import (
 )
 from p2data.datasets.sources import FolderSource, SceneSource, ZipSource, parse_frame_name
 from p2data.errors import DatasetError, SkippedItem
-from p2data.geometry.camera import backproject_depth
-from p2data.geometry.registration import register_depth
 from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
 
 log = logging.getLogger(__name__)
 
-Split = Literal["train", "test", "all"]
-OnError = Literal["fail", "skip"]
+__all__ = ["Frame", "SevenScenesScene", "open_scene"]
+
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 FRAME_KINDS = ("color.png", "depth.png", "pose.txt")
 SYNTH_INFO = "synth.json"
 _UNREAD = object()
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One RGB-D frame with both cameras.
-
-    Attributes:
-        scene, sequence, frame_index: ids (``sequence`` as ``seq-XX``).
-        color: (H, W, 3) uint8 RGB.
-        depth_m: (H, W) float32 metres in the DEPTH camera, 0 = invalid.
-        K_depth, K_color: (3, 3) float64 intrinsics.
-        T_world_depth, T_world_color: (4, 4) float64 camera-to-world poses.
-        T_color_depth: (4, 4) float64 depth-to-colour extrinsics of the calibration.
-        calibration: name of the calibration used.
-        registered: whether depth is registered into the colour camera (calibration
-            ``registered``) or used as is (``raw``).
-        source_sha256: sha256 over the bytes of the frame's three files (pose, depth,
-            colour), so outputs can record exactly what they were made from.
-
-    Computed on first use: ``depth_color_m``, (H, W) float32 metres registered into the
-    COLOUR camera, 0 = invalid (equal to ``depth_m`` with calibration ``raw``), and
-    ``points_depth``, the valid depth back-projected in the depth camera.
-    """
-
-    scene: str
-    sequence: str
-    frame_index: int
-    color: np.ndarray = field(repr=False)
-    depth_m: np.ndarray = field(repr=False)
-    K_depth: np.ndarray = field(repr=False)
-    K_color: np.ndarray = field(repr=False)
-    T_world_depth: np.ndarray = field(repr=False)
-    T_world_color: np.ndarray = field(repr=False)
-    T_color_depth: np.ndarray = field(repr=False)
-    calibration: str = "registered"
-    registered: bool = True
-    source_sha256: str = ""
-
-    @property
-    def id(self) -> str:
-        return f"{self.scene}/{self.sequence}/frame-{self.frame_index:06d}"
-
-    @cached_property
-    def points_depth(self) -> np.ndarray:
-        """(N, 3) float64 valid depth pixels back-projected in the depth camera (row-major)."""
-        return backproject_depth(self.depth_m, self.K_depth)[0]
-
-    @cached_property
-    def depth_color_m(self) -> np.ndarray:
-        if not self.registered:
-            return self.depth_m
-        return register_depth(
-            self.depth_m, self.K_depth, self.K_color, self.T_color_depth, self.color.shape[:2],
-            points_depth=self.points_depth,
-        )
 
 
 def _is_png(data: bytes) -> bool:
@@ -171,6 +112,22 @@ def parse_split(data: bytes, path: str) -> list[str]:
     return out
 
 
+def find_scenes(root: Path) -> list[str]:
+    """Scene names under ``root``: folders holding a split file, and ``*.zip`` archives."""
+    if not root.is_dir():
+        raise DatasetError(
+            root, "missing_root", "dataset root does not exist",
+            "pass --root, set P2DATA_7SCENES_ROOT, or make one with `p2data synth`",
+        )
+    names = set()
+    for p in root.iterdir():
+        if p.is_dir() and any((p / n).exists() for n in ("TrainSplit.txt", "TestSplit.txt")):
+            names.add(p.name)
+        elif p.is_file() and p.suffix == ".zip":
+            names.add(p.stem)
+    return sorted(names)
+
+
 def open_scene(
     root: str | Path,
     scene: str,
@@ -231,6 +188,7 @@ class SevenScenesScene:
         manifest: DatasetManifest,
     ) -> None:
         self.source = source
+        self.dataset = "7scenes"
         self.scene = scene
         self.calibration = calibration
         self.manifest = manifest
@@ -242,6 +200,35 @@ class SevenScenesScene:
     def info(self) -> SceneInfo | None:
         """Manifest entry when this is a known 7-Scenes scene."""
         return self.manifest.scenes.get(self.scene)
+
+    split_names = ("train", "test")
+
+    def known_scene(self) -> bool:
+        return self.info is not None and self.synth_info() is None
+
+    def expected_split(self, which: str) -> list[str] | None:
+        return list(getattr(self.info, which)) if self.known_scene() else None
+
+    def describe(self) -> str:
+        return self.source.describe()
+
+    def sequence_path(self, sequence: str) -> str:
+        return self.source.path_of(sequence, "")
+
+    def has_sequence(self, sequence: str) -> bool:
+        return self.source.has_sequence(sequence)
+
+    def calibration_dict(self) -> dict:
+        return self.calibration.to_dict()
+
+    def split_digest(self) -> bytes:
+        out = b""
+        for name in SPLIT_FILES.values():
+            try:
+                out += self.source.read("", name)
+            except DatasetError:
+                pass
+        return out
 
     def synth_info(self) -> dict | None:
         """The generator's record when this scene was made by `p2data synth` (read once)."""
@@ -299,6 +286,11 @@ class SevenScenesScene:
             out.setdefault(idx, set()).add(kind)
         return out
 
+    def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
+        return {i: [self.frame_path(sequence, i, k) for k in FRAME_KINDS if k not in kinds]
+                for i, kinds in self.frame_files(sequence).items()
+                if any(k not in kinds for k in FRAME_KINDS)}
+
     def frame_path(self, sequence: str, index: int, kind: str) -> str:
         return self.source.path_of(sequence, f"frame-{index:06d}.{kind}")
 
@@ -352,6 +344,7 @@ class SevenScenesScene:
             calibration=cal.name,
             registered=cal.registered,
             source_sha256=hashlib.sha256(pose_bytes + depth_bytes + color_bytes).hexdigest(),
+            image_name=f"{sequence}/{name}.color.png",
         )
 
     def _check_size(self, shape: tuple[int, ...], path: str) -> None:
@@ -365,20 +358,5 @@ class SevenScenesScene:
     def read_frames(
         self, sequence: str, indices: Iterable[int], on_error: OnError = "fail"
     ) -> tuple[list[Frame], list[SkippedItem]]:
-        """Read several frames; with ``on_error="skip"`` bad ones are returned with reasons.
-
-        Returns:
-            (frames read, frames skipped), both in the order of ``indices``.
-        """
-        if on_error not in ("fail", "skip"):
-            raise ValueError(f"on_error must be 'fail' or 'skip', got {on_error!r}")
-        frames, skipped = [], []
-        for index in indices:
-            try:
-                frames.append(self.read_frame(sequence, index))
-            except DatasetError as e:
-                if on_error == "fail":
-                    raise
-                log.warning("skipping %s", e)
-                skipped.append(SkippedItem.from_error(e, self.scene, sequence, index))
-        return frames, skipped
+        """Several frames; with ``on_error="skip"`` bad ones come back as reasons."""
+        return read_frames(self, sequence, indices, on_error, log)

@@ -31,8 +31,8 @@ from tqdm import tqdm
 import p2data
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.datasets.sevenscenes import Frame, SevenScenesScene, open_scene
-from p2data.errors import DatasetError
+from p2data.datasets.base import Frame, Scene, read_frames
+from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
 from p2data.geometry.visibility import Visible, visible_points
@@ -149,57 +149,49 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
 # Units
 # ---------------------------------------------------------------------------------------
 
-_SCENES: dict[tuple, SevenScenesScene] = {}
+_SCENES: dict[tuple, Scene] = {}
 
 
-def _scene(cfg: BuildPairsConfig) -> SevenScenesScene:
+def _scene(cfg: BuildPairsConfig) -> Scene:
     """The scene reader of this process (opened once per worker)."""
-    key = (str(cfg.root), cfg.scene, cfg.calibration)
+    key = (cfg.dataset, str(cfg.root), cfg.scene, cfg.calibration)
     if key not in _SCENES:
-        _SCENES[key] = open_scene(cfg.root, cfg.scene, cfg.calibration)
+        _SCENES[key] = open_scene(cfg.dataset, cfg.root, cfg.scene, cfg.calibration)
     return _SCENES[key]
 
 
-def _splits(cfg: BuildPairsConfig) -> tuple[str, ...]:
-    return ("train", "test") if cfg.split == "all" else (cfg.split,)
-
-
-def frame_counts(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[dict]:
+def frame_counts(scene: Scene, cfg: BuildPairsConfig) -> list[dict]:
     """Frames found vs expected (manifest or generator record) for each sequence built."""
     out = []
-    for split in _splits(cfg):
-        for seq in scene.split(split):
-            found, expected = len(scene.frame_indices(seq)), scene.expected_frames(seq)
-            if expected is not None and found != expected:
-                log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
-                            scene.scene, seq, found, expected)
-            out.append({"sequence": seq, "split": split, "frames_found": found,
-                        "frames_expected": expected,
-                        "complete": expected is None or found == expected})
+    for seq, split in selected_sequences(scene, cfg.split, cfg.sequences):
+        found, expected = len(scene.frame_indices(seq)), scene.expected_frames(seq)
+        if expected is not None and found != expected:
+            log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
+                        scene.scene, seq, found, expected)
+        out.append({"sequence": seq, "split": split, "frames_found": found,
+                    "frames_expected": expected,
+                    "complete": expected is None or found == expected})
     return out
 
 
-def plan_units(scene: SevenScenesScene, cfg: BuildPairsConfig) -> list[Unit]:
-    """Split every sequence of the split into shard-sized units."""
+def plan_units(scene: Scene, cfg: BuildPairsConfig) -> list[Unit]:
+    """Split every selected sequence of the split into shard-sized units."""
     units = []
-    for split in _splits(cfg):
-        for seq in scene.split(split):
-            indices = scene.frame_indices(seq)
-            if not indices:
-                raise DatasetError(
-                    scene.source.path_of(seq, ""), "missing_sequence",
-                    f"{seq} is listed in the {split} split but has no frames",
-                    "restore it from the original download or fix the split file",
-                )
-            end = indices[-1] + 1
-            n_parts = -(-end // cfg.frames_per_shard)
-            for p in range(n_parts):
-                a = p * cfg.frames_per_shard
-                units.append(Unit(seq, split, p, a, min(end, a + cfg.frames_per_shard), n_parts))
+    for seq, split in selected_sequences(scene, cfg.split, cfg.sequences):
+        indices = scene.frame_indices(seq)
+        # Parts are aligned to multiples of frames_per_shard, so a sequence whose frame
+        # numbers start late (12-Scenes numbers frames across its sequences) has no empty
+        # leading parts.
+        first = indices[0] // cfg.frames_per_shard * cfg.frames_per_shard
+        end = indices[-1] + 1
+        n_parts = -(-(end - first) // cfg.frames_per_shard)
+        for p in range(n_parts):
+            a = first + p * cfg.frames_per_shard
+            units.append(Unit(seq, split, p, a, min(end, a + cfg.frames_per_shard), n_parts))
     return units
 
 
-def _chunks(scene: SevenScenesScene, seq: str, start: int, stop: int, step: int):
+def _chunks(scene: Scene, seq: str, start: int, stop: int, step: int):
     present = [i for i in scene.frame_indices(seq) if start <= i < stop]
     for a in range(start, stop, step):
         idx = [i for i in present if a <= i < a + step]
@@ -208,7 +200,7 @@ def _chunks(scene: SevenScenesScene, seq: str, start: int, stop: int, step: int)
 
 
 def _read_chunk(scene, seq, idx, cfg, dropped, digest):
-    frames, skipped = scene.read_frames(seq, idx, on_error=cfg.on_error)
+    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
     for s in skipped:
         dropped["frames"].append(s.to_dict())
     for f in frames:
@@ -264,13 +256,13 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     digest = hashlib.sha256()
     pair_drops: Counter = Counter()
     attrs = {
-        "dataset": "7scenes" if scene.info and scene.synth_info() is None else "7scenes-layout",
+        "dataset": scene.dataset if scene.known_scene() else f"{scene.dataset}-layout",
         "scene": cfg.scene, "sequence": unit.sequence, "split": unit.split, "part": unit.part,
         "frame_range": np.array([unit.start, unit.stop], np.int64),
         "config": cfg.data_dict(), "seed": cfg.seed,
         "created_with": f"p2data {p2data.__version__}",
         "safe_radius_px": float(cfg.safe_radius_px), "safe_radius_m": float(cfg.safe_radius_m),
-        "calibration": scene.calibration.to_dict(),
+        "calibration": scene.calibration_dict(),
     }
     writer = None
     try:
@@ -293,7 +285,7 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                 frame.frame_index, fragment_row(frag), frame.K_color, frame.T_world_color,
                 frame.color, frame.depth_color_m, len(vis) / len(frag.points),
                 vis.pixel.astype(np.float32), vis.index.astype(np.int32),
-                vis.depth_residual.astype(np.float32))
+                vis.depth_residual.astype(np.float32), frame.image_name, frame.timestamp_s)
 
         for a, idx in _chunks(scene, unit.sequence, unit.start, unit.stop,
                               cfg.frames_per_fragment):
@@ -447,7 +439,7 @@ def _versions() -> dict:
             "h5py": h5py.__version__}
 
 
-def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list[UnitResult],
+def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult],
                    cross_drops: dict, counts: list[dict], seconds: float) -> Path:
     """Write ``<out>/manifest.json`` atomically (shards of other scenes are kept)."""
     out = Path(cfg.out_dir)
@@ -458,12 +450,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list
             old = json.loads(path.read_text())
         except ValueError:
             old = {}
-    digest = hashlib.sha256()
-    for split in ("train", "test"):
-        try:
-            digest.update(scene.source.read("", f"{split.title()}Split.txt"))
-        except DatasetError:
-            pass
+    digest = hashlib.sha256(scene.split_digest())
     for r in results:
         digest.update(r.input_digest.encode())
     dropped_counts: Counter = Counter()
@@ -489,7 +476,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: SevenScenesScene, results: list
     scenes = old.get("scenes", {}) if old.get("format") == MANIFEST_FORMAT else {}
     scenes[cfg.scene] = {
         "config": cfg.data_dict(), "run": {k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
-        "source": scene.source.describe(), "input_digest": digest.hexdigest(),
+        "dataset": scene.dataset, "source": scene.describe(), "input_digest": digest.hexdigest(),
         "frame_counts": counts,
         "shards": shards,
         "totals": {"shards": len(shards), "fragments": sum(s["fragments"] for s in shards),

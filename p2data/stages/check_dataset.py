@@ -10,7 +10,8 @@ import numpy as np
 from tqdm import tqdm
 
 from p2data.config import CheckDatasetConfig
-from p2data.datasets.sevenscenes import FRAME_KINDS, SevenScenesScene, open_scene
+from p2data.datasets.base import Scene
+from p2data.datasets.registry import find_scenes, open_scene
 from p2data.errors import DatasetError
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,7 @@ class SceneReport:
     scene: str
     source: str
     known_scene: bool
+    dataset: str = "7scenes"
     splits: dict[str, list[str]] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
     sequences: list[SequenceReport] = field(default_factory=list)
@@ -82,22 +84,6 @@ class DatasetReport:
         return d
 
 
-def find_scenes(root: Path) -> list[str]:
-    """Scene names under ``root``: folders holding a split file, and ``*.zip`` archives."""
-    if not root.is_dir():
-        raise DatasetError(
-            root, "missing_root", "dataset root does not exist",
-            "pass --root, set P2DATA_7SCENES_ROOT, or make one with `p2data synth`",
-        )
-    names = set()
-    for p in root.iterdir():
-        if p.is_dir() and any((p / n).exists() for n in ("TrainSplit.txt", "TestSplit.txt")):
-            names.add(p.name)
-        elif p.is_file() and p.suffix == ".zip":
-            names.add(p.stem)
-    return sorted(names)
-
-
 def _ranges(indices: list[int]) -> str:
     """Compact text for a list of frame indices: 3..499, 501."""
     if not indices:
@@ -113,32 +99,32 @@ def _ranges(indices: list[int]) -> str:
     return ", ".join(parts)
 
 
-def check_sequence(scene: SevenScenesScene, sequence: str, split: str) -> SequenceReport:
+def check_sequence(scene: Scene, sequence: str, split: str) -> SequenceReport:
     """Read every frame of a sequence and record what is wrong."""
     expected = scene.expected_frames(sequence)
-    files = scene.frame_files(sequence)
-    rep = SequenceReport(sequence, split, expected, len(files), 0)
-    if not scene.source.has_sequence(sequence):
+    present = scene.frame_indices(sequence) if scene.has_sequence(sequence) else []
+    rep = SequenceReport(sequence, split, expected, len(present), 0)
+    if not scene.has_sequence(sequence):
         rep.problems.append(Problem(
-            scene.source.path_of(sequence, ""), "missing_sequence",
-            f"{sequence} is listed in the {split} split but is not present",
+            scene.sequence_path(sequence), "missing_sequence",
+            f"{sequence} is listed in the {split} split but is not present "
+            "(build-pairs needs --sequences without it, or a fixed split file)",
         ))
     if expected is not None:
-        rep.missing_frames = sorted(set(range(expected)) - set(files))
-        extra = sorted(set(files) - set(range(expected)))
+        rep.missing_frames = sorted(set(range(expected)) - set(present))
+        extra = sorted(set(present) - set(range(expected)))
         if extra:
             rep.problems.append(Problem(
-                scene.source.path_of(sequence, ""), "unexpected_frames",
+                scene.sequence_path(sequence), "unexpected_frames",
                 f"frames beyond the expected {expected}: {_ranges(extra)}",
             ))
+    incomplete = scene.incomplete_frames(sequence) if present else {}
     invalid = []
-    for index in tqdm(sorted(files), desc=f"check {scene.scene}/{sequence}", leave=False,
+    for index in tqdm(present, desc=f"check {scene.scene}/{sequence}", leave=False,
                       disable=None):
-        missing_kinds = [k for k in FRAME_KINDS if k not in files[index]]
-        if missing_kinds:
-            for k in missing_kinds:
-                rep.problems.append(Problem(
-                    scene.frame_path(sequence, index, k), "missing_file", "file is missing"))
+        if index in incomplete:
+            for path in incomplete[index]:
+                rep.problems.append(Problem(path, "missing_file", "file is missing"))
             continue
         try:
             frame = scene.read_frame(sequence, index)
@@ -154,37 +140,36 @@ def check_sequence(scene: SevenScenesScene, sequence: str, split: str) -> Sequen
     return rep
 
 
-def check_scene(root: Path, name: str, calibration: str = "registered") -> SceneReport:
+def check_scene(root: Path, name: str, calibration: str = "registered",
+                dataset: str = "7scenes") -> SceneReport:
     """Check one scene: split files against the manifest, then every sequence."""
     try:
-        scene = open_scene(root, name, calibration)
+        scene = open_scene(dataset, root, name, calibration)
     except DatasetError as e:
-        rep = SceneReport(name, str(root), False)
+        rep = SceneReport(name, str(root), False, dataset)
         rep.problems.append(Problem(e.path, e.problem, str(e)))
         return rep
-    info = scene.info
-    rep = SceneReport(name, scene.source.describe(), info is not None and
-                      scene.synth_info() is None)
-    for which in ("train", "test"):
+    rep = SceneReport(name, scene.describe(), scene.known_scene(), scene.dataset)
+    for which in scene.split_names:
         try:
             rep.splits[which] = scene.split(which)
         except DatasetError as e:
             rep.problems.append(Problem(e.path, e.problem, str(e)))
             rep.splits[which] = []
-        if rep.known_scene:
-            want = list(getattr(info, which))
+        want = scene.expected_split(which)
+        if want is not None:
             have = rep.splits[which]
             lacking = [s for s in want if s not in have]
             extra = [s for s in have if s not in want]
             if lacking or extra:
                 rep.problems.append(Problem(
-                    scene.source.path_of("", f"{which.title()}Split.txt"), "split_mismatch",
-                    f"{which} split lists {', '.join(have) or 'nothing'}; 7-Scenes has "
+                    scene.describe(), "split_mismatch",
+                    f"{which} split lists {', '.join(have) or 'nothing'}; {scene.dataset} has "
                     f"{', '.join(want)}"
                     + (f" (missing {', '.join(lacking)})" if lacking else "")
-                    + (f" (not in 7-Scenes: {', '.join(extra)})" if extra else ""),
+                    + (f" (not in {scene.dataset}: {', '.join(extra)})" if extra else ""),
                 ))
-    for which in ("train", "test"):
+    for which in scene.split_names:
         for seq in rep.splits[which]:
             rep.sequences.append(check_sequence(scene, seq, which))
     return rep
@@ -193,14 +178,15 @@ def check_scene(root: Path, name: str, calibration: str = "registered") -> Scene
 def check_dataset(cfg: CheckDatasetConfig) -> DatasetReport:
     """Check the scenes of ``cfg`` (all scenes found under the root when none are named)."""
     root = Path(cfg.root)
-    names = list(cfg.scenes) or find_scenes(root)
+    names = list(cfg.scenes) or find_scenes(cfg.dataset, root)
     if not names:
         raise DatasetError(
-            root, "missing_scene", "no scene folder or zip found here",
-            "point --root at the folder that holds <scene>/ or <scene>.zip",
+            root, "missing_scene", f"no {cfg.dataset} scene found here",
+            "point --root at the folder that holds the scenes (see docs/sources.md)",
         )
     log.info("checking %s under %s", ", ".join(names), root)
-    return DatasetReport(str(root), [check_scene(root, n, cfg.calibration) for n in names])
+    return DatasetReport(str(root), [check_scene(root, n, cfg.calibration, cfg.dataset)
+                                     for n in names])
 
 
 def format_report(report: DatasetReport) -> str:
@@ -208,7 +194,7 @@ def format_report(report: DatasetReport) -> str:
     lines = [f"dataset root: {report.root}"]
     for s in report.scenes:
         status = "OK" if s.ok else "PROBLEMS"
-        kind = "7-Scenes scene" if s.known_scene else "scene"
+        kind = f"{s.dataset} scene" if s.known_scene else "scene"
         lines.append(f"\n{kind} {s.scene} ({s.source}): {status}")
         for which, seqs in s.splits.items():
             lines.append(f"  {which}: {', '.join(seqs) or '-'}")

@@ -37,7 +37,9 @@ def summarize(path: Path) -> dict:
             "path": str(path),
             "scene": a.get("scene"), "sequence": a.get("sequence"), "split": a.get("split"),
             "part": a.get("part"), "frame_range": a.get("frame_range"),
+            "dataset": a.get("dataset"),
             "format": a.get("format"), "format_version": a.get("format_version"),
+            "format_minor": a.get("format_minor", 0),
             "created_with": a.get("created_with"),
             "config": {k: cfg.get(k) for k in keys},
             "fragments": int(f["fragments/T_world_fragment"].shape[0]),
@@ -64,8 +66,9 @@ def format_summary(s: dict) -> str:
     return "\n".join([
         f"shard       {s['path']}",
         f"scene       {s['scene']} / {s['sequence']} ({s['split']}), part {s['part']}, "
-        f"frames {s['frame_range']}",
-        f"format      {s['format']} v{s['format_version']} ({s['created_with']})",
+        f"frames {s['frame_range']}, source {s['dataset']}",
+        f"format      {s['format']} v{s['format_version']}.{s['format_minor']} "
+        f"({s['created_with']})",
         f"config      {cfg}",
         f"fragments   {s['fragments']} ({s['points']} points)",
         f"pairs       {s['pairs']}",
@@ -148,10 +151,13 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
             p.colors[ok][order]
     canvas = np.concatenate([left, np.full((h, 8, 3), 255, np.uint8), right], axis=1)
     bgr = np.ascontiguousarray(canvas[..., ::-1])
-    text = (f"{Path(path).name} pair {pair}: frame {p.frame}, fragment {p.fragment}, "
-            f"{len(p.point)} labels, overlap {p.overlap:.2f}, colour = {color_by}")
-    cv2.putText(bgr, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
-                cv2.LINE_AA)
+    # Two short lines, so long shard or image names stay inside the left panel.
+    lines = (f"pair {pair}: {p.image_name or f'frame {p.frame}'}",
+             f"fragment {p.fragment}, {len(p.point)} labels, overlap {p.overlap:.2f}, "
+             f"colour = {color_by}")
+    for k, text in enumerate(lines):
+        cv2.putText(bgr, text, (8, 20 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(bgr, "fragment points (own colours)", (w + 16, 20), cv2.FONT_HERSHEY_SIMPLEX,
                 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     out = Path(out)

@@ -1,0 +1,105 @@
+"""The sources ``--dataset`` names, each opened the same way (root, scene) -> Scene."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from p2data.config import DATASETS
+from p2data.datasets.base import Scene
+from p2data.errors import DatasetError
+
+__all__ = ["DATASETS", "find_scenes", "open_scene", "selected_sequences"]
+
+
+def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[str]]]]:
+    # Imported here so that a source's module is loaded only when it is used.
+    from p2data.datasets import sevenscenes, tum
+
+    def seven(root, scene, calibration):
+        return sevenscenes.open_scene(root, scene, calibration)
+
+    def tum_open(root, scene, calibration):
+        return tum.TumScene(root, scene)
+
+    out = {"7scenes": (seven, sevenscenes.find_scenes), "tum": (tum_open, tum.find_scenes)}
+    try:
+        from p2data.datasets import twelvescenes
+        out["12scenes"] = (lambda r, s, c: twelvescenes.open_scene(r, s, c),
+                           twelvescenes.find_scenes)
+    except ImportError:  # pragma: no cover - the module ships with the package
+        pass
+    try:
+        from p2data.datasets import scannet
+        out["scannet"] = (lambda r, s, c: scannet.open_scene(r, s), scannet.find_scenes)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from p2data.datasets import folder
+        out["folder"] = (lambda r, s, c: folder.open_scene(r, s), folder.find_scenes)
+    except ImportError:  # pragma: no cover
+        pass
+    return out
+
+
+def _opener(dataset: str):
+    if dataset not in DATASETS:
+        raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {dataset!r}")
+    table = _openers()
+    if dataset not in table:
+        raise ValueError(f"the {dataset} reader is not available in this p2data")
+    return table[dataset]
+
+
+def open_scene(dataset: str, root: str | Path, scene: str,
+               calibration: str = "registered") -> Scene:
+    """Open ``scene`` of source ``dataset`` under ``root``.
+
+    Raises:
+        DatasetError: the scene is not there or not in the source's layout (the message
+            says which files were expected).
+    """
+    return _opener(dataset)[0](Path(root), scene, calibration)
+
+
+def find_scenes(dataset: str, root: str | Path) -> list[str]:
+    """Names of the scenes of ``dataset`` under ``root``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(root, "missing_root", "dataset root does not exist",
+                           "pass --root (or set P2DATA_7SCENES_ROOT for 7-Scenes)")
+    return _opener(dataset)[1](root)
+
+
+def selected_sequences(scene: Scene, split: str, sequences: tuple[str, ...] = ()
+                       ) -> list[tuple[str, str]]:
+    """(sequence, split) of everything to build, in split order.
+
+    Args:
+        split: ``train``, ``test`` or ``all``.
+        sequences: restrict to these (empty: every sequence of the split).
+
+    Raises:
+        DatasetError: ``sequences`` names one the split does not list, or the split lists
+            one that is not there (the message says to pass --sequences or fix the split).
+    """
+    if split == "all":
+        listed = [(s, scene.split_of(s)) for s in scene.split("all")]
+    else:
+        listed = [(s, split) for s in scene.split(split)]
+    names = [s for s, _ in listed]
+    unknown = [s for s in sequences if s not in names]
+    if unknown:
+        raise DatasetError(scene.describe(), "unknown_sequence",
+                           f"--sequences names {', '.join(unknown)}, which the {split} split "
+                           f"does not list (it lists {', '.join(names) or 'nothing'})",
+                           "pass sequences of the split, or another --split")
+    chosen = [(s, w) for s, w in listed if not sequences or s in sequences]
+    for s, which in chosen:
+        if not scene.has_sequence(s) or not scene.frame_indices(s):
+            raise DatasetError(scene.sequence_path(s), "missing_sequence",
+                               f"{s} is listed in the {which} split but has no frames",
+                               "pass --sequences to build the others, restore it from the "
+                               "original download, or fix the split file")
+    return chosen
+
