@@ -17,6 +17,7 @@ Pure functions on bytes and arrays: the sequence reader composes them.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from importlib import resources
@@ -25,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from p2data.errors import DatasetError
+from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import quaternion_to_rotation, slerp
 
 #: Largest colour-depth time difference accepted by the association (s).
@@ -246,7 +247,7 @@ class TumSequence:
         T = interpolate_pose(self.groundtruth, self.timestamp(index))
         if T is None:
             gt = self.groundtruth.timestamps
-            raise DatasetError(self.folder / "groundtruth.txt", "pose_outside_groundtruth",
+            raise UnusableFrame(self.folder / "groundtruth.txt", "pose_outside_groundtruth",
                                f"frame {self.image_name(index)} at {self.timestamp(index):.6f} s "
                                f"is outside the ground truth ({gt[0]:.6f} - {gt[-1]:.6f} s)",
                                "it has no pose; it is left out")
@@ -260,7 +261,7 @@ class TumSequence:
         """
         j = int(self.depth_index[index])
         if j < 0:
-            raise DatasetError(self.folder / "depth.txt", "no_depth_match",
+            raise UnusableFrame(self.folder / "depth.txt", "no_depth_match",
                                f"no depth frame within {self.manifest['max_association_dt_s']}"
                                f" s of {self.image_name(index)}", "it is left out")
         return self.depth.names[j]
@@ -299,3 +300,125 @@ class TumSequence:
             depth = cv2.remap(depth, *self._maps, cv2.INTER_NEAREST,
                               borderMode=cv2.BORDER_CONSTANT)
         return color, depth, cbytes + dbytes
+
+
+def find_scenes(root: str | Path) -> list[str]:
+    """Sequence folders under ``root`` (folders holding an ``rgb.txt``)."""
+    root = Path(root)
+    return sorted(p.name for p in root.iterdir() if (p / "rgb.txt").is_file()) \
+        if root.is_dir() else []
+
+
+class TumScene:
+    """A TUM RGB-D sequence folder as a :class:`~p2data.datasets.base.Scene`.
+
+    The scene is the sequence folder (``<root>/rgbd_dataset_freiburg1_xyz``) and holds one
+    sequence of the same name. The benchmark has no train/test split: ``split("all")``
+    gives the sequence, ``train`` / ``test`` are refused with what to pass instead.
+    Depth is registered to colour by the benchmark, so one (undistorted, pinhole) K serves
+    both cameras and the calibration name only records that.
+    """
+
+    dataset = "tum"
+    split_names = ("all",)
+
+    def __init__(self, root: str | Path, scene: str, manifest: dict | None = None) -> None:
+        root = Path(root)
+        folder = root / scene
+        if not folder.is_dir():
+            found = find_scenes(root)
+            raise DatasetError(folder, "missing_scene", "no such TUM RGB-D sequence folder "
+                               f"(found: {', '.join(found) or 'none'})",
+                               "pass --root (the folder holding the sequence folders) and "
+                               "--scene (e.g. rgbd_dataset_freiburg1_xyz)")
+        self.seq = TumSequence(folder, manifest)
+        self.scene = scene
+        self.height, self.width = self.seq.height, self.seq.width
+        self.camera = next(n for n in self.seq.manifest["cameras"] if f"_{n}_" in f"_{scene}_")
+
+    def describe(self) -> str:
+        return str(self.seq.folder)
+
+    def known_scene(self) -> bool:
+        return True
+
+    def expected_split(self, which: str) -> list[str] | None:
+        return None
+
+    def split(self, which: str) -> list[str]:
+        if which == "all":
+            return [self.scene]
+        if which not in ("train", "test"):
+            raise ValueError(f"split must be train, test or all, got {which!r}")
+        raise DatasetError(self.seq.folder, "no_split",
+                           f"TUM RGB-D has no official {which} split",
+                           "pass --split all (and --sequences to choose)")
+
+    def split_of(self, sequence: str) -> str:
+        return "all"
+
+    def sequence_path(self, sequence: str) -> str:
+        return str(self.seq.folder)
+
+    def has_sequence(self, sequence: str) -> bool:
+        return sequence == self.scene
+
+    def _check_sequence(self, sequence: str) -> None:
+        if sequence != self.scene:
+            raise DatasetError(self.seq.folder, "missing_sequence",
+                               f"{sequence} is not a sequence of this TUM scene",
+                               f"its only sequence is {self.scene}")
+
+    def frame_indices(self, sequence: str) -> list[int]:
+        self._check_sequence(sequence)
+        return list(range(len(self.seq)))
+
+    def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
+        self._check_sequence(sequence)
+        out = {}
+        for i in range(len(self.seq)):
+            names = [self.seq.image_name(i)]
+            if self.seq.depth_index[i] >= 0:
+                names.append(self.seq.depth_name(i))
+            missing = [str(self.seq.folder / n) for n in names
+                       if not (self.seq.folder / n).is_file()]
+            if missing:
+                out[i] = missing
+        return out
+
+    def expected_frames(self, sequence: str) -> int | None:
+        known = self.seq.manifest.get("sequences", {}).get(sequence)
+        return int(known["color_frames"]) if known else None
+
+    def split_digest(self) -> bytes:
+        return b""
+
+    def calibration_dict(self) -> dict:
+        return {"name": f"tum-{self.camera}", "K_depth": self.seq.K.tolist(),
+                "K_color": self.seq.K.tolist(), "T_color_depth": np.eye(4).tolist(),
+                "registered": False, "registered_by": "the benchmark",
+                "distortion_removed_k1_k2_p1_p2_k3": self.seq.distortion.tolist()}
+
+    def read_frame(self, sequence: str, index: int):
+        """One frame: undistorted colour and depth, the interpolated colour-camera pose.
+
+        Raises:
+            DatasetError: pose outside the ground truth, no depth within 0.02 s, a missing
+                or corrupt image, or depth without a valid pixel (recorded skips).
+        """
+        from p2data.datasets.base import Frame
+
+        self._check_sequence(sequence)
+        T_world_color = self.seq.pose(index)
+        color, depth, raw = self.seq.read_images(index)
+        if not (depth > 0).any():
+            raise DatasetError(self.seq.folder / self.seq.depth_name(index),
+                               "all_invalid_depth", "depth has no valid pixel", "it is left out")
+        K = self.seq.K
+        return Frame(
+            scene=self.scene, sequence=sequence, frame_index=index, color=color,
+            depth_m=depth, K_depth=K.copy(), K_color=K.copy(),
+            T_world_depth=T_world_color, T_world_color=T_world_color.copy(),
+            T_color_depth=np.eye(4), calibration=f"tum-{self.camera}", registered=False,
+            source_sha256=hashlib.sha256(raw + T_world_color.tobytes()).hexdigest(),
+            image_name=self.seq.image_name(index), timestamp_s=self.seq.timestamp(index))
