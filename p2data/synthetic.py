@@ -333,7 +333,8 @@ class RenderedFrame:
 def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_depth: np.ndarray,
                  K_depth: np.ndarray, K_color: np.ndarray, T_color_depth: np.ndarray,
                  rng: np.random.Generator, height: int = 480, width: int = 640,
-                 noise_sigma_m: float = 0.0) -> RenderedFrame:
+                 noise_sigma_m: float = 0.0,
+                 color_hw: tuple[int, int] | None = None) -> RenderedFrame:
     """Render the depth camera and the colour camera beside it.
 
     Args:
@@ -342,11 +343,13 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
         K_depth, K_color: (3, 3) intrinsics.
         T_color_depth: (4, 4) depth-to-colour extrinsics (the Kinect calibration).
         rng: randomness of the depth sensor model.
+        height, width: depth image size; color_hw: colour image size (default the same).
     """
+    ch, cw = color_hw or (height, width)
     T_world_color = T_world_depth @ invert_rigid(T_color_depth)
     d = render(rc, K_depth, T_world_depth, height, width)
     depth_mm = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m)
-    c = render(rc, K_color, T_world_color, height, width)
+    c = render(rc, K_color, T_world_color, ch, cw)
     rgb = shade(scene, c.points_world.reshape(-1, 3), c.triangle_ids.reshape(-1),
-                c.normals_world.reshape(-1, 3)).reshape(height, width, 3)
+                c.normals_world.reshape(-1, 3)).reshape(ch, cw, 3)
     return RenderedFrame(rgb, depth_mm, T_world_depth, T_world_color)

@@ -42,7 +42,10 @@ def judge_shard(shard: Path, scene_dir: Path,
     out = {"dist_m": [], "reproj_px": [], "occluded": []}
     for i in range(len(r) if max_pairs is None else min(max_pairs, len(r))):
         p = r[i]
-        T_true = np.array(info["sequences"][seq]["T_world_color"][p.frame])
+        truth = info["sequences"][seq]
+        # Frame numbers of layouts that number frames across sequences (12-Scenes).
+        k = truth["frame_numbers"].index(p.frame) if "frame_numbers" in truth else p.frame
+        T_true = np.array(truth["T_world_color"][k])
         pts_world = transform_points(p.T_world_fragment, p.points[p.point].astype(np.float64))
         pts_cam = transform_points(invert_rigid(T_true), pts_world)
         uv_true, z = project_points(pts_cam, K_true)

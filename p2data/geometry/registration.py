@@ -20,8 +20,13 @@ def register_depth(
 
     Each valid depth pixel is back-projected, moved into the target camera and splatted
     onto the nearest target pixel; where several land on one pixel the nearest surface wins.
-    Target pixels that receive nothing stay 0 (invalid): no hole filling, so no depth is
-    smeared across depth discontinuities.
+    When the target samples more finely than the source (target focal > source focal, e.g.
+    12-Scenes' and ScanNet's 1296x968 colour beside 640x480 depth), a source pixel covers
+    a square of ``f_target / f_source`` target pixels: it is splatted onto every target pixel
+    whose centre lies in that square, so the registered depth has no holes between
+    neighbouring source pixels. Target pixels that receive nothing stay 0 (invalid): no
+    hole filling beyond one source pixel's footprint, so no depth is smeared across depth
+    discontinuities.
 
     Args:
         depth_m: (H, W) float depth of the source camera in metres, 0 = invalid.
@@ -42,11 +47,22 @@ def register_depth(
     if len(points_depth):
         points_target = transform_points(T_target_depth, points_depth)
         uv, z = project_points(points_target, K_target)
-        col = np.rint(uv[:, 0])
-        row = np.rint(uv[:, 1])
-        ok = (z > 0) & (col >= 0) & (col < w_t) & (row >= 0) & (row < h_t)
-        idx = row[ok].astype(np.int64) * w_t + col[ok].astype(np.int64)
-        z = z[ok]
+        ratio = max(K_target[0, 0] / K_depth[0, 0], K_target[1, 1] / K_depth[1, 1])
+        if ratio <= 1.0:
+            offsets, half = [(0, 0)], None
+        else:
+            half, n = ratio / 2, int(np.ceil(ratio / 2))
+            offsets = [(dy, dx) for dy in range(-n, n + 1) for dx in range(-n, n + 1)]
+        parts_idx, parts_z = [], []
+        for dy, dx in offsets:
+            col = np.rint(uv[:, 0]) + dx
+            row = np.rint(uv[:, 1]) + dy
+            ok = (z > 0) & (col >= 0) & (col < w_t) & (row >= 0) & (row < h_t)
+            if half is not None:
+                ok &= (np.abs(col - uv[:, 0]) <= half) & (np.abs(row - uv[:, 1]) <= half)
+            parts_idx.append(row[ok].astype(np.int64) * w_t + col[ok].astype(np.int64))
+            parts_z.append(z[ok])
+        idx, z = np.concatenate(parts_idx), np.concatenate(parts_z)
         # z-buffer: scatter, then re-scatter the points nearer than their pixel's winner
         # until none is left. Same result as np.minimum.at, several times faster since few
         # points share a pixel.

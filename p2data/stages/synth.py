@@ -1,15 +1,24 @@
-"""`p2data synth`: write a synthetic scene in the exact 7-Scenes layout.
+"""`p2data synth`: write a synthetic scene in the exact layout of a source.
 
-Output (``<out>/<scene>/``)::
+``--layout 7scenes`` (default; ``<out>/<scene>/``)::
 
     seq-01/frame-000000.color.png   RGB from the 525 colour camera
     seq-01/frame-000000.depth.png   uint16 mm from the 585 depth camera (0 / 65535 invalid)
     seq-01/frame-000000.pose.txt    depth camera-to-world, tab separated, CRLF
     TrainSplit.txt, TestSplit.txt   "sequenceN" lines, CRLF
-    mesh.ply                        ground-truth mesh (world frame)
-    synth.json                      config, calibration and the true poses of both cameras
 
-The scene is first written to a temporary sibling folder and renamed when complete, so an
+``--layout 12scenes`` (one room ``<out>/<scene>/``): ``info.txt``, ``split.txt`` (the test
+sequence first) and ``data/frame-XXXXXX.{color.jpg,depth.png,pose.txt}`` numbered across
+sequences, 1296x968 colour with its own K beside 640x480 depth.
+``--layout scannet`` / ``scannet-sens``: one scan per sequence, ``<out>/<scene>_NN/``, with
+the exported ``color/ depth/ pose/ intrinsic/`` folders or one ``<scene>_NN.sens``.
+
+Every layout adds ``mesh.ply`` (ground-truth mesh, world frame) and ``synth.json`` (config,
+calibration, the true poses of both cameras and the frame numbers) beside the data. As in
+the real files, 12-Scenes and ScanNet extrinsics are identity (one centre, two sizes and
+intrinsics).
+
+A scene is first written to a temporary sibling folder and renamed when complete, so an
 interrupted run never leaves a half scene under the final name.
 """
 
@@ -19,6 +28,8 @@ import json
 import logging
 import shutil
 import tempfile
+import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -29,7 +40,9 @@ from tqdm import tqdm
 import p2data
 from p2data.config import SynthConfig
 from p2data.datasets.manifest import load_manifest, sequence_name
+from p2data.datasets.scannet import SensHeader, write_sens
 from p2data.datasets.sevenscenes import SYNTH_INFO
+from p2data.geometry.camera import intrinsics_matrix
 from p2data.synthetic import build_scene, render_frame, trajectory
 
 log = logging.getLogger(__name__)
@@ -45,6 +58,195 @@ def _write_png(path: Path, img: np.ndarray) -> None:
         raise OSError(f"{path}: OpenCV could not write the image (disk full or read-only?)")
 
 
+@dataclass(frozen=True)
+class CameraPair:
+    """The simulated sensor: depth and colour cameras and the extrinsic between them."""
+
+    K_depth: np.ndarray
+    depth_hw: tuple[int, int]
+    K_color: np.ndarray
+    color_hw: tuple[int, int]
+    T_color_depth: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"K_depth": self.K_depth.tolist(), "K_color": self.K_color.tolist(),
+                "T_color_depth": self.T_color_depth.tolist(),
+                "depth_size_hw": list(self.depth_hw), "color_size_hw": list(self.color_hw)}
+
+
+def camera_pair(layout: str) -> CameraPair:
+    """The camera pair of a layout (12-Scenes' and ScanNet's sizes and intrinsics)."""
+    if layout == "7scenes":
+        m = load_manifest()
+        cal = m.calibration("registered")
+        hw = (m.height, m.width)
+        return CameraPair(cal.K_depth, hw, cal.K_color, hw, cal.T_color_depth)
+    if layout == "12scenes":
+        return CameraPair(intrinsics_matrix(572.0, 572.0, 320.0, 240.0), (480, 640),
+                          intrinsics_matrix(1158.3, 1153.53, 649.0, 483.5), (968, 1296),
+                          np.eye(4))
+    return CameraPair(intrinsics_matrix(577.59, 577.59, 318.9, 239.0), (480, 640),
+                      intrinsics_matrix(1170.19, 1170.19, 647.75, 483.75), (968, 1296),
+                      np.eye(4))
+
+
+def _matrix_text(T: np.ndarray) -> str:
+    return "\n".join(" ".join(f"{x:.9g}" for x in row) for row in np.asarray(T)) + "\n"
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if not ok:
+        raise OSError("OpenCV could not encode a JPEG")
+    return buf.tobytes()
+
+
+def _png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError("OpenCV could not encode a PNG")
+    return buf.tobytes()
+
+
+class _Writer:
+    """Writes the frames of one layout into a temporary folder; ``folders()`` are the
+    finished scene folders (relative names) to move into place."""
+
+    def __init__(self, tmp: Path, cfg: SynthConfig, cams: CameraPair) -> None:
+        self.tmp, self.cfg, self.cams = tmp, cfg, cams
+
+    def frame(self, seq: str, i: int, f, number: int) -> None:
+        raise NotImplementedError
+
+    def end_sequence(self, seq: str) -> None:
+        pass
+
+    def finish(self, order: list[str], n_train: int) -> list[str]:
+        raise NotImplementedError
+
+
+class _SevenScenes(_Writer):
+    def frame(self, seq, i, f, number):
+        d = self.tmp / self.cfg.scene / seq
+        d.mkdir(parents=True, exist_ok=True)
+        name = d / f"frame-{number:06d}"
+        _write_png(name.with_suffix(".color.png"), cv2.cvtColor(f.color_rgb, cv2.COLOR_RGB2BGR))
+        _write_png(name.with_suffix(".depth.png"), f.depth_mm)
+        name.with_suffix(".pose.txt").write_bytes(format_pose(f.T_world_depth).encode())
+
+    def finish(self, order, n_train):
+        d = self.tmp / self.cfg.scene
+        for split, sel in (("Train", order[:n_train]), ("Test", order[n_train:])):
+            text = "".join(f"sequence{int(n[4:])}\r\n" for n in sel)
+            (d / f"{split}Split.txt").write_bytes(text.encode())
+        return [self.cfg.scene]
+
+
+class _TwelveScenes(_Writer):
+    """One room; the test sequence is written first (12-Scenes' split.txt convention)."""
+
+    def frame(self, seq, i, f, number):
+        d = self.tmp / self.cfg.scene / "data"
+        d.mkdir(parents=True, exist_ok=True)
+        name = d / f"frame-{number:06d}"
+        name.with_suffix(".color.jpg").write_bytes(_jpeg(f.color_rgb))
+        _write_png(name.with_suffix(".depth.png"), f.depth_mm)
+        name.with_suffix(".pose.txt").write_text(_matrix_text(f.T_world_depth))
+
+    def finish(self, order, n_train):
+        d = self.tmp / self.cfg.scene
+        c, frames = self.cams, self.cfg.frames
+        lines = [f"sequence{k} [frames={frames}]  [start={k * frames} ; end={(k + 1) * frames - 1}]"
+                 for k in range(len(order))]
+        (d / "split.txt").write_text("\n".join(lines) + "\n")
+        K4 = {n: np.eye(4) for n in ("c", "d")}
+        K4["c"][:3, :3], K4["d"][:3, :3] = c.K_color, c.K_depth
+        flat = {n: " ".join(f"{x:g}" for x in m.reshape(-1)) for n, m in
+                {"Kc": K4["c"], "Kd": K4["d"], "Ec": c.T_color_depth, "Ed": np.eye(4)}.items()}
+        (d / "info.txt").write_text(
+            "m_versionNumber = 4\nm_sensorName = p2data.synth\n"
+            f"m_colorWidth = {c.color_hw[1]}\nm_colorHeight = {c.color_hw[0]}\n"
+            f"m_depthWidth = {c.depth_hw[1]}\nm_depthHeight = {c.depth_hw[0]}\n"
+            "m_depthShift = 1000\n"
+            f"m_calibrationColorIntrinsic = {flat['Kc']}\n"
+            f"m_calibrationColorExtrinsic = {flat['Ec']}\n"
+            f"m_calibrationDepthIntrinsic = {flat['Kd']}\n"
+            f"m_calibrationDepthExtrinsic = {flat['Ed']}\n"
+            f"m_frames.size = {frames * len(order)}\n")
+        return [self.cfg.scene]
+
+
+class _ScanNet(_Writer):
+    """One scan per sequence: ``<scene>_NN`` (exported folders, or a .sens file)."""
+
+    def __init__(self, tmp, cfg, cams, sens: bool) -> None:
+        super().__init__(tmp, cfg, cams)
+        self.sens, self.frames = sens, {}
+
+    def scan(self, seq: str) -> str:
+        return f"{self.cfg.scene}_{int(seq[4:]) - 1:02d}"
+
+    def frame(self, seq, i, f, number):
+        d = self.tmp / self.scan(seq)
+        if self.sens:
+            t_us = int(1_000_000 * (1000 + number / 30))
+            self.frames.setdefault(seq, []).append(
+                (f.T_world_depth, t_us, t_us, _jpeg(f.color_rgb),
+                 zlib.compress(f.depth_mm.astype("<u2").tobytes())))
+            return
+        for sub in ("color", "depth", "pose"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        (d / "color" / f"{number}.jpg").write_bytes(_jpeg(f.color_rgb))
+        _write_png(d / "depth" / f"{number}.png", f.depth_mm)
+        (d / "pose" / f"{number}.txt").write_text(_matrix_text(f.T_world_depth))
+
+    def end_sequence(self, seq):
+        c, d = self.cams, self.tmp / self.scan(seq)
+        d.mkdir(parents=True, exist_ok=True)
+        K4 = {n: np.eye(4) for n in ("c", "d")}
+        K4["c"][:3, :3], K4["d"][:3, :3] = c.K_color, c.K_depth
+        if self.sens:
+            header = SensHeader("p2data.synth", c.K_color, c.T_color_depth, c.K_depth, np.eye(4),
+                                2, 1, c.color_hw, c.depth_hw, 1000.0, len(self.frames[seq]))
+            write_sens(d / f"{self.scan(seq)}.sens", header, self.frames.pop(seq))
+            return
+        (d / "intrinsic").mkdir(exist_ok=True)
+        for name, m in (("intrinsic_color", K4["c"]), ("intrinsic_depth", K4["d"]),
+                        ("extrinsic_color", c.T_color_depth), ("extrinsic_depth", np.eye(4))):
+            (d / "intrinsic" / f"{name}.txt").write_text(_matrix_text(m))
+
+    def finish(self, order, n_train):
+        return [self.scan(s) for s in order]
+
+
+def _writer(tmp: Path, cfg: SynthConfig, cams: CameraPair) -> _Writer:
+    if cfg.layout == "7scenes":
+        return _SevenScenes(tmp, cfg, cams)
+    if cfg.layout == "12scenes":
+        return _TwelveScenes(tmp, cfg, cams)
+    return _ScanNet(tmp, cfg, cams, sens=cfg.layout == "scannet-sens")
+
+
+def _existing(final: Path, record: dict, cfg: SynthConfig) -> bool:
+    """Whether ``final`` already holds this scene (FileExistsError when another one)."""
+    if not final.exists():
+        return False
+    try:
+        old = json.loads((final / SYNTH_INFO).read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        old = None
+    if old == record and not cfg.overwrite:
+        log.info("%s already holds this synthetic scene; nothing to do", final)
+        return True
+    if not cfg.overwrite:
+        raise FileExistsError(
+            f"{final}: exists and was not made with this config; pass --overwrite to "
+            "replace it or choose another --out/--scene"
+        )
+    return False
+
+
 def synth_scene(cfg: SynthConfig) -> list[Path]:
     """Generate the scene described by ``cfg``.
 
@@ -52,29 +254,17 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     config needs ``overwrite=True``.
 
     Returns:
-        Every file of the scene, sorted.
+        Every file written (of every scene folder of the layout), sorted.
 
     Raises:
         FileExistsError: the scene exists with another config and ``overwrite`` is False.
     """
     out = Path(cfg.out_dir)
-    final = out / cfg.scene
     record = {k: v for k, v in cfg.to_dict().items() if k not in ("out_dir", "overwrite")}
-    if final.exists():
-        try:
-            old = json.loads((final / SYNTH_INFO).read_text())["config"]
-        except (OSError, ValueError, KeyError):
-            old = None
-        if old == record and not cfg.overwrite:
-            log.info("%s already holds this synthetic scene; nothing to do", final)
-            return sorted(p for p in final.rglob("*") if p.is_file())
-        if not cfg.overwrite:
-            raise FileExistsError(
-                f"{final}: exists and was not made with this config; pass --overwrite to "
-                "replace it or choose another --out/--scene"
-            )
-    manifest = load_manifest()
-    cal = manifest.calibration("registered")
+    names = _folder_names(cfg)
+    if all(_existing(out / n, record, cfg) for n in names):
+        return sorted(p for n in names for p in (out / n).rglob("*") if p.is_file())
+    cams = camera_pair(cfg.layout)
     rng = np.random.default_rng(cfg.seed)
     scene = build_scene(rng, n_objects=cfg.n_objects, n_clutter=cfg.n_clutter)
     rc = scene.raycasting_scene()
@@ -83,56 +273,79 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     try:
         n_train = cfg.sequences - cfg.test_sequences
         seq_names = [sequence_name(i + 1) for i in range(cfg.sequences)]
+        # 12-Scenes lists its test sequence first; frame numbers run across sequences.
+        order = seq_names[n_train:] + seq_names[:n_train] if cfg.layout == "12scenes" \
+            else seq_names
+        writer = _writer(tmp, cfg, cams)
         start = rng.uniform(0, 2 * np.pi)
         sequences = {}
         for s, seq in enumerate(seq_names):
             # Neighbouring start angles so sequences see overlapping parts of the room.
             poses = trajectory(scene, np.random.default_rng([cfg.seed, s]), cfg.frames,
                                start + 0.5 * s, step_m=cfg.step_m)
-            (tmp / seq).mkdir()
+            base = order.index(seq) * cfg.frames if cfg.layout == "12scenes" else 0
             T_world_color = []
             for i in tqdm(range(cfg.frames), desc=f"synth {cfg.scene}/{seq}", leave=False,
                           disable=None):
-                f = render_frame(scene, rc, poses[i], cal.K_depth, cal.K_color,
-                                 cal.T_color_depth, np.random.default_rng([cfg.seed, s, i]),
-                                 manifest.height, manifest.width, cfg.depth_noise_sigma_m)
-                name = tmp / seq / f"frame-{i:06d}"
-                _write_png(name.with_suffix(".color.png"),
-                           cv2.cvtColor(f.color_rgb, cv2.COLOR_RGB2BGR))
-                _write_png(name.with_suffix(".depth.png"), f.depth_mm)
-                name.with_suffix(".pose.txt").write_bytes(format_pose(poses[i]).encode())
+                f = render_frame(scene, rc, poses[i], cams.K_depth, cams.K_color,
+                                 cams.T_color_depth, np.random.default_rng([cfg.seed, s, i]),
+                                 *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw)
+                writer.frame(seq, i, f, base + i)
                 T_world_color.append(f.T_world_color.tolist())
+            writer.end_sequence(seq)
             sequences[seq] = {
                 "split": "train" if s < n_train else "test",
+                "frame_numbers": list(range(base, base + cfg.frames)),
                 "T_world_depth": poses.tolist(),
                 "T_world_color": T_world_color,
             }
-        for split, sel in (("Train", seq_names[:n_train]), ("Test", seq_names[n_train:])):
-            text = "".join(f"sequence{int(n[4:])}\r\n" for n in sel)
-            (tmp / f"{split}Split.txt").write_bytes(text.encode())
-        mesh_ok = o3d.io.write_triangle_mesh(str(tmp / "mesh.ply"), scene.to_legacy_mesh(),
+        folders = writer.finish(order, n_train)
+        if cfg.layout == "12scenes":
+            # split.txt's sequenceK is what the reader calls seq-0K.
+            sequences = {sequence_name(k): sequences[name] for k, name in enumerate(order)}
+        _write_truth(tmp, folders, cfg, record, cams, scene, sequences)
+        for n in folders:
+            if (out / n).exists():
+                shutil.rmtree(out / n)
+            (tmp / n).rename(out / n)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    log.info("wrote synthetic scene %s in the %s layout (%d sequences x %d frames)",
+             ", ".join(folders), cfg.layout, cfg.sequences, cfg.frames)
+    return sorted(p for n in folders for p in (out / n).rglob("*") if p.is_file())
+
+
+def _folder_names(cfg: SynthConfig) -> list[str]:
+    if cfg.layout in ("scannet", "scannet-sens"):
+        return [f"{cfg.scene}_{k:02d}" for k in range(cfg.sequences)]
+    return [cfg.scene]
+
+
+def _write_truth(tmp: Path, folders: list[str], cfg: SynthConfig, record: dict,
+                 cams: CameraPair, scene, sequences: dict) -> None:
+    """mesh.ply and synth.json in every scene folder (a scan holds its own sequence)."""
+    for n in folders:
+        d = tmp / n
+        mesh_ok = o3d.io.write_triangle_mesh(str(d / "mesh.ply"), scene.to_legacy_mesh(),
                                              write_ascii=False)
         if not mesh_ok:
-            raise OSError(f"{tmp / 'mesh.ply'}: open3d could not write the mesh")
+            raise OSError(f"{d / 'mesh.ply'}: open3d could not write the mesh")
+        if cfg.layout in ("scannet", "scannet-sens"):
+            seq = sequence_name(int(n.rsplit("_", 1)[1]) + 1)
+            seqs = {n: sequences[seq]}  # the reader names a scan's sequence after the scan
+        else:
+            seqs = sequences
         info = {
             "generator": "p2data.synth",
             "created_with": f"p2data {p2data.__version__}",
             "config": record,
+            "layout": cfg.layout,
             "frames_per_sequence": cfg.frames,
-            "image_size": {"width": manifest.width, "height": manifest.height},
-            "calibration": cal.to_dict(),
+            "image_size": {"width": cams.color_hw[1], "height": cams.color_hw[0]},
+            "calibration": cams.to_dict(),
             "depth_invalid": {"no_return": 0, "beyond_range": 65535},
             "room_size_m": scene.room_size_m.tolist(),
             "mesh": "mesh.ply",
-            "sequences": sequences,
+            "sequences": seqs,
         }
-        (tmp / SYNTH_INFO).write_text(json.dumps(info, indent=1))
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    log.info("wrote synthetic scene %s (%d sequences x %d frames)", final, cfg.sequences,
-             cfg.frames)
-    return sorted(p for p in final.rglob("*") if p.is_file())
+        (d / SYNTH_INFO).write_text(json.dumps(info, indent=1))
