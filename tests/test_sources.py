@@ -135,6 +135,9 @@ def test_tum_cli_build_and_verify(tmp_path):
     assert r.exit_code == 0 and "source tum" in r.output and "v1.1" in r.output
     r = CliRunner().invoke(main, ["build-pairs", "--dataset", "tum", "--scene", TUM])
     assert r.exit_code == 2 and "needs --root" in r.output
+    r = CliRunner().invoke(main, ["check-dataset", "--dataset", "tum", "--root", str(TUM_ROOT)])
+    assert r.exit_code == 0, r.output
+    assert f"tum scene {TUM}" in r.output and "result: OK" in r.output
 
 
 # ---------------------------------------------------------------------------------------
@@ -186,6 +189,9 @@ def test_12scenes_bad_inputs(twelve_root, tmp_path):
         open_scene("12scenes", root, "room")
     with pytest.raises(DatasetError, match="not a 12-Scenes room.*info.txt, split.txt"):
         open_scene("12scenes", root, "nowhere")
+    rep = check_dataset(CheckDatasetConfig(root=twelve_root, dataset="12scenes"))
+    assert rep.ok and [q.sequence for q in rep.scenes[0].sequences] == ["seq-01", "seq-00"]
+    assert all(q.frames_ok == q.frames_expected == 5 for q in rep.scenes[0].sequences)
 
 
 def test_info_extrinsics_compose_as_world_to_camera(twelve_root, tmp_path):

@@ -11,9 +11,10 @@ the source's own order (its number in 7-Scenes / 12-Scenes / ScanNet, its line i
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -128,7 +129,12 @@ class Scene(Protocol):
         """Frames whose files are not all there: index -> paths of the missing files."""
 
     def expected_frames(self, sequence: str) -> int | None:
-        """Frames the sequence should have (None: unknown)."""
+        """Frames the sequence should have (None: unknown), numbered from
+        ``first_frame(sequence)`` on."""
+
+    def first_frame(self, sequence: str) -> int:
+        """Number of the sequence's first frame (0 unless the source numbers frames across
+        sequences, as 12-Scenes does)."""
 
     def read_frame(self, sequence: str, index: int) -> Frame:
         """Read, check and calibrate one frame (DatasetError on bad input)."""
@@ -144,6 +150,18 @@ class Scene(Protocol):
 
     def expected_split(self, which: str) -> list[str] | None:
         """The split as the source publishes it for this scene (None: not known)."""
+
+
+def missing_files(indices: Iterable[int], paths_of: Callable[[int], Iterable[Path]]
+                  ) -> dict[int, list[str]]:
+    """For :meth:`Scene.incomplete_frames`: index -> the paths of ``paths_of(index)`` that
+    are not files, for the frames that miss any."""
+    out = {}
+    for i in indices:
+        missing = [str(p) for p in paths_of(i) if not Path(p).is_file()]
+        if missing:
+            out[i] = missing
+    return out
 
 
 def read_frames(scene: Scene, sequence: str, indices: Iterable[int],

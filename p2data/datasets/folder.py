@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from p2data.datasets.base import NO_SPLIT, Frame
+from p2data.datasets.base import NO_SPLIT, Frame, missing_files
 from p2data.datasets.sevenscenes import decode_png
 from p2data.datasets.twelvescenes import decode_jpeg
 from p2data.errors import DatasetError
@@ -233,13 +233,11 @@ class FolderScene:
         return self._seq_dir(sequence) / self.patterns[kind].format(index=index)
 
     def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
-        out = {}
-        for i in self.frame_indices(sequence):
-            missing = [str(p) for k in ("depth", "pose")
-                       if not (p := self._path(sequence, k, i)).is_file()]
-            if missing:
-                out[i] = missing
-        return out
+        return missing_files(self.frame_indices(sequence),
+                             lambda i: [self._path(sequence, k, i) for k in ("depth", "pose")])
+
+    def first_frame(self, sequence: str) -> int:
+        return 0
 
     def expected_frames(self, sequence: str) -> int | None:
         return None

@@ -14,41 +14,23 @@ __all__ = ["DATASETS", "find_scenes", "open_scene", "selected_sequences"]
 
 def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[str]]]]:
     # Imported here so that a source's module is loaded only when it is used.
-    from p2data.datasets import sevenscenes, tum
+    from p2data.datasets import folder, scannet, sevenscenes, tum, twelvescenes
 
-    def seven(root, scene, calibration):
-        return sevenscenes.open_scene(root, scene, calibration)
-
-    def tum_open(root, scene, calibration):
-        return tum.TumScene(root, scene)
-
-    out = {"7scenes": (seven, sevenscenes.find_scenes), "tum": (tum_open, tum.find_scenes)}
-    try:
-        from p2data.datasets import twelvescenes
-        out["12scenes"] = (lambda r, s, c: twelvescenes.open_scene(r, s, c),
-                           twelvescenes.find_scenes)
-    except ImportError:  # pragma: no cover - the module ships with the package
-        pass
-    try:
-        from p2data.datasets import scannet
-        out["scannet"] = (lambda r, s, c: scannet.open_scene(r, s), scannet.find_scenes)
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from p2data.datasets import folder
-        out["folder"] = (lambda r, s, c: folder.open_scene(r, s), folder.find_scenes)
-    except ImportError:  # pragma: no cover
-        pass
-    return out
+    return {
+        "7scenes": (sevenscenes.open_scene, sevenscenes.find_scenes),
+        "tum": (lambda root, scene, calibration: tum.TumScene(root, scene), tum.find_scenes),
+        "12scenes": (twelvescenes.open_scene, twelvescenes.find_scenes),
+        "scannet": (lambda root, scene, calibration: scannet.open_scene(root, scene),
+                    scannet.find_scenes),
+        "folder": (lambda root, scene, calibration: folder.open_scene(root, scene),
+                   folder.find_scenes),
+    }
 
 
 def _opener(dataset: str):
     if dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {dataset!r}")
-    table = _openers()
-    if dataset not in table:
-        raise ValueError(f"the {dataset} reader is not available in this p2data")
-    return table[dataset]
+    return _openers()[dataset]
 
 
 def open_scene(dataset: str, root: str | Path, scene: str,

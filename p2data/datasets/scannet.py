@@ -43,7 +43,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from p2data.datasets.base import Frame
+from p2data.datasets.base import Frame, missing_files
 from p2data.datasets.sevenscenes import decode_png
 from p2data.datasets.twelvescenes import decode_jpeg
 from p2data.errors import DatasetError, UnusableFrame
@@ -349,13 +349,11 @@ class ScanNetScene:
     def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
         if self.sens:
             return {}
-        out = {}
-        for i in self.frame_indices(sequence):
-            paths = [self.folder / "depth" / f"{i}.png", self.folder / "pose" / f"{i}.txt"]
-            missing = [str(p) for p in paths if not p.is_file()]
-            if missing:
-                out[i] = missing
-        return out
+        return missing_files(self.frame_indices(sequence), lambda i: [
+            self.folder / "depth" / f"{i}.png", self.folder / "pose" / f"{i}.txt"])
+
+    def first_frame(self, sequence: str) -> int:
+        return 0
 
     def expected_frames(self, sequence: str) -> int | None:
         return self.sens.header.frames if self.sens else None

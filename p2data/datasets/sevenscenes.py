@@ -266,6 +266,9 @@ class SevenScenesScene:
                 return which
         raise ValueError(f"{sequence} is in neither split file of {self.source.describe()}")
 
+    def first_frame(self, sequence: str) -> int:
+        return 0
+
     def expected_frames(self, sequence: str) -> int | None:
         """Frames a sequence should have: generator record, else manifest, else unknown."""
         synth = self.synth_info()

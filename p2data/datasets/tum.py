@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from p2data.datasets.base import Frame, missing_files
 from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import quaternion_to_rotation, slerp
 
@@ -375,20 +376,15 @@ class TumScene:
 
     def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
         self._check_sequence(sequence)
-        out = {}
-        for i in range(len(self.seq)):
-            names = [self.seq.image_name(i)]
-            if self.seq.depth_index[i] >= 0:
-                names.append(self.seq.depth_name(i))
-            missing = [str(self.seq.folder / n) for n in names
-                       if not (self.seq.folder / n).is_file()]
-            if missing:
-                out[i] = missing
-        return out
+        seq = self.seq
+        return missing_files(range(len(seq)), lambda i: [seq.folder / n for n in (
+            [seq.image_name(i)] + ([seq.depth_name(i)] if seq.depth_index[i] >= 0 else []))])
+
+    def first_frame(self, sequence: str) -> int:
+        return 0
 
     def expected_frames(self, sequence: str) -> int | None:
-        known = self.seq.manifest.get("sequences", {}).get(sequence)
-        return int(known["color_frames"]) if known else None
+        return None  # rgb.txt is the only record of the frames
 
     def split_digest(self) -> bytes:
         return b""
@@ -399,15 +395,13 @@ class TumScene:
                 "registered": False, "registered_by": "the benchmark",
                 "distortion_removed_k1_k2_p1_p2_k3": self.seq.distortion.tolist()}
 
-    def read_frame(self, sequence: str, index: int):
+    def read_frame(self, sequence: str, index: int) -> Frame:
         """One frame: undistorted colour and depth, the interpolated colour-camera pose.
 
         Raises:
             DatasetError: pose outside the ground truth, no depth within 0.02 s, a missing
                 or corrupt image, or depth without a valid pixel (recorded skips).
         """
-        from p2data.datasets.base import Frame
-
         self._check_sequence(sequence)
         T_world_color = self.seq.pose(index)
         color, depth, raw = self.seq.read_images(index)

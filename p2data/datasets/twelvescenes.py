@@ -243,6 +243,9 @@ class TwelveScenesScene:
                 for i in self.frame_indices(sequence)
                 if any(k not in self._files[i] for k in FRAME_KINDS)}
 
+    def first_frame(self, sequence: str) -> int:
+        return self._range(sequence)[1]
+
     def expected_frames(self, sequence: str) -> int | None:
         return self._range(sequence)[0]
 

@@ -111,8 +111,10 @@ def check_sequence(scene: Scene, sequence: str, split: str) -> SequenceReport:
             "(build-pairs needs --sequences without it, or a fixed split file)",
         ))
     if expected is not None:
-        rep.missing_frames = sorted(set(range(expected)) - set(present))
-        extra = sorted(set(present) - set(range(expected)))
+        first = scene.first_frame(sequence)
+        want = set(range(first, first + expected))
+        rep.missing_frames = sorted(want - set(present))
+        extra = sorted(set(present) - want)
         if extra:
             rep.problems.append(Problem(
                 scene.sequence_path(sequence), "unexpected_frames",
