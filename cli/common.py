@@ -10,6 +10,7 @@ import click
 
 from p2data.errors import DatasetError
 from p2data.schema import FormatVersionError
+from p2data.stages.locks import OutputLocked
 
 #: Exit code for bad input or usage (1 is "ran, found problems").
 EXIT_BAD_INPUT = 2
@@ -88,13 +89,15 @@ class MultiValueOption(click.Option):
 
 
 def fail_cleanly(f):
-    """Report DatasetError / FileExistsError / ValueError as one line and exit 2."""
+    """Report bad input (DatasetError, FileExistsError, ValueError, OSError) and a held
+    output lock as one line and exit 2."""
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
         try:
             return f(*args, **kwargs)
-        except (DatasetError, FileExistsError, FormatVersionError, ValueError, OSError) as e:
+        except (DatasetError, FileExistsError, FormatVersionError, ValueError, OSError,
+                OutputLocked) as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(EXIT_BAD_INPUT)
 

@@ -14,6 +14,7 @@ import json
 import logging
 import os
 import platform
+import resource
 import time
 import uuid
 from collections import Counter
@@ -36,6 +37,8 @@ from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
 from p2data.geometry.visibility import Visible, visible_points
+from p2data.stages.locks import output_lock
+from p2data.stages.workers import pin_threads
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +90,8 @@ class UnitResult:
     input_digest: str
     dropped: dict = field(default_factory=dict)
     skipped_existing: bool = False
+    #: wall and CPU seconds of the unit, peak RSS (MB) of the process that built it so far
+    build: dict | None = None
 
 
 # ---------------------------------------------------------------------------------------
@@ -249,6 +254,7 @@ def _cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float
 def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
              foreign: list[Fragment] | None = None) -> UnitResult:
     """Build one shard. ``foreign``: candidate fragments for ``cross`` pairs."""
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
     scene = _scene(cfg)
     final = out_scene / unit.filename
     tmp = out_scene / f".{unit.filename}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
@@ -327,13 +333,29 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
         n = (writer.n_fragments, writer.n_pairs, writer.n_corr)
         writer.close()
         os.replace(tmp, final)
+    except OSError as e:
+        # h5py's errors (disk full, quota, read-only) do not say which file: name it.
+        _discard(writer, tmp)
+        raise OSError(e.errno, f"{final}: the shard could not be written ({e}); the "
+                      "complete shards are kept and a re-run resumes from them") from e
     except BaseException:
+        _discard(writer, tmp)
+        raise
+    build = {"seconds": round(time.perf_counter() - t_wall, 3),
+             "cpu_seconds": round(time.process_time() - t_cpu, 3),
+             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
+                      *n, digest.hexdigest(), dropped, build=build)
+
+
+def _discard(writer, tmp: Path) -> None:
+    """Close and remove a shard that is not complete (best effort: the disk may be full)."""
+    try:
         if writer is not None:
             writer.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
-                      *n, digest.hexdigest(), dropped)
+    except Exception:  # noqa: BLE001 - the original error is what the user must see
+        log.debug("closing %s failed", tmp, exc_info=True)
+    tmp.unlink(missing_ok=True)
 
 
 def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult | None:
@@ -362,19 +384,42 @@ def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult
 
 
 def _pool(workers: int):
-    # spawn, not fork: open3d and OpenMP do not survive fork reliably.
-    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    # spawn, not fork: open3d and OpenMP do not survive fork reliably. Each worker runs
+    # single-threaded (pin_threads): N workers on N cores, not N x (BLAS + OpenMP) threads.
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                               initializer=pin_threads)
 
 
-def _map(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str) -> list:
-    """Run ``fn(*job)`` for every job, in order of jobs, with a pool when workers > 1."""
+def _map(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None) -> list:
+    """Run ``fn(*job)`` for every job, in order of jobs, with a pool when workers > 1.
+
+    ``report(result)``, if given, is a line logged as each job finishes (the progress of a
+    build that is not on a terminal, where tqdm draws no bar).
+    """
     if not jobs:
         return []
+    out = []
     if cfg.workers == 1 or len(jobs) == 1:
-        return [fn(*j) for j in tqdm(jobs, desc=desc, disable=None, leave=False)]
-    with _pool(min(cfg.workers, len(jobs))) as pool:
-        futures = [pool.submit(fn, *j) for j in jobs]
-        return [f.result() for f in tqdm(futures, desc=desc, disable=None, leave=False)]
+        results = (fn(*j) for j in jobs)
+        pool = None
+    else:
+        pool = _pool(min(cfg.workers, len(jobs)))
+        results = (f.result() for f in [pool.submit(fn, *j) for j in jobs])
+    try:
+        for r in tqdm(results, total=len(jobs), desc=desc, disable=None, leave=False):
+            out.append(r)
+            if report is not None:
+                log.info("%s (%d/%d)", report(r), len(out), len(jobs))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    return out
+
+
+def _report_unit(r: UnitResult) -> str:
+    b = r.build or {}
+    return (f"{r.path}: {r.n_pairs} pairs, {r.n_correspondences} correspondences in "
+            f"{b.get('seconds', 0):.1f} s")
 
 
 def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
@@ -393,6 +438,14 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     units = plan_units(scene, cfg)
     out_scene = Path(cfg.out_dir) / cfg.scene
     out_scene.mkdir(parents=True, exist_ok=True)
+    # One build per output scene at a time: a second one would delete the first's
+    # temporary shards as "left by a killed run".
+    with output_lock(out_scene):
+        return _build_locked(cfg, scene, counts, units, out_scene, t0)
+
+
+def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units: list[Unit],
+                  out_scene: Path, t0: float) -> list[Path]:
     for stale in out_scene.glob(".*.tmp"):
         stale.unlink()  # left by a killed run
     results: dict[Unit, UnitResult] = {}
@@ -423,10 +476,13 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
         frags = foreign_by_split.get(u.split, [])
         return frags if cfg.across_sequences else [f for f in frags if f.sequence == u.sequence]
 
-    built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards")
+    built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards",
+                 report=_report_unit)
     results.update(zip(todo, built, strict=True))
     ordered = [results[u] for u in units]
-    manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
+    # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
+    with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
+        manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
     log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
@@ -472,6 +528,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
         "sequence": r.sequence, "split": r.split, "part": r.part,
         "frame_range": list(r.frame_range), "fragments": r.n_fragments, "pairs": r.n_pairs,
         "correspondences": r.n_correspondences, "input_digest": r.input_digest,
+        "build": r.build if not r.skipped_existing else "kept from an earlier build",
     } for r in results]
     scenes = old.get("scenes", {}) if old.get("format") == MANIFEST_FORMAT else {}
     scenes[cfg.scene] = {

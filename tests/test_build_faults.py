@@ -1,0 +1,97 @@
+"""build-pairs under faults: a second build into the same output, a full disk, progress."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from cli.main import main
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.stages import build_pairs as bp
+from p2data.stages.locks import OutputLocked, output_lock
+
+
+def _cfg(root: Path, out: Path, **kw) -> BuildPairsConfig:
+    # frames_per_shard 5: the 8-frame sequences make 2 shards each
+    return BuildPairsConfig.from_preset("p2net", root=root, scene="synth", out_dir=out,
+                                        split="all", frames_per_shard=5, **kw)
+
+
+def test_a_second_build_into_the_same_scene_says_who_holds_it(synth_root, tmp_path):
+    out = tmp_path / "out"
+    (out / "synth").mkdir(parents=True)
+    # A live holder: this test's parent process, so the lock is not stale.
+    holder = {"pid": os.getppid(), "host": socket.gethostname(), "since": "2026-12-13T10:00:00Z"}
+    (out / "synth/.build.lock").write_text(json.dumps(holder))
+    with pytest.raises(OutputLocked, match=rf"pid {os.getppid()} on {socket.gethostname()}"):
+        bp.build_pairs(_cfg(synth_root, out))
+    r = CliRunner().invoke(main, ["build-pairs", "--root", str(synth_root), "--scene", "synth",
+                                  "--out", str(out), "-q"])
+    assert r.exit_code == 2 and "another build is writing here" in r.output
+    # The holder is gone (a pid that does not run): the lock is stale and taken over.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    holder["pid"] = int(dead)
+    (out / "synth/.build.lock").write_text(json.dumps(holder))
+    paths = bp.build_pairs(_cfg(synth_root, out))
+    assert len(paths) == 5 and not (out / "synth/.build.lock").exists()
+
+
+def test_lock_of_another_host_is_not_guessed_stale(tmp_path):
+    (tmp_path / ".build.lock").write_text(json.dumps({"pid": 1, "host": "elsewhere",
+                                                      "since": "x"}))
+    with pytest.raises(OutputLocked, match="on elsewhere.*delete the lock file"):
+        with output_lock(tmp_path):
+            pass
+    (tmp_path / "free").mkdir()
+    with output_lock(tmp_path / "free"):
+        assert (tmp_path / "free/.build.lock").exists()
+    assert not (tmp_path / "free/.build.lock").exists()
+
+
+def test_disk_full_mid_build_keeps_complete_shards_and_resumes(synth_root, tmp_path,
+                                                               monkeypatch):
+    out = tmp_path / "out"
+    real = schema.ShardWriter.add_pair
+    calls = {"n": 0}
+
+    def full_disk(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 8:  # in the second shard (the first has 5 pairs)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(schema.ShardWriter, "add_pair", full_disk)
+    with pytest.raises(OSError, match=r"synth/seq-01-part001.h5: the shard could not be "
+                                      r"written .*No space left.*re-run resumes"):
+        bp.build_pairs(_cfg(synth_root, out))
+    left = sorted(p.name for p in (out / "synth").iterdir())
+    assert left == ["seq-01-part000.h5"]  # no temporary file, no lock, the complete shard
+    assert schema.validate(out / "synth/seq-01-part000.h5") == []
+    monkeypatch.setattr(schema.ShardWriter, "add_pair", real)
+    first = (out / "synth/seq-01-part000.h5").stat().st_mtime_ns
+    paths = bp.build_pairs(_cfg(synth_root, out))
+    assert [p.name for p in paths[:-1]] == ["seq-01-part000.h5", "seq-01-part001.h5",
+                                            "seq-02-part000.h5", "seq-02-part001.h5"]
+    assert (out / "synth/seq-01-part000.h5").stat().st_mtime_ns == first  # kept, not rebuilt
+    m = json.loads(paths[-1].read_text())["scenes"]["synth"]["shards"]
+    assert m[0]["build"] == "kept from an earlier build"
+    assert m[1]["build"]["seconds"] > 0 and m[1]["build"]["cpu_seconds"] > 0
+    assert m[1]["build"]["peak_rss_mb"] > 50
+
+
+def test_progress_is_logged_per_shard(synth_root, tmp_path, caplog):
+    caplog.set_level("INFO", logger="p2data.stages.build_pairs")
+    bp.build_pairs(_cfg(synth_root, tmp_path / "out"))
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().endswith("/4)")]
+    assert len(lines) == 4 and lines[-1].endswith("(4/4)")
+    assert "seq-02-part001.h5: 3 pairs" in lines[-1]
