@@ -18,6 +18,7 @@ import pytest
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
+from p2data.geometry.visibility import facing
 from p2data.stages.build_pairs import build_pairs
 from tests.label_truth import judge_shard
 
@@ -81,9 +82,22 @@ def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
         off = f["fragments/offsets"][()]
         assert len(off) == 3 and np.all(np.diff(off) > 1000)
     j = judge_shard(tmp_path / "synth/seq-01.h5", synth_root / "synth")
-    # TSDF zero crossings round corners off (truncation 4 cm): measured 98.5 % within 1 cm.
-    assert (j["dist_m"] < 0.01).mean() >= 0.97
+    assert (j["dist_m"] < 0.01).mean() >= 0.999
+    assert j["occluded"].mean() <= 0.001
     assert np.median(j["dist_m"]) < 0.005
+    # The cause, directly: without the facing test (and with the 3 cm depth test of the
+    # back-projected preset) back faces and grazing points come back.
+    build_pairs(cfg(synth_root, tmp_path / "loose", preset="tsdf", frames_per_fragment=4,
+                    frames_per_shard=8, min_view_cos=-1.0, depth_tolerance_m=0.03))
+    loose = judge_shard(tmp_path / "loose/synth/seq-01.h5", synth_root / "synth")
+    assert loose["occluded"].mean() > 3 * max(j["occluded"].mean(), 1e-4)
+    assert (loose["dist_m"] < 0.01).mean() < 0.995
+
+
+def test_facing_by_hand():
+    pts = np.array([[0.0, 0, 2], [0, 0, 2], [0, 0, 2]])
+    normals = np.array([[0.0, 0, -1], [0, 0, 1], [1, 0, 0]])  # towards, away, sideways
+    np.testing.assert_allclose(facing(pts, normals), [1, -1, 0])
 
 
 def test_cross_pairs_never_use_their_own_fragment(synth_root, tmp_path):

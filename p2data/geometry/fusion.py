@@ -60,11 +60,12 @@ def tsdf_fuse(
     depth_max_m: float,
     voxel_size_m: float,
     min_weight: float = 2.0,
-) -> np.ndarray:
-    """Fuse frames in an open3d VoxelBlockGrid and return its surface points.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse frames in an open3d VoxelBlockGrid and return its surface points and normals.
 
     (open3d 0.20's legacy ScalableTSDFVolume integrates nothing; the tensor VoxelBlockGrid
-    works.) The extracted zero crossings are voxel-downsampled to ``voxel_size_m``.
+    works.) The extracted zero crossings are voxel-downsampled to ``voxel_size_m``; their
+    normals (the TSDF gradient, pointing into free space) are averaged the same way.
 
     Args:
         depths: (H, W) float32 metres, 0 = invalid.
@@ -77,7 +78,7 @@ def tsdf_fuse(
         min_weight: surface voxels observed fewer times are left out.
 
     Returns:
-        (P, 3) float64 points in the fragment frame.
+        (P, 3) float64 points and (P, 3) float64 unit normals, in the fragment frame.
     """
     _check_inputs(depths, T_fragment_depth)
     device = o3d.core.Device("CPU:0")
@@ -101,6 +102,8 @@ def tsdf_fuse(
                       float(trunc_voxels))
     pcd = vbg.extract_point_cloud(weight_threshold=min_weight)
     if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-        return np.zeros((0, 3))
-    points, _ = voxel_downsample(pcd.point.positions.numpy().astype(np.float64), voxel_size_m)
-    return points
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    points, normals = voxel_downsample(pcd.point.positions.numpy().astype(np.float64),
+                                       voxel_size_m, pcd.point.normals.numpy())
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return points, normals / np.maximum(length, 1e-12)

@@ -29,6 +29,25 @@ class Visible:
     def __len__(self) -> int:
         return len(self.index)
 
+    def take(self, keep: np.ndarray) -> Visible:
+        """The visible points selected by a boolean mask or index array."""
+        return Visible(self.index[keep], self.pixel[keep], self.z[keep],
+                       self.depth_residual[keep])
+
+
+def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
+    """Cosine between each point's normal and its direction to the camera centre.
+
+    Args:
+        points_camera, normals_camera: (N, 3) in the camera frame (normals of unit length,
+            pointing into free space).
+
+    Returns:
+        (N,) cosines: 1 seen head-on, 0 at grazing incidence, < 0 a back face.
+    """
+    dist = np.linalg.norm(points_camera, axis=1)
+    return -(normals_camera * points_camera).sum(axis=1) / np.maximum(dist, 1e-12)
+
 
 def visible_points(
     points_cloud: np.ndarray,

@@ -35,8 +35,8 @@ from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, Scene, read_frames
 from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
-from p2data.geometry.transforms import invert_rigid
-from p2data.geometry.visibility import Visible, visible_points
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.visibility import Visible, facing, visible_points
 from p2data.stages.locks import output_lock
 from p2data.stages.workers import pin_threads
 
@@ -73,6 +73,9 @@ class Fragment:
     points: np.ndarray
     colors: np.ndarray
     frame_indices: tuple[int, ...] = ()
+    #: (P, 3) unit normals into free space when the fusion gives them (TSDF), else None;
+    #: used by the labels, not stored.
+    normals: np.ndarray | None = None
 
 
 @dataclass
@@ -100,28 +103,43 @@ class UnitResult:
 
 
 def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame: Frame,
-               cfg: BuildPairsConfig) -> Visible:
+               cfg: BuildPairsConfig, normals_fragment: np.ndarray | None = None) -> Visible:
     """Correspondences between a fragment and a frame's colour image.
 
     Fragment points are moved into the colour camera (``frame.T_world_color``) and kept
     when visible: in front, inside the image by ``border_px``, and agreeing with the
     colour-registered depth within ``depth_tolerance_m`` with no nearer surface around
-    their projection (see :func:`p2data.geometry.visibility.visible_points`).
+    their projection (see :func:`p2data.geometry.visibility.visible_points`). With
+    ``normals_fragment`` (TSDF fragments) a point must also face the camera at a cosine of
+    at least ``min_view_cos``: back faces of thin objects pass the depth test within its
+    tolerance, and at grazing incidence a few millimetres off the surface move the pixel far.
     """
     T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
-    return visible_points(points_fragment, T_camera_fragment, frame.K_color,
-                          frame.depth_color_m, cfg.border_px, cfg.depth_tolerance_m)
+    return _visible(points_fragment, normals_fragment, T_camera_fragment, frame,
+                    cfg.border_px, cfg)
+
+
+def _visible(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment: np.ndarray,
+             frame: Frame, border_px: float, cfg: BuildPairsConfig) -> Visible:
+    vis = visible_points(points, T_camera_fragment, frame.K_color, frame.depth_color_m,
+                         border_px, cfg.depth_tolerance_m)
+    if normals is None or not len(vis):
+        return vis
+    R = T_camera_fragment[:3, :3]
+    cos = facing(transform_points(T_camera_fragment, points[vis.index]),
+                 np.asarray(normals[vis.index], np.float64) @ R.T)
+    return vis.take(cos >= cfg.min_view_cos)
 
 
 def point_colors(points_fragment: np.ndarray, T_world_fragment: np.ndarray,
-                 frames: list[Frame], cfg: BuildPairsConfig) -> np.ndarray:
+                 frames: list[Frame], cfg: BuildPairsConfig,
+                 normals_fragment: np.ndarray | None = None) -> np.ndarray:
     """Mean colour of each point over the frames whose colour camera sees it (0 if none)."""
     sums = np.zeros((len(points_fragment), 3))
     counts = np.zeros(len(points_fragment))
     for fr in frames:
         T = invert_rigid(fr.T_world_color) @ T_world_fragment
-        vis = visible_points(points_fragment, T, fr.K_color, fr.depth_color_m, 0.0,
-                             cfg.depth_tolerance_m)
+        vis = _visible(points_fragment, normals_fragment, T, fr, 0.0, cfg)
         col = np.rint(vis.pixel).astype(np.int64)
         sums[vis.index] += fr.color[col[:, 1], col[:, 0]]
         counts[vis.index] += 1
@@ -136,18 +154,19 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
     T_world_fragment = frames[0].T_world_depth
     T_fragment_world = invert_rigid(T_world_fragment)
     T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
+    normals = None
     if cfg.fragments == "backproject":
         points = backproject_fuse([f.points_depth for f in frames], T_fd, cfg.voxel_size_m,
                                   cfg.depth_max_m)
     else:
-        points = tsdf_fuse([f.depth_m for f in frames], frames[0].K_depth, T_fd,
-                           cfg.tsdf_voxel_size_m, cfg.tsdf_trunc_voxels, cfg.depth_max_m,
-                           cfg.voxel_size_m)
+        points, normals = tsdf_fuse([f.depth_m for f in frames], frames[0].K_depth, T_fd,
+                                    cfg.tsdf_voxel_size_m, cfg.tsdf_trunc_voxels,
+                                    cfg.depth_max_m, cfg.voxel_size_m)
     points = points.astype(np.float32)
-    colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg)
+    colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg, normals)
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
                     T_world_fragment, points, colors,
-                    tuple(f.frame_index for f in frames))
+                    tuple(f.frame_index for f in frames), normals)
 
 
 # ---------------------------------------------------------------------------------------
@@ -248,7 +267,8 @@ def _cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float
     """Overlap estimated on at most 512 evenly spaced points (to skip hopeless pairs)."""
     step = max(1, len(frag.points) // 512)
     sub = frag.points[::step].astype(np.float64)
-    return len(label_pair(sub, frag.T_world_fragment, frame, cfg)) / max(1, len(sub))
+    normals = None if frag.normals is None else frag.normals[::step]
+    return len(label_pair(sub, frag.T_world_fragment, frame, cfg, normals)) / max(1, len(sub))
 
 
 def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
@@ -303,7 +323,7 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                     continue
                 for fr in frames:
                     add_pair(fr, frag, label_pair(frag.points.astype(np.float64),
-                                                  frag.T_world_fragment, fr, cfg))
+                                                  frag.T_world_fragment, fr, cfg, frag.normals))
                 continue
             for fr in frames:
                 scored = []
@@ -313,7 +333,7 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                     if _cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
                         continue
                     vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment,
-                                     fr, cfg)
+                                     fr, cfg, frag.normals)
                     overlap = len(vis) / len(frag.points)
                     if overlap < cfg.min_overlap:
                         pair_drops["low_overlap"] += 1
