@@ -37,9 +37,11 @@ except OSError:
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
 root, scene, out, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+executor = sys.argv[5]
 t = time.perf_counter()
 paths = build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
-                                                 workers=workers, overwrite=True))
+                                                 workers=workers, overwrite=True,
+                                                 executor=executor))
 dt = time.perf_counter() - t
 m = json.load(open(paths[-1]))["scenes"][scene]["totals"]
 hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
@@ -76,10 +78,10 @@ def prefix_scene(root: Path, scene: str, frames: int) -> str:
     return name
 
 
-def build(root: Path, scene: str, out: Path, workers: int) -> dict:
+def build(root: Path, scene: str, out: Path, workers: int, executor: str = "local") -> dict:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "-c", CHILD, str(root), scene, str(out), str(workers)],
-                       capture_output=True, text=True, env=env, check=True)
+    r = subprocess.run([sys.executable, "-c", CHILD, str(root), scene, str(out), str(workers),
+                        executor], capture_output=True, text=True, env=env, check=True)
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
@@ -121,13 +123,21 @@ def main() -> None:
           f"find)")
     short = prefix_scene(root, scene, args.frames // 3)
     rows = []
-    runs = ((short, 1), (scene, 1), (scene, 2))
-    for name, workers in runs:  # all builds first, while this process is still small
-        r = build(root, name, args.work / f"out-{name}-w{workers}", workers)
-        rows.append({**r, "scene": name, "workers": workers})
+    runs = [(short, 1, "local"), (scene, 1, "local"), (scene, 2, "local")]
+    try:
+        import ray  # noqa: F401
+        runs.append((scene, 2, "ray"))
+    except ImportError:
+        print("(ray not installed: no Ray row; pip install 'p2data[ray]')")
+    for name, workers, ex in runs:  # all builds first, while this process is still small
+        r = build(root, name, args.work / f"out-{name}-w{workers}-{ex}", workers, ex)
+        rows.append({**r, "scene": name, "workers": workers, "executor": ex})
     for r in rows:
-        r.update(io_floor(root, r["scene"], args.work / f"out-{r['scene']}-w{r['workers']}"))
-    head = (f"{'scene':<16} {'frames':>6} {'workers':>7} {'pairs':>5} {'s':>7} {'pairs/s':>8} "
+        r.update(io_floor(root, r["scene"],
+                          args.work / f"out-{r['scene']}-w{r['workers']}-{r['executor']}"))
+    one = next(r for r in rows if r["scene"] == scene and r["workers"] == 1)
+    head = (f"{'scene':<17} {'frames':>6} {'executor':>8} {'workers':>7} {'pairs':>5} "
+            f"{'s':>7} {'pairs/s':>8} {'speed-up':>8} "
             f"{'ms/pair/worker':>15} {'floor ms/pair':>14} {'ratio':>6} {'RSS main MB':>12} "
             f"{'RSS worker MB':>14} {'shard MB':>9}")
     print(head)
@@ -135,9 +145,12 @@ def main() -> None:
     for r in rows:
         ms = 1000 * r["seconds"] * r["workers"] / r["pairs"]
         floor_ms = 1000 * (r["read_decode_s"] + r["write_s"]) / r["pairs"]
-        workers_rss = "-" if r["workers"] == 1 else f"{r['rss_workers_mb']:.0f}"
-        print(f"{r['scene']:<16} {r['frames']:>6} {r['workers']:>7} {r['pairs']:>5} "
-              f"{r['seconds']:>7.1f} {r['pairs'] / r['seconds']:>8.2f} {ms:>15.1f} "
+        workers_rss = "-" if r["workers"] == 1 or r["executor"] == "ray" else \
+            f"{r['rss_workers_mb']:.0f}"
+        speed = (f"{one['seconds'] / r['seconds']:.2f}x" if r["scene"] == scene else "-")
+        print(f"{r['scene']:<17} {r['frames']:>6} {r['executor']:>8} {r['workers']:>7} "
+              f"{r['pairs']:>5} {r['seconds']:>7.1f} {r['pairs'] / r['seconds']:>8.2f} "
+              f"{speed:>8} {ms:>15.1f} "
               f"{floor_ms:>14.1f} {ms / floor_ms:>6.1f} {r['rss_main_mb']:>12.0f} "
               f"{workers_rss:>14} {r['shard_mb']:>9.0f}")
     print("\nfloor = read + decode the same PNG/pose files + write the same shard bytes, "

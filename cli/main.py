@@ -127,7 +127,12 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
               show_default=True, help="Named defaults; the flags below override them.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/pairs"),
               show_default=True, help="Output root: OUT/SCENE/*.h5 and OUT/manifest.json.")
-@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--workers", type=int, default=1, show_default=True,
+              help="Processes (local), or CPUs of a local Ray instance.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local",
+              show_default=True, help="ray: every shard a Ray task (pip install p2data[ray]).")
+@click.option("--ray-address", default=None,
+              help="Ray cluster to join (auto, ray://HOST:10001) [default: a local Ray].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Rebuild shards that already exist.")
 @click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail",

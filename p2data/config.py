@@ -141,6 +141,11 @@ class BuildPairsConfig:
         split: ``train``, ``test`` or ``all``.
         preset: name of the preset the defaults came from (recorded).
         workers: processes (1 = in this process). Does not change the output.
+        executor: ``local`` (a process pool of ``workers``) or ``ray`` (every shard a Ray
+            task; ``workers`` CPUs for a local Ray, the cluster's otherwise). Does not
+            change the output.
+        ray_address: the Ray cluster to join (``auto``, ``ray://host:10001``); None starts
+            a local Ray instance.
         seed: recorded in every output. The build itself draws no random numbers.
         overwrite: rebuild shards that already exist and validate.
         on_error: ``fail`` stops at the first bad frame; ``skip`` leaves it out and records
@@ -180,6 +185,8 @@ class BuildPairsConfig:
     split: str = "train"
     preset: str = "p2net"
     workers: int = 1
+    executor: str = "local"
+    ray_address: str | None = None
     seed: int = 0
     overwrite: bool = False
     on_error: str = "fail"
@@ -204,13 +211,14 @@ class BuildPairsConfig:
     frames_per_shard: int = 100
 
     #: Fields that do not change what is written (left out of the stored config).
-    RUN_ONLY = ("root", "out_dir", "workers", "overwrite", "sequences")
+    RUN_ONLY = ("root", "out_dir", "workers", "overwrite", "sequences", "executor",
+                "ray_address")
 
     def __post_init__(self) -> None:
         choices = {"split": ("train", "test", "all"), "on_error": ("fail", "skip"),
                    "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
                    "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS),
-                   "dataset": DATASETS}
+                   "dataset": DATASETS, "executor": ("local", "ray")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "

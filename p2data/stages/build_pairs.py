@@ -17,9 +17,11 @@ import platform
 import resource
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -38,6 +40,7 @@ from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.visibility import Visible, facing, visible_points
 from p2data.stages.locks import output_lock
+from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
 
 log = logging.getLogger(__name__)
@@ -271,16 +274,124 @@ def _cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float
     return len(label_pair(sub, frag.T_world_fragment, frame, cfg, normals)) / max(1, len(sub))
 
 
+@dataclass
+class PairRecord:
+    """One labelled pair as computed by a worker, ready for the shard writer."""
+
+    fragment: tuple[str, int]
+    frame_index: int
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image: np.ndarray
+    depth: np.ndarray
+    overlap: float
+    pixel: np.ndarray
+    point: np.ndarray
+    depth_residual: np.ndarray
+    image_name: str
+    timestamp_s: float
+
+
+@dataclass
+class ChunkResult:
+    """What one chunk of frames contributes to its shard (a unit of parallel work)."""
+
+    digest_lines: list[bytes] = field(default_factory=list)
+    dropped: dict = field(default_factory=_new_dropped)
+    pair_drops: Counter = field(default_factory=Counter)
+    fragments: dict[tuple[str, int], Fragment] = field(default_factory=dict)
+    pairs: list[PairRecord] = field(default_factory=list)
+    seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    peak_rss_mb: float = 0.0
+
+    def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig) -> None:
+        if len(vis) < cfg.min_correspondences:
+            self.pair_drops["too_few_correspondences"] += 1
+            return
+        key = (frag.sequence, frag.source_frames[0])
+        self.fragments.setdefault(key, frag)
+        self.pairs.append(PairRecord(
+            key, frame.frame_index, frame.K_color, frame.T_world_color, frame.color,
+            frame.depth_color_m, len(vis) / len(frag.points), vis.pixel.astype(np.float32),
+            vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
+            frame.image_name, frame.timestamp_s))
+
+
+def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
+                foreign: list[Fragment] | None = None) -> ChunkResult:
+    """Read, fuse and label one chunk of frames: ``own`` pairs with the chunk's fragment,
+    or ``cross`` pairs with the candidate fragments ``foreign``."""
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    scene = _scene(cfg)
+    out = ChunkResult()
+    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
+    out.dropped["frames"] = [s.to_dict() for s in skipped]
+    out.digest_lines = [f"{f.id}:{f.source_sha256}\n".encode() for f in frames]
+    if cfg.pairs == "own":
+        frag = _fragment_or_drop(frames, seq, a, cfg, out.dropped)
+        if frag is None:
+            out.pair_drops["fragment_dropped"] += len(frames)
+        else:
+            for fr in frames:
+                out.add(fr, frag, label_pair(frag.points.astype(np.float64),
+                                             frag.T_world_fragment, fr, cfg, frag.normals), cfg)
+    else:
+        for fr in frames:
+            _cross_pairs(fr, foreign or [], cfg, out)
+    out.seconds = time.perf_counter() - t_wall
+    out.cpu_seconds = time.process_time() - t_cpu
+    out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def _cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
+                 out: ChunkResult) -> None:
+    scored = []
+    for k, frag in enumerate(foreign):
+        if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
+            continue  # never with a fragment that contains the frame
+        if _cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
+            continue
+        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, cfg,
+                         frag.normals)
+        overlap = len(vis) / len(frag.points)
+        if overlap < cfg.min_overlap:
+            out.pair_drops["low_overlap"] += 1
+            continue
+        scored.append((-overlap, k, vis))
+    scored.sort(key=lambda s: (s[0], s[1]))
+    out.pair_drops["over_max_pairs_per_frame"] += max(0, len(scored) - cfg.max_pairs_per_frame)
+    if not scored:
+        out.pair_drops["no_fragment_overlaps"] += 1
+    for _, k, vis in scored[: cfg.max_pairs_per_frame]:
+        out.add(fr, foreign[k], vis, cfg)
+
+
+def unit_chunks(cfg: BuildPairsConfig, unit: Unit) -> list[tuple[int, list[int]]]:
+    """(first frame, frame indices) of every chunk of a unit."""
+    return list(_chunks(_scene(cfg), unit.sequence, unit.start, unit.stop,
+                        cfg.frames_per_fragment))
+
+
 def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
              foreign: list[Fragment] | None = None) -> UnitResult:
-    """Build one shard. ``foreign``: candidate fragments for ``cross`` pairs."""
-    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    """Build one shard in this process. ``foreign``: candidate fragments for ``cross``."""
+    chunks = (label_chunk(cfg, unit.sequence, a, idx, foreign)
+              for a, idx in unit_chunks(cfg, unit))
+    return write_shard(cfg, unit, out_scene, chunks)
+
+
+def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
+                chunks: Iterable[ChunkResult]) -> UnitResult:
+    """Write a unit's shard from its chunks' results (in chunk order), atomically."""
     scene = _scene(cfg)
     final = out_scene / unit.filename
     tmp = out_scene / f".{unit.filename}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
     dropped = _new_dropped()
     digest = hashlib.sha256()
     pair_drops: Counter = Counter()
+    work = {"seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0}
     attrs = {
         "dataset": scene.dataset if scene.known_scene() else f"{scene.dataset}-layout",
         "scene": cfg.scene, "sequence": unit.sequence, "split": unit.split, "part": unit.part,
@@ -293,59 +404,26 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     writer = None
     try:
         writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
-        frag_rows: dict[tuple[str, int], int] = {}
-
-        def fragment_row(frag: Fragment) -> int:
-            key = (frag.sequence, frag.source_frames[0])
-            if key not in frag_rows:
-                frag_rows[key] = writer.add_fragment(frag.points, frag.colors,
-                                                     frag.T_world_fragment, frag.source_frames,
-                                                     frag.sequence)
-            return frag_rows[key]
-
-        def add_pair(frame: Frame, frag: Fragment, vis: Visible) -> None:
-            if len(vis) < cfg.min_correspondences:
-                pair_drops["too_few_correspondences"] += 1
-                return
-            writer.add_pair(
-                frame.frame_index, fragment_row(frag), frame.K_color, frame.T_world_color,
-                frame.color, frame.depth_color_m, len(vis) / len(frag.points),
-                vis.pixel.astype(np.float32), vis.index.astype(np.int32),
-                vis.depth_residual.astype(np.float32), frame.image_name, frame.timestamp_s)
-
-        for a, idx in _chunks(scene, unit.sequence, unit.start, unit.stop,
-                              cfg.frames_per_fragment):
-            frames = _read_chunk(scene, unit.sequence, idx, cfg, dropped, digest)
-            if cfg.pairs == "own":
-                frag = _fragment_or_drop(frames, unit.sequence, a, cfg, dropped)
-                if frag is None:
-                    pair_drops["fragment_dropped"] += len(frames)
-                    continue
-                for fr in frames:
-                    add_pair(fr, frag, label_pair(frag.points.astype(np.float64),
-                                                  frag.T_world_fragment, fr, cfg, frag.normals))
-                continue
-            for fr in frames:
-                scored = []
-                for k, frag in enumerate(foreign or []):
-                    if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
-                        continue  # never with a fragment that contains the frame
-                    if _cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
-                        continue
-                    vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment,
-                                     fr, cfg, frag.normals)
-                    overlap = len(vis) / len(frag.points)
-                    if overlap < cfg.min_overlap:
-                        pair_drops["low_overlap"] += 1
-                        continue
-                    scored.append((-overlap, k, vis))
-                scored.sort(key=lambda s: (s[0], s[1]))
-                pair_drops["over_max_pairs_per_frame"] += max(
-                    0, len(scored) - cfg.max_pairs_per_frame)
-                if not scored:
-                    pair_drops["no_fragment_overlaps"] += 1
-                for _, k, vis in scored[: cfg.max_pairs_per_frame]:
-                    add_pair(fr, foreign[k], vis)
+        rows: dict[tuple[str, int], int] = {}
+        for c in chunks:
+            # Only the writing is timed here: the chunk's own work is in its result.
+            t0, c0 = time.perf_counter(), time.process_time()
+            for line in c.digest_lines:
+                digest.update(line)
+            for k in ("frames", "fragments"):
+                dropped[k].extend(c.dropped[k])
+            pair_drops.update(c.pair_drops)
+            for p in c.pairs:
+                if p.fragment not in rows:
+                    f = c.fragments[p.fragment]
+                    rows[p.fragment] = writer.add_fragment(f.points, f.colors, f.T_world_fragment,
+                                                           f.source_frames, f.sequence)
+                writer.add_pair(p.frame_index, rows[p.fragment], p.K, p.T_world_camera, p.image,
+                                p.depth, p.overlap, p.pixel, p.point, p.depth_residual,
+                                p.image_name, p.timestamp_s)
+            work["seconds"] += c.seconds + time.perf_counter() - t0
+            work["cpu_seconds"] += c.cpu_seconds + time.process_time() - c0
+            work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
         dropped["pairs"] = [{"reason": r, "count": c} for r, c in sorted(pair_drops.items())
                             if c]
         writer.set_attr("dropped", dropped)
@@ -361,9 +439,9 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     except BaseException:
         _discard(writer, tmp)
         raise
-    build = {"seconds": round(time.perf_counter() - t_wall, 3),
-             "cpu_seconds": round(time.process_time() - t_cpu, 3),
-             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    build = {"seconds": round(work["seconds"], 3), "cpu_seconds": round(work["cpu_seconds"], 3),
+             "peak_rss_mb": round(max(work["peak_rss_mb"], rss), 1)}
     return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
                       *n, digest.hexdigest(), dropped, build=build)
 
@@ -419,7 +497,9 @@ def _map(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None) -
     if not jobs:
         return []
     out = []
-    if cfg.workers == 1 or len(jobs) == 1:
+    if cfg.executor == "ray":
+        results, pool = ray_results(cfg, fn, jobs), None
+    elif cfg.workers == 1 or len(jobs) == 1:
         results = (fn(*j) for j in jobs)
         pool = None
     else:
@@ -434,6 +514,46 @@ def _map(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None) -
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     return out
+
+
+def _build_by_chunks(cfg: BuildPairsConfig, todo: list[Unit], out_scene: Path
+                     ) -> list[UnitResult]:
+    """``own`` units on a local pool, with chunks (``frames_per_fragment`` frames) as the
+    units of work: the workers label chunks, this process writes each shard as its chunks
+    arrive, in order. A shard is a file layout, not the unit of work, so 2 workers stay
+    busy on a single 100-frame shard. Same shards as :func:`run_unit`."""
+    chunks_of = [unit_chunks(cfg, u) for u in todo]
+    jobs = [(todo[k].sequence, a, idx) for k, cs in enumerate(chunks_of) for a, idx in cs]
+    pool = _pool(min(cfg.workers, max(1, len(jobs))))
+    bar = tqdm(total=len(jobs), desc="chunks", disable=None, leave=False)
+    try:
+        stream = _ordered(pool, cfg, jobs, window=4 * cfg.workers, bar=bar)
+        out = []
+        for k, u in enumerate(todo):
+            out.append(write_shard(cfg, u, out_scene,
+                                   (next(stream) for _ in range(len(chunks_of[k])))))
+            log.info("%s (%d/%d)", _report_unit(out[-1]), k + 1, len(todo))
+        return out
+    finally:
+        bar.close()
+        pool.shutdown(cancel_futures=True)
+
+
+def _ordered(pool, cfg: BuildPairsConfig, jobs: list[tuple], window: int, bar) -> Iterator:
+    """label_chunk results in the order of jobs, at most ``window`` submitted ahead (so
+    memory is bounded however long the build)."""
+    pending: deque = deque()
+    it = iter(jobs)
+    for job in islice(it, window):
+        pending.append(pool.submit(label_chunk, cfg, *job))
+    while pending:
+        fut = pending.popleft()
+        job = next(it, None)
+        if job is not None:
+            pending.append(pool.submit(label_chunk, cfg, *job))
+        result = fut.result()
+        bar.update()
+        yield result
 
 
 def _report_unit(r: UnitResult) -> str:
@@ -496,8 +616,11 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
         frags = foreign_by_split.get(u.split, [])
         return frags if cfg.across_sequences else [f for f in frags if f.sequence == u.sequence]
 
-    built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo], "shards",
-                 report=_report_unit)
+    if cfg.executor == "local" and cfg.workers > 1 and cfg.pairs == "own":
+        built = _build_by_chunks(cfg, todo, out_scene)
+    else:
+        built = _map(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo],
+                     "shards", report=_report_unit)
     results.update(zip(todo, built, strict=True))
     ordered = [results[u] for u in units]
     # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
