@@ -387,19 +387,38 @@ def collate(items: list[dict]) -> dict:
 
 
 class EpochSampler(Sampler[int]):
-    """A seeded permutation per epoch, optionally starting part-way (for exact resume)."""
+    """A seeded permutation per epoch, optionally starting part-way (for exact resume).
+
+    With ``world`` > 1 (distributed training) the permutation is cut into global batches of
+    ``batch_size * world`` items and process ``rank`` takes its ``batch_size`` slice of
+    each, so N processes with batch B see, step for step, the items one process with batch
+    N x B sees (the last incomplete global batch is left out, so every process makes the
+    same number of steps).
+    """
 
     def __init__(self, n: int, seed: int, epoch: int = 0, start: int = 0,
-                 shuffle: bool = True) -> None:
+                 shuffle: bool = True, rank: int = 0, world: int = 1,
+                 batch_size: int = 1) -> None:
+        if not 0 <= rank < world:
+            raise ValueError(f"rank must be in [0, {world}), got {rank}")
         self.n, self.seed, self.epoch, self.start, self.shuffle = n, seed, epoch, start, shuffle
+        self.rank, self.world, self.batch_size = rank, world, batch_size
 
     def order(self) -> np.ndarray:
         if not self.shuffle:
             return np.arange(self.n)
         return np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
 
+    def _indices(self) -> np.ndarray:
+        rest = self.order()[self.start:]
+        if self.world == 1:
+            return rest
+        g = self.batch_size * self.world
+        full = rest[: len(rest) // g * g].reshape(-1, self.world, self.batch_size)
+        return full[:, self.rank].reshape(-1)
+
     def __iter__(self):
-        return iter(self.order()[self.start:].tolist())
+        return iter(self._indices().tolist())
 
     def __len__(self) -> int:
-        return max(0, self.n - self.start)
+        return len(self._indices())

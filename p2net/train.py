@@ -233,13 +233,49 @@ def train(cfg: TrainConfig) -> Path:
         torch.use_deterministic_algorithms(before)
 
 
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a distributed run (torchrun sets RANK / WORLD_SIZE)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @classmethod
+    def from_env(cls) -> Dist:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        return cls(int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0")))
+
+
 def _train(cfg: TrainConfig) -> Path:
+    dist = Dist.from_env()
+    if dist.world == 1:
+        return _train_process(cfg, dist)
+    import torch.distributed as tdist
+
+    device = pick_device(cfg.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(dist.local_rank)
+    tdist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    try:
+        return _train_process(cfg, dist)
+    finally:
+        tdist.destroy_process_group()
+
+
+def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     out = Path(cfg.out_dir)
     if not cfg.resume and not cfg.overwrite and (out / "last.pt").exists():
         raise FileExistsError(f"{out}: holds a training run; pass --resume to continue it or "
                               "--overwrite to start again")
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.device)
+    if device.type == "cuda" and dist.world > 1:
+        device = torch.device("cuda", dist.local_rank)
     pyramid = cfg.model.pyramid()
     train_ds = ShardPairDataset(list(cfg.shards), cfg.data_config(train=True), pyramid)
     val_ds = ShardPairDataset(list(cfg.val_shards), cfg.data_config(train=False), pyramid) \
@@ -250,8 +286,14 @@ def _train(cfg: TrainConfig) -> Path:
             raise ValueError(f"validation shards are also training shards: "
                              f"{', '.join(map(str, sorted(overlap)))}")
     loss_cfg = cfg.loss
-    model = build_model(cfg, cfg.seed).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    core = build_model(cfg, cfg.seed).to(device)  # same seed: the same weights on every rank
+    model = core
+    if dist.world > 1:
+        # Gradients are averaged over the processes: N processes with batch B take the
+        # steps one process with batch N x B takes (the loss is a mean over items).
+        model = torch.nn.parallel.DistributedDataParallel(
+            core, device_ids=[dist.local_rank] if device.type == "cuda" else None)
+    opt = torch.optim.Adam(core.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gamma = 1.0 if cfg.lr_decay_steps is None else 0.1 ** (1.0 / cfg.lr_decay_steps)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)  # stepped per step
     use_amp = device.type == "cuda"
@@ -262,22 +304,26 @@ def _train(cfg: TrainConfig) -> Path:
              "best_val": math.inf}
     if cfg.resume:
         ck = load_checkpoint(out / "last.pt")
-        model.load_state_dict(ck["model"])
+        core.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         state.update(ck["state"])
         log.info("resumed from %s at step %d", out / "last.pt", state["step"])
-    else:
+    elif dist.main:
         (out / "metrics.jsonl").unlink(missing_ok=True)
-        save_checkpoint(out / "init.pt", {"model": model.state_dict(), "config": cfg.to_dict(),
+        save_checkpoint(out / "init.pt", {"model": core.state_dict(), "config": cfg.to_dict(),
                                           "model_config": cfg.model_config().to_dict(),
                                           **with_format})
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    log.info("train config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+    record = {**cfg.to_dict(), "world_size": dist.world}
+    if dist.main:
+        (out / "config.json").write_text(json.dumps(record, indent=1))
+    log.info("train config: %s", json.dumps(record, sort_keys=True))
 
     def checkpoint(name: str) -> None:
+        if not dist.main:
+            return  # rank 0 writes; every rank holds the same weights
         save_checkpoint(out / name, {
-            "model": model.state_dict(), "optimizer": opt.state_dict(),
+            "model": core.state_dict(), "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(), "state": dict(state), "config": cfg.to_dict(),
             "model_config": cfg.model_config().to_dict(), **with_format})
 
@@ -285,16 +331,19 @@ def _train(cfg: TrainConfig) -> Path:
     val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
                             num_workers=cfg.workers, collate_fn=collate,
                             pin_memory=pin) if val_ds else None
-    total = cfg.steps if cfg.steps is not None else cfg.epochs * math.ceil(
-        len(train_ds) / cfg.batch_size)
-    bar = tqdm(total=total, initial=state["step"], desc="train", disable=None)
-    metrics_f = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - closed below
+    per_step = cfg.batch_size * dist.world
+    total = cfg.steps if cfg.steps is not None else cfg.epochs * (
+        math.ceil(len(train_ds) / per_step) if dist.world == 1 else len(train_ds) // per_step)
+    bar = tqdm(total=total, initial=state["step"], desc="train",
+               disable=None if dist.main else True)
+    metrics_f = open(out / "metrics.jsonl" if dist.main else os.devnull, "a")  # noqa: SIM115
     model.train()
     try:
         while state["epoch"] < cfg.epochs and (cfg.steps is None or state["step"] < cfg.steps):
             train_ds.set_epoch(0 if cfg.fixed_samples else state["epoch"])
-            start = state["batch_in_epoch"] * cfg.batch_size
-            sampler = EpochSampler(len(train_ds), cfg.seed, state["epoch"], start)
+            start = state["batch_in_epoch"] * per_step
+            sampler = EpochSampler(len(train_ds), cfg.seed, state["epoch"], start,
+                                   rank=dist.rank, world=dist.world, batch_size=cfg.batch_size)
             loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler,
                                 num_workers=cfg.workers, collate_fn=collate,
                                 persistent_workers=False, pin_memory=pin)
@@ -308,7 +357,7 @@ def _train(cfg: TrainConfig) -> Path:
                 finite = _grads_finite(model) and torch.isfinite(res["loss"])
                 if finite:
                     if cfg.grad_clip_value > 0:
-                        torch.nn.utils.clip_grad_value_(model.point.parameters(),
+                        torch.nn.utils.clip_grad_value_(core.point.parameters(),
                                                         cfg.grad_clip_value)
                     scaler.step(opt)
                     sched.step()
@@ -320,7 +369,7 @@ def _train(cfg: TrainConfig) -> Path:
                 state["batch_in_epoch"] += 1
                 row = {"step": state["step"], "epoch": state["epoch"],
                        "lr": opt.param_groups[0]["lr"], "skipped_steps": state["skipped_steps"],
-                       **{k: float(v.detach()) for k, v in res.items()}}
+                       **_mean_over_ranks({k: v.detach() for k, v in res.items()}, dist)}
                 if state["step"] % cfg.log_every == 0:
                     metrics_f.write(json.dumps(row) + "\n")
                     metrics_f.flush()
@@ -333,7 +382,7 @@ def _train(cfg: TrainConfig) -> Path:
                 state["epoch"] += 1
                 state["batch_in_epoch"] = 0
                 if val_loader is not None and state["epoch"] % cfg.val_every_epochs == 0:
-                    v = validate(model, val_loader, device, loss_cfg)
+                    v = validate(core, val_loader, device, loss_cfg)
                     metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"],
                                                 **v}) + "\n")
                     metrics_f.flush()
@@ -350,8 +399,28 @@ def _train(cfg: TrainConfig) -> Path:
     return out / "last.pt"
 
 
+def _mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
+    """Metrics averaged over the processes of a distributed run (as one process with the
+    whole batch would log them)."""
+    if dist.world == 1:
+        return {k: float(v) for k, v in values.items()}
+    import torch.distributed as tdist
+
+    t = torch.stack([v.float().reshape(()) for v in values.values()])
+    tdist.all_reduce(t)
+    return {k: float(x) / dist.world for k, x in zip(values, t, strict=True)}
+
+
 def read_metrics(run_dir: Path) -> list[dict]:
     """The rows of RUN_DIR/metrics.jsonl."""
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text()
             .splitlines() if line.strip()]
 
+
+
+if __name__ == "__main__":
+    # `torchrun --nproc_per_node N -m p2net.train --shards ... --out RUN`: the p2net-train
+    # command, one process per rank (the CLI is the only way in, as for p2net-train).
+    from cli.p2net import train_main
+
+    train_main()
