@@ -111,6 +111,65 @@ def io_floor(root: Path, scene: str, out: Path) -> dict:
     return {"frames": n, "read_decode_s": read_s, "write_s": write_s, "shard_mb": size / 1e6}
 
 
+def as_version_1(src: Path, dst: Path) -> None:
+    """The same shard in the 1.x layout (raw images, float32 depth), for the read baseline."""
+    import h5py
+
+    from p2data import schema
+
+    r = schema.ShardReader(src)
+    images = np.stack([r[i].image for i in range(len(r))])
+    depths = np.stack([r[i].depth for i in range(len(r))])
+    r.close()
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        for k in ("pairs/image_bytes", "pairs/image_offsets", "pairs/depth_units"):
+            del f[k]
+        del f.attrs["depth_units_per_m"]
+        for k, v in (("pairs/image", images), ("pairs/depth", depths)):
+            f.create_dataset(k, data=v, chunks=(1, *v.shape[1:]), compression="lzf",
+                             shuffle=True, fletcher32=True)
+        f.attrs["format_version"] = 1
+        f.attrs["format_minor"] = 1
+
+
+def read_rate(shard: Path, n: int = 40) -> float:
+    """Training items per second from one shard through the p2net Dataset (one process)."""
+    from p2net.data import DataConfig, ShardPairDataset
+    from p2net.model.p2net import ModelConfig
+
+    ds = ShardPairDataset([shard], DataConfig(), ModelConfig().pyramid())
+    ds[0]  # open the file
+    t = time.perf_counter()
+    for i in range(n):
+        ds[i % len(ds)]
+    return n / (time.perf_counter() - t)
+
+
+def bytes_and_reads(shard: Path, work: Path) -> None:
+    """Shard bytes per pair and Dataset reads/s, format 2 against the same shard in 1.x."""
+    old = work / "as-version-1.h5"
+    as_version_1(shard, old)
+    from p2data import schema
+
+    n = len(schema.ShardReader(shard))
+    print(f"\n{'layout':<28} {'MB/pair':>8} {'pairs read/s':>13} {'Dataset items/s':>16}")
+    for name, path in (("1.x (raw image, float depth)", old), ("2.0 (source PNG, uint16)", shard)):
+        r = schema.ShardReader(path)
+        r[0]
+        t = time.perf_counter()
+        for i in range(40):
+            r[i % n]
+        pairs_s = 40 / (time.perf_counter() - t)
+        r.close()
+        print(f"{name:<28} {path.stat().st_size / 1e6 / n:>8.3f} {pairs_s:>13.1f} "
+              f"{read_rate(path):>16.1f}")
+    print("pairs read/s: ShardReader[i] (image decoded, depth in metres, labels, fragment); "
+          "Dataset items/s: a whole training item (full image, whole fragment, KPConv "
+          "pyramid), one process")
+    old.unlink()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
@@ -155,6 +214,8 @@ def main() -> None:
               f"{workers_rss:>14} {r['shard_mb']:>9.0f}")
     print("\nfloor = read + decode the same PNG/pose files + write the same shard bytes, "
           "measured in this run; ratio = ms/pair/worker / floor ms/pair")
+    bytes_and_reads(sorted((args.work / f"out-{scene}-w1-local" / scene).glob("*.h5"))[0],
+                    args.work)
     print(f"peak RSS of this process: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 

@@ -16,14 +16,17 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 
 FORMAT = "p2data.shard"
-#: Major version: a reader refuses any other. Minor versions only add fields, so a reader
-#: of minor n reads every minor <= n (fields newer than the file read as their default).
-FORMAT_VERSION = 1
-FORMAT_MINOR = 1
+#: The version written. Readers read every version in READS: a major version changes how
+#: data is stored; minor versions only add fields (fields newer than a file read as their
+#: default).
+FORMAT_VERSION = 2
+FORMAT_MINOR = 0
+READS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,8 @@ class Field:
         shape: symbolic shape; first entry is the row count symbol.
         unit: physical unit or meaning of the values.
         doc: one line of description.
-        since_minor: the minor version that added the field (older shards lack it).
+        since: the (major, minor) version that added the field (older shards lack it).
+        until: the last major version that holds it (None: still written).
     """
 
     name: str
@@ -44,16 +48,21 @@ class Field:
     shape: tuple[str, ...]
     unit: str
     doc: str
-    since_minor: int = 0
+    since: tuple[int, int] = (1, 0)
+    until: int | None = None
+
+    def in_version(self, major: int, minor: int) -> bool:
+        return self.since <= (major, minor) and (self.until is None or major <= self.until)
 
 
 @dataclass(frozen=True)
 class Attr:
-    """One root attribute of the shard."""
+    """One root attribute of the shard (``since``: the version that added it)."""
 
     name: str
     kind: str
     doc: str
+    since: tuple[int, int] = (1, 0)
 
 
 # Row-count symbols: P points, F fragments, N pairs, M correspondences.
@@ -78,17 +87,28 @@ FIELDS: tuple[Field, ...] = (
     Field("pairs/K", "float64", ("N", "3", "3"), "px", "colour camera intrinsics"),
     Field("pairs/T_world_camera", "float64", ("N", "4", "4"), "m",
           "colour camera-to-world pose"),
-    Field("pairs/image", "uint8", ("N", "H", "W", "3"), "RGB", "colour image, lossless"),
+    Field("pairs/image", "uint8", ("N", "H", "W", "3"), "RGB", "colour image, lossless "
+          "(version 1 only)", until=1),
     Field("pairs/depth", "float32", ("N", "H", "W"), "m",
-          "depth registered into the colour camera (z-depth), 0 = invalid"),
+          "depth registered into the colour camera (z-depth), 0 = invalid (version 1 only)",
+          until=1),
+    Field("pairs/image_bytes", "uint8", ("B",), "bytes",
+          "the colour images' encoded files, concatenated: the source's own PNG/JPEG bytes "
+          "when it stores the image as it is, else lossless PNG (since 2.0)", since=(2, 0)),
+    Field("pairs/image_offsets", "int64", ("N+1",), "byte",
+          "pair n's image is image_bytes[image_offsets[n]:image_offsets[n+1]] (since 2.0)",
+          since=(2, 0)),
+    Field("pairs/depth_units", "uint16", ("N", "H", "W"), "1/depth_units_per_m m",
+          "depth registered into the colour camera (z-depth) in the source's depth units "
+          "(attribute depth_units_per_m), 0 = invalid (since 2.0)", since=(2, 0)),
     Field("pairs/overlap", "float32", ("N",), "fraction",
           "labelled points / fragment points"),
     Field("pairs/image_name", "str", ("N",), "path",
           "the colour image's file inside the scene, e.g. seq-01/frame-000123.color.png or "
-          "rgb/1305031102.175304.png", since_minor=1),
+          "rgb/1305031102.175304.png", since=(1, 1)),
     Field("pairs/timestamp", "float64", ("N",), "s",
           "capture time of the colour image (NaN: the source has no timestamps)",
-          since_minor=1),
+          since=(1, 1)),
     Field("pairs/corr_offsets", "int64", ("N+1",), "row",
           "pair n owns corr rows corr_offsets[n]:corr_offsets[n+1]"),
     Field("corr/pixel", "float32", ("M", "2"), "px", "sub-pixel (u, v) of the point in the image"),
@@ -102,7 +122,9 @@ ATTRS: tuple[Attr, ...] = (
     Attr("format", "str", f'always "{FORMAT}"'),
     Attr("format_version", "int", f"layout version, {FORMAT_VERSION} here"),
     Attr("format_minor", "int", f"minor version, {FORMAT_MINOR} here (absent: 0); minor "
-         "versions only add fields"),
+         "versions only add fields", since=(1, 1)),
+    Attr("depth_units_per_m", "float", "pairs/depth_units / this = metres: 1000 (millimetres) "
+         "for 7-Scenes, 12-Scenes and ScanNet, 5000 for TUM RGB-D (since 2.0)", since=(2, 0)),
     Attr("dataset", "str", 'source dataset, e.g. "7scenes"'),
     Attr("scene", "str", "scene name"),
     Attr("sequence", "str", "sequence of the images, e.g. seq-01"),
@@ -120,6 +142,33 @@ ATTRS: tuple[Attr, ...] = (
 )
 
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
+#: The fields a shard of the current version holds.
+WRITTEN = tuple(f for f in FIELDS if f.in_version(FORMAT_VERSION, FORMAT_MINOR))
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> lossless PNG bytes (fast compression level)."""
+    image = np.asarray(image, np.uint8)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {image.shape}")
+    ok, buf = cv2.imencode(".png", image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ValueError("OpenCV could not encode the image as PNG")
+    return buf.tobytes()
+
+
+def decode_image(data: np.ndarray, label: str) -> np.ndarray:
+    """Encoded PNG/JPEG bytes of a shard -> (H, W, 3) uint8 RGB."""
+    bgr = cv2.imdecode(np.asarray(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{label}: the stored image cannot be decoded")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def depth_to_units(depth_m: np.ndarray, units_per_m: float) -> np.ndarray:
+    """(H, W) float metres -> uint16 units (rounded; 0 and out-of-range stay invalid)."""
+    u = np.rint(np.asarray(depth_m, np.float64) * units_per_m)
+    return np.where((u > 0) & (u <= 65535), u, 0).astype(np.uint16)
 _JSON_ATTRS = {a.name for a in ATTRS if a.kind == "json"}
 _STR = h5py.string_dtype("utf-8")
 
@@ -150,25 +199,29 @@ class ShardWriter:
     def __init__(self, path: Path, attrs: dict, image_hw: tuple[int, int]) -> None:
         self.path = Path(path)
         self.image_hw = image_hw
+        self.depth_units_per_m = float(attrs.get("depth_units_per_m", 1000.0))
+        if not self.depth_units_per_m > 0:
+            raise ValueError(f"depth_units_per_m must be > 0, got {self.depth_units_per_m}")
         self.f = h5py.File(self.path, "w", track_order=True)
         self.f.attrs["format"] = FORMAT
         self.f.attrs["format_version"] = FORMAT_VERSION
         self.f.attrs["format_minor"] = FORMAT_MINOR
-        for k, v in attrs.items():
+        for k, v in {**attrs, "depth_units_per_m": self.depth_units_per_m}.items():
             self.set_attr(k, v)
-        for fld in FIELDS:
+        for fld in WRITTEN:
             tail = _tail_shape(fld, image_hw)
-            rows = 1 if fld.name in ("fragments/offsets", "pairs/corr_offsets") else 0
-            if fld.name.endswith("/image") or fld.name.endswith("/depth"):
+            rows = 1 if fld.shape[0].endswith("+1") else 0
+            if fld.name == "pairs/depth_units":
                 chunks = (1, *tail)
             else:
                 chunks = (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
-            # Variable-length strings cannot be filtered; everything else is compressed
-            # and checksummed.
-            # lzf (built into h5py) compresses images and depth twice as fast as gzip -1 at
-            # 25 % more bytes: writing is most of a build's cost.
-            filters = {} if fld.dtype == "str" else {
-                "compression": "lzf", "shuffle": True, "fletcher32": True}
+            # Variable-length strings cannot be filtered; encoded images are compressed
+            # already (checksummed only); everything else is compressed and checksummed.
+            # lzf (built into h5py) compresses depth twice as fast as gzip -1 at 25 % more
+            # bytes: writing is a large part of a build's cost.
+            filters = {} if fld.dtype == "str" else {"fletcher32": True} \
+                if fld.name == "pairs/image_bytes" else {
+                    "compression": "lzf", "shuffle": True, "fletcher32": True}
             self.f.create_dataset(
                 fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
                 chunks=chunks, track_times=False, **filters,
@@ -177,13 +230,14 @@ class ShardWriter:
         self.n_points = 0
         self.n_pairs = 0
         self.n_corr = 0
-        self._buffers: dict[str, list[np.ndarray]] = {f.name: [] for f in FIELDS}
-        self._buffered: dict[str, int] = {f.name: 0 for f in FIELDS}
+        self.n_image_bytes = 0
+        self._buffers: dict[str, list[np.ndarray]] = {f.name: [] for f in WRITTEN}
+        self._buffered: dict[str, int] = {f.name: 0 for f in WRITTEN}
 
-    #: Written at once (one image per chunk); everything else is buffered, so that chunks are
-    #: compressed once instead of being rewritten on every small append (measured: 15 ms
-    #: per pair for the one-row datasets alone).
-    _DIRECT = ("pairs/image", "pairs/depth")
+    #: Written at once (one depth map per chunk); everything else is buffered, so that
+    #: chunks are compressed once instead of being rewritten on every small append
+    #: (measured: 15 ms per pair for the one-row datasets alone).
+    _DIRECT = ("pairs/depth_units",)
     _FLUSH_ROWS = 1 << 18
 
     def _append(self, name: str, values: np.ndarray) -> None:
@@ -226,8 +280,15 @@ class ShardWriter:
     def add_pair(self, frame: int, fragment: int, K: np.ndarray, T_world_camera: np.ndarray,
                  image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
                  point: np.ndarray, depth_residual: np.ndarray, image_name: str = "",
-                 timestamp_s: float = float("nan")) -> int:
-        """Append one pair with its correspondences; returns its row."""
+                 timestamp_s: float = float("nan"), image_encoded: bytes | None = None) -> int:
+        """Append one pair with its correspondences; returns its row.
+
+        Args:
+            image: (H, W, 3) uint8 RGB; stored as ``image_encoded`` (the source's PNG/JPEG
+                bytes, which must decode to ``image``) when given, else as lossless PNG.
+            depth: (H, W) float32 metres, 0 = invalid; stored in ``depth_units_per_m`` units
+                (depths beyond the uint16 range are stored as invalid).
+        """
         if not 0 <= fragment < self.n_fragments:
             raise ValueError(f"fragment {fragment} not written yet (have {self.n_fragments})")
         m = len(point)
@@ -238,8 +299,11 @@ class ShardWriter:
         self._append("pairs/fragment", np.array([fragment], np.int32))
         self._append("pairs/K", np.asarray(K, np.float64)[None])
         self._append("pairs/T_world_camera", np.asarray(T_world_camera, np.float64)[None])
-        self._append("pairs/image", np.asarray(image, np.uint8)[None])
-        self._append("pairs/depth", np.asarray(depth, np.float32)[None])
+        enc = image_encoded if image_encoded is not None else encode_png(image)
+        self._append("pairs/image_bytes", np.frombuffer(enc, np.uint8))
+        self.n_image_bytes += len(enc)
+        self._append("pairs/image_offsets", np.array([self.n_image_bytes], np.int64))
+        self._append("pairs/depth_units", depth_to_units(depth, self.depth_units_per_m)[None])
         self._append("pairs/overlap", np.array([overlap], np.float32))
         self._append("pairs/image_name", np.array([image_name], dtype=object))
         self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
@@ -367,8 +431,8 @@ class ShardReader:
             fragment=frag,
             K=f["pairs/K"][i],
             T_world_camera=f["pairs/T_world_camera"][i],
-            image=f["pairs/image"][i],
-            depth=f["pairs/depth"][i],
+            image=self.image(i),
+            depth=self.depth(i),
             overlap=float(f["pairs/overlap"][i]),
             pixel=f["corr/pixel"][a:b],
             point=f["corr/point"][a:b],
@@ -380,6 +444,35 @@ class ShardReader:
             timestamp_s=float(f["pairs/timestamp"][i]) if "pairs/timestamp" in f else
             float("nan"),
         )
+
+    @property
+    def version(self) -> int:
+        return int(self.attrs["format_version"])
+
+    def image(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of pair i (decoded from its stored file in version 2)."""
+        f = self.file
+        if self.version == 1:
+            return f["pairs/image"][i]
+        off = f["pairs/image_offsets"]
+        return decode_image(f["pairs/image_bytes"][int(off[i]):int(off[i + 1])],
+                            f"{self.path} pair {i}")
+
+    def image_bytes(self, i: int) -> bytes:
+        """The stored encoded file of pair i's image (version 2; PNG of it in version 1)."""
+        f = self.file
+        if self.version == 1:
+            return encode_png(f["pairs/image"][i])
+        off = f["pairs/image_offsets"]
+        return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
+
+    def depth(self, i: int) -> np.ndarray:
+        """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
+        f = self.file
+        if self.version == 1:
+            return f["pairs/depth"][i]
+        units = np.float32(self.attrs["depth_units_per_m"])
+        return f["pairs/depth_units"][i].astype(np.float32) / units
 
     def image_name(self, i: int) -> str:
         """The colour image's name inside the scene ("" in shards older than minor 1)."""
@@ -401,11 +494,11 @@ def check_format(f: h5py.File, path: str | Path) -> None:
     if fmt != FORMAT:
         raise FormatVersionError(f"{path}: not a p2data shard (format attribute is {fmt!r})")
     version = int(f.attrs.get("format_version", -1))
-    if version != FORMAT_VERSION:
+    if version not in READS:
         raise FormatVersionError(
-            f"{path}: shard format_version {version}, this p2data reads version "
-            f"{FORMAT_VERSION}; rebuild the shard with `p2data build-pairs --overwrite` or use "
-            "the p2data release that wrote it"
+            f"{path}: shard format_version {version}, this p2data reads versions "
+            f"{', '.join(map(str, READS))}; rebuild the shard with `p2data build-pairs "
+            "--overwrite` or use the p2data release that wrote it"
         )
 
 
@@ -434,9 +527,9 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
             check_format(f, path)
         except FormatVersionError as e:
             return [str(e)]
-        minor = int(f.attrs.get("format_minor", 0))
+        version = (int(f.attrs["format_version"]), int(f.attrs.get("format_minor", 0)))
         for a in ATTRS:
-            if a.name not in f.attrs and not (a.name == "format_minor" and minor == 0):
+            if a.since <= version and a.name not in f.attrs:
                 problems.append(f"missing root attribute {a.name!r}")
         try:
             attrs = read_attrs(f)
@@ -446,8 +539,8 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
         sizes: dict[str, int] = {}
         arrays: dict[str, np.ndarray] = {}
         for fld in FIELDS:
-            if fld.since_minor > minor:
-                continue  # an older shard: the field did not exist yet
+            if not fld.in_version(*version):
+                continue  # not a field of this shard's version
             if fld.name not in f:
                 problems.append(f"missing dataset {fld.name}")
                 continue
@@ -471,7 +564,8 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
                 problems.append(f"{fld.name}: shape {ds.shape}, expected "
                                 f"({', '.join(fld.shape)})")
                 continue
-            if full or fld.name not in ("pairs/image", "pairs/depth"):
+            if full or fld.name not in ("pairs/image", "pairs/depth", "pairs/depth_units",
+                                        "pairs/image_bytes"):
                 try:
                     arrays[fld.name] = ds[()]
                 except OSError as e:
@@ -483,9 +577,17 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
                     problems.append(f"{fld.name}: stored data is corrupt ({e})")
         if problems:
             return problems
-        if f["pairs/image"].shape[1:3] != f["pairs/depth"].shape[1:3]:
-            problems.append("pairs/image and pairs/depth differ in image size")
-        problems += _check_indices(arrays, sizes, f["pairs/image"].shape[1:3])
+        if version[0] == 1:
+            hw = f["pairs/image"].shape[1:3]
+            if hw != f["pairs/depth"].shape[1:3]:
+                problems.append("pairs/image and pairs/depth differ in image size")
+        else:
+            hw = f["pairs/depth_units"].shape[1:3]
+            problems += _check_images(f, arrays, sizes, hw, full)
+            u = attrs.get("depth_units_per_m")
+            if not isinstance(u, float | int) or u <= 0:
+                problems.append(f"depth_units_per_m must be a positive number, got {u!r}")
+        problems += _check_indices(arrays, sizes, hw)
         sr = attrs.get("safe_radius_px")
         if not isinstance(sr, float | int) or sr <= 0:
             problems.append(f"safe_radius_px must be a positive number, got {sr!r}")
@@ -493,6 +595,27 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
         if not isinstance(sm, float | int) or sm <= 0:
             problems.append(f"safe_radius_m must be a positive number, got {sm!r}")
     return problems
+
+
+def _check_images(f: h5py.File, a: dict[str, np.ndarray], sizes: dict[str, int],
+                  hw: tuple[int, int], full: bool) -> list[str]:
+    """Version 2: image offsets cover the bytes; with ``full`` every image decodes to the
+    depth's size (the first one otherwise)."""
+    off = a["pairs/image_offsets"]
+    if len(off) == 0 or off[0] != 0 or off[-1] != sizes["B"] or np.any(np.diff(off) <= 0):
+        return [f"pairs/image_offsets must rise strictly from 0 to {sizes['B']}"]
+    data = a.get("pairs/image_bytes")
+    for n in range(len(off) - 1 if full else min(1, len(off) - 1)):
+        blob = data[off[n]:off[n + 1]] if data is not None else \
+            f["pairs/image_bytes"][int(off[n]):int(off[n + 1])]
+        try:
+            shape = decode_image(blob, f"pair {n}").shape
+        except ValueError as e:
+            return [f"pairs/image_bytes: {e}"]
+        if shape[:2] != tuple(hw):
+            return [f"pairs/image_bytes: pair {n}'s image is {shape[1]}x{shape[0]}, its depth "
+                    f"{hw[1]}x{hw[0]}"]
+    return []
 
 
 def _check_indices(a: dict[str, np.ndarray], sizes: dict[str, int],

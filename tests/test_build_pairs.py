@@ -40,13 +40,35 @@ def test_layout_and_manifest(synth_pairs):
     assert s["config"]["depth_tolerance_m"] == 0.03 and len(s["input_digest"]) == 64
     with h5py.File(synth_pairs / "synth/seq-01.h5") as f:
         a = schema.read_attrs(f)
-        assert a["format"] == "p2data.shard" and a["format_version"] == 1
+        assert a["format"] == "p2data.shard" and a["format_version"] == 2
         assert a["safe_radius_px"] == 12.0 and a["safe_radius_m"] == 0.015
         assert a["config"]["calibration"] == "registered" and a["split"] == "train"
         np.testing.assert_array_equal(f["fragments/source_frames"][()], [[0, 4], [5, 7]])
-        assert f["pairs/image"].shape == (8, 480, 640, 3)
-        assert f["pairs/depth"].dtype == np.float32
+        assert f["pairs/depth_units"].shape == (8, 480, 640) and a["depth_units_per_m"] == 1000
+        assert f["pairs/image_offsets"].shape == (9,) and "pairs/image" not in f
     assert schema.validate(synth_pairs / "synth/seq-01.h5") == []
+    # The images are the source's PNG files, byte for byte; depth is in its millimetres.
+    r = schema.ShardReader(synth_pairs / "synth/seq-01.h5")
+    p = r[3]
+    assert r.image_bytes(3)[:8] == b"\x89PNG\r\n\x1a\n" and p.image.shape == (480, 640, 3)
+    assert p.depth.dtype == np.float32 and np.allclose(p.depth * 1000, np.rint(p.depth * 1000),
+                                                       atol=1e-3)
+
+
+def test_shards_store_the_source_files_and_depth_within_half_a_millimetre(synth_root,
+                                                                          tmp_path):
+    from p2data.datasets.sevenscenes import open_scene
+
+    build_pairs(cfg(synth_root, tmp_path))
+    r = schema.ShardReader(tmp_path / "synth/seq-01.h5")
+    scene = open_scene(synth_root, "synth")
+    for i in (0, 5):
+        frame = scene.read_frame("seq-01", r[i].frame)
+        assert r.image_bytes(i) == (synth_root / "synth" / r.image_name(i)).read_bytes()
+        np.testing.assert_array_equal(r[i].image, frame.color)
+        d, want = r[i].depth, frame.depth_color_m
+        assert np.array_equal(d > 0, want > 0)
+        assert np.abs(d - want).max() <= 0.0005 + 1e-6
 
 
 def test_labels_agree_with_the_true_mesh(synth_pairs, synth_root):

@@ -43,7 +43,7 @@ def test_summary_text_and_json(built):
     shard = built / "synth/seq-01.h5"
     r = run(shard)
     assert r.exit_code == 0, r.output
-    assert "synth / seq-01 (train)" in r.output and "p2data.shard v1" in r.output
+    assert "synth / seq-01 (train)" in r.output and "p2data.shard v2.0" in r.output
     assert "R_I = 12.0 px, R_P = 0.015 m" in r.output
     d = json.loads(run(shard, "--json").output)
     assert d["pairs"] == 8 and d["fragments"] == 2 and d["correspondences"] > 10000
@@ -74,11 +74,17 @@ def test_verify_without_manifest_still_catches_corruption(built, tmp_path):
     shard = tmp_path / "alone.h5"
     shutil.copy(built / "synth/seq-01.h5", shard)
     with h5py.File(shard) as f:
-        offset = f["pairs/image"].id.get_chunk_info(3).byte_offset
+        offset = f["pairs/image_bytes"].id.get_chunk_info(3).byte_offset
+        depth_offset = f["pairs/depth_units"].id.get_chunk_info(2).byte_offset
     data = bytearray(shard.read_bytes())
     data[offset + 50] ^= 0x01
     shard.write_bytes(bytes(data))
-    assert any("pairs/image" in p for p in schema.validate(shard))
+    assert any("pairs/image_bytes" in p for p in schema.validate(shard))
+    shutil.copy(built / "synth/seq-01.h5", shard)
+    data = bytearray(shard.read_bytes())
+    data[depth_offset + 50] ^= 0x01
+    shard.write_bytes(bytes(data))
+    assert any("pairs/depth_units" in p for p in schema.validate(shard))
 
 
 def test_verify_catches_bad_indices_and_poses(built, tmp_path):
@@ -101,9 +107,9 @@ def test_verify_catches_bad_indices_and_poses(built, tmp_path):
 def test_other_format_version_is_refused(built, tmp_path):
     shard = copy_build(built, tmp_path)
     with h5py.File(shard, "r+") as f:
-        f.attrs["format_version"] = 2
+        f.attrs["format_version"] = 3
     r = CliRunner().invoke(main, ["inspect", str(shard)])
-    assert r.exit_code == 2 and "format_version 2" in r.output
+    assert r.exit_code == 2 and "format_version 3" in r.output
     with pytest.raises(schema.FormatVersionError, match="rebuild"):
         len(schema.ShardReader(shard))
 

@@ -132,7 +132,7 @@ def test_tum_cli_build_and_verify(tmp_path):
     assert r.exit_code == 0, r.output
     shard = out / TUM / f"{TUM}.h5"
     r = CliRunner().invoke(main, ["inspect", str(shard), "--verify"])
-    assert r.exit_code == 0 and "source tum" in r.output and "v1.1" in r.output
+    assert r.exit_code == 0 and "source tum" in r.output and "v2.0" in r.output
     r = CliRunner().invoke(main, ["build-pairs", "--dataset", "tum", "--scene", TUM])
     assert r.exit_code == 2 and "needs --root" in r.output
     r = CliRunner().invoke(main, ["check-dataset", "--dataset", "tum", "--root", str(TUM_ROOT)])
@@ -389,19 +389,52 @@ def test_sequences_selects_and_reports(synth_root, tmp_path):
     assert [p.name for p in (tmp_path / "e/synth").glob("*.h5")] == ["seq-01.h5"]
 
 
-def test_a_version_1_0_shard_still_reads_and_validates(synth_pairs, tmp_path):
-    old = tmp_path / "old.h5"
-    shutil.copy(synth_pairs / "synth/seq-01.h5", old)
-    with h5py.File(old, "a") as f:
-        del f["pairs/image_name"], f["pairs/timestamp"]
-        del f.attrs["format_minor"]
-    assert schema.validate(old) == []
-    r = schema.ShardReader(old)
-    assert r.image_name(0) == "" and np.isnan(r[0].timestamp_s) and len(r[0].point) > 0
+def as_version_1(src: Path, dst: Path, minor: int) -> None:
+    """Rewrite a shard in the version-1 layout (raw uint8 images, float32 depth), as p2data
+    wrote it before format 2.0 (minor 0: without image_name, timestamp, format_minor)."""
+    r = schema.ShardReader(src)
+    images = np.stack([r[i].image for i in range(len(r))])
+    depths = np.stack([r[i].depth for i in range(len(r))])
     r.close()
-    new = schema.ShardReader(synth_pairs / "synth/seq-01.h5")
-    assert new.image_name(0) == "seq-01/frame-000000.color.png"
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        for k in ("pairs/image_bytes", "pairs/image_offsets", "pairs/depth_units"):
+            del f[k]
+        del f.attrs["depth_units_per_m"]
+        f.create_dataset("pairs/image", data=images, chunks=(1, *images.shape[1:]),
+                         compression="lzf", shuffle=True, fletcher32=True)
+        f.create_dataset("pairs/depth", data=depths, chunks=(1, *depths.shape[1:]),
+                         compression="lzf", shuffle=True, fletcher32=True)
+        f.attrs["format_version"] = 1
+        if minor == 0:
+            del f["pairs/image_name"], f["pairs/timestamp"]
+            del f.attrs["format_minor"]
+        else:
+            f.attrs["format_minor"] = minor
+
+
+@pytest.mark.parametrize("minor", [0, 1])
+def test_version_1_shards_still_read_and_validate(synth_pairs, tmp_path, minor):
+    new_path = synth_pairs / "synth/seq-01.h5"
+    old = tmp_path / "old.h5"
+    as_version_1(new_path, old, minor)
+    assert schema.validate(old) == []
+    r, new = schema.ShardReader(old), schema.ShardReader(new_path)
+    a, b = r[3], new[3]
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.point, b.point)
+    assert r.image_name(0) == ("" if minor == 0 else "seq-01/frame-000000.color.png")
+    assert np.isnan(a.timestamp_s)
+    r.close()
     new.close()
-    with h5py.File(old, "a") as f:  # a 1.1 shard must have the 1.1 fields
-        f.attrs["format_minor"] = 1
-    assert any("pairs/image_name" in p for p in schema.validate(old))
+    # The p2net Dataset reads it too.
+    from p2net.data import DataConfig, ShardPairDataset
+    from p2net.model.p2net import ModelConfig
+
+    item = ShardPairDataset([old], DataConfig(), ModelConfig().pyramid())[0]
+    assert item["image"].shape[-2:] == (480, 640)
+    if minor == 0:
+        with h5py.File(old, "a") as f:  # a 1.1 shard must have the 1.1 fields
+            f.attrs["format_minor"] = 1
+        assert any("pairs/image_name" in p for p in schema.validate(old))

@@ -120,10 +120,10 @@ def test_sequence_reader_on_the_real_frames(tmp_path):
 
     seq = TumSequence(SEQ)
     assert len(seq) == 5 and seq.image_name(0) == "rgb/1305031102.175304.png"
-    color, depth, raw = seq.read_images(2)
+    color, depth, cbytes, dbytes = seq.read_images(2)
     assert color.shape == (480, 640, 3) and color.dtype == np.uint8
     assert depth.dtype == np.float32 and 0.3 < np.median(depth[depth > 0]) < 3.0
-    assert (depth == 0).mean() < 0.5 and len(raw) > 100_000
+    assert (depth == 0).mean() < 0.5 and len(cbytes) > 100_000 and len(dbytes) > 50_000
     np.testing.assert_allclose(seq.pose(2)[:3, 3], interpolate_pose(seq.groundtruth,
                                                                     seq.timestamp(2))[:3, 3])
     # Bad inputs: each a DatasetError naming the file, with what happened.

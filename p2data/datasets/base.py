@@ -50,6 +50,8 @@ class Frame:
             ``seq-01/frame-000123.color.png`` or ``rgb/1305031102.175304.png``.
         timestamp_s: capture time of the colour image in seconds (NaN when the source has
             no timestamps).
+        color_encoded: the colour file's bytes when ``color`` is exactly what they decode
+            to (shards store them as they are); None when the reader resampled the image.
 
     Computed on first use: ``depth_color_m``, (H, W) float32 metres registered into the
     COLOUR camera, 0 = invalid (equal to ``depth_m`` when not ``registered``), and
@@ -71,6 +73,7 @@ class Frame:
     source_sha256: str = ""
     image_name: str = ""
     timestamp_s: float = math.nan
+    color_encoded: bytes | None = field(default=None, repr=False)
 
     @property
     def id(self) -> str:
@@ -99,6 +102,8 @@ class Scene(Protocol):
         scene: scene name. height, width: colour image size of every frame.
         split_names: the splits the source defines: ``("train", "test")``, or
             ``(NO_SPLIT,)`` when it has none.
+        depth_units_per_m: the source's depth unit (1000: millimetres); shards store the
+            registered depth in it.
     """
 
     dataset: str
@@ -106,6 +111,7 @@ class Scene(Protocol):
     height: int
     width: int
     split_names: tuple[str, ...]
+    depth_units_per_m: float
 
     def describe(self) -> str:
         """Where the scene is read from (for reports)."""

@@ -141,6 +141,7 @@ class FolderScene:
         self._spec_bytes = raw
         self.patterns = {k: spec.pattern(f"files.{k}") for k in ("color", "depth", "pose")}
         self.depth_scale = spec.number("depth.scale")
+        self.depth_units_per_m = self.depth_scale
         invalid = spec.get("depth.invalid", [0], required=False)
         if not isinstance(invalid, list) or not all(isinstance(x, int) for x in invalid):
             spec.fail("depth.invalid", f"must be a list of integers, got {invalid!r}")
@@ -314,4 +315,5 @@ class FolderScene:
             T_color_depth=self.T_color_depth.copy(), calibration="scene-file",
             registered=self.registered,
             source_sha256=hashlib.sha256(data["pose"] + data["depth"] + data["color"]).hexdigest(),
-            image_name=os.path.relpath(paths["color"], self.folder))
+            image_name=os.path.relpath(paths["color"], self.folder),
+            color_encoded=data["color"])

@@ -290,6 +290,7 @@ class ScanNetScene:
                                    "re-export the scan")
             self.height, self.width = probe.shape[:2]
             self.depth_hw, self.depth_shift = dprobe.shape[:2], 1000.0
+        self.depth_units_per_m = float(self.depth_shift)
         # Extrinsics map a common frame into each camera (SensorData's world-to-camera);
         # identity in ScanNet.
         self.T_color_depth = E_color @ invert_rigid(E_depth)
@@ -382,6 +383,7 @@ class ScanNetScene:
             T_world_depth = _pose(T, label)
             bgr, raw = self.sens.decode(index, cb, db)
             digest = hashlib.sha256(T.tobytes() + cb + db).hexdigest()
+            encoded = cb if self.sens.header.color_compression in (1, 2) else None
             timestamp, name = t_us * 1e-6, f"{self.scene}.sens#{index}"
             depth_label = label
         else:
@@ -393,6 +395,7 @@ class ScanNetScene:
             bgr = decode_jpeg(cb, str(cpath))
             raw = decode_png(db, str(dpath), cv2.IMREAD_UNCHANGED)
             digest = hashlib.sha256(pose_path.read_bytes() + cb + db).hexdigest()
+            encoded = cb
             timestamp, name, depth_label = float("nan"), f"color/{index}.jpg", str(dpath)
         if raw.dtype != np.uint16 or raw.shape != tuple(self.depth_hw):
             raise DatasetError(depth_label, "bad_depth_format", f"depth is {raw.dtype} "
@@ -411,7 +414,8 @@ class ScanNetScene:
             T_world_depth=T_world_depth,
             T_world_color=T_world_depth @ invert_rigid(self.T_color_depth),
             T_color_depth=self.T_color_depth.copy(), calibration="scannet", registered=True,
-            source_sha256=digest, image_name=name, timestamp_s=timestamp)
+            source_sha256=digest, image_name=name, timestamp_s=timestamp,
+            color_encoded=encoded)
 
     @staticmethod
     def _read(path: Path) -> bytes:

@@ -202,6 +202,7 @@ class SevenScenesScene:
         return self.manifest.scenes.get(self.scene)
 
     split_names = ("train", "test")
+    depth_units_per_m = 1000.0
 
     def known_scene(self) -> bool:
         return self.info is not None and self.synth_info() is None
@@ -347,7 +348,7 @@ class SevenScenesScene:
             calibration=cal.name,
             registered=cal.registered,
             source_sha256=hashlib.sha256(pose_bytes + depth_bytes + color_bytes).hexdigest(),
-            image_name=f"{sequence}/{name}.color.png",
+            image_name=f"{sequence}/{name}.color.png", color_encoded=color_bytes,
         )
 
     def _check_size(self, shape: tuple[int, ...], path: str) -> None:

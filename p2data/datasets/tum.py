@@ -267,9 +267,10 @@ class TumSequence:
                                f" s of {self.image_name(index)}", "it is left out")
         return self.depth.names[j]
 
-    def read_images(self, index: int) -> tuple[np.ndarray, np.ndarray, bytes]:
-        """(colour (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 = invalid, the raw
-        bytes read), both undistorted into the pinhole K.
+    def read_images(self, index: int) -> tuple[np.ndarray, np.ndarray, bytes, bytes]:
+        """(colour (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 = invalid, the
+        colour file's bytes, the depth file's bytes), both images undistorted into the
+        pinhole K.
 
         Raises:
             DatasetError: missing association, a missing or corrupt image, a wrong size.
@@ -300,7 +301,7 @@ class TumSequence:
                               borderMode=cv2.BORDER_CONSTANT)
             depth = cv2.remap(depth, *self._maps, cv2.INTER_NEAREST,
                               borderMode=cv2.BORDER_CONSTANT)
-        return color, depth, cbytes + dbytes
+        return color, depth, cbytes, dbytes
 
 
 def find_scenes(root: str | Path) -> list[str]:
@@ -336,6 +337,7 @@ class TumScene:
         self.scene = scene
         self.height, self.width = self.seq.height, self.seq.width
         self.camera = next(n for n in self.seq.manifest["cameras"] if f"_{n}_" in f"_{scene}_")
+        self.depth_units_per_m = float(self.seq.manifest["depth"]["scale"])
 
     def describe(self) -> str:
         return str(self.seq.folder)
@@ -404,7 +406,7 @@ class TumScene:
         """
         self._check_sequence(sequence)
         T_world_color = self.seq.pose(index)
-        color, depth, raw = self.seq.read_images(index)
+        color, depth, cbytes, dbytes = self.seq.read_images(index)
         if not (depth > 0).any():
             raise DatasetError(self.seq.folder / self.seq.depth_name(index),
                                "all_invalid_depth", "depth has no valid pixel", "it is left out")
@@ -414,5 +416,7 @@ class TumScene:
             depth_m=depth, K_depth=K.copy(), K_color=K.copy(),
             T_world_depth=T_world_color, T_world_color=T_world_color.copy(),
             T_color_depth=np.eye(4), calibration=f"tum-{self.camera}", registered=False,
-            source_sha256=hashlib.sha256(raw + T_world_color.tobytes()).hexdigest(),
-            image_name=self.seq.image_name(index), timestamp_s=self.seq.timestamp(index))
+            source_sha256=hashlib.sha256(cbytes + dbytes + T_world_color.tobytes()).hexdigest(),
+            image_name=self.seq.image_name(index), timestamp_s=self.seq.timestamp(index),
+            # Undistortion resamples the colour image: the source bytes are not it.
+            color_encoded=cbytes if self.seq._maps is None else None)

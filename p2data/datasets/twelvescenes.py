@@ -176,6 +176,7 @@ class TwelveScenesScene:
         self.depth_size = (int(info_number(info, "m_depthHeight", info_path)),
                            int(info_number(info, "m_depthWidth", info_path)))
         self.depth_shift = info_number(info, "m_depthShift", info_path)
+        self.depth_units_per_m = self.depth_shift
         self.K_color = info_matrix(info, "m_calibrationColorIntrinsic", info_path)[:3, :3]
         self.K_depth = info_matrix(info, "m_calibrationDepthIntrinsic", info_path)[:3, :3]
         # Extrinsics map a common frame into each camera (SensorData's world-to-camera).
@@ -313,7 +314,7 @@ class TwelveScenesScene:
             T_color_depth=self.T_color_depth.copy(), calibration="12scenes-info",
             registered=True,
             source_sha256=hashlib.sha256(pose_bytes + depth_bytes + color_bytes).hexdigest(),
-            image_name=f"data/frame-{index:06d}.color.jpg")
+            image_name=f"data/frame-{index:06d}.color.jpg", color_encoded=color_bytes)
 
     @staticmethod
     def _check_size(shape: tuple[int, ...], want_hw: tuple[int, int], path: str) -> None:

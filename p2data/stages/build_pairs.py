@@ -290,6 +290,7 @@ class PairRecord:
     depth_residual: np.ndarray
     image_name: str
     timestamp_s: float
+    image_encoded: bytes | None
 
 
 @dataclass
@@ -312,10 +313,12 @@ class ChunkResult:
         key = (frag.sequence, frag.source_frames[0])
         self.fragments.setdefault(key, frag)
         self.pairs.append(PairRecord(
-            key, frame.frame_index, frame.K_color, frame.T_world_color, frame.color,
+            key, frame.frame_index, frame.K_color, frame.T_world_color,
+            # the decoded image only where there are no source bytes to store
+            frame.color if frame.color_encoded is None else None,
             frame.depth_color_m, len(vis) / len(frag.points), vis.pixel.astype(np.float32),
             vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
-            frame.image_name, frame.timestamp_s))
+            frame.image_name, frame.timestamp_s, frame.color_encoded))
 
 
 def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
@@ -400,6 +403,7 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
         "created_with": f"p2data {p2data.__version__}",
         "safe_radius_px": float(cfg.safe_radius_px), "safe_radius_m": float(cfg.safe_radius_m),
         "calibration": scene.calibration_dict(),
+        "depth_units_per_m": float(scene.depth_units_per_m),
     }
     writer = None
     try:
@@ -420,7 +424,7 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                                                            f.source_frames, f.sequence)
                 writer.add_pair(p.frame_index, rows[p.fragment], p.K, p.T_world_camera, p.image,
                                 p.depth, p.overlap, p.pixel, p.point, p.depth_residual,
-                                p.image_name, p.timestamp_s)
+                                p.image_name, p.timestamp_s, p.image_encoded)
             work["seconds"] += c.seconds + time.perf_counter() - t0
             work["cpu_seconds"] += c.cpu_seconds + time.process_time() - c0
             work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
