@@ -111,28 +111,6 @@ def io_floor(root: Path, scene: str, out: Path) -> dict:
     return {"frames": n, "read_decode_s": read_s, "write_s": write_s, "shard_mb": size / 1e6}
 
 
-def as_version_1(src: Path, dst: Path) -> None:
-    """The same shard in the 1.x layout (raw images, float32 depth), for the read baseline."""
-    import h5py
-
-    from p2data import schema
-
-    r = schema.ShardReader(src)
-    images = np.stack([r[i].image for i in range(len(r))])
-    depths = np.stack([r[i].depth for i in range(len(r))])
-    r.close()
-    shutil.copy(src, dst)
-    with h5py.File(dst, "a") as f:
-        for k in ("pairs/image_bytes", "pairs/image_offsets", "pairs/depth_units"):
-            del f[k]
-        del f.attrs["depth_units_per_m"]
-        for k, v in (("pairs/image", images), ("pairs/depth", depths)):
-            f.create_dataset(k, data=v, chunks=(1, *v.shape[1:]), compression="lzf",
-                             shuffle=True, fletcher32=True)
-        f.attrs["format_version"] = 1
-        f.attrs["format_minor"] = 1
-
-
 def read_rate(shard: Path, n: int = 40) -> float:
     """Training items per second from one shard through the p2net Dataset (one process)."""
     from p2net.data import DataConfig, ShardPairDataset
@@ -148,9 +126,9 @@ def read_rate(shard: Path, n: int = 40) -> float:
 
 def bytes_and_reads(shard: Path, work: Path) -> None:
     """Shard bytes per pair and Dataset reads/s, format 2 against the same shard in 1.x."""
-    old = work / "as-version-1.h5"
-    as_version_1(shard, old)
     from p2data import schema
+
+    old = schema.write_version_1(shard, work / "as-version-1.h5")
 
     n = len(schema.ShardReader(shard))
     print(f"\n{'layout':<28} {'MB/pair':>8} {'pairs read/s':>13} {'Dataset items/s':>16}")

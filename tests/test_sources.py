@@ -390,27 +390,13 @@ def test_sequences_selects_and_reports(synth_root, tmp_path):
 
 
 def as_version_1(src: Path, dst: Path, minor: int) -> None:
-    """Rewrite a shard in the version-1 layout (raw uint8 images, float32 depth), as p2data
-    wrote it before format 2.0 (minor 0: without image_name, timestamp, format_minor)."""
-    r = schema.ShardReader(src)
-    images = np.stack([r[i].image for i in range(len(r))])
-    depths = np.stack([r[i].depth for i in range(len(r))])
-    r.close()
-    shutil.copy(src, dst)
-    with h5py.File(dst, "a") as f:
-        for k in ("pairs/image_bytes", "pairs/image_offsets", "pairs/depth_units"):
-            del f[k]
-        del f.attrs["depth_units_per_m"]
-        f.create_dataset("pairs/image", data=images, chunks=(1, *images.shape[1:]),
-                         compression="lzf", shuffle=True, fletcher32=True)
-        f.create_dataset("pairs/depth", data=depths, chunks=(1, *depths.shape[1:]),
-                         compression="lzf", shuffle=True, fletcher32=True)
-        f.attrs["format_version"] = 1
-        if minor == 0:
+    """The shard as p2data wrote it before format 2.0 (minor 0: also without image_name,
+    timestamp and format_minor)."""
+    schema.write_version_1(src, dst)
+    if minor == 0:
+        with h5py.File(dst, "a") as f:
             del f["pairs/image_name"], f["pairs/timestamp"]
             del f.attrs["format_minor"]
-        else:
-            f.attrs["format_minor"] = minor
 
 
 @pytest.mark.parametrize("minor", [0, 1])
