@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -281,7 +282,8 @@ class ShardWriter:
     def add_pair(self, frame: int, fragment: int, K: np.ndarray, T_world_camera: np.ndarray,
                  image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
                  point: np.ndarray, depth_residual: np.ndarray, image_name: str = "",
-                 timestamp_s: float = float("nan"), image_encoded: bytes | None = None) -> int:
+                 timestamp_s: float = float("nan"), image_encoded: bytes | None = None,
+                 depth_units: np.ndarray | None = None) -> int:
         """Append one pair with its correspondences; returns its row.
 
         Args:
@@ -289,6 +291,8 @@ class ShardWriter:
                 bytes, which must decode to ``image``) when given, else as lossless PNG.
             depth: (H, W) float32 metres, 0 = invalid; stored in ``depth_units_per_m`` units
                 (depths beyond the uint16 range are stored as invalid).
+            depth_units: ``depth_to_units(depth, depth_units_per_m)`` when the caller has it
+                (then ``depth`` is not used).
         """
         if not 0 <= fragment < self.n_fragments:
             raise ValueError(f"fragment {fragment} not written yet (have {self.n_fragments})")
@@ -304,7 +308,9 @@ class ShardWriter:
         self._append("pairs/image_bytes", np.frombuffer(enc, np.uint8))
         self.n_image_bytes += len(enc)
         self._append("pairs/image_offsets", np.array([self.n_image_bytes], np.int64))
-        self._append("pairs/depth_units", depth_to_units(depth, self.depth_units_per_m)[None])
+        if depth_units is None:
+            depth_units = depth_to_units(depth, self.depth_units_per_m)
+        self._append("pairs/depth_units", np.asarray(depth_units, np.uint16)[None])
         self._append("pairs/overlap", np.array([overlap], np.float32))
         self._append("pairs/image_name", np.array([image_name], dtype=object))
         self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
@@ -390,9 +396,7 @@ class ShardReader:
     @property
     def file(self) -> h5py.File:
         if self._f is None:
-            f = h5py.File(self.path, "r")
-            check_format(f, self.path)
-            self._f = f
+            self._f = open_shard(self.path)
         return self._f
 
     @property
@@ -488,6 +492,68 @@ class ShardReader:
             self._f, self._attrs = None, None
 
 
+class NotAShard(FormatVersionError):
+    """A path given as a shard is something else (a manifest, not HDF5, truncated...)."""
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+REBUILD = ("rebuild it with `p2data build-pairs ... --overwrite` (or re-run the same build: "
+           "it rebuilds shards that do not validate and keeps the others)")
+
+
+def open_shard(path: str | Path) -> h5py.File:
+    """Open a shard for reading: the one place that does (reader, validator, inspect,
+    the p2net Dataset).
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        NotAShard: a folder, a build manifest, a file that is not HDF5, or a truncated one
+            (the message names the file, says what it is and what to do).
+        FormatVersionError: a shard of a version this p2data does not read.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such shard")
+    if path.is_dir():
+        raise NotAShard(f"{path}: is a folder, not a shard: pass its shards ({path}/*.h5)")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise NotAShard(_diagnose(path, e)) from None
+    try:
+        check_format(f, path)
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _diagnose(path: Path, err: OSError) -> str:
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    text = head.lstrip()
+    if text[:1] in (b"{", b"["):
+        try:
+            doc = json.loads(path.read_text("utf-8"))
+        except (ValueError, UnicodeDecodeError):
+            doc = None
+        if isinstance(doc, dict) and doc.get("format") == "p2data.manifest":
+            return (f"{path}: is a build manifest, not a shard: pass the shards it lists "
+                    f"(<out>/<scene>/*.h5); p2net-train and p2net-eval --shards also take "
+                    f"the manifest itself")
+        return f"{path}: is a JSON file, not a shard: pass a .h5 shard of p2data build-pairs"
+    if not head.startswith(_HDF5_SIGNATURE):
+        kind = "a text file" if head and all(32 <= c < 127 or c in (9, 10, 13) for c in head) \
+            else "empty" if not head else "not an HDF5 file"
+        return (f"{path}: is {kind}, not a shard (HDF5 files start with {_HDF5_SIGNATURE!r}, "
+                f"this one with {head[:8]!r}): pass a .h5 shard written by p2data build-pairs")
+    m = re.search(r"eof = (\d+).*stored_eof = (\d+)", str(err))
+    if m:
+        return (f"{path}: is truncated ({int(m.group(1)):,} of {int(m.group(2)):,} bytes): the "
+                f"build or the copy was interrupted; {REBUILD}")
+    return f"{path}: cannot be read as HDF5 ({err}); {REBUILD}"
+
+
 def check_format(f: h5py.File, path: str | Path) -> None:
     """Raise FormatVersionError unless ``f`` is a shard of this layout version."""
     fmt = f.attrs.get("format")
@@ -520,14 +586,10 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
     """
     problems: list[str] = []
     try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        return [f"{path}: cannot be opened as HDF5 ({e})"]
+        f = open_shard(path)
+    except (FormatVersionError, FileNotFoundError) as e:
+        return [str(e)]
     with f:
-        try:
-            check_format(f, path)
-        except FormatVersionError as e:
-            return [str(e)]
         version = (int(f.attrs["format_version"]), int(f.attrs.get("format_minor", 0)))
         for a in ATTRS:
             if a.since <= version and a.name not in f.attrs:
@@ -693,7 +755,7 @@ def write_version_1(src: str | Path, dst: str | Path) -> Path:
 
 def iter_content(path: str | Path) -> Iterator[tuple[str, bytes]]:
     """(name, bytes) of every attribute and dataset, in sorted name order."""
-    with h5py.File(path, "r") as f:
+    with open_shard(path) as f:
         for k in sorted(f.attrs):
             v = f.attrs[k]
             yield f"@{k}", (v.encode() if isinstance(v, str) else np.asarray(v).tobytes())

@@ -11,7 +11,6 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
@@ -123,8 +122,7 @@ class ShardPairDataset(Dataset):
         self.epoch = 0
         counts = []
         for p in self.paths:
-            with h5py.File(p, "r") as f:  # closed again before any DataLoader forks
-                schema.check_format(f, p)
+            with schema.open_shard(p) as f:  # closed again before any DataLoader forks
                 counts.append(int(f["pairs/frame"].shape[0]))
                 check_voxel_size(p, schema.read_attrs(f), self.pyramid.first_voxel_m)
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)

@@ -291,6 +291,7 @@ class PairRecord:
     image_name: str
     timestamp_s: float
     image_encoded: bytes | None
+    # (``depth`` holds uint16 in the scene's depth units, as the shard stores it)
 
 
 @dataclass
@@ -316,7 +317,9 @@ class ChunkResult:
             key, frame.frame_index, frame.K_color, frame.T_world_color,
             # the decoded image only where there are no source bytes to store
             frame.color if frame.color_encoded is None else None,
-            frame.depth_color_m, len(vis) / len(frag.points), vis.pixel.astype(np.float32),
+            # in the shard's units already: half the bytes a worker sends the writer
+            schema.depth_to_units(frame.depth_color_m, float(_scene(cfg).depth_units_per_m)),
+            len(vis) / len(frag.points), vis.pixel.astype(np.float32),
             vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
             frame.image_name, frame.timestamp_s, frame.color_encoded))
 
@@ -423,8 +426,9 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                     rows[p.fragment] = writer.add_fragment(f.points, f.colors, f.T_world_fragment,
                                                            f.source_frames, f.sequence)
                 writer.add_pair(p.frame_index, rows[p.fragment], p.K, p.T_world_camera, p.image,
-                                p.depth, p.overlap, p.pixel, p.point, p.depth_residual,
-                                p.image_name, p.timestamp_s, p.image_encoded)
+                                None, p.overlap, p.pixel, p.point, p.depth_residual,
+                                p.image_name, p.timestamp_s, p.image_encoded,
+                                depth_units=p.depth)
             work["seconds"] += c.seconds + time.perf_counter() - t0
             work["cpu_seconds"] += c.cpu_seconds + time.process_time() - c0
             work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
@@ -468,7 +472,7 @@ def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult
     if problems:
         log.warning("%s is incomplete or invalid (%s); rebuilding it", path, problems[0])
         return None
-    with h5py.File(path, "r") as f:
+    with schema.open_shard(path) as f:
         a = schema.read_attrs(f)
         if a.get("config") != cfg.data_dict() or list(a.get("frame_range", [])) != [
                 unit.start, unit.stop]:

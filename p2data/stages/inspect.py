@@ -7,7 +7,6 @@ import os
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 
 from p2data import schema
@@ -23,8 +22,7 @@ def _stats(x: np.ndarray) -> dict:
 
 def summarize(path: Path) -> dict:
     """Counts, attributes and per-pair statistics of a shard."""
-    with h5py.File(path, "r") as f:
-        schema.check_format(f, path)
+    with schema.open_shard(path) as f:
         a = schema.read_attrs(f)
         counts = np.diff(f["pairs/corr_offsets"][()])
         overlap = f["pairs/overlap"][()]
