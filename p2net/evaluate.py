@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
+import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2net.data import POINT_FEATURES, DataConfig, ShardPairDataset, collate
@@ -265,7 +268,7 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
     rng = np.random.default_rng(cfg.seed)
     rows: dict[str, list[dict]] = {f"{name}": [], f"{name} (random keypoints)": []}
     n = len(ds) if cfg.max_pairs is None else min(cfg.max_pairs, len(ds))
-    for i in range(n):
+    for i in progress(range(n), n, f"eval {name}"):
         item = ds[i]
         batch = to_device(collate([item]), device)
         out = model(batch)
@@ -297,6 +300,21 @@ def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, 
             row.update(scene=scene, shard=str(ds.paths[s]), pair=j)
             rows[key].append(row)
     return rows
+
+
+def progress(items, total: int, desc: str, every: int = 10):
+    """A tqdm bar (pairs, rate, ETA) on a terminal; otherwise a log line every ``every``
+    items with the rate and the time left."""
+    if sys.stderr.isatty():
+        yield from tqdm(items, total=total, desc=desc, unit="pair", leave=False)
+        return
+    t0 = time.perf_counter()
+    for k, item in enumerate(items, 1):
+        yield item
+        if k % every == 0 or k == total:
+            dt = time.perf_counter() - t0
+            log.info("%s: %d/%d pairs, %.1f pairs/min, %.0f s left", desc, k, total,
+                     60 * k / dt, dt / k * (total - k))
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:

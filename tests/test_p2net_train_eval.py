@@ -237,3 +237,14 @@ def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
         "--shards", str(a), str(b), "--checkpoint", str(tmp_path / "run/last.pt"),
         "--keypoints", "100", "--max-pairs", "1", "--json"])
     assert r.exit_code == 0, r.output
+
+
+def test_eval_progress_is_logged_when_not_on_a_terminal(caplog):
+    from p2net.evaluate import progress
+
+    caplog.set_level("INFO", logger="p2net.evaluate")
+    assert list(progress(range(25), 25, "eval x", every=10)) == list(range(25))
+    lines = [r.getMessage() for r in caplog.records]
+    assert [ln.split(",")[0] for ln in lines] == ["eval x: 10/25 pairs", "eval x: 20/25 pairs",
+                                                  "eval x: 25/25 pairs"]
+    assert "pairs/min" in lines[0] and "s left" in lines[0]
