@@ -37,14 +37,15 @@ import cv2
 import numpy as np
 
 from p2data.datasets.base import NO_SPLIT, Frame, missing_files
-from p2data.datasets.sevenscenes import decode_png
-from p2data.datasets.twelvescenes import decode_jpeg
+from p2data.datasets.images import decode_jpeg, decode_png
+from p2data.datasets.sevenscenes import parse_pose
 from p2data.errors import DatasetError
 from p2data.geometry.camera import intrinsics_matrix
-from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
+from p2data.geometry.transforms import invert_rigid, rotation_deviation
 
 FILES = ("scene.toml", "scene.json")
 PLAUSIBLE_MEDIAN_DEPTH_M = (0.1, 20.0)
+MAX_ROTATION_DEVIATION = 0.01
 _CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
 
@@ -267,17 +268,8 @@ class FolderScene:
         """
         paths = {k: self._path(sequence, k, index) for k in ("color", "depth", "pose")}
         data = {k: self._bytes(p) for k, p in paths.items()}
-        try:
-            vals = [float(x) for x in data["pose"].decode("ascii").split()]
-        except (UnicodeDecodeError, ValueError):
-            vals = []
-        T = np.array(vals, np.float64).reshape(4, 4) if len(vals) == 16 else None
-        if T is None or not np.all(np.isfinite(T)) or rotation_deviation(T[:3, :3]) > 0.01 or \
-                np.linalg.det(T[:3, :3]) <= 0:
-            raise DatasetError(paths["pose"], "invalid_pose", "is not a finite rigid 4x4 matrix",
-                               "fix or drop this frame")
-        T[:3, :3] = orthonormalize_rotation(T[:3, :3])
-        T[3] = [0, 0, 0, 1]
+        # The 7-Scenes pose parser: 16 finite numbers, a near-rigid 4x4 (re-orthonormalised).
+        T = parse_pose(data["pose"], str(paths["pose"]), MAX_ROTATION_DEVIATION)
         if self.pose_convention == "world_to_camera":
             T = invert_rigid(T)
         if self.pose_camera == "color":

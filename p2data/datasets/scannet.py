@@ -44,8 +44,7 @@ import cv2
 import numpy as np
 
 from p2data.datasets.base import Frame, missing_files
-from p2data.datasets.sevenscenes import decode_png
-from p2data.datasets.twelvescenes import decode_jpeg
+from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
 
@@ -279,7 +278,7 @@ class ScanNetScene:
             self.K_depth = read_matrix(intr / "intrinsic_depth.txt")[:3, :3]
             E_color = read_matrix(intr / "extrinsic_color.txt")
             E_depth = read_matrix(intr / "extrinsic_depth.txt")
-            first = self._exported()
+            first = self._exported_indices
             if not first:
                 raise DatasetError(folder / "color", "missing_sequence", "no colour frames",
                                    "re-export the scan")
@@ -297,10 +296,9 @@ class ScanNetScene:
 
     @cached_property
     def _exported_indices(self) -> list[int]:
-        return self._exported()
-
-    def _exported(self) -> list[int]:
-        names = os.listdir(self.folder / "color") if (self.folder / "color").is_dir() else []
+        """Frame numbers of the exported colour images (listed once)."""
+        d = self.folder / "color"
+        names = os.listdir(d) if d.is_dir() else []
         return sorted(int(m.group(1)) for n in names if (m := _EXPORTED.match(n)))
 
     def describe(self) -> str:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from p2data.datasets.base import Frame, OnError, Split, read_frames
+from p2data.datasets.images import decode_png
 from p2data.datasets.manifest import (
     Calibration,
     DatasetManifest,
@@ -42,23 +43,6 @@ SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 FRAME_KINDS = ("color.png", "depth.png", "pose.txt")
 SYNTH_INFO = "synth.json"
 _UNREAD = object()
-
-
-def _is_png(data: bytes) -> bool:
-    return data[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def decode_png(data: bytes, path: str, flags: int) -> np.ndarray:
-    """Decode PNG bytes, refusing truncated or corrupt files (OpenCV would return None)."""
-    if not _is_png(data):
-        raise DatasetError(path, "corrupt_png", "is not a PNG file", "re-download the frame")
-    # A complete PNG ends with the IEND chunk; a truncated one may still partly decode.
-    if b"IEND" not in data[-16:]:
-        raise DatasetError(path, "corrupt_png", "PNG is truncated", "re-download the frame")
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
-    if img is None:
-        raise DatasetError(path, "corrupt_png", "PNG cannot be decoded", "re-download the frame")
-    return img
 
 
 def parse_pose(data: bytes, path: str, max_rotation_deviation: float) -> np.ndarray:

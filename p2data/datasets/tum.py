@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from p2data.datasets.base import Frame, missing_files
+from p2data.datasets.images import decode_png
 from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import quaternion_to_rotation, slerp
 
@@ -275,8 +276,6 @@ class TumSequence:
         Raises:
             DatasetError: missing association, a missing or corrupt image, a wrong size.
         """
-        from p2data.datasets.sevenscenes import decode_png
-
         paths = (self.folder / self.image_name(index), self.folder / self.depth_name(index))
         for p in paths:
             if not p.is_file():

@@ -29,8 +29,9 @@ import cv2
 import numpy as np
 
 from p2data.datasets.base import Frame
+from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.manifest import sequence_name
-from p2data.datasets.sevenscenes import decode_png, parse_pose
+from p2data.datasets.sevenscenes import parse_pose
 from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import invert_rigid
 
@@ -112,19 +113,6 @@ def parse_split_12(data: bytes, path: str) -> list[tuple[str, int, int, int]]:
     if not out:
         raise DatasetError(path, "bad_split_file", "no sequence listed", "restore split.txt")
     return out
-
-
-def decode_jpeg(data: bytes, path: str) -> np.ndarray:
-    """JPEG bytes -> BGR, refusing truncated or corrupt files."""
-    if data[:2] != b"\xff\xd8":
-        raise DatasetError(path, "corrupt_jpeg", "is not a JPEG file", "re-download the frame")
-    if b"\xff\xd9" not in data[-64:]:
-        raise DatasetError(path, "corrupt_jpeg", "JPEG is truncated (no end marker)",
-                           "re-download the frame")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(path, "corrupt_jpeg", "JPEG cannot be decoded", "re-download the frame")
-    return img
 
 
 def find_scenes(root: Path) -> list[str]:

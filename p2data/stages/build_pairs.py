@@ -187,10 +187,11 @@ def _scene(cfg: BuildPairsConfig) -> Scene:
     return _SCENES[key]
 
 
-def frame_counts(scene: Scene, cfg: BuildPairsConfig) -> list[dict]:
-    """Frames found vs expected (manifest or generator record) for each sequence built."""
+def frame_counts(scene: Scene, chosen: list[tuple[str, str]]) -> list[dict]:
+    """Frames found vs expected (manifest or generator record) for each sequence built
+    (``chosen``: :func:`selected_sequences`)."""
     out = []
-    for seq, split in selected_sequences(scene, cfg.split, cfg.sequences):
+    for seq, split in chosen:
         found, expected = len(scene.frame_indices(seq)), scene.expected_frames(seq)
         if expected is not None and found != expected:
             log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
@@ -201,10 +202,11 @@ def frame_counts(scene: Scene, cfg: BuildPairsConfig) -> list[dict]:
     return out
 
 
-def plan_units(scene: Scene, cfg: BuildPairsConfig) -> list[Unit]:
-    """Split every selected sequence of the split into shard-sized units."""
+def plan_units(scene: Scene, cfg: BuildPairsConfig, chosen: list[tuple[str, str]]
+               ) -> list[Unit]:
+    """Split every chosen (sequence, split) into shard-sized units."""
     units = []
-    for seq, split in selected_sequences(scene, cfg.split, cfg.sequences):
+    for seq, split in chosen:
         indices = scene.frame_indices(seq)
         # Parts are aligned to multiples of frames_per_shard, so a sequence whose frame
         # numbers start late (12-Scenes numbers frames across its sequences) has no empty
@@ -582,8 +584,9 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     t0 = time.time()
     log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     scene = _scene(cfg)
-    counts = frame_counts(scene, cfg)  # warns about incomplete sequences before the work
-    units = plan_units(scene, cfg)
+    chosen = selected_sequences(scene, cfg.split, cfg.sequences)
+    counts = frame_counts(scene, chosen)  # warns about incomplete sequences before the work
+    units = plan_units(scene, cfg, chosen)
     out_scene = Path(cfg.out_dir) / cfg.scene
     out_scene.mkdir(parents=True, exist_ok=True)
     # One build per output scene at a time: a second one would delete the first's
