@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import os
+import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -336,6 +337,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         math.ceil(len(train_ds) / per_step) if dist.world == 1 else len(train_ds) // per_step)
     bar = tqdm(total=total, initial=state["step"], desc="train",
                disable=None if dist.main else True)
+    t_start = (time.perf_counter(), state["step"])
     metrics_f = open(out / "metrics.jsonl" if dist.main else os.devnull, "a")  # noqa: SIM115
     model.train()
     try:
@@ -374,6 +376,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                     metrics_f.write(json.dumps(row) + "\n")
                     metrics_f.flush()
                 bar.update(1)
+                if bar.disable and dist.main:
+                    _log_progress(state["step"], total, t_start, row)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", d_pos=f"{row['d_pos']:.3f}",
                                 d_neg=f"{row['d_neg']:.3f}", acc=f"{row['accuracy']:.2f}")
                 if cfg.steps is not None and state["step"] >= cfg.steps:
@@ -397,6 +401,19 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     if state["skipped_steps"]:
         log.warning("%d steps skipped for non-finite gradients", state["skipped_steps"])
     return out / "last.pt"
+
+
+def _log_progress(step: int, total: int, t_start: tuple[float, int], row: dict,
+                  every: int = 10) -> None:
+    """Without a terminal (no bar): a log line every ``every`` steps with rate, time left
+    and loss."""
+    if step % every and step != total:
+        return
+    dt, done = time.perf_counter() - t_start[0], step - t_start[1]
+    rate = done / dt if dt > 0 else 0.0
+    log.info("train: step %d/%d, %.1f steps/min, %.0f s left, loss %.3f, accuracy %.2f",
+             step, total, 60 * rate, (total - step) / rate if rate else float("nan"),
+             row["loss"], row["accuracy"])
 
 
 def _mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:
