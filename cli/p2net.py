@@ -101,9 +101,15 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-eval")
 @click.option("--shards", cls=MultiValueOption, required=True,
-              help="Evaluation shards (several after one --shards, or repeated).")
+              help="Evaluation shards (several after one --shards, or repeated); with "
+                   "--localize: the query shards (test split).")
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False),
-              required=True, help="A *.pt written by p2net-train.")
+              default=None, help="A *.pt written by p2net-train.")
+@click.option("--features", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Score any method's keypoints and descriptors from this HDF5 file "
+                   "(layout: docs/format.md, 'Features files').")
+@click.option("--export-features", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Write the trained model's features to this file.")
 @click.option("--keypoints", type=int, default=None,
               help="K per image/fragment [config: 10000].")
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON results.")
@@ -113,15 +119,42 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 @click.option("--max-pairs", type=int, default=None, help="Evaluate at most N pairs.")
 @click.option("--resize", type=float, default=None,
               help="Image scale [default: the one the checkpoint was trained at].")
+@click.option("--workers", type=int, default=None, help="DataLoader processes [config: 0].")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default=None,
+              help="Network inference precision [config: fp32].")
+@click.option("--localize", is_flag=True,
+              help="Visual localisation: each image of --shards against the fragments of "
+                   "--map-shards, PnP-RANSAC; median errors and 5 cm / 5 deg recall.")
+@click.option("--map-shards", cls=MultiValueOption, default=None,
+              help="With --localize: the map's shards (training split).")
+@click.option("--map-fragments", type=int, default=None,
+              help="With --localize: candidate map fragments per query [config: 3].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @verbosity_options
 @fail_cleanly
-def eval_main(verbose: int, quiet: int, as_json: bool, **kw) -> None:
-    """Evaluate a P2-Net checkpoint: FMR, inlier ratio, repeatability, recall, RR, loc."""
+def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> None:
+    """Evaluate a P2-Net checkpoint or any method's features file: FMR, inlier ratio,
+    repeatability, recall, RR, loc; or localise test images against training fragments."""
     setup_logging(verbose, quiet)
+    kw = {k: v for k, v in kw.items() if v is not None and v != ()}  # defaults: configs
+    kw["shards"] = tuple(kw["shards"])
+    map_opts = {k: kw.pop(k) for k in ("map_shards", "map_fragments") if k in kw}
+    if localize:
+        from p2net.localize import LocalizeConfig, format_localization_table
+        from p2net.localize import localize as run
+
+        for k in ("max_pairs", "workers", "export_features"):
+            if kw.pop(k, None) is not None:
+                raise click.UsageError(f"--{k.replace('_', '-')} does not apply to --localize")
+        queries = kw.pop("shards")
+        res = run(LocalizeConfig(queries=queries, map_shards=tuple(
+            map_opts.pop("map_shards", ())), **map_opts, **kw))
+        click.echo(json.dumps(res["summary"], indent=1) if as_json
+                   else format_localization_table(res))
+        return
+    if map_opts:
+        raise click.UsageError("--map-shards and --map-fragments need --localize")
     from p2net.evaluate import EvalConfig, evaluate, format_table
 
-    kw["shards"] = tuple(kw["shards"])
-    # Defaults live in EvalConfig: only the flags given are passed.
-    res = evaluate(EvalConfig(**{k: v for k, v in kw.items() if v is not None}))
+    res = evaluate(EvalConfig(**kw))
     click.echo(json.dumps(res["summary"], indent=1) if as_json else format_table(res))

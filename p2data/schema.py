@@ -486,6 +486,30 @@ class ShardReader:
         v = self.file["pairs/image_name"][i]
         return v.decode() if isinstance(v, bytes) else str(v)
 
+    def pair_fragment(self, i: int) -> int:
+        """Index of pair i's fragment in this shard."""
+        return int(self.file["pairs/fragment"][i])
+
+    def image_ref(self, i: int) -> tuple[str, str, int]:
+        """(scene, sequence, frame index) of pair i's colour image."""
+        a = self.attrs
+        return str(a["scene"]), str(a["sequence"]), int(self.file["pairs/frame"][i])
+
+    def fragment_ref(self, fragment: int) -> tuple[str, str, int, int]:
+        """(scene, sequence, first frame, last frame) of a fragment of this shard."""
+        f = self.file
+        seq = f["fragments/sequence"][fragment]
+        first, last = (int(x) for x in f["fragments/source_frames"][fragment])
+        return (str(self.attrs["scene"]), seq.decode() if isinstance(seq, bytes) else str(seq),
+                first, last)
+
+    def fragment_pose(self, fragment: int) -> np.ndarray:
+        """T_world_fragment (4, 4) of a fragment."""
+        return self.file["fragments/T_world_fragment"][fragment]
+
+    def num_fragments(self) -> int:
+        return int(self.file["fragments/offsets"].shape[0]) - 1
+
     def close(self) -> None:
         if self._f is not None:
             self._f.close()

@@ -33,15 +33,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from p2data import features as ff
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2net.data import POINT_FEATURES, DataConfig, ShardPairDataset, collate
-from p2net.model.kpconv import gather_with_shadow
+from p2net.data import POINT_FEATURES
+from p2net.eval_data import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
+from p2net.matching import detect_2d, detect_3d, mutual_nn
 from p2net.model.p2net import ModelConfig, P2Net
-from p2net.train import build_model, load_checkpoint, pick_device, to_device
+from p2net.train import build_model, load_checkpoint, pick_device
 
 log = logging.getLogger(__name__)
 
@@ -70,88 +72,17 @@ class Thresholds:
 
 
 # ---------------------------------------------------------------------------------------
-# Keypoints and matching (pure functions on arrays / tensors)
+# Metrics of one pair (pure functions on arrays)
 # ---------------------------------------------------------------------------------------
-
-
-def detect_2d(desc: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: int,
-              edge_ratio: float = 10.0) -> torch.Tensor:
-    """Hard detection in an image.
-
-    Args:
-        desc: (D, H, W) descriptors; score: (H, W); valid: (H, W) bool allowed pixels.
-        k: keypoints kept (top by score).
-        edge_ratio: r of the edge test tr(H)^2 / det(H) < (r + 1)^2 / r on the arg-max channel.
-
-    Returns:
-        (K', 2) int64 (u, v), K' <= k, by descending score.
-    """
-    D, h, w = desc.shape
-    cstar = desc.argmax(dim=0)  # (H, W)
-    local_max = F.max_pool2d(desc[None], 3, stride=1, padding=1)[0]
-    at = desc.gather(0, cstar[None])[0]
-    is_max = at >= local_max.gather(0, cstar[None])[0]
-    pad = F.pad(desc[None], (1, 1, 1, 1), mode="replicate")[0]
-
-    def shifted(dy: int, dx: int) -> torch.Tensor:
-        return pad[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w].gather(0, cstar[None])[0]
-
-    dxx = shifted(0, 1) - 2 * at + shifted(0, -1)
-    dyy = shifted(1, 0) - 2 * at + shifted(-1, 0)
-    dxy = 0.25 * (shifted(1, 1) - shifted(1, -1) - shifted(-1, 1) + shifted(-1, -1))
-    det = dxx * dyy - dxy * dxy
-    tr = dxx + dyy
-    not_edge = (det > 0) & (tr * tr / det.clamp(min=1e-12) < (edge_ratio + 1) ** 2 / edge_ratio)
-    keep = is_max & not_edge & valid
-    v, u = torch.nonzero(keep, as_tuple=True)
-    s = score[v, u]
-    order = torch.argsort(s, descending=True, stable=True)[:k]
-    return torch.stack([u[order], v[order]], dim=1)
-
-
-def detect_3d(desc: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, k: int,
-              min_neighbor_fraction: float = 0.0) -> torch.Tensor:
-    """Hard detection on a cloud: arg-max channel is a maximum among the radius neighbours.
-
-    Args:
-        desc: (N, D); score: (N,); neighbors: (N, H) level-0 indices (shadow = N).
-        min_neighbor_fraction: points with fewer radius neighbours than this fraction of
-            the cloud's median count are not candidates: they lie on the fragment's cut,
-            where a truncated neighbourhood gives extreme features that no other view
-            repeats (the 3D counterpart of leaving out image borders). 0 keeps every point.
-
-    Returns:
-        (K',) int64 point indices by descending score.
-    """
-    cstar = desc.argmax(dim=1)
-    own = desc.gather(1, cstar[:, None])[:, 0]
-    nb = gather_with_shadow(desc, neighbors, -torch.inf)  # (N, H, D)
-    nb_c = nb.gather(2, cstar[:, None, None].expand(-1, nb.shape[1], 1))[..., 0]
-    keep = own >= nb_c.max(dim=1).values
-    if min_neighbor_fraction > 0:
-        count = (neighbors < len(desc)).sum(dim=1).float()
-        keep &= count >= min_neighbor_fraction * count.median()
-    idx = torch.nonzero(keep)[:, 0]
-    order = torch.argsort(score[idx], descending=True, stable=True)[:k]
-    return idx[order]
-
-
-def mutual_nn(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
-    """(M, 2) index pairs (i, j) where a_i and b_j are each other's nearest (max cosine)."""
-    if len(a) == 0 or len(b) == 0:
-        return torch.zeros((0, 2), dtype=torch.long)
-    nn_ab = torch.cat([(a[i:i + chunk] @ b.T).argmax(1) for i in range(0, len(a), chunk)])
-    nn_ba = torch.cat([(b[i:i + chunk] @ a.T).argmax(1) for i in range(0, len(b), chunk)])
-    i = torch.arange(len(a))
-    mutual = nn_ba[nn_ab] == i
-    return torch.stack([i[mutual], nn_ab[mutual]], dim=1)
 
 
 def backproject_pixels(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,
                        T_fragment_camera: np.ndarray) -> np.ndarray:
-    """(N, 2) integer pixels with valid depth -> (N, 3) points in the fragment frame."""
+    """(N, 2) pixels (u, v), integer or sub-pixel, whose nearest pixel has valid depth ->
+    (N, 3) points in the fragment frame (the ray through (u, v) at that pixel's depth)."""
+    px = nearest_pixel(np.asarray(pixels, np.float64))
+    z = depth[px[:, 1], px[:, 0]].astype(np.float64)
     u, v = pixels[:, 0], pixels[:, 1]
-    z = depth[v, u].astype(np.float64)
     cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
     return transform_points(T_fragment_camera, cam)
 
@@ -162,14 +93,26 @@ def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: n
     """Metrics of one pair from its keypoints and matches (see the module docstring).
 
     Args:
-        kp2: (K2, 2) int pixels (valid depth); kp3: (K3,) point indices.
+        kp2: (K2, 2) pixels (u, v) whose nearest pixel has valid depth.
+        kp3: (K3,) point indices, or (K3, 3) positions in the fragment frame (then a keypoint
+            counts as visible in the pair when a labelled point lies within half the
+            repeatability distance).
         matches: (M, 2) rows into kp2 and kp3.
         depth: (H, W) registered depth; K: (3, 3); T_camera_fragment: (4, 4) true pose.
         points: (N, 3) fragment points; gt_points: (G,) indices of the pair's labelled points.
     """
     T_fc = invert_rigid(T_camera_fragment)
     X2 = backproject_pixels(kp2, depth, K, T_fc) if len(kp2) else np.zeros((0, 3))
-    P3 = points[kp3] if len(kp3) else np.zeros((0, 3))
+    as_xyz = kp3.ndim == 2
+    if as_xyz:
+        P3 = kp3.astype(np.float64).reshape(-1, 3)
+        visible = np.zeros(len(P3), bool)
+        if len(P3) and len(gt_points):
+            visible = cKDTree(points[gt_points]).query(
+                P3, distance_upper_bound=th.repeatability_m / 2)[0] < np.inf
+    else:
+        P3 = points[kp3] if len(kp3) else np.zeros((0, 3))
+        visible = np.isin(kp3, gt_points)
     out: dict = {"matches": int(len(matches)), "keypoints_2d": int(len(kp2)),
                  "keypoints_3d": int(len(kp3))}
     if len(matches):
@@ -186,7 +129,6 @@ def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: n
         if in_overlap.any():
             d = cKDTree(P3).query(X2[in_overlap])[0]
             reps.append(float((d < th.repeatability_m).mean()))
-        visible = np.isin(kp3, gt_points)
         if visible.any():
             d = cKDTree(X2).query(P3[visible])[0]
             reps.append(float((d < th.repeatability_m).mean()))
@@ -200,35 +142,185 @@ def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: n
     return out
 
 
-def _registration(X2, P3, kp2, matches, K, T_cf_true, gt_pts, th) -> dict:
-    fail = {"registration_recall": 0.0, "localization_accuracy": 0.0, "rmse_m": None,
-            "translation_error_m": None, "rotation_error_deg": None}
-    if len(matches) < 6:
-        return fail
-    obj = P3[matches[:, 1]].astype(np.float64)
-    img = kp2[matches[:, 0]].astype(np.float64)
-    ok, rvec, tvec, _ = cv2.solvePnPRansac(
+def pnp_pose(obj: np.ndarray, img: np.ndarray, K: np.ndarray, th: Thresholds
+             ) -> np.ndarray | None:
+    """T_camera_obj (4, 4) from (M, 3) points and their (M, 2) pixels by OpenCV's
+    PnP-RANSAC (EPnP minimal solver, the thresholds' reprojection error and iterations),
+    then Levenberg-Marquardt on the inliers; None with fewer than 6 matches or when RANSAC
+    fails."""
+    if len(obj) < 6:
+        return None
+    obj, img = obj.astype(np.float64), img.astype(np.float64)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         obj, img, K, None, iterationsCount=th.pnp_iterations,
         reprojectionError=th.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
     if not ok:
+        return None
+    if inliers is not None and len(inliers) >= 6:  # least squares on the inliers
+        inl = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+    return T
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(camera-centre distance in m, rotation angle in degrees) between two T_camera_x."""
+    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
+    c_true = -T_true[:3, :3].T @ T_true[:3, 3]
+    cos = (np.trace(T_est[:3, :3] @ T_true[:3, :3].T) - 1) / 2
+    return float(np.linalg.norm(c_est - c_true)), float(np.degrees(np.arccos(np.clip(cos, -1,
+                                                                                    1))))
+
+
+def _registration(X2, P3, kp2, matches, K, T_cf_true, gt_pts, th) -> dict:
+    fail = {"registration_recall": 0.0, "localization_accuracy": 0.0, "rmse_m": None,
+            "translation_error_m": None, "rotation_error_deg": None}
+    T_est = pnp_pose(P3[matches[:, 1]], kp2[matches[:, 0]], K, th) if len(matches) else None
+    if T_est is None:
         return fail
-    R, _ = cv2.Rodrigues(rvec)
-    T_est = np.eye(4)
-    T_est[:3, :3], T_est[:3, 3] = R, tvec.reshape(3)
     if len(gt_pts):
         diff = transform_points(T_est, gt_pts) - transform_points(T_cf_true, gt_pts)
         rmse = float(np.sqrt((diff ** 2).sum(1).mean()))
     else:
         rmse = float("inf")
-    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
-    c_true = -T_cf_true[:3, :3].T @ T_cf_true[:3, 3]
-    t_err = float(np.linalg.norm(c_est - c_true))
-    cos = (np.trace(T_est[:3, :3] @ T_cf_true[:3, :3].T) - 1) / 2
-    r_err = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    t_err, r_err = pose_errors(T_est, T_cf_true)
     return {"registration_recall": float(rmse < th.registration_rmse_m),
             "localization_accuracy": float(t_err < th.localization_m
                                            and r_err < th.localization_deg),
             "rmse_m": rmse, "translation_error_m": t_err, "rotation_error_deg": r_err}
+
+
+# ---------------------------------------------------------------------------------------
+# Features of one pair: from our network, or from a features file
+# ---------------------------------------------------------------------------------------
+
+
+def top_keypoints(n: int, scores: np.ndarray | None, k: int) -> np.ndarray:
+    """Rows kept: the k best by score (stable), else the first k."""
+    if scores is None:
+        return np.arange(min(n, k))
+    return np.argsort(-np.asarray(scores, np.float64), kind="stable")[:k]
+
+
+def score_features(im: ff.ImageFeatures, fr: ff.FragmentFeatures, item: dict,
+                   th: Thresholds, k: int) -> dict:
+    """Metrics of one pair from any method's keypoints and descriptors.
+
+    At most ``k`` keypoints per side (by score, else the first). Image keypoints whose
+    nearest pixel has no valid registered depth cannot be judged and are left out before
+    matching (counted in ``keypoints_2d_without_depth``), as our detector never proposes
+    them. Matching: mutual nearest neighbours (Euclidean).
+    """
+    depth = item["depth"]
+    keep2 = top_keypoints(len(im.keypoints), im.scores, k)
+    uv, d2 = im.keypoints[keep2], im.descriptors[keep2]
+    px = nearest_pixel(uv)
+    has_depth = depth[px[:, 1], px[:, 0]] > 0
+    uv, d2 = uv[has_depth], d2[has_depth]
+    kp3 = fr.indices if fr.indices is not None else fr.xyz
+    keep3 = top_keypoints(len(kp3), fr.scores, k)
+    kp3, d3 = kp3[keep3], fr.descriptors[keep3]
+    m = mutual_nn(torch.from_numpy(np.ascontiguousarray(d2)),
+                  torch.from_numpy(np.ascontiguousarray(d3))).numpy()
+    row = pair_metrics(uv, kp3, m, depth, item["K"], item["T_camera_fragment"],
+                       item["points"], item["gt_points"], th)
+    row["keypoints_2d_without_depth"] = int((~has_depth).sum())
+    row.update(scene=item["scene"], shard=item["shard"], pair=item["pair"])
+    return row
+
+
+class ModelFeatures:
+    """Our network as a feature extractor for evaluation.
+
+    The pixel branch runs once per image and the point branch once per fragment (pairs
+    that share them reuse the result: evaluation items come in shard order, so the last
+    one is cached); hard detection gives the keypoints. ``image``/``fragment`` also return
+    the dense descriptors, from which the random-keypoint baseline draws.
+
+    Args:
+        precision: ``fp32``, or ``bf16`` (autocast; on CPUs with AMX about 3x faster
+            convolutions, descriptors within cosine 0.99999 of fp32's).
+    """
+
+    def __init__(self, model: P2Net, device: torch.device, th: Thresholds, keypoints: int,
+                 precision: str = "fp32") -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+        self.model = model.eval().to(device)
+        # NHWC convolutions are ~1.35x faster with oneDNN on CPU (bench/eval_bench.py).
+        self.model.pixel.to(memory_format=torch.channels_last)
+        self.device, self.th, self.k, self.precision = device, th, keypoints, precision
+        self._image: tuple[str | None, tuple] = (None, ())
+        self._fragment: tuple[str | None, tuple] = (None, ())
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16,
+                              enabled=self.precision == "bf16")
+
+    @torch.inference_mode()
+    def image(self, item: dict, need_depth: bool = True
+              ) -> tuple[ff.ImageFeatures, torch.Tensor, torch.Tensor]:
+        """(features with (u, v) in the shard's pixels, (D, h, w) descriptor map, (h, w)
+        bool candidate pixels: those whose shard pixel has valid depth, or every pixel
+        without ``need_depth`` (localisation: a query is an RGB image)."""
+        if self._image[0] == (item["image_key"], need_depth):
+            return self._image[1]
+        x = torch.from_numpy(item["image"])[None].to(self.device)
+        with self._autocast():
+            out = self.model.image_outputs(x.contiguous(memory_format=torch.channels_last))
+        desc, score = out["desc_2d"][0].float(), out["score_2d"][0].float()
+        h, w = score.shape
+        if need_depth:
+            v, u = np.mgrid[0:h, 0:w]
+            full = nearest_pixel(to_shard_pixels(np.stack([u.ravel(), v.ravel()], 1),
+                                                 item["scale"]))
+            depth = item["depth"]
+            full = np.minimum(full, [depth.shape[1] - 1, depth.shape[0] - 1])
+            valid = torch.from_numpy((depth[full[:, 1], full[:, 0]] > 0).reshape(h, w))
+        else:
+            valid = torch.ones((h, w), dtype=torch.bool)
+        kp = detect_2d(desc, score, valid.to(self.device), self.k,
+                       self.th.edge_ratio).cpu()
+        feats = ff.ImageFeatures(
+            to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
+            desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
+        self._image = ((item["image_key"], need_depth), (feats, desc, valid))
+        return self._image[1]
+
+    @torch.inference_mode()
+    def fragment(self, item: dict) -> tuple[ff.FragmentFeatures, torch.Tensor]:
+        """(features with point indices, (N, D) descriptors of every point)."""
+        if self._fragment[0] == item["fragment_key"]:
+            return self._fragment[1]
+        if item.get("cloud") is None:
+            raise RuntimeError(f"{item['shard']} pair {item['pair']}: no cloud for a new "
+                               f"fragment (items must come in order)")
+        batch = cloud_batch(item["cloud"], self.device)
+        with self._autocast():
+            out = self.model.point_outputs(batch)
+        desc, score = out["desc_3d"].float(), out["score_3d"].float()
+        kp = detect_3d(desc, score, batch["neighbors"][0], self.k,
+                       self.th.min_neighbor_fraction)
+        feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
+                                    scores=score[kp].cpu().numpy())
+        self._fragment = (item["fragment_key"], (feats, desc.cpu()))
+        return self._fragment[1]
+
+    def random(self, item: dict, n2: int, n3: int, rng: np.random.Generator
+               ) -> tuple[ff.ImageFeatures, ff.FragmentFeatures]:
+        """The random-keypoint baseline on the same descriptors: as many keypoints per side
+        as the detector kept (repeatability and recall depend on the count), uniformly
+        among the same candidates (valid-depth pixels, all points)."""
+        _, dmap, valid = self.image(item)
+        _, d3 = self.fragment(item)
+        vv, uu = np.nonzero(valid.numpy())
+        r2 = rng.choice(len(uu), size=min(n2, len(uu)), replace=False)
+        r3 = rng.choice(len(d3), size=min(n3, len(d3)), replace=False)
+        pix = np.stack([uu[r2], vv[r2]], 1)
+        im = ff.ImageFeatures(to_shard_pixels(pix.astype(np.float64), item["scale"]),
+                              dmap[:, pix[:, 1], pix[:, 0]].T.cpu().numpy())
+        return im, ff.FragmentFeatures(d3[r3].numpy(), indices=r3.astype(np.int64))
 
 
 # ---------------------------------------------------------------------------------------
@@ -241,15 +333,22 @@ class EvalConfig:
     """`p2net-eval`.
 
     Attributes:
-        shards: evaluation shards; checkpoint: a ``*.pt`` written by p2net-train.
+        shards: evaluation shards.
+        checkpoint: a ``*.pt`` written by p2net-train (None: score only ``features``).
+        features: a features file (p2data.features) to score beside / instead of the model.
+        export_features: write the trained model's keypoints and descriptors there.
         keypoints: K per image and per fragment. out: JSON file for the results.
         compare_untrained: also evaluate the same architecture with its initial weights.
         max_pairs: evaluate at most this many pairs (None: all). seed: random baseline.
-        resize: image scale (None: the one the checkpoint was trained with).
+        resize: network input scale (None: the one the checkpoint was trained with).
+        workers: DataLoader processes reading pairs (0: in the main process).
+        precision: ``fp32`` or ``bf16`` network inference.
     """
 
     shards: tuple[str, ...]
-    checkpoint: Path
+    checkpoint: Path | None = None
+    features: Path | None = None
+    export_features: Path | None = None
     keypoints: int = 10000
     out: Path | None = None
     device: str = "auto"
@@ -257,64 +356,139 @@ class EvalConfig:
     max_pairs: int | None = None
     seed: int = 0
     resize: float | None = None
+    workers: int = 0
+    precision: str = "fp32"
     thresholds: Thresholds = field(default_factory=Thresholds)
 
+    def __post_init__(self) -> None:
+        if self.checkpoint is None and self.features is None:
+            raise ValueError("give a --checkpoint, a --features file, or both")
+        if self.checkpoint is None and (self.export_features or self.compare_untrained):
+            raise ValueError("--export-features and --compare-untrained need a --checkpoint")
+        if self.keypoints < 1 or self.workers < 0:
+            raise ValueError(f"keypoints must be >= 1 and workers >= 0, got "
+                             f"{self.keypoints} and {self.workers}")
 
-@torch.no_grad()
-def evaluate_model(model: P2Net, ds: ShardPairDataset, cfg: EvalConfig, device, name: str
-                   ) -> dict[str, list[dict]]:
-    """Per-pair metrics for detected and random keypoints."""
-    model.eval()
+
+def load_models(cfg: EvalConfig, device: torch.device
+                ) -> tuple[list[tuple[str, ModelFeatures]], dict, float, str]:
+    """([(name, extractor)], checkpoint, input scale, point features) of cfg.checkpoint."""
+    ck = load_checkpoint(Path(cfg.checkpoint))
+    mcfg = ModelConfig.from_dict(ck["model_config"])
+    model = P2Net(mcfg)
+    model.load_state_dict(ck["model"])
+    models = [("trained", ModelFeatures(model, device, cfg.thresholds, cfg.keypoints,
+                                        cfg.precision))]
+    if cfg.compare_untrained:
+        init = build_model(mcfg, int(ck["config"].get("seed", 0)))
+        models.append(("untrained", ModelFeatures(init, device, cfg.thresholds,
+                                                  cfg.keypoints, cfg.precision)))
+    trained_resize = float(ck["config"].get("data", {}).get("resize", 1.0))
+    features = {v: k for k, v in POINT_FEATURES.items()}[mcfg.point_in_channels]
+    return models, ck, trained_resize if cfg.resize is None else cfg.resize, features
+
+
+def _as_is(x):
+    return x
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Score a checkpoint (and, if asked, its untrained twin) and / or a features file on
+    the shards' pairs; writes cfg.out as JSON and cfg.export_features."""
+    device = pick_device(cfg.device)
+    models, ck, resize, point_features = ([], {}, 1.0, "ones")
+    if cfg.checkpoint is not None:
+        models, ck, resize, point_features = load_models(cfg, device)
+    pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
+    data = EvalPairs(list(cfg.shards), resize, pyramid, point_features)
+    n = len(data) if cfg.max_pairs is None else min(cfg.max_pairs, len(data))
+    loader = DataLoader(torch.utils.data.Subset(data, range(n)), batch_size=None,
+                        num_workers=cfg.workers, collate_fn=_as_is)
+    reader = ff.FeaturesReader(cfg.features) if cfg.features is not None else None
+    fname = f"{reader.method or Path(cfg.features).stem} (features file)" if reader else ""
+    writer = (ff.FeaturesWriter(cfg.export_features, f"p2net {cfg.checkpoint}")
+              if cfg.export_features else None)
+    rows: dict[str, list[dict]] = defaultdict(list)
+    missing: list[str] = []
     rng = np.random.default_rng(cfg.seed)
-    rows: dict[str, list[dict]] = {f"{name}": [], f"{name} (random keypoints)": []}
-    n = len(ds) if cfg.max_pairs is None else min(cfg.max_pairs, len(ds))
-    for i in progress(range(n), n, f"eval {name}"):
-        item = ds[i]
-        batch = to_device(collate([item]), device)
-        out = model(batch)
-        depth = item["depth"]
-        s, j = ds.locate(i)
-        _, gt_points = ds.reader(s).correspondences(j)
-        scene = ds.reader(s).attrs["scene"]
-        T_cf = invert_rigid(item["T_world_camera"]) @ item["T_world_fragment"]
-        valid = torch.from_numpy(depth > 0).to(device)
-        d2, d3 = out["desc_2d"][0], out["desc_3d"]
-        kp2 = detect_2d(d2, out["score_2d"][0], valid, cfg.keypoints,
-                        cfg.thresholds.edge_ratio).cpu().numpy()
-        kp3 = detect_3d(d3, out["score_3d"], batch["neighbors"][0], cfg.keypoints,
-                        cfg.thresholds.min_neighbor_fraction).cpu().numpy()
-        # The random baseline draws as many keypoints per side as the detector kept
-        # (repeatability and recall depend on the count, so only equal counts compare
-        # detectors), uniformly among the same candidates (valid-depth pixels, all points).
-        vv, uu = np.nonzero(depth > 0)
-        r2 = rng.choice(len(uu), size=min(len(kp2), len(uu)), replace=False)
-        rkp2 = np.stack([uu[r2], vv[r2]], 1)
-        rkp3 = rng.choice(len(d3), size=min(len(kp3), len(d3)), replace=False)
-        for key, (k2, k3) in ((name, (kp2, kp3)),
-                              (f"{name} (random keypoints)", (rkp2, rkp3))):
-            a = d2[:, k2[:, 1], k2[:, 0]].T if len(k2) else d2.new_zeros((0, d2.shape[0]))
-            b = d3[torch.as_tensor(k3, device=device)]
-            m = mutual_nn(a.cpu(), b.cpu()).numpy()
-            row = pair_metrics(k2, k3, m, depth, item["K"], T_cf, item["points"].astype(
-                np.float64), gt_points.astype(np.int64), cfg.thresholds)
-            row.update(scene=scene, shard=str(ds.paths[s]), pair=j)
-            rows[key].append(row)
-    return rows
+    written: set[str] = set()
+    try:
+        for item in progress(loader, n, "eval"):
+            for name, mf in models:
+                im, fr = mf.image(item)[0], mf.fragment(item)[0]
+                rows[name].append(score_features(im, fr, item, cfg.thresholds, cfg.keypoints))
+                rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rng)
+                rows[f"{name} (random keypoints)"].append(
+                    score_features(rim, rfr, item, cfg.thresholds, cfg.keypoints))
+                if writer is not None and name == "trained":
+                    for key, write, f in ((item["image_key"], writer.write_image, im),
+                                          (item["fragment_key"], writer.write_fragment, fr)):
+                        if key not in written:
+                            write(key, f)
+                            written.add(key)
+            if reader is not None:
+                got = reader.pair(item["image_key"], item["fragment_key"],
+                                  item["depth"].shape, len(item["points"]))
+                if got is None:
+                    missing.append(item["pair_key"])
+                else:
+                    rows[fname].append(score_features(*got, item, cfg.thresholds,
+                                                      cfg.keypoints))
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.__exit__(RuntimeError, None, None)
+        raise
+    finally:
+        if reader is not None:
+            _check_missing(reader, missing, n)
+            reader.close()
+    results = {
+        "checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
+        "features": None if cfg.features is None else str(cfg.features),
+        "step": ck.get("state", {}).get("step"), "resize": resize, "precision": cfg.precision,
+        "shards": [str(p) for p in data.paths], "keypoints": cfg.keypoints,
+        "thresholds": asdict(cfg.thresholds),
+        "missing_pairs": missing,
+        "summary": {k: summarize(v) for k, v in rows.items()},
+        "pairs": dict(rows),
+    }
+    if cfg.out is not None:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(cfg.out).with_name(f".{Path(cfg.out).name}.tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        tmp.replace(cfg.out)
+    return results
 
 
-def progress(items, total: int, desc: str, every: int = 10):
-    """A tqdm bar (pairs, rate, ETA) on a terminal; otherwise a log line every ``every``
+def _check_missing(reader: ff.FeaturesReader, missing: list[str], n: int) -> None:
+    """Refuse a file that holds none of the pairs; report the pairs it lacks."""
+    if n and len(missing) == n:
+        held = reader.sample_keys()
+        raise ff.FeaturesError(
+            f"{reader.path}: holds features for none of the {n} pairs of these shards (e.g. "
+            f"pair {missing[0]}); it holds {', '.join(held) if held else 'nothing'}: written "
+            f"for other shards? write features for these (keys: docs/format.md)")
+    if missing:
+        log.warning("%s: no features for %d of %d pairs (left out of its rows; listed in "
+                    "the results' missing_pairs), e.g. %s", reader.path, len(missing), n,
+                    missing[0])
+
+
+def progress(items, total: int, desc: str, every: int = 10, unit: str = "pair"):
+    """A tqdm bar (items, rate, ETA) on a terminal; otherwise a log line every ``every``
     items with the rate and the time left."""
     if sys.stderr.isatty():
-        yield from tqdm(items, total=total, desc=desc, unit="pair", leave=False)
+        yield from tqdm(items, total=total, desc=desc, unit=unit, leave=False)
         return
     t0 = time.perf_counter()
     for k, item in enumerate(items, 1):
         yield item
         if k % every == 0 or k == total:
             dt = time.perf_counter() - t0
-            log.info("%s: %d/%d pairs, %.1f pairs/min, %.0f s left", desc, k, total,
-                     60 * k / dt, dt / k * (total - k))
+            log.info("%s: %d/%d %ss, %.1f %ss/min, %.0f s left", desc, k, total, unit,
+                     60 * k / dt, unit, dt / k * (total - k))
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:
@@ -334,12 +508,13 @@ def format_table(results: dict) -> str:
     short = {"feature_matching_recall": "FMR", "inlier_ratio": "IR",
              "keypoint_repeatability": "KRep", "recall": "Recall",
              "registration_recall": "RR", "localization_accuracy": "Loc"}
-    head = f"{'model':<34} {'scene':<12} {'pairs':>5} " + " ".join(f"{short[m]:>7}"
-                                                                  for m in METRICS)
+    width = max([34] + [len(m) for m in results["summary"]])
+    head = f"{'model':<{width}} {'scene':<12} {'pairs':>5} " + " ".join(
+        f"{short[m]:>7}" for m in METRICS)
     lines = [head, "-" * len(head)]
     for model, scenes in results["summary"].items():
         for sc, vals in scenes.items():
-            lines.append(f"{model:<34} {sc:<12} {vals['pairs']:>5} "
+            lines.append(f"{model:<{width}} {sc:<12} {vals['pairs']:>5} "
                          + " ".join(f"{vals[m]:>7.3f}" for m in METRICS))
     th = results["thresholds"]
     lines.append(
@@ -348,39 +523,7 @@ def format_table(results: dict) -> str:
         f"RR RMSE < {th['registration_rmse_m'] * 100:.0f} cm (PnP-RANSAC "
         f"{th['pnp_reprojection_px']} px), localisation {th['localization_m'] * 100:.0f} cm / "
         f"{th['localization_deg']:.0f} deg; keypoints per side: {results['keypoints']}")
+    if results.get("missing_pairs"):
+        lines.append(f"features file: no features for {len(results['missing_pairs'])} pairs "
+                     f"(e.g. {results['missing_pairs'][0]})")
     return "\n".join(lines)
-
-
-def evaluate(cfg: EvalConfig) -> dict:
-    """Evaluate a checkpoint (and, if asked, its untrained twin); writes cfg.out as JSON."""
-    device = pick_device(cfg.device)
-    ck = load_checkpoint(Path(cfg.checkpoint))
-    mcfg = ModelConfig.from_dict(ck["model_config"])
-    model = P2Net(mcfg)
-    model.load_state_dict(ck["model"])
-    model.to(device)
-    features = {v: k for k, v in POINT_FEATURES.items()}[mcfg.point_in_channels]
-    # Images at the scale the network was trained at; whole fragments, no jitter.
-    trained_resize = float(ck["config"].get("data", {}).get("resize", 1.0))
-    resize = trained_resize if cfg.resize is None else cfg.resize
-    ds = ShardPairDataset(list(cfg.shards), DataConfig(point_features=features, resize=resize,
-                                                       jitter_sigma_m=0.0, crop_points=False),
-                          mcfg.pyramid())
-    rows = evaluate_model(model, ds, cfg, device, "trained")
-    if cfg.compare_untrained:
-        init = build_model(mcfg, int(ck["config"].get("seed", 0))).to(device)
-        rows.update(evaluate_model(init, ds, cfg, device, "untrained"))
-    results = {
-        "checkpoint": str(cfg.checkpoint), "step": ck.get("state", {}).get("step"),
-        "resize": resize,
-        "shards": [str(p) for p in ds.paths], "keypoints": cfg.keypoints,
-        "thresholds": asdict(cfg.thresholds),
-        "summary": {k: summarize(v) for k, v in rows.items()},
-        "pairs": rows,
-    }
-    if cfg.out is not None:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(cfg.out).with_name(f".{Path(cfg.out).name}.tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        tmp.replace(cfg.out)
-    return results

@@ -21,7 +21,7 @@ _EPS = 1e-6
 
 def score_2d(features: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) raw features -> (B, H, W) detection scores."""
-    scale = features.flatten(1).max(dim=1).values.clamp(min=_EPS)
+    scale = features.amax(dim=(1, 2, 3)).clamp(min=_EPS)  # (any memory layout)
     f = features / scale[:, None, None, None]
     local_mean = F.avg_pool2d(f, 3, stride=1, padding=1, count_include_pad=False)
     alpha = F.softplus(f - local_mean)

@@ -112,21 +112,32 @@ class P2Net(nn.Module):
         """
         if scores not in ("dense", "sampled"):
             raise ValueError(f"scores must be dense or sampled, got {scores!r}")
+        if scores == "dense":
+            return self.image_outputs(batch["image"]) | self.point_outputs(batch)
         f2 = self.pixel(batch["image"])
         f3 = self.point(batch)
         out = {"desc_3d": F.normalize(f3, dim=1)}
         seg = cloud_segments(batch)[0]
-        if scores == "dense":
-            out["desc_2d"] = F.normalize(f2, dim=1)
-            out["score_2d"] = score_2d(f2)
-            out["score_3d"] = score_3d(f3, batch["neighbors"][0], seg)
-        else:
-            pidx = batch["point_index"]
-            pix = batch["pixel"].to(f2.dtype)
-            out["feat_2d"] = f2
-            out["desc_2d_at"] = F.normalize(torch.stack([
-                sample_bilinear(f2[b], pix[b]) for b in range(len(f2))]), dim=2)
-            out["score_2d_at"] = score_2d_at(f2, pix)
-            out["score_3d_at"] = score_3d(f3, batch["neighbors"][0], seg,
-                                          at=pidx.flatten()).view(pidx.shape)
+        pidx = batch["point_index"]
+        pix = batch["pixel"].to(f2.dtype)
+        out["feat_2d"] = f2
+        out["desc_2d_at"] = F.normalize(torch.stack([
+            sample_bilinear(f2[b], pix[b]) for b in range(len(f2))]), dim=2)
+        out["score_2d_at"] = score_2d_at(f2, pix)
+        out["score_3d_at"] = score_3d(f3, batch["neighbors"][0], seg,
+                                      at=pidx.flatten()).view(pidx.shape)
         return out
+
+    def image_outputs(self, image: torch.Tensor) -> dict:
+        """Pixel branch alone (evaluation runs it once per image): (B, 3, H, W) ->
+        desc_2d (B, D, H, W) L2-normalised, score_2d (B, H, W)."""
+        f2 = self.pixel(image)
+        return {"desc_2d": F.normalize(f2, dim=1), "score_2d": score_2d(f2)}
+
+    def point_outputs(self, batch: dict) -> dict:
+        """Point branch alone (evaluation runs it once per fragment): the pyramid keys ->
+        desc_3d (N_0, D) L2-normalised, score_3d (N_0,)."""
+        f3 = self.point(batch)
+        seg = cloud_segments(batch)[0]
+        return {"desc_3d": F.normalize(f3, dim=1),
+                "score_3d": score_3d(f3, batch["neighbors"][0], seg)}

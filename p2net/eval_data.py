@@ -1,0 +1,130 @@
+"""Evaluation items: the pairs of shards as whole images and whole fragments.
+
+Unlike training items there is no sampling, crop or jitter. Scoring happens at the shard's
+own resolution (its depth and intrinsics); only the network's input image is resized. The
+KPConv pyramid of a fragment is built only for the first of consecutive pairs that share
+it (evaluation runs the point branch once per fragment), decided from the shard alone so
+DataLoader workers agree with the main process.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from p2data import features as ff
+from p2data import schema
+from p2data.geometry.transforms import invert_rigid
+from p2net.data import MEAN_RGB, STD_RGB, _resize, resolve_shards
+from p2net.pyramid import PyramidConfig, build_pyramid
+
+
+class EvalPairs(Dataset):
+    """Pairs of shards for evaluation.
+
+    Args:
+        shards: shard paths, folders, globs or a manifest (see ``resolve_shards``).
+        resize: scale of the network's input image (1: the shard's resolution).
+        pyramid: KPConv geometry; None: no network inputs (scoring a features file).
+        point_features: ``ones`` or ``ones+rgb`` (the point branch's input).
+    """
+
+    def __init__(self, shards, resize: float = 1.0, pyramid: PyramidConfig | None = None,
+                 point_features: str = "ones") -> None:
+        self.paths: list[Path] = resolve_shards(shards)
+        self.resize, self.pyramid, self.point_features = resize, pyramid, point_features
+        self.index: list[tuple[int, int, int]] = []  # (shard, pair, fragment)
+        for s, p in enumerate(self.paths):
+            r = schema.ShardReader(p)
+            try:
+                frag = np.asarray(r.file["pairs/fragment"][()]) if len(r) else []
+                self.index += [(s, j, int(f)) for j, f in enumerate(frag)]
+            finally:
+                r.close()
+        self._readers: dict[int, schema.ShardReader] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getstate__(self) -> dict:
+        return dict(self.__dict__, _readers={})
+
+    def reader(self, s: int) -> schema.ShardReader:
+        if s not in self._readers:
+            self._readers[s] = schema.ShardReader(self.paths[s])
+        return self._readers[s]
+
+    def new_fragment(self, i: int) -> bool:
+        """Whether pair i's fragment differs from pair i-1's."""
+        return i == 0 or self.index[i - 1][0::2] != self.index[i][0::2]
+
+    def __getitem__(self, i: int) -> dict:
+        """One pair.
+
+        Returns:
+            scene, shard (path str), pair (index in the shard), image_key, fragment_key,
+            pair_key (p2data.features keys); depth (H, W) float32 m and K (3, 3) at the
+            shard's resolution; T_camera_fragment, T_world_camera, T_world_fragment (4, 4)
+            true poses; points (N, 3) float64
+            fragment frame; gt_points (G,) int64 points labelled in this pair; with a
+            pyramid: image (3, h, w) float32 network input, scale (sx, sy) of it, and for a
+            new fragment ``cloud`` (pyramid and features), else None.
+        """
+        s, j, frag = self.index[i]
+        r = self.reader(s)
+        pair = r[j]
+        scene, seq, frame = r.image_ref(j)
+        fkey = ff.fragment_key(*r.fragment_ref(frag))
+        ikey = ff.image_key(scene, seq, frame)
+        item = {
+            "scene": scene, "shard": str(self.paths[s]), "pair": j, "image_key": ikey,
+            "fragment_key": fkey, "pair_key": ff.pair_key(ikey, fkey),
+            "depth": pair.depth.astype(np.float32), "K": pair.K.astype(np.float64),
+            "T_camera_fragment": invert_rigid(pair.T_world_camera) @ pair.T_world_fragment,
+            "T_world_fragment": pair.T_world_fragment, "T_world_camera": pair.T_world_camera,
+            "points": pair.points.astype(np.float64),
+            "gt_points": np.unique(pair.point.astype(np.int64)),
+        }
+        if self.pyramid is None:
+            return item
+        image, h, w = pair.image, *pair.image.shape[:2]
+        if self.resize != 1.0:
+            image = _resize(image, pair.depth, pair.K, np.zeros((0, 2)), self.resize)[0]
+        item["scale"] = (image.shape[1] / w, image.shape[0] / h)
+        img = (image.astype(np.float32) / 255.0 - MEAN_RGB) / STD_RGB
+        item["image"] = np.ascontiguousarray(img.transpose(2, 0, 1))
+        item["cloud"] = None
+        if self.new_fragment(i):
+            pts = pair.points.astype(np.float32)
+            feats = np.ones((len(pts), 1), np.float32)
+            if self.point_features == "ones+rgb":
+                feats = np.concatenate([feats, pair.colors.astype(np.float32) / 255.0], 1)
+            item["cloud"] = {"pyramid": build_pyramid(pts, self.pyramid), "features": feats}
+        return item
+
+
+def cloud_batch(cloud: dict, device: torch.device) -> dict:
+    """The point branch's input keys for one cloud (as ``collate`` gives for one item)."""
+    pyr = cloud["pyramid"]
+
+    def t(arrs):
+        return [torch.from_numpy(a).to(device) for a in arrs]
+
+    return {"points": t(pyr["points"]), "neighbors": t(pyr["neighbors"]),
+            "pools": t(pyr["pools"]), "upsamples": t(pyr["upsamples"]),
+            "lengths": [torch.tensor([len(p)]) for p in pyr["points"]],
+            "features": torch.from_numpy(cloud["features"]).to(device)}
+
+
+def to_shard_pixels(uv: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """(K, 2) pixels of the resized image -> the shard's image (integer centres:
+    u = (u' + 0.5) / s - 0.5)."""
+    return (uv + 0.5) / np.asarray(scale) - 0.5
+
+
+def nearest_pixel(uv: np.ndarray) -> np.ndarray:
+    """(K, 2) float (u, v) -> (K, 2) int64 pixel whose centre is nearest (halves round up)."""
+    return np.floor(uv + 0.5).astype(np.int64)

@@ -1,0 +1,278 @@
+"""Visual localisation on 7-Scenes-style splits: each test image against a map of training
+fragments, with PnP-RANSAC on 2D-3D matches.
+
+Protocol (what visual localisation papers report on 7-Scenes: median translation and
+rotation errors and the share of images within 5 cm and 5 degrees, per scene):
+
+- queries: the colour images of the query shards (built with ``--split test``), each once;
+  a query is an RGB image: its keypoints may lie anywhere (its depth is not used to find
+  or judge them).
+- map: the fragments of the map shards (``--split train``), their keypoints in the world
+  frame.
+- candidates: the ``map_fragments`` map fragments that overlap the query most, counted with
+  the ground-truth pose (map points that project into the image with a depth that agrees
+  with the query's within 5 cm). This is an oracle retrieval step, as in pair-wise 2D-3D
+  matching protocols; what is measured is matching plus PnP, not image retrieval.
+- pose: mutual nearest neighbours between the query's descriptors and the union of the
+  candidates', then OpenCV PnP-RANSAC (the evaluation's thresholds). A failed PnP counts as
+  an infinite error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from p2data import features as ff
+from p2data import schema
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.eval_data import EvalPairs, nearest_pixel
+from p2net.evaluate import (
+    EvalConfig,
+    Thresholds,
+    load_models,
+    pnp_pose,
+    pose_errors,
+    progress,
+    top_keypoints,
+)
+from p2net.matching import mutual_nn
+from p2net.model.p2net import ModelConfig
+from p2net.pyramid import build_pyramid
+from p2net.train import pick_device
+
+log = logging.getLogger(__name__)
+
+#: Map points per fragment used to count overlap (every n-th point).
+_OVERLAP_STRIDE = 7
+_OVERLAP_DEPTH_M = 0.05
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """`p2net-eval --localize`.
+
+    Attributes:
+        queries: shards whose images are localised (the test split).
+        map_shards: shards whose fragments form the map (the training split).
+        checkpoint / features: the method (our model, a features file, or both).
+        map_fragments: candidate map fragments per query (by overlap, see the module doc).
+        keypoints: per query image and per map fragment.
+        compare_untrained, device, resize, precision, seed, out: as in EvalConfig.
+    """
+
+    queries: tuple[str, ...]
+    map_shards: tuple[str, ...]
+    checkpoint: Path | None = None
+    features: Path | None = None
+    map_fragments: int = 3
+    keypoints: int = 10000
+    compare_untrained: bool = False
+    device: str = "auto"
+    resize: float | None = None
+    precision: str = "fp32"
+    out: Path | None = None
+    thresholds: Thresholds = field(default_factory=Thresholds)
+
+    def __post_init__(self) -> None:
+        if not self.map_shards:
+            raise ValueError("localisation needs --map-shards (the training split's shards)")
+        if self.checkpoint is None and self.features is None:
+            raise ValueError("give a --checkpoint, a --features file, or both")
+        if self.map_fragments < 1:
+            raise ValueError(f"map_fragments must be >= 1, got {self.map_fragments}")
+
+
+@dataclass
+class MapFragment:
+    key: str
+    points: np.ndarray  # (N, 3) fragment frame
+    T_world_fragment: np.ndarray
+    shard: str
+    cloud: dict | None = None
+    feats: dict = field(default_factory=dict)  # method -> (xyz_world (K, 3), desc (K, D))
+
+
+def read_map(shards, pyramid, point_features: str) -> list[MapFragment]:
+    """Every fragment of the map shards once (pyramids built when a network needs them)."""
+    out: dict[str, MapFragment] = {}
+    for p in EvalPairs(shards).paths:
+        r = schema.ShardReader(p)
+        try:
+            for f in range(r.num_fragments()):
+                key = ff.fragment_key(*r.fragment_ref(f))
+                if key in out:
+                    continue
+                pts, colors = r.fragment_points(f)
+                frag = MapFragment(key, pts.astype(np.float64), r.fragment_pose(f), str(p))
+                if pyramid is not None:
+                    feats = np.ones((len(pts), 1), np.float32)
+                    if point_features == "ones+rgb":
+                        feats = np.concatenate([feats, colors.astype(np.float32) / 255.0], 1)
+                    frag.cloud = {"pyramid": build_pyramid(pts.astype(np.float32), pyramid),
+                                  "features": feats}
+                out[key] = frag
+        finally:
+            r.close()
+    return list(out.values())
+
+
+def overlap_counts(item: dict, frags: list[MapFragment]) -> np.ndarray:
+    """(F,) map points of each fragment that the query sees (ground-truth pose, depth
+    agreeing within 5 cm)."""
+    T_cw = invert_rigid(item["T_world_camera"])
+    depth, K = item["depth"], item["K"]
+    h, w = depth.shape
+    counts = np.zeros(len(frags), np.int64)
+    for i, fr in enumerate(frags):
+        cam = transform_points(T_cw @ fr.T_world_fragment, fr.points[::_OVERLAP_STRIDE])
+        z = cam[:, 2]
+        front = z > 1e-6
+        uv = cam[front, :2] / z[front, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        px = nearest_pixel(uv)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        d = depth[px[inside, 1], px[inside, 0]]
+        counts[i] = int(((d > 0) & (np.abs(d - z[front][inside]) < _OVERLAP_DEPTH_M)).sum())
+    return counts
+
+
+def localize(cfg: LocalizeConfig) -> dict:
+    """Localise every query image; per-scene median errors and 5 cm / 5 deg recall."""
+    device = pick_device(cfg.device)
+    th = cfg.thresholds
+    ecfg = EvalConfig(shards=cfg.queries, checkpoint=cfg.checkpoint, features=cfg.features,
+                      keypoints=cfg.keypoints, compare_untrained=cfg.compare_untrained,
+                      resize=cfg.resize, precision=cfg.precision, thresholds=th)
+    models, ck, resize, point_features = ([], {}, 1.0, "ones")
+    if cfg.checkpoint is not None:
+        models, ck, resize, point_features = load_models(ecfg, device)
+    pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
+    frags = read_map(list(cfg.map_shards), pyramid, point_features)
+    reader = ff.FeaturesReader(cfg.features) if cfg.features is not None else None
+    fname = f"{reader.method or Path(cfg.features).stem} (features file)" if reader else ""
+    missing: list[str] = []
+    for fr in frags:  # map features, once per fragment and method
+        for name, mf in models:
+            feats, _ = mf.fragment({"fragment_key": fr.key, "cloud": fr.cloud,
+                                    "shard": fr.shard, "pair": None})
+            fr.feats[name] = (transform_points(fr.T_world_fragment, fr.points[feats.indices]),
+                              feats.descriptors, feats.scores)
+        if reader is not None:
+            got = reader.fragment(fr.key, len(fr.points))
+            if got is None:
+                missing.append(fr.key)
+            else:
+                xyz = fr.points[got.indices] if got.indices is not None else got.xyz
+                fr.feats[fname] = (transform_points(fr.T_world_fragment, xyz),
+                                   got.descriptors, got.scores)
+        fr.cloud = None
+    queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features)
+    seen: set[str] = set()
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for i in progress(range(len(queries)), len(queries), "localise", unit="pair"):
+        item = queries[i]
+        if item["image_key"] in seen:
+            continue
+        seen.add(item["image_key"])
+        counts = overlap_counts(item, frags)
+        cand = [frags[c] for c in np.argsort(-counts, kind="stable")[:cfg.map_fragments]
+                if counts[c] > 0]
+        methods = [(name, mf.image(item, need_depth=False)[0]) for name, mf in models]
+        if reader is not None:
+            im = reader.image(item["image_key"], item["depth"].shape)
+            if im is None:
+                missing.append(item["image_key"])
+            else:
+                methods.append((fname, im))
+        for name, im in methods:
+            rows[name].append(_localize_one(name, im, cand, item, th, cfg.keypoints))
+    if reader is not None:
+        reader.close()
+        if missing:
+            log.warning("%s: no features for %d images / fragments, e.g. %s", cfg.features,
+                        len(missing), missing[0])
+    results = {"checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
+               "features": None if cfg.features is None else str(cfg.features),
+               "map_fragments": cfg.map_fragments, "map_size": len(frags),
+               "candidates": "overlap with the ground-truth pose (oracle retrieval)",
+               "keypoints": cfg.keypoints, "thresholds": asdict(th), "missing": missing,
+               "summary": {k: summarize_localization(v, th) for k, v in rows.items()},
+               "queries": dict(rows)}
+    if cfg.out is not None:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(cfg.out).with_name(f".{Path(cfg.out).name}.tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        tmp.replace(cfg.out)
+    return results
+
+
+def _localize_one(name: str, im: ff.ImageFeatures, cand: list[MapFragment], item: dict,
+                  th: Thresholds, k: int) -> dict:
+    row = {"scene": item["scene"], "image": item["image_key"],
+           "candidates": [c.key for c in cand], "matches": 0,
+           "translation_error_m": float("inf"), "rotation_error_deg": float("inf")}
+    have = [c.feats[name] for c in cand if name in c.feats]
+    if not have:
+        return row
+    keep = top_keypoints(len(im.keypoints), im.scores, k)
+    xyz = np.concatenate([_keep_top(h, k)[0] for h in have])
+    d3 = np.concatenate([_keep_top(h, k)[1] for h in have])
+    m = mutual_nn(torch.from_numpy(np.ascontiguousarray(im.descriptors[keep])),
+                  torch.from_numpy(np.ascontiguousarray(d3))).numpy()
+    row["matches"] = int(len(m))
+    T_cw_est = pnp_pose(xyz[m[:, 1]], im.keypoints[keep][m[:, 0]], item["K"], th) \
+        if len(m) else None
+    if T_cw_est is not None:
+        t, r = pose_errors(T_cw_est, invert_rigid(item["T_world_camera"]))
+        row.update(translation_error_m=t, rotation_error_deg=r)
+    return row
+
+
+def _keep_top(h: tuple, k: int) -> tuple[np.ndarray, np.ndarray]:
+    xyz, desc, scores = h
+    keep = top_keypoints(len(xyz), scores, k)
+    return xyz[keep], desc[keep]
+
+
+def summarize_localization(rows: list[dict], th: Thresholds) -> dict[str, dict]:
+    """Per scene and over all: queries, median errors (cm, deg), recall within the
+    thresholds' localisation distance and angle (5 cm, 5 deg)."""
+    by: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by[r["scene"]].append(r)
+    by["all"] = list(rows)
+
+    def one(rs):
+        t = np.array([r["translation_error_m"] for r in rs], np.float64)
+        a = np.array([r["rotation_error_deg"] for r in rs], np.float64)
+        ok = (t < th.localization_m) & (a < th.localization_deg)
+        return {"queries": len(rs), "median_translation_cm": float(np.median(t) * 100)
+                if len(rs) else float("inf"),
+                "median_rotation_deg": float(np.median(a)) if len(rs) else float("inf"),
+                "recall": float(ok.mean()) if len(rs) else 0.0}
+
+    return {sc: one(rs) for sc, rs in sorted(by.items(), key=lambda x: x[0] == "all")}
+
+
+def format_localization_table(results: dict) -> str:
+    th = results["thresholds"]
+    width = max([12] + [len(m) for m in results["summary"]])
+    head = (f"{'method':<{width}} {'scene':<12} {'queries':>7} {'median cm':>10} "
+            f"{'median deg':>10} {'recall':>7}")
+    lines = [head, "-" * len(head)]
+    for name, scenes in results["summary"].items():
+        for sc, v in scenes.items():
+            lines.append(f"{name:<{width}} {sc:<12} {v['queries']:>7} "
+                         f"{v['median_translation_cm']:>10.2f} {v['median_rotation_deg']:>10.2f}"
+                         f" {v['recall']:>7.3f}")
+    lines.append(f"map: {results['map_size']} fragments; candidates per query: "
+                 f"{results['map_fragments']} by {results['candidates']}; recall: within "
+                 f"{th['localization_m'] * 100:.0f} cm and {th['localization_deg']:.0f} deg; "
+                 f"PnP-RANSAC {th['pnp_reprojection_px']} px, {th['pnp_iterations']} iterations")
+    return "\n".join(lines)

@@ -1,0 +1,286 @@
+"""Scoring any matcher: features files (oracle, random, round trip, refusals),
+localisation, and the vectorised matching against direct definitions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from click.testing import CliRunner
+
+from cli.p2net import eval_main
+from p2data import features as ff
+from p2data import schema
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.eval_data import EvalPairs
+from p2net.evaluate import EvalConfig, backproject_pixels, evaluate
+from p2net.localize import LocalizeConfig, localize
+from p2net.matching import detect_2d, mutual_nn
+from p2net.model.p2net import ModelConfig
+from p2net.train import build_model, save_checkpoint
+
+NARROW = ModelConfig(point_width=8, pixel_channels=(8, 8, 8, 8, 16, 16, 16, 16, 32))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """A narrow network's initial weights as a p2net-train checkpoint (the round trip
+    holds for any weights)."""
+    path = tmp_path_factory.mktemp("ck") / "init.pt"
+    save_checkpoint(path, {"model": build_model(NARROW, 3).state_dict(),
+                           "config": {"seed": 3, "data": {"resize": 1.0}},
+                           "model_config": NARROW.to_dict(), "state": {"step": 0}})
+    return path
+
+
+def oracle_pairs(shard: Path, out: Path, n: int = 400, seed: int = 0) -> Path:
+    """Per-pair groups whose descriptors are the true 3D positions (fragment frame): n
+    labelled pixels, back-projected with the registered depth and the true pose, and their
+    labelled points as xyz."""
+    rng = np.random.default_rng(seed)
+    data = EvalPairs([shard])
+    reader = schema.ShardReader(shard)
+    with ff.FeaturesWriter(out, "oracle") as w:
+        for i in range(len(data)):
+            it = data[i]
+            pixel, point = reader.correspondences(it["pair"])
+            pick = rng.choice(len(pixel), min(n, len(pixel)), replace=False)
+            uv = pixel[pick].astype(np.float64)
+            X = backproject_pixels(uv, it["depth"], it["K"], invert_rigid(it["T_camera_fragment"]))
+            P = it["points"][point[pick]]
+            w.write_pair(it["pair_key"], ff.ImageFeatures(uv, X),
+                         ff.FragmentFeatures(P, xyz=P))
+    reader.close()
+    return out
+
+
+def test_oracle_features_score_near_perfect(synth_pairs, tmp_path):
+    shard = synth_pairs / "synth/seq-02.h5"
+    f = oracle_pairs(shard, tmp_path / "oracle.h5")
+    res = evaluate(EvalConfig(shards=(str(shard),), features=f))
+    m = res["summary"]["oracle (features file)"]["all"]
+    assert m["pairs"] == len(EvalPairs([shard])) and res["missing_pairs"] == []
+    assert m["inlier_ratio"] > 0.9 and m["feature_matching_recall"] == 1.0
+    assert m["registration_recall"] == 1.0
+
+
+def test_random_features_score_at_chance(synth_pairs, tmp_path):
+    shard = synth_pairs / "synth/seq-02.h5"
+    rng = np.random.default_rng(1)
+    data = EvalPairs([shard])
+    chance, frag_idx = [], {}
+    with ff.FeaturesWriter(tmp_path / "random.h5", "random") as w:
+        for i in range(len(data)):
+            it = data[i]
+            v, u = np.nonzero(it["depth"] > 0)
+            pick = rng.choice(len(u), 300, replace=False)
+            uv = np.stack([u[pick], v[pick]], 1).astype(np.float64)
+            w.write_image(it["image_key"], ff.ImageFeatures(uv, rng.normal(size=(300, 16))))
+            if it["fragment_key"] not in frag_idx:
+                idx = frag_idx[it["fragment_key"]] = rng.choice(len(it["points"]), 300,
+                                                                replace=False)
+                w.write_fragment(it["fragment_key"], ff.FragmentFeatures(
+                    rng.normal(size=(300, 16)), indices=idx))
+            idx = frag_idx[it["fragment_key"]]
+            # Chance: the share of all (keypoint, keypoint) pairings that are correct.
+            X = backproject_pixels(uv, it["depth"], it["K"], invert_rigid(it["T_camera_fragment"]))
+            d = np.linalg.norm(X[:, None] - it["points"][idx][None], axis=2)
+            chance.append((d < 0.045).mean())
+    res = evaluate(EvalConfig(shards=(str(shard),), features=tmp_path / "random.h5"))
+    rows = res["pairs"]["random (features file)"]
+    ir = np.array([r["inlier_ratio"] for r in rows])
+    matches = sum(r["matches"] for r in rows)
+    p = float(np.mean(chance))
+    assert matches > 100
+    # Pooled over pairs: within 4 standard errors of chance (and far from the oracle).
+    assert abs(ir.mean() - p) < 4 * np.sqrt(p * (1 - p) / matches) + 0.01
+    assert res["summary"]["random (features file)"]["all"]["feature_matching_recall"] == 0.0
+
+
+def test_export_then_score_gives_the_direct_numbers(synth_pairs, checkpoint, tmp_path):
+    shard = str(synth_pairs / "synth/seq-02.h5")
+    direct = evaluate(EvalConfig(shards=(shard,), checkpoint=checkpoint, keypoints=300,
+                                 export_features=tmp_path / "ours.h5"))
+    scored = evaluate(EvalConfig(shards=(shard,), features=tmp_path / "ours.h5",
+                                 keypoints=300))
+    (name,) = scored["summary"]
+    assert name.startswith("p2net ") and name.endswith("(features file)")
+    a, b = direct["pairs"]["trained"], scored["pairs"][name]
+    assert len(a) == len(b) > 0
+    keys = ("matches", "keypoints_2d", "keypoints_3d", "inlier_ratio", "recall",
+            "keypoint_repeatability", "registration_recall")
+    for ra, rb in zip(a, b, strict=True):
+        assert {k: ra[k] for k in keys} == pytest.approx({k: rb[k] for k in keys}, abs=1e-6)
+    # Shared groups: one per image and one per fragment, not per pair.
+    with h5py.File(tmp_path / "ours.h5") as f:
+        assert "pairs" not in f and len(f["images/synth/seq-02"]) == len(a)
+
+
+def test_features_for_other_shards_are_refused(synth_pairs, tmp_path):
+    # Written for seq-01, scored on seq-02: no pair matches.
+    f = oracle_pairs(synth_pairs / "synth/seq-01.h5", tmp_path / "seq01.h5", n=20)
+    with pytest.raises(ff.FeaturesError, match=r"none of the \d+ pairs.*synth/seq-02/frame-"):
+        evaluate(EvalConfig(shards=(str(synth_pairs / "synth/seq-02.h5"),), features=f))
+
+
+def test_missing_pairs_are_reported(synth_pairs, tmp_path):
+    shard = synth_pairs / "synth/seq-02.h5"
+    full = oracle_pairs(shard, tmp_path / "all.h5", n=50)
+    with h5py.File(full) as src, h5py.File(tmp_path / "part.h5", "w") as dst:
+        dst.attrs.update(src.attrs)
+        first = ff.pair_key(EvalPairs([shard])[0]["image_key"], EvalPairs([shard])[0]
+                            ["fragment_key"])
+        src.copy(src[f"pairs/{first}"], dst, name=f"pairs/{first}")
+    res = evaluate(EvalConfig(shards=(str(shard),), features=tmp_path / "part.h5"))
+    n = len(EvalPairs([shard]))
+    assert res["summary"]["oracle (features file)"]["all"]["pairs"] == 1
+    assert len(res["missing_pairs"]) == n - 1 and first not in res["missing_pairs"]
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda g: g["image"].create_dataset("descriptors_x", data=[0]) and None, None),
+    (lambda g: (g["image"].__delitem__("descriptors"),
+                g["image"].create_dataset("descriptors", data=np.zeros((3, 3)))),
+     r"image/descriptors has 3 rows for 20 keypoints"),
+    (lambda g: (g["image"].__delitem__("keypoints"),
+                g["image"].create_dataset("keypoints", data=np.zeros((20, 3)))),
+     r"image/keypoints has shape \(20, 3\), expected \(K, 2\)"),
+    (lambda g: (g["image"].__delitem__("keypoints"),
+                g["image"].create_dataset("keypoints", data=np.full((20, 2), 1e4))),
+     r"20 keypoints outside the \d+x\d+ image"),
+    (lambda g: (g["fragment"].__delitem__("xyz"),
+                g["fragment"].create_dataset("indices", data=np.arange(20) + 10 ** 7)),
+     r"fragment/indices has indices outside the fragment's \d+ points"),
+    (lambda g: (g["fragment"].__delitem__("descriptors"),
+                g["fragment"].create_dataset("descriptors", data=np.zeros((20, 5)))),
+     r"image descriptors have 3 dimensions, fragment descriptors 5"),
+])
+def test_bad_shapes_are_refused_naming_pair_and_dataset(synth_pairs, tmp_path, damage,
+                                                        message):
+    shard = synth_pairs / "synth/seq-02.h5"
+    f = oracle_pairs(shard, tmp_path / "bad.h5", n=20)
+    key = EvalPairs([shard])[0]["pair_key"]
+    with h5py.File(f, "a") as h:
+        damage(h[f"pairs/{key}"])
+    cfg = EvalConfig(shards=(str(shard),), features=f)
+    if message is None:  # an extra dataset is ignored
+        assert evaluate(cfg)["summary"]
+        return
+    with pytest.raises(ff.FeaturesError, match=message) as e:
+        evaluate(cfg)
+    assert str(f) in str(e.value) and key in str(e.value)
+
+
+def test_a_shard_is_not_a_features_file(synth_pairs):
+    shard = synth_pairs / "synth/seq-02.h5"
+    with pytest.raises(ff.FeaturesError, match="not 'p2data.features'"):
+        evaluate(EvalConfig(shards=(str(shard),), features=shard))
+
+
+def world_oracle(queries: Path, map_shard: Path, out: Path, n: int = 2000,
+                 seed: int = 0) -> Path:
+    """Shared groups whose descriptors are world coordinates: n points of every map
+    fragment, and for every query image the projections (true pose) of the map keypoints
+    it sees (depth agreeing within 2 cm), described by the same world coordinates."""
+    rng = np.random.default_rng(seed)
+    world, written = [], set()
+    with ff.FeaturesWriter(out, "oracle") as w:
+        data = EvalPairs([map_shard])
+        for i in range(len(data)):
+            it = data[i]
+            if not data.new_fragment(i):
+                continue
+            idx = rng.choice(len(it["points"]), min(n, len(it["points"])), replace=False)
+            X = transform_points(it["T_world_fragment"], it["points"][idx])
+            w.write_fragment(it["fragment_key"], ff.FragmentFeatures(X, indices=idx))
+            world.append(X)
+        world = np.concatenate(world)
+        data = EvalPairs([queries])
+        for i in range(len(data)):
+            it = data[i]
+            cam = transform_points(invert_rigid(it["T_world_camera"]), world)
+            z = cam[:, 2]
+            uv = cam[:, :2] / z[:, None] * np.diag(it["K"])[:2] + it["K"][:2, 2]
+            h, w_ = it["depth"].shape
+            px = np.floor(uv + 0.5).astype(int)
+            inside = (z > 0) & (px[:, 0] >= 0) & (px[:, 0] < w_) & (px[:, 1] >= 0) & (
+                px[:, 1] < h)
+            d = np.zeros(len(z))
+            d[inside] = it["depth"][px[inside, 1], px[inside, 0]]
+            seen = inside & (np.abs(d - z) < 0.02)
+            if it["image_key"] not in written:
+                w.write_image(it["image_key"], ff.ImageFeatures(uv[seen], world[seen]))
+                written.add(it["image_key"])
+    return out
+
+
+def test_oracle_localisation_is_within_a_centimetre(synth_pairs, tmp_path):
+    train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
+    f = world_oracle(test, train, tmp_path / "oracle.h5")
+    res = localize(LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f))
+    rows = res["queries"]["oracle (features file)"]
+    assert len(rows) == len({EvalPairs([test])[i]["image_key"]
+                             for i in range(len(EvalPairs([test])))})
+    assert all(r["translation_error_m"] < 0.01 and r["rotation_error_deg"] < 1.0 for r in rows)
+    assert res["summary"]["oracle (features file)"]["all"]["recall"] == 1.0
+
+
+def test_cli_localize_and_features(synth_pairs, checkpoint, tmp_path):
+    train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
+    r = CliRunner().invoke(eval_main, [
+        "-q", "--localize", "--shards", str(test), "--map-shards", str(train),
+        "--checkpoint", str(checkpoint), "--keypoints", "200", "--compare-untrained"])
+    assert r.exit_code == 0, r.output
+    assert "median cm" in r.output and "untrained" in r.output and "oracle retrieval" in r.output
+    f = oracle_pairs(test, tmp_path / "o.h5", n=50)
+    r = CliRunner().invoke(eval_main, ["-q", "--shards", str(test), "--features", str(f)])
+    assert r.exit_code == 0, r.output
+    assert "oracle (features file)" in r.output
+    r = CliRunner().invoke(eval_main, ["-q", "--shards", str(test)])
+    assert r.exit_code != 0 and "--checkpoint, a --features file, or both" in r.output
+    r = CliRunner().invoke(eval_main, ["-q", "--shards", str(test), "--features", str(f),
+                                       "--map-shards", str(train)])
+    assert r.exit_code != 0 and "need --localize" in r.output
+
+
+def test_mutual_nn_matches_brute_force():
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(300, 8, generator=g), torch.randn(500, 8, generator=g)
+    d = torch.cdist(a, b)
+    ab, ba = d.argmin(1), d.argmin(0)
+    want = [[i, int(ab[i])] for i in range(300) if int(ba[ab[i]]) == i]
+    assert mutual_nn(a, b, chunk=64).tolist() == want
+
+
+def test_detect_2d_matches_the_max_pool_definition():
+    g = torch.Generator().manual_seed(0)
+    desc = F.avg_pool2d(torch.rand(6, 40, 50, generator=g)[None], 3, 1, 1)[0]
+    score = torch.rand(40, 50, generator=g)
+    valid = torch.rand(40, 50, generator=g) > 0.2
+    kp = detect_2d(desc, score, valid, 10 ** 6, edge_ratio=1e9)  # edge test off
+    cstar = desc.argmax(0)
+    win = F.max_pool2d(desc[None], 3, 1, 1)[0]  # padding -inf: only pixels inside
+    is_max = desc.gather(0, cstar[None])[0] >= win.gather(0, cstar[None])[0]
+    want = {(int(u), int(v)) for v, u in torch.nonzero(is_max & valid)}
+    # The Hessian test (det > 0) still applies: keypoints are a subset of local maxima.
+    got = {tuple(x) for x in kp.tolist()}
+    assert got <= want and len(got) > 0.5 * len(want)
+
+
+def test_format_doc_features_example_writes_a_scorable_file(synth_pairs, tmp_path):
+    import re
+
+    text = (Path(__file__).parents[1] / "docs/format.md").read_text()
+    section = text[text.index("## Features files"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    shard = synth_pairs / "synth/seq-01.h5"
+    out = tmp_path / "my_method.h5"
+    exec(code.replace("out/pairs/chess/seq-01.h5", str(shard)).replace(
+        '"my_method.h5"', repr(str(out))), {})
+    res = evaluate(EvalConfig(shards=(str(shard),), features=out))
+    assert res["missing_pairs"] == []
+    assert res["summary"]["my method (features file)"]["all"]["pairs"] == len(EvalPairs([shard]))
