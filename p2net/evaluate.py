@@ -1,13 +1,20 @@
-"""P2-Net evaluation: keypoints, mutual-nearest-neighbour matching and the paper's metrics.
+"""P2-Net evaluation: keypoints, mutual-nearest-neighbour matching and the paper's metrics,
+for our network or for any method's features file (p2data.features).
 
-Per pair (full image, full fragment):
-- keypoints: hard detection (a location is kept when its arg-max channel is a local maximum
-  in its neighbourhood: 3x3 pixels / first-level radius neighbours; for images also the
-  SIFT-like edge elimination on that channel), then the top K by detection score. Image
-  keypoints are restricted to pixels with valid registered depth (else they cannot be
-  judged), point keypoints to points with a near-full radius neighbourhood (not on the
-  fragment's cut). A random-keypoint baseline draws K pixels / points uniformly instead.
-- matching: mutual nearest neighbours in descriptor space.
+Per pair (full fragment; the network sees the image at the checkpoint's scale, every
+metric is computed at the shard's own resolution):
+- keypoints (our network): hard detection (a location is kept when its arg-max channel is
+  a local maximum in its neighbourhood: 3x3 pixels / first-level radius neighbours; for
+  images also the SIFT-like edge elimination on that channel), then the top K by detection
+  score. Image keypoints are restricted to pixels with valid registered depth (else they
+  cannot be judged), point keypoints to points with a near-full radius neighbourhood (not
+  on the fragment's cut). A random-keypoint baseline draws as many pixels / points
+  uniformly on the same descriptor maps. The pixel branch runs once per image and the
+  point branch once per fragment (pairs that share them reuse the result).
+- keypoints (a features file): as written, the top K by score (else the first K); image
+  keypoints without valid depth are left out and counted.
+- matching: mutual nearest neighbours in Euclidean descriptor distance (for unit
+  descriptors: the largest cosine).
 - metrics (thresholds are arguments and are written with the results):
   inlier ratio (a match is correct when the pixel, back-projected with the registered depth
   and the true pose, lies within 4.5 cm of the matched point); feature matching recall
@@ -15,11 +22,11 @@ Per pair (full image, full fragment):
   overlap that have a point keypoint within 2 cm, and point keypoints labelled visible that
   have an image keypoint within 2 cm, averaged); recall (correct matches over the image
   keypoints that have a point keypoint within 4.5 cm); registration recall (pose from
-  OpenCV's solvePnPRansac on the matches; success when the RMSE of the pair's ground-truth
-  points between estimated and true camera frames is < 5 cm) and localisation accuracy
-  (camera centre within 5 cm and rotation within 5 degrees).
+  OpenCV's solvePnPRansac on the matches, refined by Levenberg-Marquardt on its inliers;
+  success when the RMSE of the pair's ground-truth points between estimated and true
+  camera frames is < 5 cm) and localisation accuracy (camera centre within 5 cm and
+  rotation within 5 degrees).
 """
-
 from __future__ import annotations
 
 import json

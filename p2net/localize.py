@@ -14,8 +14,11 @@ rotation errors and the share of images within 5 cm and 5 degrees, per scene):
   with the query's within 5 cm). This is an oracle retrieval step, as in pair-wise 2D-3D
   matching protocols; what is measured is matching plus PnP, not image retrieval.
 - pose: mutual nearest neighbours between the query's descriptors and the union of the
-  candidates', then OpenCV PnP-RANSAC (the evaluation's thresholds). A failed PnP counts as
-  an infinite error.
+  candidates', then OpenCV PnP-RANSAC (the evaluation's thresholds) and Levenberg-Marquardt
+  on the inliers. A failed PnP counts as an infinite error.
+- trivial baseline, always reported: the pose of the best candidate's first fused frame
+  (what an image-retrieval baseline answers). A method is worth its matching when it beats
+  this row.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ from p2net.train import pick_device
 
 log = logging.getLogger(__name__)
 
+#: Row of the trivial baseline (see :func:`_retrieval_pose`).
+RETRIEVAL = "retrieval pose (best candidate's frame)"
 #: Map points per fragment used to count overlap (every n-th point).
 _OVERLAP_STRIDE = 7
 _OVERLAP_DEPTH_M = 0.05
@@ -142,6 +147,12 @@ def overlap_counts(item: dict, frags: list[MapFragment]) -> np.ndarray:
     return counts
 
 
+def candidates(item: dict, frags: list[MapFragment], k: int) -> list[MapFragment]:
+    """The k map fragments the query overlaps most (none without overlap)."""
+    counts = overlap_counts(item, frags)
+    return [frags[c] for c in np.argsort(-counts, kind="stable")[:k] if counts[c] > 0]
+
+
 def localize(cfg: LocalizeConfig) -> dict:
     """Localise every query image; per-scene median errors and 5 cm / 5 deg recall."""
     device = pick_device(cfg.device)
@@ -180,9 +191,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         if item["image_key"] in seen:
             continue
         seen.add(item["image_key"])
-        counts = overlap_counts(item, frags)
-        cand = [frags[c] for c in np.argsort(-counts, kind="stable")[:cfg.map_fragments]
-                if counts[c] > 0]
+        cand = candidates(item, frags, cfg.map_fragments)
         methods = [(name, mf.image(item, need_depth=False)[0]) for name, mf in models]
         if reader is not None:
             im = reader.image(item["image_key"], item["depth"].shape)
@@ -192,6 +201,7 @@ def localize(cfg: LocalizeConfig) -> dict:
                 methods.append((fname, im))
         for name, im in methods:
             rows[name].append(_localize_one(name, im, cand, item, th, cfg.keypoints))
+        rows[RETRIEVAL].append(_retrieval_pose(cand, item))
     if reader is not None:
         reader.close()
         if missing:
@@ -230,6 +240,19 @@ def _localize_one(name: str, im: ff.ImageFeatures, cand: list[MapFragment], item
         if len(m) else None
     if T_cw_est is not None:
         t, r = pose_errors(T_cw_est, invert_rigid(item["T_world_camera"]))
+        row.update(translation_error_m=t, rotation_error_deg=r)
+    return row
+
+
+def _retrieval_pose(cand: list[MapFragment], item: dict) -> dict:
+    """The trivial baseline: the pose of the best candidate's first fused frame (the
+    fragment frame), as image-retrieval baselines answer with the retrieved image's pose."""
+    row = {"scene": item["scene"], "image": item["image_key"],
+           "candidates": [c.key for c in cand[:1]], "matches": 0,
+           "translation_error_m": float("inf"), "rotation_error_deg": float("inf")}
+    if cand:
+        t, r = pose_errors(invert_rigid(cand[0].T_world_fragment),
+                           invert_rigid(item["T_world_camera"]))
         row.update(translation_error_m=t, rotation_error_deg=r)
     return row
 

@@ -15,12 +15,13 @@ from click.testing import CliRunner
 from cli.p2net import eval_main
 from p2data import features as ff
 from p2data import schema
-from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.transforms import invert_rigid
 from p2net.eval_data import EvalPairs
 from p2net.evaluate import EvalConfig, backproject_pixels, evaluate
 from p2net.localize import LocalizeConfig, localize
 from p2net.matching import detect_2d, mutual_nn
 from p2net.model.p2net import ModelConfig
+from p2net.oracle import write_oracle_features
 from p2net.train import build_model, save_checkpoint
 
 NARROW = ModelConfig(point_width=8, pixel_channels=(8, 8, 8, 8, 16, 16, 16, 16, 32))
@@ -181,46 +182,9 @@ def test_a_shard_is_not_a_features_file(synth_pairs):
         evaluate(EvalConfig(shards=(str(shard),), features=shard))
 
 
-def world_oracle(queries: Path, map_shard: Path, out: Path, n: int = 2000,
-                 seed: int = 0) -> Path:
-    """Shared groups whose descriptors are world coordinates: n points of every map
-    fragment, and for every query image the projections (true pose) of the map keypoints
-    it sees (depth agreeing within 2 cm), described by the same world coordinates."""
-    rng = np.random.default_rng(seed)
-    world, written = [], set()
-    with ff.FeaturesWriter(out, "oracle") as w:
-        data = EvalPairs([map_shard])
-        for i in range(len(data)):
-            it = data[i]
-            if not data.new_fragment(i):
-                continue
-            idx = rng.choice(len(it["points"]), min(n, len(it["points"])), replace=False)
-            X = transform_points(it["T_world_fragment"], it["points"][idx])
-            w.write_fragment(it["fragment_key"], ff.FragmentFeatures(X, indices=idx))
-            world.append(X)
-        world = np.concatenate(world)
-        data = EvalPairs([queries])
-        for i in range(len(data)):
-            it = data[i]
-            cam = transform_points(invert_rigid(it["T_world_camera"]), world)
-            z = cam[:, 2]
-            uv = cam[:, :2] / z[:, None] * np.diag(it["K"])[:2] + it["K"][:2, 2]
-            h, w_ = it["depth"].shape
-            px = np.floor(uv + 0.5).astype(int)
-            inside = (z > 0) & (px[:, 0] >= 0) & (px[:, 0] < w_) & (px[:, 1] >= 0) & (
-                px[:, 1] < h)
-            d = np.zeros(len(z))
-            d[inside] = it["depth"][px[inside, 1], px[inside, 0]]
-            seen = inside & (np.abs(d - z) < 0.02)
-            if it["image_key"] not in written:
-                w.write_image(it["image_key"], ff.ImageFeatures(uv[seen], world[seen]))
-                written.add(it["image_key"])
-    return out
-
-
 def test_oracle_localisation_is_within_a_centimetre(synth_pairs, tmp_path):
     train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
-    f = world_oracle(test, train, tmp_path / "oracle.h5")
+    f = write_oracle_features([test], [train], tmp_path / "oracle.h5")
     res = localize(LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f))
     rows = res["queries"]["oracle (features file)"]
     assert len(rows) == len({EvalPairs([test])[i]["image_key"]
