@@ -40,6 +40,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch.utils.data import DataLoader
 from tqdm import tqdm
@@ -49,6 +50,7 @@ from p2data.geometry.transforms import invert_rigid, transform_points
 from p2net.data import POINT_FEATURES
 from p2net.eval_data import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
 from p2net.matching import detect_2d, detect_3d, mutual_nn
+from p2net.model.detection import score_2d
 from p2net.model.p2net import ModelConfig, P2Net
 from p2net.train import build_model, load_checkpoint, pick_device
 
@@ -274,8 +276,18 @@ class ModelFeatures:
         if self._image[0] == (item["image_key"], need_depth):
             return self._image[1]
         x = torch.from_numpy(item["image"])[None].to(self.device)
-        with self._autocast():
-            out = self.model.image_outputs(x.contiguous(memory_format=torch.channels_last))
+        x = x.contiguous(memory_format=torch.channels_last)
+        if self.precision == "bf16":
+            # All but the last convolution in bfloat16; the last one, the normalisation and
+            # the scores in float32: bfloat16 outputs (8-bit mantissa) would tie
+            # neighbouring values and change which pixels are local maxima.
+            layers = self.model.pixel.net
+            with self._autocast():
+                x = layers[:-1](x)
+            f2 = layers[-1](x.float())
+            out = {"desc_2d": F.normalize(f2, dim=1), "score_2d": score_2d(f2)}
+        else:
+            out = self.model.image_outputs(x)
         desc, score = out["desc_2d"][0].float(), out["score_2d"][0].float()
         h, w = score.shape
         if need_depth:

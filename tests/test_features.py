@@ -27,15 +27,18 @@ from p2net.train import build_model, save_checkpoint
 NARROW = ModelConfig(point_width=8, pixel_channels=(8, 8, 8, 8, 16, 16, 16, 16, 32))
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    """A narrow network's initial weights as a p2net-train checkpoint (the round trip
-    holds for any weights)."""
-    path = tmp_path_factory.mktemp("ck") / "init.pt"
+def narrow_checkpoint(path: Path, resize: float) -> Path:
+    """A narrow network's initial weights as a p2net-train checkpoint trained at ``resize``
+    (the round trip holds for any weights)."""
     save_checkpoint(path, {"model": build_model(NARROW, 3).state_dict(),
-                           "config": {"seed": 3, "data": {"resize": 1.0}},
+                           "config": {"seed": 3, "data": {"resize": resize}},
                            "model_config": NARROW.to_dict(), "state": {"step": 0}})
     return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    return narrow_checkpoint(tmp_path_factory.mktemp("ck") / "init.pt", 1.0)
 
 
 def oracle_pairs(shard: Path, out: Path, n: int = 400, seed: int = 0) -> Path:
@@ -102,7 +105,11 @@ def test_random_features_score_at_chance(synth_pairs, tmp_path):
     assert res["summary"]["random (features file)"]["all"]["feature_matching_recall"] == 0.0
 
 
-def test_export_then_score_gives_the_direct_numbers(synth_pairs, checkpoint, tmp_path):
+@pytest.mark.parametrize("resize", [1.0, 0.5])
+def test_export_then_score_gives_the_direct_numbers(synth_pairs, tmp_path, resize):
+    # At 0.5 the network sees half-resolution images: keypoints go to the file (and to the
+    # metrics) in the shard's pixels.
+    checkpoint = narrow_checkpoint(tmp_path / "ck.pt", resize)
     shard = str(synth_pairs / "synth/seq-02.h5")
     direct = evaluate(EvalConfig(shards=(shard,), checkpoint=checkpoint, keypoints=300,
                                  export_features=tmp_path / "ours.h5"))
@@ -119,6 +126,9 @@ def test_export_then_score_gives_the_direct_numbers(synth_pairs, checkpoint, tmp
     # Shared groups: one per image and one per fragment, not per pair.
     with h5py.File(tmp_path / "ours.h5") as f:
         assert "pairs" not in f and len(f["images/synth/seq-02"]) == len(a)
+        u = np.concatenate([g["keypoints"][:, 0] for g in f["images/synth/seq-02"].values()])
+    width = EvalPairs([shard])[0]["depth"].shape[1]
+    assert u.max() > 0.75 * width  # the shard's pixels, not the resized image's
 
 
 def test_features_for_other_shards_are_refused(synth_pairs, tmp_path):
