@@ -83,6 +83,7 @@ def main() -> None:
               "max_pairs": args.pairs, "compare_untrained": True, "device": "cpu"}
     configs = {"baseline": (base, {}), "fp32": (REPO, {}),
                "fp32+1worker": (REPO, {"workers": 1}),
+               "bf16": (REPO, {"precision": "bf16"}),
                "bf16+1worker": (REPO, {"workers": 1, "precision": "bf16"})}
     rows = []
     try:

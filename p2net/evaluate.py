@@ -474,11 +474,17 @@ def evaluate(cfg: EvalConfig) -> dict:
         "pairs": dict(rows),
     }
     if cfg.out is not None:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(cfg.out).with_name(f".{Path(cfg.out).name}.tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        tmp.replace(cfg.out)
+        write_json(cfg.out, results)
     return results
+
+
+def write_json(path: str | Path, doc: dict) -> None:
+    """Write results atomically (a temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
 
 
 def _check_missing(reader: ff.FeaturesReader, missing: list[str], n: int) -> None:

@@ -23,7 +23,6 @@ rotation errors and the share of images within 5 cm and 5 degrees, per scene):
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -44,6 +43,7 @@ from p2net.evaluate import (
     pose_errors,
     progress,
     top_keypoints,
+    write_json,
 )
 from p2net.matching import mutual_nn
 from p2net.model.p2net import ModelConfig
@@ -215,10 +215,7 @@ def localize(cfg: LocalizeConfig) -> dict:
                "summary": {k: summarize_localization(v, th) for k, v in rows.items()},
                "queries": dict(rows)}
     if cfg.out is not None:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(cfg.out).with_name(f".{Path(cfg.out).name}.tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        tmp.replace(cfg.out)
+        write_json(cfg.out, results)
     return results
 
 
