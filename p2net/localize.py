@@ -16,6 +16,10 @@ rotation errors and the share of images within 5 cm and 5 degrees, per scene):
 - pose: mutual nearest neighbours between the query's descriptors and the union of the
   candidates', then OpenCV PnP-RANSAC (the evaluation's thresholds) and Levenberg-Marquardt
   on the inliers. A failed PnP counts as an infinite error.
+- memory: the map keeps, per fragment and method, its ``keypoints`` keypoints (positions
+  and descriptors: 128-D float32 at 2000 keypoints is ~1 MB per fragment, so a full
+  7-Scenes training split of ~800 fragments holds ~0.8 GB); pyramids are built one fragment
+  at a time.
 - trivial baseline, always reported: the pose of the best candidate's first fused frame
   (what an image-retrieval baseline answers). A method is worth its matching when it beats
   this row.
@@ -98,34 +102,36 @@ class LocalizeConfig:
 class MapFragment:
     key: str
     points: np.ndarray  # (N, 3) fragment frame
+    colors: np.ndarray  # (N, 3) uint8
     T_world_fragment: np.ndarray
     shard: str
-    cloud: dict | None = None
-    feats: dict = field(default_factory=dict)  # method -> (xyz_world (K, 3), desc (K, D))
+    feats: dict = field(default_factory=dict)  # method -> (xyz_world, desc, scores)
 
 
-def read_map(shards, pyramid, point_features: str) -> list[MapFragment]:
-    """Every fragment of the map shards once (pyramids built when a network needs them)."""
+def read_map(shards) -> list[MapFragment]:
+    """Every fragment of the map shards once."""
     out: dict[str, MapFragment] = {}
     for p in EvalPairs(shards).paths:
         r = schema.ShardReader(p)
         try:
             for f in range(r.num_fragments()):
                 key = ff.fragment_key(*r.fragment_ref(f))
-                if key in out:
-                    continue
-                pts, colors = r.fragment_points(f)
-                frag = MapFragment(key, pts.astype(np.float64), r.fragment_pose(f), str(p))
-                if pyramid is not None:
-                    feats = np.ones((len(pts), 1), np.float32)
-                    if point_features == "ones+rgb":
-                        feats = np.concatenate([feats, colors.astype(np.float32) / 255.0], 1)
-                    frag.cloud = {"pyramid": build_pyramid(pts.astype(np.float32), pyramid),
-                                  "features": feats}
-                out[key] = frag
+                if key not in out:
+                    pts, colors = r.fragment_points(f)
+                    out[key] = MapFragment(key, pts.astype(np.float64), colors,
+                                           r.fragment_pose(f), str(p))
         finally:
             r.close()
     return list(out.values())
+
+
+def _cloud(fr: MapFragment, pyramid, point_features: str) -> dict:
+    """The point branch's input for one map fragment (built when needed, then dropped:
+    a scene's pyramids together would not fit in memory)."""
+    feats = np.ones((len(fr.points), 1), np.float32)
+    if point_features == "ones+rgb":
+        feats = np.concatenate([feats, fr.colors.astype(np.float32) / 255.0], 1)
+    return {"pyramid": build_pyramid(fr.points.astype(np.float32), pyramid), "features": feats}
 
 
 def overlap_counts(item: dict, frags: list[MapFragment]) -> np.ndarray:
@@ -164,13 +170,14 @@ def localize(cfg: LocalizeConfig) -> dict:
     if cfg.checkpoint is not None:
         models, ck, resize, point_features = load_models(ecfg, device)
     pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
-    frags = read_map(list(cfg.map_shards), pyramid, point_features)
+    frags = read_map(list(cfg.map_shards))
     reader = ff.FeaturesReader(cfg.features) if cfg.features is not None else None
     fname = f"{reader.method or Path(cfg.features).stem} (features file)" if reader else ""
     missing: list[str] = []
-    for fr in frags:  # map features, once per fragment and method
+    for fr in progress(frags, len(frags), "map features", unit="fragment"):
+        cloud = _cloud(fr, pyramid, point_features) if models else None
         for name, mf in models:
-            feats, _ = mf.fragment({"fragment_key": fr.key, "cloud": fr.cloud,
+            feats, _ = mf.fragment({"fragment_key": fr.key, "cloud": cloud,
                                     "shard": fr.shard, "pair": None})
             fr.feats[name] = (transform_points(fr.T_world_fragment, fr.points[feats.indices]),
                               feats.descriptors, feats.scores)
@@ -182,7 +189,6 @@ def localize(cfg: LocalizeConfig) -> dict:
                 xyz = fr.points[got.indices] if got.indices is not None else got.xyz
                 fr.feats[fname] = (transform_points(fr.T_world_fragment, xyz),
                                    got.descriptors, got.scores)
-        fr.cloud = None
     queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features)
     seen: set[str] = set()
     rows: dict[str, list[dict]] = defaultdict(list)

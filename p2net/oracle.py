@@ -30,7 +30,7 @@ def write_oracle_features(queries, map_shards, out: str | Path, map_fragments: i
         map_fragments: candidates per query, as given to the localisation.
     """
     rng = np.random.default_rng(seed)
-    frags = read_map(map_shards, None, "ones")
+    frags = read_map(map_shards)
     world: dict[str, np.ndarray] = {}
     with ff.FeaturesWriter(out, "oracle") as w:
         for fr in frags:
