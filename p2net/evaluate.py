@@ -9,7 +9,10 @@ metric is computed at the shard's own resolution):
   score. Image keypoints are restricted to pixels with valid registered depth (else they
   cannot be judged), point keypoints to points with a near-full radius neighbourhood (not
   on the fragment's cut). A random-keypoint baseline draws as many pixels / points
-  uniformly on the same descriptor maps. The pixel branch runs once per image and the
+  uniformly on the same descriptor maps. A compared network (``--compare-untrained``)
+  keeps at most as many keypoints per side as the trained one kept in that pair (its best
+  by score): repeatability and recall grow with the count, so only equal budgets compare
+  detectors. The pixel branch runs once per image and the
   point branch once per fragment (pairs that share them reuse the result).
 - keypoints (a features file): as written, the top K by score (else the first K); image
   keypoints without valid depth are left out and counted.
@@ -29,6 +32,7 @@ metric is computed at the shard's own resolution):
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -239,6 +243,12 @@ def score_features(im: ff.ImageFeatures, fr: ff.FragmentFeatures, item: dict,
     return row
 
 
+def _first(feats, n: int):
+    """The first n keypoints of Image- or FragmentFeatures (ordered by score)."""
+    return dataclasses.replace(feats, **{
+        k: v[:n] for k, v in vars(feats).items() if isinstance(v, np.ndarray)})
+
+
 class ModelFeatures:
     """Our network as a feature extractor for evaluation.
 
@@ -433,8 +443,15 @@ def evaluate(cfg: EvalConfig) -> dict:
     written: set[str] = set()
     try:
         for item in progress(loader, n, "eval"):
+            budget = None
             for name, mf in models:
                 im, fr = mf.image(item)[0], mf.fragment(item)[0]
+                if budget is None:
+                    budget = len(im.keypoints), len(fr.indices)
+                else:
+                    # Compared networks keep at most the trained one's counts per side
+                    # (its best by score): repeatability and recall grow with the count.
+                    im, fr = _first(im, budget[0]), _first(fr, budget[1])
                 rows[name].append(score_features(im, fr, item, cfg.thresholds, cfg.keypoints))
                 rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rng)
                 rows[f"{name} (random keypoints)"].append(
