@@ -486,6 +486,10 @@ class ShardReader:
         v = self.file["pairs/image_name"][i]
         return v.decode() if isinstance(v, bytes) else str(v)
 
+    def pair_camera(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(K (3, 3), T_world_camera (4, 4)) of pair i, without reading its image."""
+        return self.file["pairs/K"][i], self.file["pairs/T_world_camera"][i]
+
     def pair_fragment(self, i: int) -> int:
         """Index of pair i's fragment in this shard."""
         return int(self.file["pairs/fragment"][i])

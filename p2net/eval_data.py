@@ -30,12 +30,15 @@ class EvalPairs(Dataset):
         resize: scale of the network's input image (1: the shard's resolution).
         pyramid: KPConv geometry; None: no network inputs (scoring a features file).
         point_features: ``ones`` or ``ones+rgb`` (the point branch's input).
+        clouds: build the point branch's input (False where only images are used, as for
+            localisation queries).
     """
 
     def __init__(self, shards, resize: float = 1.0, pyramid: PyramidConfig | None = None,
-                 point_features: str = "ones") -> None:
+                 point_features: str = "ones", clouds: bool = True) -> None:
         self.paths: list[Path] = resolve_shards(shards)
         self.resize, self.pyramid, self.point_features = resize, pyramid, point_features
+        self.clouds = clouds
         self.index: list[tuple[int, int, int]] = []  # (shard, pair, fragment)
         for s, p in enumerate(self.paths):
             r = schema.ShardReader(p)
@@ -75,33 +78,37 @@ class EvalPairs(Dataset):
         """
         s, j, frag = self.index[i]
         r = self.reader(s)
-        pair = r[j]
         scene, seq, frame = r.image_ref(j)
         fkey = ff.fragment_key(*r.fragment_ref(frag))
         ikey = ff.image_key(scene, seq, frame)
+        K, T_world_camera = r.pair_camera(j)
+        T_world_fragment = r.fragment_pose(frag)
+        points, colors = r.fragment_points(frag)
+        depth = r.depth(j)
         item = {
             "scene": scene, "shard": str(self.paths[s]), "pair": j, "image_key": ikey,
             "fragment_key": fkey, "pair_key": ff.pair_key(ikey, fkey),
-            "depth": pair.depth.astype(np.float32), "K": pair.K.astype(np.float64),
-            "T_camera_fragment": invert_rigid(pair.T_world_camera) @ pair.T_world_fragment,
-            "T_world_fragment": pair.T_world_fragment, "T_world_camera": pair.T_world_camera,
-            "points": pair.points.astype(np.float64),
-            "gt_points": np.unique(pair.point.astype(np.int64)),
+            "depth": depth.astype(np.float32), "K": K.astype(np.float64),
+            "T_camera_fragment": invert_rigid(T_world_camera) @ T_world_fragment,
+            "T_world_fragment": T_world_fragment, "T_world_camera": T_world_camera,
+            "points": points.astype(np.float64),
+            "gt_points": np.unique(r.correspondences(j)[1].astype(np.int64)),
         }
-        if self.pyramid is None:
+        if self.pyramid is None:  # scoring a features file: no image is decoded
             return item
-        image, h, w = pair.image, *pair.image.shape[:2]
+        image = r.image(j)
+        h, w = image.shape[:2]
         if self.resize != 1.0:
-            image = _resize(image, pair.depth, pair.K, np.zeros((0, 2)), self.resize)[0]
+            image = _resize(image, depth, K, np.zeros((0, 2)), self.resize)[0]
         item["scale"] = (image.shape[1] / w, image.shape[0] / h)
         img = (image.astype(np.float32) / 255.0 - MEAN_RGB) / STD_RGB
         item["image"] = np.ascontiguousarray(img.transpose(2, 0, 1))
         item["cloud"] = None
-        if self.new_fragment(i):
-            pts = pair.points.astype(np.float32)
+        if self.clouds and self.new_fragment(i):
+            pts = points.astype(np.float32)
             feats = np.ones((len(pts), 1), np.float32)
             if self.point_features == "ones+rgb":
-                feats = np.concatenate([feats, pair.colors.astype(np.float32) / 255.0], 1)
+                feats = np.concatenate([feats, colors.astype(np.float32) / 255.0], 1)
             item["cloud"] = {"pyramid": build_pyramid(pts, self.pyramid), "features": feats}
         return item
 

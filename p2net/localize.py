@@ -38,6 +38,7 @@ import torch
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.data import resolve_shards
 from p2net.eval_data import EvalPairs, nearest_pixel
 from p2net.evaluate import (
     EvalConfig,
@@ -105,13 +106,13 @@ class MapFragment:
     colors: np.ndarray  # (N, 3) uint8
     T_world_fragment: np.ndarray
     shard: str
-    feats: dict = field(default_factory=dict)  # method -> (xyz_world, desc, scores)
+    feats: dict = field(default_factory=dict)  # method -> (xyz_world, desc)
 
 
 def read_map(shards) -> list[MapFragment]:
     """Every fragment of the map shards once."""
     out: dict[str, MapFragment] = {}
-    for p in EvalPairs(shards).paths:
+    for p in resolve_shards(shards):
         r = schema.ShardReader(p)
         try:
             for f in range(r.num_fragments()):
@@ -179,17 +180,17 @@ def localize(cfg: LocalizeConfig) -> dict:
         for name, mf in models:
             feats, _ = mf.fragment({"fragment_key": fr.key, "cloud": cloud,
                                     "shard": fr.shard, "pair": None})
-            fr.feats[name] = (transform_points(fr.T_world_fragment, fr.points[feats.indices]),
-                              feats.descriptors, feats.scores)
+            fr.feats[name] = _map_keypoints(fr, fr.points[feats.indices], feats.descriptors,
+                                            feats.scores, cfg.keypoints)
         if reader is not None:
             got = reader.fragment(fr.key, len(fr.points))
             if got is None:
                 missing.append(fr.key)
             else:
                 xyz = fr.points[got.indices] if got.indices is not None else got.xyz
-                fr.feats[fname] = (transform_points(fr.T_world_fragment, xyz),
-                                   got.descriptors, got.scores)
-    queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features)
+                fr.feats[fname] = _map_keypoints(fr, xyz, got.descriptors, got.scores,
+                                                 cfg.keypoints)
+    queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features, clouds=False)
     seen: set[str] = set()
     rows: dict[str, list[dict]] = defaultdict(list)
     for i in progress(range(len(queries)), len(queries), "localise", unit="pair"):
@@ -225,17 +226,22 @@ def localize(cfg: LocalizeConfig) -> dict:
     return results
 
 
+def _unlocalised(item: dict, cand: list[MapFragment]) -> dict:
+    """A query's row before (or without) a pose: infinite errors."""
+    return {"scene": item["scene"], "image": item["image_key"],
+            "candidates": [c.key for c in cand], "matches": 0,
+            "translation_error_m": float("inf"), "rotation_error_deg": float("inf")}
+
+
 def _localize_one(name: str, im: ff.ImageFeatures, cand: list[MapFragment], item: dict,
                   th: Thresholds, k: int) -> dict:
-    row = {"scene": item["scene"], "image": item["image_key"],
-           "candidates": [c.key for c in cand], "matches": 0,
-           "translation_error_m": float("inf"), "rotation_error_deg": float("inf")}
+    row = _unlocalised(item, cand)
     have = [c.feats[name] for c in cand if name in c.feats]
     if not have:
         return row
     keep = top_keypoints(len(im.keypoints), im.scores, k)
-    xyz = np.concatenate([_keep_top(h, k)[0] for h in have])
-    d3 = np.concatenate([_keep_top(h, k)[1] for h in have])
+    xyz = np.concatenate([h[0] for h in have])
+    d3 = np.concatenate([h[1] for h in have])
     m = mutual_nn(torch.from_numpy(np.ascontiguousarray(im.descriptors[keep])),
                   torch.from_numpy(np.ascontiguousarray(d3))).numpy()
     row["matches"] = int(len(m))
@@ -250,9 +256,7 @@ def _localize_one(name: str, im: ff.ImageFeatures, cand: list[MapFragment], item
 def _retrieval_pose(cand: list[MapFragment], item: dict) -> dict:
     """The trivial baseline: the pose of the best candidate's first fused frame (the
     fragment frame), as image-retrieval baselines answer with the retrieved image's pose."""
-    row = {"scene": item["scene"], "image": item["image_key"],
-           "candidates": [c.key for c in cand[:1]], "matches": 0,
-           "translation_error_m": float("inf"), "rotation_error_deg": float("inf")}
+    row = _unlocalised(item, cand[:1])
     if cand:
         t, r = pose_errors(invert_rigid(cand[0].T_world_fragment),
                            invert_rigid(item["T_world_camera"]))
@@ -260,10 +264,11 @@ def _retrieval_pose(cand: list[MapFragment], item: dict) -> dict:
     return row
 
 
-def _keep_top(h: tuple, k: int) -> tuple[np.ndarray, np.ndarray]:
-    xyz, desc, scores = h
+def _map_keypoints(fr: MapFragment, xyz: np.ndarray, desc: np.ndarray,
+                   scores: np.ndarray | None, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(world positions, descriptors) of a map fragment's best k keypoints, kept once."""
     keep = top_keypoints(len(xyz), scores, k)
-    return xyz[keep], desc[keep]
+    return transform_points(fr.T_world_fragment, xyz[keep]), desc[keep]
 
 
 def summarize_localization(rows: list[dict], th: Thresholds) -> dict[str, dict]:
