@@ -19,7 +19,9 @@ random keypoints on the same descriptors are evaluated in the same run. Variants
 - ``group``: GroupNorm over channels instead of per-channel normalisation over points;
 - ``uniform``: correspondences drawn uniformly (no spacing);
 - ``crop``: the earlier regime: 128 px crops of the full-resolution image with the
-  fragment cut to the crop's view, uniform sampling.
+  fragment cut to the crop's view, uniform sampling;
+- ``quarter``: quarter-resolution images and a 2.5 cm pyramid on shards built at 2.5 cm
+  (the demo's recipe: a third of the step time, more context per pixel and point).
 
 Prints one table (markdown) and writes WORK/learn_bench.json.
 """
@@ -49,17 +51,23 @@ VARIANTS: dict[str, dict] = {
     "uniform": {"data.spacing": 0.0},
     "crop": {"data.resize": 1.0, "data.crop_px": 128, "data.crop_points": True,
              "data.spacing": 0.0},
+    "quarter": {"data.resize": 0.25, "model.first_voxel_m": 0.025},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
            "registration_recall")
 
 
-def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Path
-                 ) -> tuple[list[Path], list[Path]]:
-    """Build (or reuse) 10-frame shards of the sequence; split them at frame test_from."""
-    out = work / "pairs"
+def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Path,
+                 voxel_m: float | None = None) -> tuple[list[Path], list[Path]]:
+    """Build (or reuse) 10-frame shards of the sequence; split them at frame test_from.
+
+    ``voxel_m``: fragment voxel size (None: the p2net preset's); each size has its folder.
+    """
+    extra = {} if voxel_m is None else {"voxel_size_m": voxel_m}
+    out = work / ("pairs" if voxel_m is None else f"pairs-{voxel_m * 100:g}cm")
     build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
-                                             split="all", frames_per_shard=10, workers=2))
+                                             split="all", frames_per_shard=10, workers=2,
+                                             **extra))
     train_s, test_s = [], []
     for p in resolve_shards([out / scene]):
         r = schema.ShardReader(p)
@@ -73,10 +81,14 @@ def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Pa
     return train_s, test_s
 
 
-def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
-                steps: int | None, keypoints: int, untrained: bool) -> dict:
+def run_variant(name: str, args: argparse.Namespace, work: Path, untrained: bool) -> dict:
     run = work / f"run-{name}"
     over = dict(VARIANTS[name])
+    steps, keypoints = args.steps, args.keypoints
+    # The pyramid's first voxel must equal the shards' voxel size (the Dataset refuses
+    # anything else): a variant that changes it trains and is scored on its own shards.
+    train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work,
+                                   over.get("model.first_voxel_m"))
     if steps is not None:
         over["steps"] = steps
     cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
@@ -127,8 +139,7 @@ def main() -> None:
         # The untrained network is the same for every variant of one architecture: it is
         # evaluated with the first variant (and with any that changes the architecture).
         untrained = i == 0 or any(k.startswith("model.") for k in VARIANTS[name])
-        results.append(run_variant(name, train_s, test_s, work, args.steps, args.keypoints,
-                                   untrained))
+        results.append(run_variant(name, args, work, untrained))
         print(table(results[-1:]), flush=True)
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
     print("\n" + table(results))
