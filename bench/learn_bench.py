@@ -41,7 +41,7 @@ from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
 from p2net.data import resolve_shards
 from p2net.evaluate import EvalConfig, evaluate
-from p2net.train import TrainConfig, train
+from p2net.train import TrainConfig, read_metrics, train
 
 VARIANTS: dict[str, dict] = {
     "cpu": {},
@@ -90,7 +90,9 @@ def run_variant(name: str, args: argparse.Namespace, work: Path, untrained: bool
     train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work,
                                    over.get("model.first_voxel_m"))
     if steps is not None:
-        over["steps"] = steps
+        # --steps means that many steps: the preset's 20 epochs would stop a long run
+        # early (20 passes over 32 training pairs are 640 steps).
+        over.update(steps=steps, epochs=10_000)
     cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
                                   overwrite=True, **over)
     t = time.process_time()
@@ -100,7 +102,8 @@ def run_variant(name: str, args: argparse.Namespace, work: Path, untrained: bool
     res = evaluate(EvalConfig(shards=tuple(map(str, test_s)), checkpoint=run / "last.pt",
                               keypoints=keypoints, compare_untrained=untrained,
                               out=run / "eval.json"))
-    return {"variant": name, "overrides": over, "steps": cfg.steps,
+    done = read_metrics(run)[-1]["step"]  # steps taken (the epochs may end a run first)
+    return {"variant": name, "overrides": over, "steps": done,
             "train_wall_s": train_wall, "train_cpu_s": train_s_cpu,
             "summary": {k: v["all"] for k, v in res["summary"].items()}}
 

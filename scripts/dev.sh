@@ -58,18 +58,22 @@ demo() {
   "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0 \
     --clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
+  # 2.5 cm fragments (the p2net preset's 1.5 cm would triple the point branch's work).
   "$bin/p2data" build-pairs --root "$out/7scenes" --scene synth --split all \
-    --out "$out/pairs" --workers 2
+    --out "$out/pairs" --workers 2 --voxel-size 0.025
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
     --out "$out/seq-01-pair0.png"
-  # A short run of the cpu recipe (half-resolution images, whole fragments) on the train
-  # sequence (seq-01) ...
+  # A short run of the cpu recipe on the train sequence (seq-01), at quarter-resolution
+  # images and the shards' 2.5 cm pyramid: a step takes a third of the time and each pixel
+  # and point sees more of the room, so the network learns within the demo's minutes
+  # (docs/benchmarks.md, "The demo") ...
   "$bin/p2net-train" --preset cpu --shards "$out/pairs/synth/seq-01.h5" --out "$out/run" \
-    --steps "${P2_DEMO_STEPS:-120}" --overwrite
-  # ... evaluated on the held-out test sequence (seq-02), beside the untrained network.
+    --resize 0.25 --first-voxel 0.025 --steps "${P2_DEMO_STEPS:-300}" --overwrite
+  # ... evaluated on the held-out test sequence (seq-02, all 60 pairs: 10 pairs left the
+  # comparison to noise), beside the untrained network.
   "$bin/p2net-eval" --shards "$out/pairs/synth/seq-02.h5" --checkpoint "$out/run/last.pt" \
-    --keypoints 1000 --max-pairs "${P2_DEMO_EVAL_PAIRS:-10}" --compare-untrained \
-    --out "$out/eval.json"
+    --keypoints 1000 ${P2_DEMO_EVAL_PAIRS:+--max-pairs "$P2_DEMO_EVAL_PAIRS"} \
+    --compare-untrained --out "$out/eval.json"
   echo
   echo "demo outputs:"
   echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
