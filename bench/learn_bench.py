@@ -81,14 +81,10 @@ def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Pa
     return train_s, test_s
 
 
-def run_variant(name: str, args: argparse.Namespace, work: Path, untrained: bool) -> dict:
+def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
+                steps: int | None, keypoints: int, untrained: bool) -> dict:
     run = work / f"run-{name}"
     over = dict(VARIANTS[name])
-    steps, keypoints = args.steps, args.keypoints
-    # The pyramid's first voxel must equal the shards' voxel size (the Dataset refuses
-    # anything else): a variant that changes it trains and is scored on its own shards.
-    train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work,
-                                   over.get("model.first_voxel_m"))
     if steps is not None:
         # --steps means that many steps: the preset's 20 epochs would stop a long run
         # early (20 passes over 32 training pairs are 640 steps).
@@ -133,16 +129,25 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
-    train_s, test_s = split_shards(args.root, args.scene, args.sequence, args.test_from, work)
-    print(f"train shards: {[p.name for p in train_s]}\ntest shards: {[p.name for p in test_s]}")
+    # The pyramid's first voxel must equal the shards' voxel size (the Dataset refuses
+    # anything else): a variant that changes it trains and is scored on its own shards,
+    # built once per voxel size.
+    splits: dict[float | None, tuple[list[Path], list[Path]]] = {}
     results = []
     for i, name in enumerate(args.variants.split(",")):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
+        voxel = VARIANTS[name].get("model.first_voxel_m")
+        if voxel not in splits:
+            splits[voxel] = split_shards(args.root, args.scene, args.sequence, args.test_from,
+                                         work, voxel)
+            print(f"train shards: {[p.name for p in splits[voxel][0]]}\n"
+                  f"test shards: {[p.name for p in splits[voxel][1]]}")
         # The untrained network is the same for every variant of one architecture: it is
         # evaluated with the first variant (and with any that changes the architecture).
         untrained = i == 0 or any(k.startswith("model.") for k in VARIANTS[name])
-        results.append(run_variant(name, args, work, untrained))
+        results.append(run_variant(name, *splits[voxel], work, args.steps, args.keypoints,
+                                   untrained))
         print(table(results[-1:]), flush=True)
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
     print("\n" + table(results))
