@@ -185,6 +185,22 @@ def test_rerun_skips_complete_shards_and_overwrite_rebuilds(synth_root, tmp_path
         assert schema.read_attrs(f)["config"]["border_px"] == 20.0
 
 
+def test_rerun_rebuilds_a_shard_whose_split_changed(synth_root, tmp_path):
+    # The same frames under another split (seq-02 moved from TestSplit to TrainSplit) are
+    # not a finished shard: the shard records its split, so it is rebuilt, not kept.
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    c = cfg(root, tmp_path / "out", split="all")
+    p = next(p for p in build_pairs(c) if p.name == "seq-02.h5")
+    with h5py.File(p) as f:
+        assert schema.read_attrs(f)["split"] == "test"
+    (root / "synth" / "TrainSplit.txt").write_bytes(b"sequence1\r\nsequence2\r\n")
+    (root / "synth" / "TestSplit.txt").write_bytes(b"")
+    build_pairs(c)
+    with h5py.File(p) as f:
+        assert schema.read_attrs(f)["split"] == "train"
+
+
 def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
     clean = build_pairs(cfg(synth_root, tmp_path / "clean", split="all", frames_per_shard=5))
     out = tmp_path / "killed"

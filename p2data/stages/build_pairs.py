@@ -179,9 +179,13 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
 _SCENES: dict[tuple, Scene] = {}
 
 
+def _scene_key(cfg: BuildPairsConfig) -> tuple:
+    return (cfg.dataset, str(cfg.root), cfg.scene, cfg.calibration)
+
+
 def _scene(cfg: BuildPairsConfig) -> Scene:
     """The scene reader of this process (opened once per worker)."""
-    key = (cfg.dataset, str(cfg.root), cfg.scene, cfg.calibration)
+    key = _scene_key(cfg)
     if key not in _SCENES:
         _SCENES[key] = open_scene(cfg.dataset, cfg.root, cfg.scene, cfg.calibration)
     return _SCENES[key]
@@ -477,8 +481,8 @@ def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult
     with schema.open_shard(path) as f:
         a = schema.read_attrs(f)
         if a.get("config") != cfg.data_dict() or list(a.get("frame_range", [])) != [
-                unit.start, unit.stop]:
-            log.info("%s was made with another config; rebuilding it", path)
+                unit.start, unit.stop] or a.get("split") != unit.split:
+            log.info("%s was made with another config or split; rebuilding it", path)
             return None
         return UnitResult(str(path), unit.sequence, unit.split, unit.part,
                           (unit.start, unit.stop), f["fragments/T_world_fragment"].shape[0],
@@ -583,6 +587,9 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     """
     t0 = time.time()
     log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+    # A build reads the scene afresh (split files, frames): a reader this process cached
+    # for an earlier build may be stale.
+    _SCENES.pop(_scene_key(cfg), None)
     scene = _scene(cfg)
     chosen = selected_sequences(scene, cfg.split, cfg.sequences)
     counts = frame_counts(scene, chosen)  # warns about incomplete sequences before the work
