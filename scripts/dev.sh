@@ -55,7 +55,10 @@ bootstrap() {
 demo() {
   local out="$ROOT/out/demo" bin="$VENV/bin"
   # Clutter and wall relief give the geometry-only point branch local detail to learn from.
-  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 2 --frames 60 --seed 0 \
+  # Five trajectories through one room: seq-01..04 train (TrainSplit), seq-05 is held out.
+  # More trajectories, not more steps, are what lifted held-out matching (docs/benchmarks.md,
+  # "The demo's comparison on validation sequences").
+  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 5 --frames 60 --seed 0 \
     --clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
   # 2.5 cm fragments (the p2net preset's 1.5 cm would triple the point branch's work).
@@ -63,20 +66,20 @@ demo() {
     --out "$out/pairs" --workers 2 --voxel-size 0.025
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
     --out "$out/seq-01-pair0.png"
-  # A short run of the cpu recipe on the train sequence (seq-01), at quarter-resolution
+  # A short run of the cpu recipe on the train sequences (seq-01..04), at quarter-resolution
   # images and the shards' 2.5 cm pyramid: a step takes a third of the time and each pixel
   # and point sees more of the room, so the network learns within the demo's minutes
   # (docs/benchmarks.md, "The demo") ...
-  "$bin/p2net-train" --preset cpu --shards "$out/pairs/synth/seq-01.h5" --out "$out/run" \
+  "$bin/p2net-train" --preset cpu --shards "$out"/pairs/synth/seq-0[1-4].h5 --out "$out/run" \
     --resize 0.25 --first-voxel 0.025 --steps "${P2_DEMO_STEPS:-300}" --overwrite
-  # ... evaluated on the held-out test sequence (seq-02, all 60 pairs: 10 pairs left the
+  # ... evaluated on the held-out test sequence (seq-05, all 60 pairs: 10 pairs left the
   # comparison to noise), beside the untrained network.
-  "$bin/p2net-eval" --shards "$out/pairs/synth/seq-02.h5" --checkpoint "$out/run/last.pt" \
+  "$bin/p2net-eval" --shards "$out/pairs/synth/seq-05.h5" --checkpoint "$out/run/last.pt" \
     --keypoints 1000 ${P2_DEMO_EVAL_PAIRS:+--max-pairs "$P2_DEMO_EVAL_PAIRS"} \
     --compare-untrained --out "$out/eval.json"
   echo
   echo "demo outputs:"
-  echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01, seq-02)"
+  echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01..05)"
   echo "  shards and manifest:              $out/pairs/synth/*.h5, $out/pairs/manifest.json"
   echo "  rendered pair:                    $out/seq-01-pair0.png"
   echo "  training run:                     $out/run (last.pt, metrics.jsonl, config.json)"
