@@ -21,6 +21,7 @@ TRAIN_FLAGS = {
     "num_correspondences": "data.num_correspondences", "spacing": "data.spacing",
     "crop_px": "data.crop_px", "crop_points": "data.crop_points", "resize": "data.resize",
     "jitter": "data.jitter_sigma_m", "point_features": "data.point_features",
+    "photometric": "data.photometric",
     "det_weight": "loss.det_weight", "det_negatives": "loss.det_negatives",
 }
 
@@ -73,6 +74,9 @@ TRAIN_FLAGS = {
 @click.option("--jitter", type=float, default=None, help="Point jitter sigma in metres.")
 @click.option("--point-features", type=click.Choice(["ones", "ones+rgb"]), default=None,
               help="Point-branch input: the paper's constant, or with colour.")
+@click.option("--photometric", type=float, default=None,
+              help="Training-image augmentation strength s in [0, 1): brightness, contrast, "
+                   "saturation x [1-s, 1+s], Gaussian blur sigma in [0, 2s] px (0: none).")
 @click.option("--det-weight", type=float, default=None,
               help="lambda of the detector loss; 0 = descriptor-only.")
 @click.option("--det-negatives", type=click.Choice(["sampled", "full"]), default=None)

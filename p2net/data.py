@@ -76,6 +76,10 @@ class DataConfig:
         jitter_sigma_m: std of zero-mean Gaussian jitter added to points (0 = none).
         point_features: input feature of each point: ``ones`` (the paper: geometry only)
             or ``ones+rgb`` (a constant 1 and the point's colour in [0, 1]).
+        photometric: strength s of training-time photometric augmentation of the image
+            (0 = none): brightness, contrast and saturation each scaled by a factor drawn
+            from [1 - s, 1 + s], then a Gaussian blur of sigma drawn from [0, 2 s] px (at
+            the network's resolution). Labels are unchanged; validation items never get it.
         seed: base seed; item randomness is seeded from (seed, epoch, index).
     """
 
@@ -86,6 +90,7 @@ class DataConfig:
     resize: float = 1.0
     jitter_sigma_m: float = 0.005
     point_features: str = "ones"
+    photometric: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -94,6 +99,8 @@ class DataConfig:
                              f"{self.point_features!r}")
         if self.num_correspondences < 1:
             raise ValueError(f"num_correspondences must be >= 1, got {self.num_correspondences}")
+        if not 0 <= self.photometric < 1:
+            raise ValueError(f"photometric must be in [0, 1), got {self.photometric}")
         if self.spacing < 0 or self.jitter_sigma_m < 0 or not self.resize > 0:
             raise ValueError(f"spacing and jitter_sigma_m must be >= 0 and resize > 0, got "
                              f"{self.spacing}, {self.jitter_sigma_m}, {self.resize}")
@@ -198,7 +205,10 @@ class ShardPairDataset(Dataset):
             point = new_index[point]
         if cfg.jitter_sigma_m > 0:
             points = points + rng.normal(0, cfg.jitter_sigma_m, points.shape).astype(np.float32)
-        img = (image.astype(np.float32) / 255.0 - MEAN_RGB) / STD_RGB
+        img = image.astype(np.float32) / 255.0
+        if cfg.photometric > 0:
+            img = photometric_jitter(img, cfg.photometric, rng)
+        img = (img - MEAN_RGB) / STD_RGB
         features = np.ones((len(points), 1), np.float32)
         if cfg.point_features == "ones+rgb":
             features = np.concatenate([features, colors.astype(np.float32) / 255.0], axis=1)
@@ -217,6 +227,24 @@ class ShardPairDataset(Dataset):
             "safe_radius_m": safe_m,
             "index": index,
         }
+
+
+def photometric_jitter(img: np.ndarray, s: float, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) float32 RGB in [0, 1] -> the same image with brightness, contrast and
+    saturation scaled by factors from [1 - s, 1 + s] and a Gaussian blur of sigma from
+    [0, 2 s] px; values clipped to [0, 1]. Geometry (and so every label) is unchanged."""
+    import cv2
+
+    b, c, sat = rng.uniform(1 - s, 1 + s, size=3)
+    sigma = rng.uniform(0, 2 * s)
+    out = img * np.float32(b)
+    mean = out.mean(dtype=np.float64)
+    out = (out - mean) * np.float32(c) + np.float32(mean)
+    grey = out @ np.array([0.299, 0.587, 0.114], np.float32)
+    out = (out - grey[..., None]) * np.float32(sat) + grey[..., None]
+    if sigma > 0.05:  # below that a 3x3 kernel is the identity to float precision
+        out = cv2.GaussianBlur(out, (0, 0), sigmaX=float(sigma))
+    return np.clip(out, 0, 1).astype(np.float32)
 
 
 def check_voxel_size(path: str | Path, attrs: dict, first_voxel_m: float) -> None:

@@ -150,11 +150,11 @@ class TrainConfig:
         return self.model
 
     def data_config(self, train: bool) -> DataConfig:
-        """The training items (seeded by ``seed``), or validation items: no jitter, another
-        seed."""
+        """The training items (seeded by ``seed``), or validation items: no jitter, no
+        photometric augmentation, another seed."""
         if train:
             return replace(self.data, seed=self.seed)
-        return replace(self.data, seed=self.seed + 1, jitter_sigma_m=0.0)
+        return replace(self.data, seed=self.seed + 1, jitter_sigma_m=0.0, photometric=0.0)
 
 
 def pick_device(name: str) -> torch.device:

@@ -15,14 +15,18 @@ from p2data.geometry.camera import project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.schema import FormatVersionError
 from p2net.data import (
+    MEAN_RGB,
+    STD_RGB,
     DataConfig,
     EpochSampler,
     ShardPairDataset,
     collate,
+    photometric_jitter,
     resolve_shards,
     sample_spaced,
 )
 from p2net.model.p2net import ModelConfig, P2Net
+from p2net.train import TrainConfig
 
 
 def reprojection_error(item) -> float:
@@ -118,6 +122,48 @@ def test_jitter_is_zero_mean_noise(synth_pairs):
                          DataConfig(jitter_sigma_m=0.005))[0]["points"]
     d = b - a
     assert abs(d.mean()) < 2e-4 and 0.004 < d.std() < 0.006
+
+
+def test_photometric_augmentation_changes_only_the_image(synth_pairs):
+    shard = [synth_pairs / "synth/seq-01.h5"]
+    plain = ShardPairDataset(shard, EXACT)[2]
+    aug = ShardPairDataset(shard, DataConfig(jitter_sigma_m=0.0, photometric=0.4))
+    a, b = aug[2], aug[2]
+    np.testing.assert_array_equal(a["image"], b["image"])  # seeded per (seed, epoch, index)
+    for k in ("pixel", "point_index", "points", "depth", "K"):
+        np.testing.assert_array_equal(a[k], plain[k])  # labels and geometry untouched
+    assert reprojection_error(a) < 1e-3
+    diff = np.abs(a["image"] - plain["image"]).mean()
+    assert diff > 0.05, diff  # normalised units: the image did change
+    # Still an image in [0, 1] before normalisation, and blurred or not, its layout intact.
+    raw = a["image"].transpose(1, 2, 0) * STD_RGB + MEAN_RGB
+    assert raw.min() > -1e-5 and raw.max() < 1 + 1e-5 and raw.shape == (480, 640, 3)
+    aug.set_epoch(1)
+    assert not np.array_equal(aug[2]["image"], a["image"])
+    # Validation items never get it.
+    cfg = TrainConfig.from_preset(None, shards=("x",), out_dir="y", **{"data.photometric": 0.4})
+    assert cfg.data_config(train=True).photometric == 0.4
+    assert cfg.data_config(train=False).photometric == 0.0
+    with pytest.raises(ValueError, match="photometric"):
+        DataConfig(photometric=1.0)
+
+
+def test_photometric_jitter_by_hand():
+    img = np.full((8, 8, 3), 0.5, np.float32)
+    img[:, :4, 0] = 0.8
+    rng = np.random.default_rng(0)
+    out = photometric_jitter(img, 0.3, rng)
+    rng = np.random.default_rng(0)
+    b, c, s = rng.uniform(0.7, 1.3, size=3)
+    sigma = rng.uniform(0, 0.6)
+    x = img * b
+    x = (x - x.mean()) * c + x.mean()
+    g = x @ np.array([0.299, 0.587, 0.114])
+    x = (x - g[..., None]) * s + g[..., None]
+    if sigma > 0.05:
+        import cv2
+        x = cv2.GaussianBlur(x.astype(np.float32), (0, 0), sigmaX=float(sigma))
+    np.testing.assert_allclose(out, np.clip(x, 0, 1), atol=1e-5)
 
 
 def test_two_workers_give_the_same_batches(synth_pairs):
