@@ -21,7 +21,9 @@ random keypoints on the same descriptors are evaluated in the same run. Variants
 - ``crop``: the earlier regime: 128 px crops of the full-resolution image with the
   fragment cut to the crop's view, uniform sampling;
 - ``quarter``: quarter-resolution images and a 2.5 cm pyramid on shards built at 2.5 cm
-  (the demo's recipe: a third of the step time, more context per pixel and point).
+  (the demo's recipe: a third of the step time, more context per pixel and point);
+- ``quarter-photo``: ``quarter`` with ``--photometric 0.3`` (colour jitter and blur of the
+  training images).
 
 Prints one table (markdown) and writes WORK/learn_bench.json.
 """
@@ -52,6 +54,8 @@ VARIANTS: dict[str, dict] = {
     "crop": {"data.resize": 1.0, "data.crop_px": 128, "data.crop_points": True,
              "data.spacing": 0.0},
     "quarter": {"data.resize": 0.25, "model.first_voxel_m": 0.025},
+    "quarter-photo": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
+                      "data.photometric": 0.3},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
            "registration_recall")
@@ -134,7 +138,8 @@ def main() -> None:
     # built once per voxel size.
     splits: dict[float | None, tuple[list[Path], list[Path]]] = {}
     results = []
-    for i, name in enumerate(args.variants.split(",")):
+    architectures: set[tuple] = set()
+    for name in args.variants.split(","):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
         voxel = VARIANTS[name].get("model.first_voxel_m")
@@ -144,8 +149,10 @@ def main() -> None:
             print(f"train shards: {[p.name for p in splits[voxel][0]]}\n"
                   f"test shards: {[p.name for p in splits[voxel][1]]}")
         # The untrained network is the same for every variant of one architecture: it is
-        # evaluated with the first variant (and with any that changes the architecture).
-        untrained = i == 0 or any(k.startswith("model.") for k in VARIANTS[name])
+        # evaluated with the first variant of each.
+        arch = tuple(sorted((k, v) for k, v in VARIANTS[name].items() if k.startswith("model.")))
+        untrained = arch not in architectures
+        architectures.add(arch)
         results.append(run_variant(name, *splits[voxel], work, args.steps, args.keypoints,
                                    untrained))
         print(table(results[-1:]), flush=True)
