@@ -171,6 +171,14 @@ def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
         assert schema.content_hash(pa) == schema.content_hash(pb)
 
 
+def test_workers_of_a_backprojection_build_do_not_import_open3d():
+    # A spawned worker imports build_pairs; open3d (0.6 s of its start) is only needed for
+    # TSDF fusion and by the main process's manifest.
+    code = ("import sys, p2data.stages.build_pairs, p2data.geometry.fusion; "
+            "sys.exit('open3d' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
 def test_rerun_skips_complete_shards_and_overwrite_rebuilds(synth_root, tmp_path):
     c = cfg(synth_root, tmp_path)
     p = build_pairs(c)[0]

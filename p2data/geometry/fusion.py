@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import open3d as o3d
 
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
@@ -80,6 +79,10 @@ def tsdf_fuse(
     Returns:
         (P, 3) float64 points and (P, 3) float64 unit normals, in the fragment frame.
     """
+    # Imported here, not at module level: back-projection builds (the default) never need
+    # open3d, and its import is 0.6 s of every build-pairs worker's start.
+    import open3d as o3d
+
     _check_inputs(depths, T_fragment_depth)
     device = o3d.core.Device("CPU:0")
     vbg = o3d.t.geometry.VoxelBlockGrid(

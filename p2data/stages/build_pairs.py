@@ -28,7 +28,6 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
-import open3d as o3d
 from tqdm import tqdm
 
 import p2data
@@ -651,6 +650,8 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
 
 
 def _versions() -> dict:
+    import open3d as o3d  # only the main process writes the manifest (see tsdf_fuse)
+
     return {"p2data": p2data.__version__, "python": platform.python_version(),
             "numpy": np.__version__, "open3d": o3d.__version__, "opencv": cv2.__version__,
             "h5py": h5py.__version__}
