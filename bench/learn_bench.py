@@ -23,7 +23,9 @@ random keypoints on the same descriptors are evaluated in the same run. Variants
 - ``quarter``: quarter-resolution images and a 2.5 cm pyramid on shards built at 2.5 cm
   (the demo's recipe: a third of the step time, more context per pixel and point);
 - ``quarter-photo``: ``quarter`` with ``--photometric 0.3`` (colour jitter and blur of the
-  training images).
+  training images);
+- ``quarter-fullneg``: ``quarter`` with ``--det-negatives full`` (the detector loss's
+  hardest negatives over the whole image and fragment).
 
 Prints one table (markdown) and writes WORK/learn_bench.json.
 """
@@ -56,6 +58,8 @@ VARIANTS: dict[str, dict] = {
     "quarter": {"data.resize": 0.25, "model.first_voxel_m": 0.025},
     "quarter-photo": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
                       "data.photometric": 0.3},
+    "quarter-fullneg": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
+                        "loss.det_negatives": "full"},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
            "registration_recall")
