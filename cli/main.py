@@ -14,6 +14,7 @@ from cli.common import fail_cleanly, setup_logging, subcommand_verbosity, verbos
 from p2data.config import (
     BUILD_PAIRS_PRESETS,
     DATASETS,
+    DEPTH_NOISE_MODELS,
     SYNTH_LAYOUTS,
     BuildPairsConfig,
     CheckDatasetConfig,
@@ -42,7 +43,10 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--test-sequences", type=int, default=None,
               help="Sequences held out in TestSplit.txt [default: 1 if several].")
 @click.option("--depth-noise", "depth_noise_sigma_m", default=0.0, show_default=True,
-              help="Depth noise sigma in metres at 1 m (grows with z^2).")
+              help="Depth noise sigma in metres (at 1 m for the quadratic model).")
+@click.option("--depth-noise-model", type=click.Choice(DEPTH_NOISE_MODELS),
+              default="quadratic", show_default=True,
+              help="quadratic: sigma grows with z^2 (a Kinect); constant: the same at any z.")
 @click.option("--clutter", "n_clutter", default=SynthConfig.n_clutter, show_default=True,
               help="Small objects on the floor and reliefs on the walls.")
 @click.option("--objects", "n_objects", default=10, show_default=True,

@@ -21,6 +21,10 @@ def _to_jsonable(d: dict) -> dict:
             for k, v in d.items()}
 
 
+#: Depth noise models of `p2data synth` (p2data.synthetic.simulate_kinect_depth).
+DEPTH_NOISE_MODELS = ("quadratic", "constant")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """`p2data synth`: a synthetic scene in 7-Scenes layout.
@@ -33,7 +37,9 @@ class SynthConfig:
         seed: seeds everything.
         test_sequences: how many of the sequences go to TestSplit.txt (default: 1 if
             there are several, else 0).
-        depth_noise_sigma_m: depth noise at 1 m (grows with z^2); 0 = noiseless.
+        depth_noise_sigma_m: depth noise sigma; 0 = noiseless.
+        depth_noise_model: ``quadratic`` (sigma at 1 m, growing with z^2 as a Kinect's) or
+            ``constant`` (the same sigma at every depth).
         n_objects: central objects in the room.
         n_clutter: small objects on the floor and reliefs on the walls (local geometric
             detail for geometry-only point descriptors).
@@ -53,6 +59,7 @@ class SynthConfig:
     seed: int = 0
     test_sequences: int | None = None
     depth_noise_sigma_m: float = 0.0
+    depth_noise_model: str = "quadratic"
     n_objects: int = 10
     n_clutter: int = 0
     step_m: float = 0.015
@@ -73,6 +80,9 @@ class SynthConfig:
             )
         if self.depth_noise_sigma_m < 0:
             raise ValueError(f"depth_noise_sigma_m must be >= 0, got {self.depth_noise_sigma_m}")
+        if self.depth_noise_model not in DEPTH_NOISE_MODELS:
+            raise ValueError(f"depth_noise_model must be one of {', '.join(DEPTH_NOISE_MODELS)}, "
+                             f"got {self.depth_noise_model!r}")
         if not self.scene or "/" in self.scene or self.scene.startswith("."):
             raise ValueError(f"scene must be a plain folder name, got {self.scene!r}")
         if self.layout not in SYNTH_LAYOUTS:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from p2data.config import DEPTH_NOISE_MODELS
 from p2data.geometry.raycast import make_scene, render
 from p2data.geometry.transforms import invert_rigid, look_at
 
@@ -288,7 +289,8 @@ def trajectory(scene: SynthScene, rng: np.random.Generator, frames: int, start_a
 
 
 def simulate_kinect_depth(z_m: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator,
-                          noise_sigma_m: float = 0.0) -> np.ndarray:
+                          noise_sigma_m: float = 0.0, noise_model: str = "quadratic"
+                          ) -> np.ndarray:
     """Turn a perfect z-depth render into a Kinect-like uint16 millimetre image.
 
     Invalid pixels as in real 7-Scenes files: 0 for no return (nothing hit, too near,
@@ -299,14 +301,20 @@ def simulate_kinect_depth(z_m: np.ndarray, cos_incidence: np.ndarray, rng: np.ra
         z_m: (H, W) float perfect depth, 0 where nothing was hit.
         cos_incidence: (H, W) |cos| of the incidence angle.
         rng: randomness of dropouts and noise.
-        noise_sigma_m: standard deviation of depth noise at 1 m (grows with z^2); 0 = none.
+        noise_sigma_m: standard deviation of depth noise; 0 = none.
+        noise_model: ``quadratic`` (the sigma is at 1 m and grows with z^2, as a Kinect's
+            does) or ``constant`` (the same sigma at every depth).
 
     Returns:
         (H, W) uint16 millimetres.
     """
     z = z_m.astype(np.float64)
+    if noise_model not in DEPTH_NOISE_MODELS:
+        raise ValueError(f"noise_model must be one of {', '.join(DEPTH_NOISE_MODELS)}, got "
+                         f"{noise_model!r}")
     if noise_sigma_m > 0:
-        z = z + rng.normal(0.0, 1.0, size=z.shape) * noise_sigma_m * z**2
+        scale = z**2 if noise_model == "quadratic" else 1.0
+        z = z + rng.normal(0.0, 1.0, size=z.shape) * noise_sigma_m * scale
     mm = np.clip(np.rint(z * 1000.0), 0, 65534).astype(np.uint16)
     mm[(z_m <= 0) | (z_m < MIN_RANGE_M) | (cos_incidence < GRAZING_COS)] = 0
     mm[z_m > MAX_RANGE_M] = 65535
@@ -334,7 +342,8 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
                  K_depth: np.ndarray, K_color: np.ndarray, T_color_depth: np.ndarray,
                  rng: np.random.Generator, height: int = 480, width: int = 640,
                  noise_sigma_m: float = 0.0,
-                 color_hw: tuple[int, int] | None = None) -> RenderedFrame:
+                 color_hw: tuple[int, int] | None = None,
+                 noise_model: str = "quadratic") -> RenderedFrame:
     """Render the depth camera and the colour camera beside it.
 
     Args:
@@ -348,7 +357,8 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
     ch, cw = color_hw or (height, width)
     T_world_color = T_world_depth @ invert_rigid(T_color_depth)
     d = render(rc, K_depth, T_world_depth, height, width)
-    depth_mm = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m)
+    depth_mm = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m,
+                                     noise_model)
     c = render(rc, K_color, T_world_color, ch, cw)
     rgb = shade(scene, c.points_world.reshape(-1, 3), c.triangle_ids.reshape(-1),
                 c.normals_world.reshape(-1, 3)).reshape(ch, cw, 3)

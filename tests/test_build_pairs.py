@@ -116,6 +116,48 @@ def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
     assert (loose["dist_m"] < 0.01).mean() < 0.995
 
 
+def test_2mm_depth_noise_keeps_labels_at_the_bar(tmp_path):
+    # 2 mm depth noise, constant over depth (the set-up of issue 9's figures; a Kinect-like
+    # z^2 model at 2 mm / 1 m is 18 mm at 3 m, beyond the 1 cm bar itself). Back-projected
+    # labels meet the bar with it; TSDF labels are as good as on clean depth of the same
+    # scene (the fusion averages the noise away); whether they meet the bar depends on
+    # the scene, not the noise (docs/benchmarks.md, "TSDF labels").
+    from p2data.config import SynthConfig
+    from p2data.stages.synth import synth_scene
+
+    judged = {}
+    for noise in (0.0, 0.002):
+        root = tmp_path / f"noise{noise}"
+        synth_scene(SynthConfig(out_dir=root, scene="synth", sequences=1, frames=10, seed=0,
+                                depth_noise_sigma_m=noise, depth_noise_model="constant"))
+        for preset in ("tsdf", "p2net") if noise else ("tsdf",):
+            out = tmp_path / f"{preset}{noise}"
+            build_pairs(cfg(root, out, preset=preset, split="all"))
+            judged[preset, noise] = judge_shard(out / "synth/seq-01.h5", root / "synth")
+    bp = judged["p2net", 0.002]
+    assert len(bp["dist_m"]) > 100_000
+    assert (bp["dist_m"] < 0.01).mean() >= 0.999 and bp["occluded"].mean() <= 0.001
+    clean, noisy = judged["tsdf", 0.0], judged["tsdf", 0.002]
+    assert (noisy["dist_m"] < 0.01).mean() >= (clean["dist_m"] < 0.01).mean() - 0.001
+    assert noisy["occluded"].mean() <= clean["occluded"].mean() + 0.001
+
+
+def test_constant_depth_noise_model():
+    from p2data.synthetic import simulate_kinect_depth
+
+    z = np.full((60, 80), 3.0)
+    cos = np.ones_like(z)
+    mm = {m: simulate_kinect_depth(z, cos, np.random.default_rng(0), 0.002, m)
+          for m in ("constant", "quadratic")}
+    for m, want_mm in (("constant", 2.0), ("quadratic", 18.0)):
+        d = mm[m][:, :-8].astype(float)  # the right band is invalid, as in 7-Scenes
+        d = d[d > 0]
+        assert abs(d.std() - want_mm) < 0.15 * want_mm, (m, d.std())
+        assert abs(d.mean() - 3000) < 1.0
+    with pytest.raises(ValueError, match="noise_model"):
+        simulate_kinect_depth(z, cos, np.random.default_rng(0), 0.002, "linear")
+
+
 def test_facing_by_hand():
     pts = np.array([[0.0, 0, 2], [0, 0, 2], [0, 0, 2]])
     normals = np.array([[0.0, 0, -1], [0, 0, 1], [1, 0, 0]])  # towards, away, sideways

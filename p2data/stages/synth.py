@@ -289,7 +289,8 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
                           disable=None):
                 f = render_frame(scene, rc, poses[i], cams.K_depth, cams.K_color,
                                  cams.T_color_depth, np.random.default_rng([cfg.seed, s, i]),
-                                 *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw)
+                                 *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw,
+                                 cfg.depth_noise_model)
                 writer.frame(seq, i, f, base + i)
                 T_world_color.append(f.T_world_color.tolist())
             writer.end_sequence(seq)
