@@ -45,7 +45,7 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--depth-noise", "depth_noise_sigma_m", default=0.0, show_default=True,
               help="Depth noise sigma in metres (at 1 m for the quadratic model).")
 @click.option("--depth-noise-model", type=click.Choice(DEPTH_NOISE_MODELS),
-              default="quadratic", show_default=True,
+              default=SynthConfig.depth_noise_model, show_default=True,
               help="quadratic: sigma grows with z^2 (a Kinect); constant: the same at any z.")
 @click.option("--clutter", "n_clutter", default=SynthConfig.n_clutter, show_default=True,
               help="Small objects on the floor and reliefs on the walls.")

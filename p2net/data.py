@@ -238,8 +238,8 @@ def photometric_jitter(img: np.ndarray, s: float, rng: np.random.Generator) -> n
     b, c, sat = rng.uniform(1 - s, 1 + s, size=3)
     sigma = rng.uniform(0, 2 * s)
     out = img * np.float32(b)
-    mean = out.mean(dtype=np.float64)
-    out = (out - mean) * np.float32(c) + np.float32(mean)
+    mean = np.float32(out.mean(dtype=np.float64))  # float32 scalar: no float64 temporaries
+    out = (out - mean) * np.float32(c) + mean
     grey = out @ np.array([0.299, 0.587, 0.114], np.float32)
     out = (out - grey[..., None]) * np.float32(sat) + grey[..., None]
     if sigma > 0.05:  # below that a 3x3 kernel is the identity to float precision
