@@ -155,6 +155,10 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
 @click.option("--depth-tolerance", "depth_tolerance_m", type=float, default=None,
               help="Visibility: largest |z - registered depth| in metres [0.03].")
 @click.option("--border", "border_px", type=float, default=None, help="Border in pixels [5].")
+@click.option("--free-space-near", "free_space_near_m", type=float, default=None,
+              help="Labels need the depth camera to have seen the colour camera's line of "
+                   "sight free from this distance in metres on: the depth sensor's minimum "
+                   "range (0 = no such test) [0.8, the Kinect v1's].")
 @click.option("--frames-per-shard", type=int, default=None)
 @subcommand_verbosity
 @fail_cleanly

@@ -131,7 +131,8 @@ BUILD_PAIRS_PRESETS: dict[str, dict] = {
               "across_sequences": True, "min_overlap": 0.3},
     # 3DMatch-style TSDF fragments of 50 frames. Extracted surfaces lie a few mm off the
     # depth, so the depth test is tighter (1 cm), and points must face the camera
-    # (min_view_cos): measured on a synthetic scene, 99.92 % of labels within 1 cm.
+    # (min_view_cos, by the TSDF gradient and the local plane's normal): on five synthetic
+    # scenes 99.93-99.98 % of labels within 1 cm (docs/benchmarks.md, "TSDF labels").
     "tsdf": {"fragments": "tsdf", "frames_per_fragment": 50, "pairs": "own",
              "depth_tolerance_m": 0.01},
 }
@@ -181,6 +182,15 @@ class BuildPairsConfig:
         depth_tolerance_m: largest |z - registered depth| of a visible point.
         min_view_cos: fragments with normals (``tsdf``) label a point only when its normal
             faces the camera at least this cosine (0.3: within 72.5 degrees of head-on).
+        plane_normal_radius_m: ``tsdf`` only: the facing test also uses the normal of the
+            plane fitted to each point's fragment neighbours within this radius (both must
+            face the camera); 0 uses the TSDF gradient alone, as shards made before this
+            field did (docs/benchmarks.md, "TSDF labels").
+        free_space_near_m: where depth is registered from another camera, a point is
+            labelled only when the depth camera saw the colour camera's line of sight to it
+            as free from this distance on (0: no such test, as shards made before this
+            field). 0.8 m is the Kinect v1's minimum range (7-Scenes depth has no valid
+            value below 801 mm): nothing nearer can be checked.
         safe_radius_px: R_I of the P2-Net loss (stored).
         safe_radius_m: R_P of the P2-Net loss (stored).
         frames_per_shard: frames per shard (a multiple of frames_per_fragment); longer
@@ -216,6 +226,8 @@ class BuildPairsConfig:
     border_px: float = 5.0
     depth_tolerance_m: float = 0.03
     min_view_cos: float = 0.3
+    plane_normal_radius_m: float = 0.03
+    free_space_near_m: float = 0.8
     safe_radius_px: float = 12.0
     safe_radius_m: float = 0.015
     frames_per_shard: int = 100
@@ -248,6 +260,9 @@ class BuildPairsConfig:
             raise ValueError("min_correspondences and min_fragment_points must be >= 1")
         if self.border_px < 0:
             raise ValueError(f"border_px must be >= 0, got {self.border_px}")
+        for name in ("plane_normal_radius_m", "free_space_near_m"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.across_sequences and self.pairs != "cross":
             raise ValueError("across_sequences needs pairs='cross'")
 

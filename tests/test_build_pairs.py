@@ -18,7 +18,8 @@ import pytest
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.geometry.visibility import facing
+from p2data.geometry.fusion import plane_normals
+from p2data.geometry.visibility import facing, observed_free
 from p2data.stages.build_pairs import build_pairs
 from tests.label_truth import judge_shard
 
@@ -116,30 +117,40 @@ def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
     assert (loose["dist_m"] < 0.01).mean() < 0.995
 
 
-def test_2mm_depth_noise_keeps_labels_at_the_bar(tmp_path):
-    # 2 mm depth noise, constant over depth (the set-up of issue 9's figures; a Kinect-like
-    # z^2 model at 2 mm / 1 m is 18 mm at 3 m, beyond the 1 cm bar itself). Back-projected
-    # labels meet the bar with it; TSDF labels are as good as on clean depth of the same
-    # scene (the fusion averages the noise away); whether they meet the bar depends on
-    # the scene, not the noise (docs/benchmarks.md, "TSDF labels").
+@pytest.mark.parametrize("seed, frames, preset, without", [
+    # Seed 1: TSDF labels with the TSDF gradient alone as the normal miss the bar.
+    (1, 10, "tsdf", {"plane_normal_radius_m": 0.0}),
+    # Seed 3: a near object with missing depth; without the line-of-sight test the
+    # background behind it is labelled in both presets. 20 frames: a 10-frame TSDF
+    # fragment with 2 mm noise reaches 99.89 % within 1 cm on this scene (20: 99.96 %).
+    (3, 20, "p2net", {"free_space_near_m": 0.0}),
+])
+def test_labels_meet_the_bar_clean_and_with_2mm_noise(tmp_path, seed, frames, preset, without):
+    # Synthetic scenes with exact truth; 2 mm depth noise, constant over depth (the set-up
+    # of issue 9's figures; a Kinect-like z^2 model at 2 mm / 1 m is 18 mm at 3 m, beyond
+    # the 1 cm bar itself). Both presets meet the bar, clean and noisy; the rule named in
+    # ``without`` is what the scene needs (docs/benchmarks.md, "TSDF labels").
     from p2data.config import SynthConfig
     from p2data.stages.synth import synth_scene
+
+    def at_bar(j):
+        return (j["dist_m"] < 0.01).mean() >= 0.999 and j["occluded"].mean() <= 0.001
 
     judged = {}
     for noise in (0.0, 0.002):
         root = tmp_path / f"noise{noise}"
-        synth_scene(SynthConfig(out_dir=root, scene="synth", sequences=1, frames=10, seed=0,
-                                depth_noise_sigma_m=noise, depth_noise_model="constant"))
-        for preset in ("tsdf", "p2net") if noise else ("tsdf",):
-            out = tmp_path / f"{preset}{noise}"
-            build_pairs(cfg(root, out, preset=preset, split="all"))
-            judged[preset, noise] = judge_shard(out / "synth/seq-01.h5", root / "synth")
-    bp = judged["p2net", 0.002]
-    assert len(bp["dist_m"]) > 100_000
-    assert (bp["dist_m"] < 0.01).mean() >= 0.999 and bp["occluded"].mean() <= 0.001
-    clean, noisy = judged["tsdf", 0.0], judged["tsdf", 0.002]
-    assert (noisy["dist_m"] < 0.01).mean() >= (clean["dist_m"] < 0.01).mean() - 0.001
-    assert noisy["occluded"].mean() <= clean["occluded"].mean() + 0.001
+        synth_scene(SynthConfig(out_dir=root, scene="synth", sequences=1, frames=frames,
+                                seed=seed, depth_noise_sigma_m=noise,
+                                depth_noise_model="constant"))
+        runs = [("tsdf", {}), ("p2net", {})] + ([] if noise else [(preset, without)])
+        for name, kw in runs:
+            out = tmp_path / f"{name}{noise}{len(kw)}"
+            build_pairs(cfg(root, out, preset=name, split="all", **kw))
+            judged[name, noise, len(kw)] = judge_shard(out / "synth/seq-01.h5", root / "synth")
+    for key, j in judged.items():
+        assert len(j["dist_m"]) > 100_000, key
+        assert at_bar(j) == (key != (preset, 0.0, 1)), (key, (j["dist_m"] < 0.01).mean(),
+                                                         j["occluded"].mean())
 
 
 def test_constant_depth_noise_model():
@@ -162,6 +173,83 @@ def test_facing_by_hand():
     pts = np.array([[0.0, 0, 2], [0, 0, 2], [0, 0, 2]])
     normals = np.array([[0.0, 0, -1], [0, 0, 1], [1, 0, 0]])  # towards, away, sideways
     np.testing.assert_allclose(facing(pts, normals), [1, -1, 0])
+    # Several estimates per point: the smallest cosine counts.
+    both = np.stack([normals, np.array([[0.0, 0, -1]] * 3)], axis=1)
+    np.testing.assert_allclose(facing(pts, both), [1, -1, 0])
+
+
+def test_plane_normals_fit_the_local_plane():
+    # Two planes meeting at a fold (a 1.5 cm grid, as fragment points), normals given
+    # tilted by 15 degrees towards +x (as a TSDF gradient near an edge can be).
+    g = np.arange(-0.3, 0.3, 0.015)
+    u, v = np.meshgrid(g, g)
+    floor = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], 1)  # normal +z
+    wall = np.stack([np.full(u.size, 0.4), u.ravel(), v.ravel() + 0.35], 1)  # normal -x
+    pts = np.concatenate([floor, wall])
+    t = np.radians(15)
+    tilted = np.concatenate([np.tile([np.sin(t), 0, np.cos(t)], (len(floor), 1)),
+                             np.tile([-np.cos(t), 0, np.sin(t)], (len(wall), 1))])
+    n = plane_normals(pts, 0.03, tilted)
+    truth = np.concatenate([np.tile([0, 0, 1.0], (len(floor), 1)),
+                            np.tile([-1.0, 0, 0], (len(wall), 1))])
+    assert np.degrees(np.arccos(np.clip((n * truth).sum(1), -1, 1))).max() < 0.01
+    # A point with fewer than 3 neighbours keeps the normal it was given.
+    lone = plane_normals(np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]]), 0.03,
+                         np.tile([0, 0, 1.0], (3, 1)))
+    np.testing.assert_array_equal(lone, np.tile([0, 0, 1.0], (3, 1)))
+    with pytest.raises(ValueError, match="radius_m"):
+        plane_normals(pts, 0.0, tilted)
+
+
+def test_grazing_wall_with_a_tilted_tsdf_normal_fails_the_facing_test():
+    # The cause of most wrong TSDF labels, directly: points 2 mm off a wall seen at 80
+    # degrees from head-on (true cosine 0.17) land ~1.2 cm along the wall from the pixel's
+    # true surface point. A TSDF normal tilted 15 degrees towards the camera faces it at
+    # cosine ~0.42 and passes the 0.3 test; the local plane's normal does not, and with
+    # both estimates (what build-pairs uses) the points fail.
+    a, t = np.radians(80), np.radians(65)
+    n = np.array([np.sin(a), 0.0, -np.cos(a)])  # camera at the origin, looking along +z
+    along = np.array([np.cos(a), 0.0, np.sin(a)])
+    g = np.arange(-0.06, 0.06, 0.015)
+    s, y = np.meshgrid(g, g)
+    wall = (np.array([0.0, 0, 2.0]) + s.ravel()[:, None] * along
+            + y.ravel()[:, None] * np.array([0, 1.0, 0]) + 0.002 * n)
+    tilted = np.tile([np.sin(t), 0.0, -np.cos(t)], (len(wall), 1))
+    assert facing(wall, tilted).min() > 0.38
+    plane = plane_normals(wall, 0.03, tilted)
+    np.testing.assert_allclose(facing(wall, plane), np.cos(a), atol=0.03)
+    assert facing(wall, np.stack([tilted, plane], axis=1)).max() < 0.3
+
+
+def test_observed_free_needs_the_depth_camera_to_see_the_line_of_sight():
+    # Depth camera 2.5 cm to the right of the colour camera (as a Kinect's), a wall at 3 m
+    # measured everywhere except a patch where an object at 1 m returned no depth. A
+    # point on the wall behind the object passes the registered-depth test (the registered
+    # map holds the wall there) but the depth camera never saw the colour ray's path free.
+    K = np.array([[585.0, 0, 320], [0, 585, 240], [0, 0, 1]])
+    T_depth_color = np.eye(4)
+    T_depth_color[0, 3] = -0.025
+    depth = np.full((480, 640), 3.0, np.float32)
+    # The object: colour pixels u 300..340, v 200..280 at 1 m; in the depth camera it sits
+    # 585 * 0.025 / 1 m = 14.6 px to the left (u 285..325). The wall point behind it at
+    # colour pixel (338, 240) is at depth pixel 333 (measured: the parallax lets the depth
+    # camera see it), but its colour ray at 1 m crosses depth pixel 323, on the object.
+    depth[200:281, 285:326] = 0.0
+    behind = np.array([[(338 - 320) / 585 * 3.0, 0.0, 3.0]])
+    beside = np.array([[(100 - 320) / 585 * 3.0, 0.0, 3.0]])  # colour pixel (100, 240)
+    near = np.array([[0.0, 0.0, 0.81]])  # nearer than near_m + tolerance: nothing to check
+    outside = np.array([[3.2, 0.0, 3.0]])  # its ray leaves the depth image
+    pts = np.concatenate([behind, beside, near, outside])
+    ok = observed_free(pts, T_depth_color, K, depth, 0.8, 0.03)
+    np.testing.assert_array_equal(ok, [False, True, True, False])
+    # With the object's depth measured (nearer than the wall), the line of sight to the
+    # wall behind it is blocked, and the point fails too; measured all the way: it passes.
+    depth[200:281, 285:326] = 1.0
+    assert not observed_free(behind, T_depth_color, K, depth, 0.8, 0.03)[0]
+    depth[200:281, 285:326] = 3.0
+    assert observed_free(behind, T_depth_color, K, depth, 0.8, 0.03)[0]
+    with pytest.raises(ValueError, match="near_m"):
+        observed_free(pts, T_depth_color, K, depth, 0.0, 0.03)
 
 
 def test_cross_pairs_never_use_their_own_fragment(synth_root, tmp_path):

@@ -59,6 +59,9 @@ def test_build_pairs_flags_override_the_preset(monkeypatch, tmp_path):
                                      "--root", "/data"]).exit_code == 0
     c = seen["cfg"]
     assert (c.across_sequences, c.min_overlap, str(c.root)) == (False, 0.5, "/data")
+    assert c.free_space_near_m == 0.8
+    assert CliRunner().invoke(main, [*args, "--free-space-near", "0.4"]).exit_code == 0
+    assert seen["cfg"].free_space_near_m == 0.4
     monkeypatch.delenv("P2DATA_7SCENES_ROOT")
     assert CliRunner().invoke(main, ["build-pairs", "--scene", "x"]).exit_code == 0
     assert str(seen["cfg"].root) == "data/7scenes"

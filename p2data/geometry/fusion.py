@@ -9,6 +9,9 @@ import numpy as np
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
 
+#: Most neighbours a local plane is fitted to (a 3 cm ball on a 1.5 cm grid holds ~13-30).
+_PLANE_NEIGHBOURS = 32
+
 
 def _check_inputs(depths: Sequence[np.ndarray], T_fragment_depth: Sequence[np.ndarray]) -> None:
     if len(depths) != len(T_fragment_depth):
@@ -110,3 +113,46 @@ def tsdf_fuse(
                                        voxel_size_m, pcd.point.normals.numpy())
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return points, normals / np.maximum(length, 1e-12)
+
+
+def plane_normals(points: np.ndarray, radius_m: float, orient_like: np.ndarray) -> np.ndarray:
+    """Unit normal of the plane fitted to each point's neighbours within ``radius_m``.
+
+    The normal is the direction of least variance of the (at most 32 nearest) neighbours,
+    signed to agree with ``orient_like``; a point with fewer than 3 neighbours keeps its
+    ``orient_like`` row. Used beside the TSDF gradient: near edges and at grazing views the
+    gradient can tilt by 10 degrees or more, enough to pass the facing test at grazing
+    incidence (docs/benchmarks.md, "TSDF labels").
+
+    Args:
+        points: (P, 3) points. radius_m: neighbourhood radius (> 0).
+        orient_like: (P, 3) unit normals whose side each result takes.
+
+    Returns:
+        (P, 3) float64 unit normals.
+    """
+    # Imported here: back-projection builds never need it (worker start-up, as open3d).
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64)
+    orient_like = np.asarray(orient_like, np.float64)
+    if not radius_m > 0:
+        raise ValueError(f"radius_m must be > 0, got {radius_m}")
+    if orient_like.shape != points.shape:
+        raise ValueError(f"orient_like must have shape {points.shape}, got {orient_like.shape}")
+    if len(points) < 3:
+        return orient_like.copy()
+    k = min(_PLANE_NEIGHBOURS, len(points))
+    dist, nb = cKDTree(points).query(points, k=k, distance_upper_bound=radius_m)
+    ok = np.isfinite(dist)
+    count = ok.sum(1)
+    # Covariance of each neighbourhood, centred on its own mean (rows beyond the radius
+    # weigh 0).
+    q = points[np.where(ok, nb, 0)] * ok[..., None]
+    mean = q.sum(1) / count[:, None]
+    cov = (np.einsum("pki,pkj->pij", q, q) / count[:, None, None]
+           - mean[:, :, None] * mean[:, None, :])
+    _, vec = np.linalg.eigh(cov)
+    normal = vec[:, :, 0]
+    normal *= np.where((normal * orient_like).sum(1) < 0, -1.0, 1.0)[:, None]
+    return np.where((count >= 3)[:, None], normal, orient_like)

@@ -39,14 +39,19 @@ def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
     """Cosine between each point's normal and its direction to the camera centre.
 
     Args:
-        points_camera, normals_camera: (N, 3) in the camera frame (normals of unit length,
-            pointing into free space).
+        points_camera: (N, 3) in the camera frame.
+        normals_camera: (N, 3), or (N, S, 3) for S estimates of each point's normal, in the
+            camera frame (of unit length, pointing into free space).
 
     Returns:
-        (N,) cosines: 1 seen head-on, 0 at grazing incidence, < 0 a back face.
+        (N,) cosines: 1 seen head-on, 0 at grazing incidence, < 0 a back face; with several
+        estimates, the smallest (a point faces the camera only when every estimate does).
     """
-    dist = np.linalg.norm(points_camera, axis=1)
-    return -(normals_camera * points_camera).sum(axis=1) / np.maximum(dist, 1e-12)
+    dist = np.maximum(np.linalg.norm(points_camera, axis=1), 1e-12)
+    n = np.asarray(normals_camera)
+    if n.ndim == 2:
+        return -(n * points_camera).sum(axis=1) / dist
+    return (-(n * points_camera[:, None, :]).sum(axis=2) / dist[:, None]).min(axis=1)
 
 
 def visible_points(
@@ -108,3 +113,72 @@ def visible_points(
             ok &= ~((n > 0) & (n < z - depth_tolerance_m))
     keep = np.nonzero(ok)[0]
     return Visible(idx[keep], uv[keep], z[keep], residual[keep])
+
+
+def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: np.ndarray,
+                  depth_m: np.ndarray, near_m: float, tolerance_m: float) -> np.ndarray:
+    """Whether the depth camera saw the colour camera's line of sight to each point as free.
+
+    Registering depth into the colour camera cannot show a surface the depth camera did
+    not measure: a near object whose depth is missing (grazing incidence, dark material,
+    outside the depth camera's narrower view, the Kinect's invalid border band) leaves the
+    depth of the background behind it in the registered map, and fragment points of that
+    background pass the depth test there although the colour camera sees the object. The
+    colour ray from ``near_m`` to ``tolerance_m`` before the point is therefore sampled,
+    one sample per depth pixel it crosses (uniform in inverse depth, along which its
+    image in the depth camera is a straight line), and each sample must project inside the
+    depth image onto a valid depth no nearer than the sample's own depth minus
+    ``tolerance_m``. Nearer than ``near_m`` (the sensor's minimum range) nothing can be
+    checked.
+
+    Args:
+        points_color: (M, 3) points in the colour camera.
+        T_depth_color: (4, 4) colour-to-depth-camera transform.
+        K_depth: (3, 3) depth intrinsics. depth_m: (H, W) depth-camera depth, 0 = invalid.
+        near_m: nearest distance checked (> 0). tolerance_m: depth tolerance (> 0).
+
+    Returns:
+        (M,) bool: True where every sample is seen free (points nearer than ``near_m +
+        tolerance_m`` have nothing to check and are True).
+    """
+    X = np.asarray(points_color, np.float64)
+    m = len(X)
+    if m == 0:
+        return np.zeros(0, bool)
+    if not (near_m > 0 and tolerance_m > 0):
+        raise ValueError(f"need near_m > 0 and tolerance_m > 0, got {near_m}, {tolerance_m}")
+    depth = np.asarray(depth_m)
+    h, w = depth.shape
+    z = X[:, 2]
+    # A sample at distance s along the ray r = X / z: homogeneous depth pixel s*A + B.
+    M_ = np.asarray(K_depth, np.float64) @ np.asarray(T_depth_color, np.float64)[:3]
+    A = (X / z[:, None]) @ M_[:, :3].T
+    B = M_[:, 3]
+    q_far = 1.0 / np.maximum(z - tolerance_m, near_m)  # inverse depth, far end
+    q_near = 1.0 / near_m
+
+    def pixel(q, a):
+        hom = a + q[:, None] * B
+        return hom[:, :2] / hom[:, 2:3]
+
+    length = np.linalg.norm(pixel(np.full(m, q_near), A) - pixel(q_far, A), axis=1)
+    n = np.where(z - tolerance_m > near_m, np.ceil(length).astype(np.int64) + 1, 0)
+    ok = np.ones(m, bool)
+    flat = depth.ravel()
+    active = np.nonzero(n > 0)[0]
+    k = 0
+    # Sample k of every ray still unrefuted at once (a ray stops at its first unseen sample).
+    while len(active):
+        a, count = A[active], n[active]
+        q = q_far[active] + k / np.maximum(count - 1, 1) * (q_near - q_far[active])
+        hz = a[:, 2] + q * B[2]
+        col = np.rint((a[:, 0] + q * B[0]) / hz)
+        row = np.rint((a[:, 1] + q * B[1]) / hz)
+        inside = (hz > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        d = np.zeros(len(active))
+        d[inside] = flat[(row[inside] * w + col[inside]).astype(np.int64)]
+        seen = inside & (d > 0) & (d >= hz / q - tolerance_m)
+        ok[active[~seen]] = False
+        k += 1
+        active = active[seen & (k < count)]
+    return ok

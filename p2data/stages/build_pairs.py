@@ -35,9 +35,9 @@ from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, Scene, read_frames
 from p2data.datasets.registry import open_scene, selected_sequences
-from p2data.geometry.fusion import backproject_fuse, tsdf_fuse
+from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2data.geometry.visibility import Visible, facing, visible_points
+from p2data.geometry.visibility import Visible, facing, observed_free, visible_points
 from p2data.stages.locks import output_lock
 from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
@@ -75,8 +75,9 @@ class Fragment:
     points: np.ndarray
     colors: np.ndarray
     frame_indices: tuple[int, ...] = ()
-    #: (P, 3) unit normals into free space when the fusion gives them (TSDF), else None;
-    #: used by the labels, not stored.
+    #: (P, 3) unit normals into free space when the fusion gives them (TSDF), or (P, S, 3)
+    #: for S estimates of each (a point faces a camera when every estimate does), else
+    #: None; used by the labels, not stored.
     normals: np.ndarray | None = None
 
 
@@ -115,10 +116,20 @@ def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame:
     ``normals_fragment`` (TSDF fragments) a point must also face the camera at a cosine of
     at least ``min_view_cos``: back faces of thin objects pass the depth test within its
     tolerance, and at grazing incidence a few millimetres off the surface move the pixel far.
+    Where depth was registered from another camera, the depth camera must also have seen
+    the colour camera's line of sight to the point as free from ``free_space_near_m`` on
+    (:func:`p2data.geometry.visibility.observed_free`): registered depth cannot show an
+    object whose depth is missing, and the background behind it would pass.
     """
     T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
-    return _visible(points_fragment, normals_fragment, T_camera_fragment, frame,
-                    cfg.border_px, cfg)
+    vis = _visible(points_fragment, normals_fragment, T_camera_fragment, frame,
+                   cfg.border_px, cfg)
+    if not (frame.registered and cfg.free_space_near_m > 0 and len(vis)):
+        return vis
+    seen = observed_free(transform_points(T_camera_fragment, points_fragment[vis.index]),
+                         invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
+                         cfg.free_space_near_m, cfg.depth_tolerance_m)
+    return vis.take(seen)
 
 
 def _visible(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment: np.ndarray,
@@ -164,6 +175,11 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
         points, normals = tsdf_fuse([f.depth_m for f in frames], frames[0].K_depth, T_fd,
                                     cfg.tsdf_voxel_size_m, cfg.tsdf_trunc_voxels,
                                     cfg.depth_max_m, cfg.voxel_size_m)
+        if cfg.plane_normal_radius_m > 0:
+            # The TSDF gradient and the local plane: at grazing incidence a gradient tilted
+            # by 10 degrees passes points whose pixel lands centimetres away.
+            normals = np.stack([normals, plane_normals(points, cfg.plane_normal_radius_m,
+                                                       normals)], axis=1)
     points = points.astype(np.float32)
     colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg, normals)
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
