@@ -252,6 +252,30 @@ def test_observed_free_needs_the_depth_camera_to_see_the_line_of_sight():
         observed_free(pts, T_depth_color, K, depth, 0.0, 0.03)
 
 
+@pytest.mark.parametrize("preset", ["p2net", "tsdf"])
+def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, preset):
+    # Own pairs start from the visibility the colouring computed (no border); the labels
+    # must be exactly those label_pair computes from scratch.
+    import hashlib
+
+    import p2data.stages.build_pairs as bp
+
+    c = BuildPairsConfig.from_preset(preset, root=synth_root, scene="synth",
+                                     out_dir=synth_root / "unused", split="all",
+                                     frames_per_fragment=4, frames_per_shard=8)
+    scene = bp._scene(c)
+    idx = scene.frame_indices("seq-01")[:4]
+    frames = bp._read_chunk(scene, "seq-01", idx, c, bp._new_dropped(), hashlib.sha256())
+    frag = bp.fuse_fragment(frames, c)
+    for k, fr in enumerate(frames):
+        own = bp.label_own(frag, k, fr, c)
+        ref = bp.label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, c,
+                            frag.normals)
+        assert len(ref) > 1000
+        for name in ("index", "pixel", "z", "depth_residual"):
+            np.testing.assert_array_equal(getattr(own, name), getattr(ref, name))
+
+
 def test_cross_pairs_never_use_their_own_fragment(synth_root, tmp_path):
     build_pairs(cfg(synth_root, tmp_path, preset="cross", across_sequences=False,
                     frames_per_fragment=2, min_overlap=0.1))

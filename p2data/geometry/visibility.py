@@ -54,6 +54,14 @@ def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
     return (-(n * points_camera[:, None, :]).sum(axis=2) / dist[:, None]).min(axis=1)
 
 
+def inside_image(uv: np.ndarray, shape_hw: tuple[int, int], border_px: float) -> np.ndarray:
+    """(N,) whether sub-pixel positions (N, 2) lie at least ``border_px`` inside an image of
+    ``shape_hw`` (pixel centres at integers: the image spans 0 .. W - 1)."""
+    h, w = shape_hw
+    return ((uv[:, 0] >= border_px) & (uv[:, 0] <= w - 1 - border_px)
+            & (uv[:, 1] >= border_px) & (uv[:, 1] <= h - 1 - border_px))
+
+
 def visible_points(
     points_cloud: np.ndarray,
     T_camera_cloud: np.ndarray,
@@ -92,11 +100,7 @@ def visible_points(
     pts = transform_points(T_camera_cloud, np.asarray(points_cloud, dtype=np.float64))
     uv, z = project_points(pts, K)
     with np.errstate(invalid="ignore"):
-        inside = (
-            (z > 0)
-            & (uv[:, 0] >= border_px) & (uv[:, 0] <= w - 1 - border_px)
-            & (uv[:, 1] >= border_px) & (uv[:, 1] <= h - 1 - border_px)
-        )
+        inside = (z > 0) & inside_image(uv, (h, w), border_px)
     idx = np.nonzero(inside)[0]
     uv, z = uv[idx], z[idx]
     col = np.rint(uv[:, 0]).astype(np.int64)

@@ -37,7 +37,13 @@ from p2data.datasets.base import Frame, Scene, read_frames
 from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2data.geometry.visibility import Visible, facing, observed_free, visible_points
+from p2data.geometry.visibility import (
+    Visible,
+    facing,
+    inside_image,
+    observed_free,
+    visible_points,
+)
 from p2data.stages.locks import output_lock
 from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
@@ -79,6 +85,10 @@ class Fragment:
     #: for S estimates of each (a point faces a camera when every estimate does), else
     #: None; used by the labels, not stored.
     normals: np.ndarray | None = None
+    #: Visibility of the points in each fused frame's colour camera (no border), as the
+    #: colouring computed it; the own pairs' labels start from it. Not sent between
+    #: processes (None once the fragment's own labels are made).
+    seen: tuple[Visible, ...] | None = None
 
 
 @dataclass
@@ -124,9 +134,24 @@ def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame:
     T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
     vis = _visible(points_fragment, normals_fragment, T_camera_fragment, frame,
                    cfg.border_px, cfg)
+    return _line_of_sight(vis, points_fragment, T_camera_fragment, frame, cfg)
+
+
+def label_own(frag: Fragment, k: int, frame: Frame, cfg: BuildPairsConfig) -> Visible:
+    """:func:`label_pair` for the k-th frame fused into ``frag``, from the visibility its
+    colouring computed already (``frag.seen[k]``, with no border): the same labels, without
+    moving and projecting every fragment point again."""
+    vis = frag.seen[k]
+    vis = vis.take(inside_image(vis.pixel, frame.depth_color_m.shape, cfg.border_px))
+    T_camera_fragment = invert_rigid(frame.T_world_color) @ frag.T_world_fragment
+    return _line_of_sight(vis, frag.points.astype(np.float64), T_camera_fragment, frame, cfg)
+
+
+def _line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarray,
+                   frame: Frame, cfg: BuildPairsConfig) -> Visible:
     if not (frame.registered and cfg.free_space_near_m > 0 and len(vis)):
         return vis
-    seen = observed_free(transform_points(T_camera_fragment, points_fragment[vis.index]),
+    seen = observed_free(transform_points(T_camera_fragment, points[vis.index]),
                          invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
                          cfg.free_space_near_m, cfg.depth_tolerance_m)
     return vis.take(seen)
@@ -144,21 +169,18 @@ def _visible(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment: 
     return vis.take(cos >= cfg.min_view_cos)
 
 
-def point_colors(points_fragment: np.ndarray, T_world_fragment: np.ndarray,
-                 frames: list[Frame], cfg: BuildPairsConfig,
-                 normals_fragment: np.ndarray | None = None) -> np.ndarray:
-    """Mean colour of each point over the frames whose colour camera sees it (0 if none)."""
-    sums = np.zeros((len(points_fragment), 3))
-    counts = np.zeros(len(points_fragment))
-    for fr in frames:
-        T = invert_rigid(fr.T_world_color) @ T_world_fragment
-        vis = _visible(points_fragment, normals_fragment, T, fr, 0.0, cfg)
+def point_colors(seen: list[Visible], frames: list[Frame], n_points: int) -> np.ndarray:
+    """Mean colour of each point over the frames whose colour camera sees it (0 if none),
+    from each frame's visibility of the points (:func:`_visible` with no border)."""
+    sums = np.zeros((n_points, 3))
+    counts = np.zeros(n_points)
+    for fr, vis in zip(frames, seen, strict=True):
         col = np.rint(vis.pixel).astype(np.int64)
         sums[vis.index] += fr.color[col[:, 1], col[:, 0]]
         counts[vis.index] += 1
-    out = np.zeros((len(points_fragment), 3), np.uint8)
-    seen = counts > 0
-    out[seen] = np.rint(sums[seen] / counts[seen, None]).astype(np.uint8)
+    out = np.zeros((n_points, 3), np.uint8)
+    lit = counts > 0
+    out[lit] = np.rint(sums[lit] / counts[lit, None]).astype(np.uint8)
     return out
 
 
@@ -181,10 +203,12 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
             normals = np.stack([normals, plane_normals(points, cfg.plane_normal_radius_m,
                                                        normals)], axis=1)
     points = points.astype(np.float32)
-    colors = point_colors(points.astype(np.float64), T_world_fragment, frames, cfg, normals)
+    p64 = points.astype(np.float64)
+    seen = [_visible(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0, cfg)
+            for f in frames]
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
-                    T_world_fragment, points, colors,
-                    tuple(f.frame_index for f in frames), normals)
+                    T_world_fragment, points, point_colors(seen, frames, len(points)),
+                    tuple(f.frame_index for f in frames), normals, tuple(seen))
 
 
 # ---------------------------------------------------------------------------------------
@@ -270,6 +294,7 @@ def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop
         frames = _read_chunk(scene, seq, idx, cfg, dropped, hashlib.sha256())
         frag = _fragment_or_drop(frames, seq, a, cfg, dropped)
         if frag is not None:
+            frag.seen = None  # sent to other processes; their frames are others
             out.append(frag)
     return out, dropped
 
@@ -360,9 +385,9 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
         if frag is None:
             out.pair_drops["fragment_dropped"] += len(frames)
         else:
-            for fr in frames:
-                out.add(fr, frag, label_pair(frag.points.astype(np.float64),
-                                             frag.T_world_fragment, fr, cfg, frag.normals), cfg)
+            for k, fr in enumerate(frames):
+                out.add(fr, frag, label_own(frag, k, fr, cfg), cfg)
+            frag.seen = None
     else:
         for fr in frames:
             _cross_pairs(fr, foreign or [], cfg, out)
