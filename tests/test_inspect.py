@@ -45,6 +45,7 @@ def test_summary_text_and_json(built):
     assert r.exit_code == 0, r.output
     assert "synth / seq-01 (train)" in r.output and "p2data.shard v2.0" in r.output
     assert "R_I = 12.0 px, R_P = 0.015 m" in r.output
+    assert "free_space_near_m=0.8" in r.output  # which label rules made the shard
     d = json.loads(run(shard, "--json").output)
     assert d["pairs"] == 8 and d["fragments"] == 2 and d["correspondences"] > 10000
     assert d["correspondences_per_pair"]["min"] >= 128

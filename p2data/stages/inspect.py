@@ -30,7 +30,7 @@ def summarize(path: Path) -> dict:
         cfg = a.get("config", {})
         keys = ("preset", "fragments", "frames_per_fragment", "voxel_size_m", "pairs",
                 "across_sequences", "calibration", "depth_tolerance_m", "border_px",
-                "min_correspondences")
+                "min_correspondences", "free_space_near_m")
         return {
             "path": str(path),
             "scene": a.get("scene"), "sequence": a.get("sequence"), "split": a.get("split"),
