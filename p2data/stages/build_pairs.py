@@ -144,14 +144,16 @@ def label_own(frag: Fragment, k: int, frame: Frame, cfg: BuildPairsConfig) -> Vi
     vis = frag.seen[k]
     vis = vis.take(inside_image(vis.pixel, frame.depth_color_m.shape, cfg.border_px))
     T_camera_fragment = invert_rigid(frame.T_world_color) @ frag.T_world_fragment
-    return _line_of_sight(vis, frag.points.astype(np.float64), T_camera_fragment, frame, cfg)
+    return _line_of_sight(vis, frag.points, T_camera_fragment, frame, cfg)
 
 
 def _line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarray,
                    frame: Frame, cfg: BuildPairsConfig) -> Visible:
     if not (frame.registered and cfg.free_space_near_m > 0 and len(vis)):
         return vis
-    seen = observed_free(transform_points(T_camera_fragment, points[vis.index]),
+    # Only the labelled points, as float64 (not a float64 copy of the whole fragment).
+    pts = np.asarray(points[vis.index], np.float64)
+    seen = observed_free(transform_points(T_camera_fragment, pts),
                          invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
                          cfg.free_space_near_m, cfg.depth_tolerance_m)
     return vis.take(seen)
