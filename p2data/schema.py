@@ -10,6 +10,7 @@ poses are 4x4 float64 camera-to-world; points in metres; depth float32 metres, 0
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import re
@@ -471,6 +472,13 @@ class ShardReader:
         off = f["pairs/image_offsets"]
         return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
 
+    def depth_units(self, i: int) -> tuple[np.ndarray, float]:
+        """(depth (H, W) uint16, units per metre) of pair i as stored: the source's units
+        in version 2 (0 = invalid); version 1's float metres rounded to millimetres."""
+        if self.version == 1:
+            return depth_to_units(self.file["pairs/depth"][i], 1000.0), 1000.0
+        return self.file["pairs/depth_units"][i], float(self.attrs["depth_units_per_m"])
+
     def depth(self, i: int) -> np.ndarray:
         """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
         f = self.file
@@ -485,6 +493,44 @@ class ShardReader:
             return ""
         v = self.file["pairs/image_name"][i]
         return v.decode() if isinstance(v, bytes) else str(v)
+
+    def pair_table(self) -> dict[str, np.ndarray]:
+        """Every pair's small fields at once, without images, depth or labels: ``frame``,
+        ``fragment`` (N,) int; ``K`` (N, 3, 3); ``T_world_camera`` (N, 4, 4); ``overlap``
+        (N,); ``correspondences`` (N,) int (labels per pair); ``image_name`` list of str;
+        ``image_hw`` (H, W) of every image of the shard."""
+        f = self.file
+        n = len(self)
+        names = [self.image_name(i) for i in range(n)] if "pairs/image_name" in f else \
+            [""] * n
+        hw = f["pairs/image"].shape[1:3] if self.version == 1 else \
+            f["pairs/depth_units"].shape[1:3]
+        return {"frame": f["pairs/frame"][()].astype(np.int64),
+                "fragment": f["pairs/fragment"][()].astype(np.int64),
+                "K": f["pairs/K"][()], "T_world_camera": f["pairs/T_world_camera"][()],
+                "overlap": f["pairs/overlap"][()],
+                "correspondences": np.diff(f["pairs/corr_offsets"][()]),
+                "image_name": names, "image_hw": (int(hw[0]), int(hw[1]))}
+
+    def fragment_table(self) -> dict[str, np.ndarray]:
+        """Every fragment's small fields: ``sequence`` list of str, ``source_frames``
+        (F, 2) int (first, last), ``points`` (F,) int (point counts), ``T_world_fragment``
+        (F, 4, 4)."""
+        f = self.file
+        seqs = [s.decode() if isinstance(s, bytes) else str(s)
+                for s in f["fragments/sequence"][()]]
+        return {"sequence": seqs,
+                "source_frames": f["fragments/source_frames"][()].astype(np.int64),
+                "points": np.diff(f["fragments/offsets"][()]),
+                "T_world_fragment": f["fragments/T_world_fragment"][()]}
+
+    def labels(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pixel (M, 2) float32 (u, v), point (M,) int32, depth_residual (M,) float32) of
+        pair i, without reading its image."""
+        co = self.file["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        f = self.file
+        return f["corr/pixel"][a:b], f["corr/point"][a:b], f["corr/depth_residual"][a:b]
 
     def pair_camera(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(K (3, 3), T_world_camera (4, 4)) of pair i, without reading its image."""
@@ -554,6 +600,38 @@ def open_shard(path: str | Path) -> h5py.File:
         f.close()
         raise
     return f
+
+
+def resolve_shards(paths: list[str | Path]) -> list[Path]:
+    """Shard files from files, folders (searched recursively), globs or a manifest.json:
+    what every ``--shards`` option takes (training, evaluation, export).
+
+    Raises:
+        FileNotFoundError: a path matches nothing (the message names it).
+    """
+    out: list[Path] = []
+    for p in map(str, paths):
+        path = Path(p)
+        if path.is_dir():
+            found = sorted(path.rglob("*.h5"))
+        elif path.name.endswith(".json") and path.is_file():
+            m = json.loads(path.read_text())
+            found = [path.parent / s["path"] for sc in m.get("scenes", {}).values()
+                     for s in sc.get("shards", [])]
+        elif path.is_file():
+            found = [path]
+        else:
+            found = sorted(Path(x) for x in glob.glob(p, recursive=True))
+        if not found:
+            raise FileNotFoundError(f"{p}: no shards there (give .h5 files, folders, globs or "
+                                    "a build manifest.json; make shards with p2data build-pairs)")
+        out += found
+    seen, unique = set(), []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            unique.append(p)
+    return unique
 
 
 def _diagnose(path: Path, err: OSError) -> str:

@@ -6,8 +6,6 @@ worker: the Dataset only counts pairs (opening and closing each file) when it is
 
 from __future__ import annotations
 
-import glob
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,43 +16,13 @@ from torch.utils.data import Dataset, Sampler
 from p2data import schema
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.schema import resolve_shards
 from p2net.model.p2net import ModelConfig
 from p2net.pyramid import PyramidConfig, build_pyramid
 
 #: Image normalisation (ImageNet statistics, as usual for RGB CNNs).
 MEAN_RGB = np.array([0.485, 0.456, 0.406], np.float32)
 STD_RGB = np.array([0.229, 0.224, 0.225], np.float32)
-
-
-def resolve_shards(paths: list[str | Path]) -> list[Path]:
-    """Shard files from files, folders (searched recursively), globs or a manifest.json.
-
-    Raises:
-        FileNotFoundError: a path matches nothing (the message names it).
-    """
-    out: list[Path] = []
-    for p in map(str, paths):
-        path = Path(p)
-        if path.is_dir():
-            found = sorted(path.rglob("*.h5"))
-        elif path.name.endswith(".json") and path.is_file():
-            m = json.loads(path.read_text())
-            found = [path.parent / s["path"] for sc in m.get("scenes", {}).values()
-                     for s in sc.get("shards", [])]
-        elif path.is_file():
-            found = [path]
-        else:
-            found = sorted(Path(x) for x in glob.glob(p, recursive=True))
-        if not found:
-            raise FileNotFoundError(f"{p}: no shards there (give .h5 files, folders, globs or "
-                                    "a build manifest.json; make shards with p2data build-pairs)")
-        out += found
-    seen, unique = set(), []
-    for p in out:
-        if p.resolve() not in seen:
-            seen.add(p.resolve())
-            unique.append(p)
-    return unique
 
 
 @dataclass(frozen=True)

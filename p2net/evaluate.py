@@ -35,8 +35,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import sys
-import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,10 +45,10 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from p2data import features as ff
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.progress import progress
 from p2net.data import POINT_FEATURES
 from p2net.eval_data import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
 from p2net.matching import detect_2d, detect_3d, mutual_nn
@@ -516,21 +514,6 @@ def _check_missing(reader: ff.FeaturesReader, missing: list[str], n: int) -> Non
         log.warning("%s: no features for %d of %d pairs (left out of its rows; listed in "
                     "the results' missing_pairs), e.g. %s", reader.path, len(missing), n,
                     missing[0])
-
-
-def progress(items, total: int, desc: str, every: int = 10, unit: str = "pair"):
-    """A tqdm bar (items, rate, ETA) on a terminal; otherwise a log line every ``every``
-    items with the rate and the time left."""
-    if sys.stderr.isatty():
-        yield from tqdm(items, total=total, desc=desc, unit=unit, leave=False)
-        return
-    t0 = time.perf_counter()
-    for k, item in enumerate(items, 1):
-        yield item
-        if k % every == 0 or k == total:
-            dt = time.perf_counter() - t0
-            log.info("%s: %d/%d %ss, %.1f %ss/min, %.0f s left", desc, k, total, unit,
-                     60 * k / dt, unit, dt / k * (total - k))
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:
