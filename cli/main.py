@@ -10,14 +10,22 @@ from pathlib import Path
 import click
 
 import p2data
-from cli.common import fail_cleanly, setup_logging, subcommand_verbosity, verbosity_options
+from cli.common import (
+    MultiValueOption,
+    fail_cleanly,
+    setup_logging,
+    subcommand_verbosity,
+    verbosity_options,
+)
 from p2data.config import (
     BUILD_PAIRS_PRESETS,
     DATASETS,
     DEPTH_NOISE_MODELS,
+    EXPORT_FORMATS,
     SYNTH_LAYOUTS,
     BuildPairsConfig,
     CheckDatasetConfig,
+    ExportConfig,
     SynthConfig,
 )
 
@@ -208,6 +216,41 @@ def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None
         click.echo(f"rendered    {ins.render_pair(shard, render_pair, out_png, color_by)}")
     if problems:
         sys.exit(1)
+
+
+@main.command("export")
+@click.option("--to", "to", type=click.Choice(EXPORT_FORMATS), required=True,
+              help="Target layout: 2d3dmatr (vision3d's SevenScenes2D3DHardPairDataset), "
+                   "p2net (the official P2-Net code), kapture (docs/export.md).")
+@click.option("--shards", cls=MultiValueOption, required=True,
+              help="Shards: .h5 files, folders, globs or a build manifest.json (several "
+                   "after one --shards, or repeated).")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
+              help="Output folder: empty or new (a re-run resumes an interrupted export).")
+@click.option("--overwrite", is_flag=True, help="Replace an earlier export in --out.")
+@click.option("--val-sequences", default=ExportConfig.val_sequences, show_default=True,
+              help="2d3dmatr: train sequences written as val: last (each scene's last, if it "
+                   "has two or more), none, or names (seq-02 or chess/seq-02, comma "
+                   "separated).")
+@click.option("--intrinsics-mismatch", type=click.Choice(["error", "skip"]),
+              default=ExportConfig.intrinsics_mismatch, show_default=True,
+              help="2d3dmatr, p2net (one camera per scene): refuse a scene whose pairs "
+                   "differ in K, or leave out the pairs that differ from its first.")
+@subcommand_verbosity
+@fail_cleanly
+def export_cmd(shards: tuple[str, ...], **kwargs) -> None:
+    """Write shards in the layout another project's own loader reads."""
+    from p2data.stages.export import export
+
+    path = export(ExportConfig(shards=tuple(shards), **kwargs))
+    doc = json.loads(path.read_text())
+    counts = doc.get("counts", {})
+    left = doc.get("left_out", {})
+    click.echo(f"{doc['to']} export in {path.parent}: {counts.get('pairs', 0)} pairs, "
+               f"{counts.get('images', 0)} images, {counts.get('fragments', 0)} fragments"
+               f" ({doc.get('mode')}); left out: "
+               + (", ".join(f"{v['count']} {k}" for k, v in left.items()) or "nothing")
+               + f"; {path}")
 
 
 if __name__ == "__main__":

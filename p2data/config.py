@@ -282,3 +282,54 @@ class BuildPairsConfig:
     def data_dict(self) -> dict:
         """The fields that determine the shards' contents (stored in every shard)."""
         return {k: v for k, v in self.to_dict().items() if k not in self.RUN_ONLY}
+
+
+#: Target layouts of `p2data export` (one module each in p2data/export/).
+EXPORT_FORMATS = ("2d3dmatr", "p2net", "kapture")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """`p2data export`: shards into the files another project's own loader reads.
+
+    Attributes:
+        to: the target layout (see :data:`EXPORT_FORMATS` and docs/export.md).
+        shards: shard files, folders, globs or a build manifest.
+        out_dir: the output folder (empty, new, or an earlier export of the same format).
+        overwrite: replace an earlier export in ``out_dir``.
+        val_sequences: ``2d3dmatr``: train sequences written as the ``val`` subset:
+            ``last`` (the last train sequence of every scene with two or more), ``none``,
+            or a comma list of ``seq`` / ``scene/seq`` names.
+        intrinsics_mismatch: formats with one camera per scene (``2d3dmatr``, ``p2net``):
+            ``error`` refuses a scene whose pairs differ in K or image size, naming two of
+            them; ``skip`` leaves out the pairs whose camera differs from the scene's first
+            (counted in export.json).
+    """
+
+    to: str
+    shards: tuple[str, ...]
+    out_dir: Path
+    overwrite: bool = False
+    val_sequences: str = "last"
+    intrinsics_mismatch: str = "error"
+
+    def __post_init__(self) -> None:
+        if self.to not in EXPORT_FORMATS:
+            raise ValueError(f"to must be one of {', '.join(EXPORT_FORMATS)}, got {self.to!r}")
+        if self.intrinsics_mismatch not in ("error", "skip"):
+            raise ValueError("intrinsics_mismatch must be error or skip, got "
+                             f"{self.intrinsics_mismatch!r}")
+        if not self.shards:
+            raise ValueError("give the shards to export (--shards)")
+        if not self.val_sequences.strip():
+            raise ValueError("val_sequences must be last, none or sequence names")
+
+    def to_dict(self) -> dict:
+        return _to_jsonable(asdict(self))
+
+    def options(self) -> dict:
+        """What the output depends on besides the shards (export.json's signature)."""
+        opts = {"intrinsics_mismatch": self.intrinsics_mismatch}
+        if self.to == "2d3dmatr":
+            opts["val_sequences"] = self.val_sequences
+        return opts
