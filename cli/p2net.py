@@ -132,7 +132,16 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 @click.option("--map-shards", cls=MultiValueOption, default=None,
               help="With --localize: the map's shards (training split).")
 @click.option("--map-fragments", type=int, default=None,
-              help="With --localize: candidate map fragments per query [config: 3].")
+              help="With --localize and the oracle retrieval: candidate map fragments per "
+                   "query [config: 3].")
+@click.option("--retrieval", default=None, metavar="PAIRS.txt|oracle",
+              help="With --localize: the map candidates of each query: the fragments holding "
+                   "its retrieved database images in an hloc pairs file (`query database` "
+                   "image names per line, relative to the scene), or `oracle`: those the "
+                   "ground-truth pose overlaps most [config: oracle].")
+@click.option("--retrieval-top-k", type=int, default=None,
+              help="With --retrieval PAIRS.txt: retrieved database images used per query "
+                   "[config: 10].")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @verbosity_options
 @fail_cleanly
@@ -142,7 +151,8 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     setup_logging(verbose, quiet)
     kw = {k: v for k, v in kw.items() if v is not None and v != ()}  # defaults: configs
     kw["shards"] = tuple(kw["shards"])
-    map_opts = {k: kw.pop(k) for k in ("map_shards", "map_fragments") if k in kw}
+    map_opts = {k: kw.pop(k) for k in ("map_shards", "map_fragments", "retrieval",
+                                       "retrieval_top_k") if k in kw}
     if localize:
         from p2net.localize import LocalizeConfig, format_localization_table
         from p2net.localize import localize as run
@@ -157,7 +167,8 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
                    else format_localization_table(res))
         return
     if map_opts:
-        raise click.UsageError("--map-shards and --map-fragments need --localize")
+        raise click.UsageError("--map-shards, --map-fragments and --retrieval need "
+                               "--localize")
     from p2net.evaluate import EvalConfig, evaluate, format_table
 
     res = evaluate(EvalConfig(**kw))

@@ -9,10 +9,14 @@ rotation errors and the share of images within 5 cm and 5 degrees, per scene):
   or judge them).
 - map: the fragments of the map shards (``--split train``), their keypoints in the world
   frame.
-- candidates: the ``map_fragments`` map fragments that overlap the query most, counted with
-  the ground-truth pose (map points that project into the image with a depth that agrees
-  with the query's within 5 cm). This is an oracle retrieval step, as in pair-wise 2D-3D
+- candidates, by one of two retrievals (the table's footer names the one used):
+  ``retrieval="oracle"``: the ``map_fragments`` map fragments that overlap the query most,
+  counted with the ground-truth pose (map points that project into the image with a depth
+  that agrees with the query's within 5 cm). This is an oracle, as in pair-wise 2D-3D
   matching protocols; what is measured is matching plus PnP, not image retrieval.
+  ``retrieval=PAIRS.txt``: an image-retrieval list in hloc's pairs format
+  (:mod:`p2net.retrieval`); the candidates are the map fragments that hold the query's
+  ``retrieval_top_k`` best database images, in rank order, as localisation papers do.
 - pose: mutual nearest neighbours between the query's descriptors and the union of the
   candidates', then OpenCV PnP-RANSAC (the evaluation's thresholds) and Levenberg-Marquardt
   on the inliers. A failed PnP counts as an infinite error.
@@ -38,7 +42,8 @@ import torch
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2net.data import resolve_shards
+from p2data.schema import resolve_shards
+from p2net import retrieval
 from p2net.eval_data import EvalPairs, nearest_pixel
 from p2net.evaluate import (
     EvalConfig,
@@ -57,6 +62,8 @@ from p2net.train import pick_device
 
 log = logging.getLogger(__name__)
 
+#: ``--retrieval`` value of the ground-truth overlap retrieval.
+ORACLE = "oracle"
 #: Row of the trivial baseline (see :func:`_retrieval_pose`).
 RETRIEVAL = "retrieval pose (best candidate's frame)"
 #: Map points per fragment used to count overlap (every n-th point).
@@ -72,7 +79,10 @@ class LocalizeConfig:
         queries: shards whose images are localised (the test split).
         map_shards: shards whose fragments form the map (the training split).
         checkpoint / features: the method (our model, a features file, or both).
-        map_fragments: candidate map fragments per query (by overlap, see the module doc).
+        map_fragments: candidate map fragments per query with the oracle retrieval.
+        retrieval: ``oracle`` (ground-truth overlap) or an hloc pairs file (see the module
+            doc).
+        retrieval_top_k: with a pairs file, the retrieved database images used per query.
         keypoints: per query image and per map fragment.
         compare_untrained, device, resize, precision, seed, out: as in EvalConfig.
     """
@@ -82,6 +92,8 @@ class LocalizeConfig:
     checkpoint: Path | None = None
     features: Path | None = None
     map_fragments: int = 3
+    retrieval: str = ORACLE
+    retrieval_top_k: int = 10
     keypoints: int = 10000
     compare_untrained: bool = False
     device: str = "auto"
@@ -95,13 +107,18 @@ class LocalizeConfig:
             raise ValueError("localisation needs --map-shards (the training split's shards)")
         if self.checkpoint is None and self.features is None:
             raise ValueError("give a --checkpoint, a --features file, or both")
-        if self.map_fragments < 1:
-            raise ValueError(f"map_fragments must be >= 1, got {self.map_fragments}")
+        if self.map_fragments < 1 or self.retrieval_top_k < 1:
+            raise ValueError(f"map_fragments and retrieval_top_k must be >= 1, got "
+                             f"{self.map_fragments}, {self.retrieval_top_k}")
+        if self.retrieval != ORACLE and not Path(self.retrieval).is_file():
+            raise ValueError(f"--retrieval {self.retrieval}: no such pairs file (give an "
+                             f"hloc pairs file, or {ORACLE} for the ground-truth overlap)")
 
 
 @dataclass
 class MapFragment:
     key: str
+    ref: tuple[str, str, int, int]  # scene, sequence, first and last frame fused
     points: np.ndarray  # (N, 3) fragment frame
     colors: np.ndarray  # (N, 3) uint8
     T_world_fragment: np.ndarray
@@ -116,10 +133,11 @@ def read_map(shards) -> list[MapFragment]:
         r = schema.ShardReader(p)
         try:
             for f in range(r.num_fragments()):
-                key = ff.fragment_key(*r.fragment_ref(f))
+                ref = r.fragment_ref(f)
+                key = ff.fragment_key(*ref)
                 if key not in out:
                     pts, colors = r.fragment_points(f)
-                    out[key] = MapFragment(key, pts.astype(np.float64), colors,
+                    out[key] = MapFragment(key, ref, pts.astype(np.float64), colors,
                                            r.fragment_pose(f), str(p))
         finally:
             r.close()
@@ -160,6 +178,38 @@ def candidates(item: dict, frags: list[MapFragment], k: int) -> list[MapFragment
     return [frags[c] for c in np.argsort(-counts, kind="stable")[:k] if counts[c] > 0]
 
 
+class Retrieval:
+    """Map candidates per query: the oracle (ground-truth overlap) or a pairs file."""
+
+    def __init__(self, cfg: LocalizeConfig, frags: list[MapFragment]) -> None:
+        self.cfg, self.frags = cfg, frags
+        self.ranked: dict[str, list[str]] | None = None
+        self.unlisted: list[str] = []
+        if cfg.retrieval != ORACLE:
+            queries = retrieval.image_names(resolve_shards(list(cfg.queries)))
+            database = retrieval.image_names(resolve_shards(list(cfg.map_shards)))
+            self.ranked = retrieval.read_pairs(Path(cfg.retrieval), queries, database)
+            self.holding = retrieval.fragments_holding(database, frags)
+            self.by_key = {f.key: f for f in frags}
+
+    def describe(self) -> str:
+        if self.ranked is None:
+            return "overlap with the ground-truth pose (oracle retrieval)"
+        return (f"the map fragments holding the top {self.cfg.retrieval_top_k} database "
+                f"images of {self.cfg.retrieval} (image retrieval)")
+
+    def __call__(self, item: dict) -> list[MapFragment]:
+        if self.ranked is None:
+            return candidates(item, self.frags, self.cfg.map_fragments)
+        if item["image_key"] not in self.ranked:
+            self.unlisted.append(item["image_key"])
+            return []
+        keys: list[str] = []
+        for db in self.ranked[item["image_key"]][:self.cfg.retrieval_top_k]:
+            keys += [k for k in self.holding[db] if k not in keys]
+        return [self.by_key[k] for k in keys]
+
+
 def localize(cfg: LocalizeConfig) -> dict:
     """Localise every query image; per-scene median errors and 5 cm / 5 deg recall."""
     device = pick_device(cfg.device)
@@ -190,6 +240,7 @@ def localize(cfg: LocalizeConfig) -> dict:
                 xyz = fr.points[got.indices] if got.indices is not None else got.xyz
                 fr.feats[fname] = _map_keypoints(fr, xyz, got.descriptors, got.scores,
                                                  cfg.keypoints)
+    pick = Retrieval(cfg, frags)
     queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features, clouds=False)
     seen: set[str] = set()
     rows: dict[str, list[dict]] = defaultdict(list)
@@ -198,7 +249,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         if item["image_key"] in seen:
             continue
         seen.add(item["image_key"])
-        cand = candidates(item, frags, cfg.map_fragments)
+        cand = pick(item)
         methods = [(name, mf.image(item, need_depth=False)[0]) for name, mf in models]
         if reader is not None:
             im = reader.image(item["image_key"], item["depth"].shape)
@@ -214,10 +265,14 @@ def localize(cfg: LocalizeConfig) -> dict:
         if missing:
             log.warning("%s: no features for %d images / fragments, e.g. %s", cfg.features,
                         len(missing), missing[0])
+    if pick.unlisted:
+        log.warning("%s: lists no database image for %d queries (unlocalised), e.g. %s",
+                    cfg.retrieval, len(pick.unlisted), pick.unlisted[0])
     results = {"checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
                "features": None if cfg.features is None else str(cfg.features),
                "map_fragments": cfg.map_fragments, "map_size": len(frags),
-               "candidates": "overlap with the ground-truth pose (oracle retrieval)",
+               "retrieval": cfg.retrieval, "retrieval_top_k": cfg.retrieval_top_k,
+               "candidates": pick.describe(), "unretrieved_queries": pick.unlisted,
                "keypoints": cfg.keypoints, "thresholds": asdict(th), "missing": missing,
                "summary": {k: summarize_localization(v, th) for k, v in rows.items()},
                "queries": dict(rows)}
@@ -302,8 +357,10 @@ def format_localization_table(results: dict) -> str:
             lines.append(f"{name:<{width}} {sc:<12} {v['queries']:>7} "
                          f"{v['median_translation_cm']:>10.2f} {v['median_rotation_deg']:>10.2f}"
                          f" {v['recall']:>7.3f}")
+    per = f"{results['map_fragments']} by " if results.get("retrieval", ORACLE) == ORACLE \
+        else ""
     lines.append(f"map: {results['map_size']} fragments; candidates per query: "
-                 f"{results['map_fragments']} by {results['candidates']}; recall: within "
+                 f"{per}{results['candidates']}; recall: within "
                  f"{th['localization_m'] * 100:.0f} cm and {th['localization_deg']:.0f} deg; "
                  f"PnP-RANSAC {th['pnp_reprojection_px']} px, {th['pnp_iterations']} iterations")
     return "\n".join(lines)

@@ -3,6 +3,7 @@ localisation, and the vectorised matching against direct definitions."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import h5py
@@ -16,12 +17,14 @@ from cli.p2net import eval_main
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
+from p2net import retrieval
 from p2net.eval_data import EvalPairs
 from p2net.evaluate import EvalConfig, backproject_pixels, evaluate
-from p2net.localize import LocalizeConfig, localize
+from p2net.localize import LocalizeConfig, format_localization_table, localize
 from p2net.matching import detect_2d, mutual_nn
 from p2net.model.p2net import ModelConfig
 from p2net.oracle import write_oracle_features
+from p2net.retrieval import RetrievalError
 from p2net.train import build_model, save_checkpoint
 
 NARROW = ModelConfig(point_width=8, pixel_channels=(8, 8, 8, 8, 16, 16, 16, 16, 32))
@@ -201,6 +204,69 @@ def test_oracle_localisation_is_within_a_centimetre(synth_pairs, tmp_path):
                              for i in range(len(EvalPairs([test])))})
     assert all(r["translation_error_m"] < 0.01 and r["rotation_error_deg"] < 1.0 for r in rows)
     assert res["summary"]["oracle (features file)"]["all"]["recall"] == 1.0
+
+
+def _oracle_as_pairs_file(res: dict, method: str, test: Path, train: Path, out: Path) -> Path:
+    """An hloc pairs file listing, per query, one frame of each of the oracle's candidate
+    fragments (its first fused frame), in the oracle's order."""
+    name_of = {v[0]: n for (_, n), v in retrieval.image_names([test, train]).items()}
+    lines = []
+    for row in res["queries"][method]:
+        for key in row["candidates"]:
+            scene, seq, frag = key.rsplit("/", 2)
+            first = int(frag.split("-")[1])
+            lines.append(f"{name_of[row['image']]} {name_of[ff.image_key(scene, seq, first)]}")
+    out.write_text("\n".join(["# query database", *lines, ""]))
+    return out
+
+
+def test_retrieval_list_of_the_oracles_fragments_gives_its_result(synth_pairs, tmp_path):
+    train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
+    f = write_oracle_features([test], [train], tmp_path / "oracle.h5")
+    cfg = LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f)
+    oracle = localize(cfg)
+    method = "oracle (features file)"
+    assert all(r["candidates"] for r in oracle["queries"][method])
+    pairs = _oracle_as_pairs_file(oracle, method, test, train, tmp_path / "pairs.txt")
+    res = localize(dataclasses.replace(cfg, retrieval=str(pairs),
+                                       retrieval_top_k=cfg.map_fragments))
+    assert res["queries"] == oracle["queries"] and res["summary"] == oracle["summary"]
+    assert "image retrieval" in res["candidates"] and "oracle" in oracle["candidates"]
+    assert "pairs.txt (image retrieval)" in format_localization_table(res)
+    # Top 1: only the first listed fragment of each query is a candidate.
+    one = localize(dataclasses.replace(cfg, retrieval=str(pairs), retrieval_top_k=1))
+    assert all(len(r["candidates"]) == 1 for r in one["queries"][method])
+    # A query the list does not name is not localised (and listed as such).
+    lines = pairs.read_text().splitlines()
+    first_query = lines[1].split()[0]
+    short = tmp_path / "short.txt"
+    short.write_text("\n".join(x for x in lines if not x.startswith(first_query)))
+    got = localize(dataclasses.replace(cfg, retrieval=str(short)))
+    assert len(got["unretrieved_queries"]) == 1
+    assert got["summary"][method]["all"]["queries"] == len(oracle["queries"][method])
+
+
+def test_retrieval_list_naming_an_image_the_shards_lack(synth_pairs, tmp_path):
+    train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
+    f = write_oracle_features([test], [train], tmp_path / "oracle.h5")
+    bad = tmp_path / "bad.txt"
+    for text, missing in (
+            ("seq-02/frame-000000.color.png seq-01/frame-000000.color.png\n"
+             "seq-02/frame-000001.color.png seq-09/frame-000123.color.png\n",
+             "seq-09/frame-000123.color.png is not an image of the map shards"),
+            ("seq-05/frame-000000.color.png seq-01/frame-000000.color.png\n",
+             "seq-05/frame-000000.color.png is not an image of the query shards"),
+            ("seq-02/frame-000000.color.png\n", "expected 'query database'")):
+        bad.write_text(text)
+        cfg = LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f,
+                             retrieval=str(bad))
+        with pytest.raises(RetrievalError, match=missing) as e:
+            localize(cfg)
+        assert f"{bad}:{text.count(chr(10))}" in str(e.value)
+    r = CliRunner().invoke(eval_main, ["-q", "--localize", "--shards", str(test),
+                                       "--map-shards", str(train), "--features", str(f),
+                                       "--retrieval", str(bad)])
+    assert r.exit_code == 2 and "expected 'query database'" in r.output
 
 
 def test_cli_localize_and_features(synth_pairs, checkpoint, tmp_path):
