@@ -222,6 +222,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         models, ck, resize, point_features = load_models(ecfg, device)
     pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
     frags = read_map(list(cfg.map_shards))
+    pick = Retrieval(cfg, frags)  # a bad pairs file fails here, before any features
     reader = ff.FeaturesReader(cfg.features) if cfg.features is not None else None
     fname = f"{reader.method or Path(cfg.features).stem} (features file)" if reader else ""
     missing: list[str] = []
@@ -240,7 +241,6 @@ def localize(cfg: LocalizeConfig) -> dict:
                 xyz = fr.points[got.indices] if got.indices is not None else got.xyz
                 fr.feats[fname] = _map_keypoints(fr, xyz, got.descriptors, got.scores,
                                                  cfg.keypoints)
-    pick = Retrieval(cfg, frags)
     queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features, clouds=False)
     seen: set[str] = set()
     rows: dict[str, list[dict]] = defaultdict(list)
