@@ -47,7 +47,12 @@ TRAIN_FLAGS = {
 @click.option("--constant-lr", is_flag=True, help="No learning-rate decay.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
 @click.option("--seed", type=int, default=None)
-@click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
+@click.option("--resume", is_flag=True, help="Continue from OUT/last.pt (written at the end "
+              "of every epoch and by --checkpoint-every / --checkpoint-minutes).")
+@click.option("--checkpoint-every", type=int, default=None, metavar="N",
+              help="Also write OUT/last.pt every N steps.")
+@click.option("--checkpoint-minutes", type=float, default=None, metavar="M",
+              help="Also write OUT/last.pt M minutes after the last one (0: off) [config: 5].")
 @click.option("--overwrite", is_flag=True, help="Start again in a folder that holds a run.")
 @click.option("--workers", type=int, default=None, help="DataLoader processes.")
 @click.option("--crop", "crop_px", type=int, default=None,
@@ -91,6 +96,8 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 
     overrides = {TRAIN_FLAGS.get(k, k): v for k, v in kw.items()
                  if v is not None and v != ()}
+    if overrides.get("checkpoint_minutes") == 0:
+        overrides["checkpoint_minutes"] = None
     if pixel_width is not None:
         overrides["model.pixel_channels"] = tuple(
             max(1, c * pixel_width // 32) for c in CHANNELS[:-1]) + (CHANNELS[-1],)

@@ -66,6 +66,12 @@ class TrainConfig:
         seed: seeds the weights, the data order and every sample.
         resume: continue from out_dir/last.pt. overwrite: start again in a folder that
             holds a run (otherwise refused, so a run is never replaced by accident).
+        checkpoint_every: also write ``last.pt`` every this many steps (None: no step
+            interval).
+        checkpoint_minutes: also write ``last.pt`` when this many minutes passed since the
+            last one (None: no time interval). With the default a kill loses at most 5
+            minutes of training on either preset, not an epoch. A resume from any
+            checkpoint continues the same seeded order from the next batch.
         workers: DataLoader processes.
         log_every: steps between metrics lines; val_every_epochs: validation interval.
         fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
@@ -90,6 +96,8 @@ class TrainConfig:
     seed: int = 0
     resume: bool = False
     overwrite: bool = False
+    checkpoint_every: int | None = None
+    checkpoint_minutes: float | None = 5.0
     workers: int = 0
     log_every: int = 1
     val_every_epochs: int = 1
@@ -101,7 +109,9 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("steps", "lr_decay_steps"):
+        if self.checkpoint_minutes is not None and not self.checkpoint_minutes > 0:
+            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+        for name in ("steps", "lr_decay_steps", "checkpoint_every"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.resume and self.overwrite:
@@ -301,15 +311,23 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     with_format = {"shard_format_version": schema.FORMAT_VERSION,
                    "created_with": f"p2data {p2data.__version__}"}
+    # metric_rows: lines of metrics.jsonl when the checkpoint was written (a resume drops
+    # the lines written after it, so the file holds every step once).
     state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "skipped_steps": 0,
-             "best_val": math.inf}
+             "best_val": math.inf, "metric_rows": 0}
     if cfg.resume:
-        ck = load_checkpoint(out / "last.pt")
+        ck = _resume_checkpoint(out)
         core.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
+        counted = "metric_rows" in ck["state"]  # checkpoints before this field: keep all
         state.update(ck["state"])
-        log.info("resumed from %s at step %d", out / "last.pt", state["step"])
+        if "rng" in ck:
+            torch.set_rng_state(ck["rng"])
+        if dist.main and counted:
+            _truncate_metrics(out / "metrics.jsonl", state["metric_rows"])
+        log.info("resumed from %s at step %d (epoch %d, batch %d)", out / "last.pt",
+                 state["step"], state["epoch"], state["batch_in_epoch"])
     elif dist.main:
         (out / "metrics.jsonl").unlink(missing_ok=True)
         save_checkpoint(out / "init.pt", {"model": core.state_dict(), "config": cfg.to_dict(),
@@ -320,13 +338,27 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         (out / "config.json").write_text(json.dumps(record, indent=1))
     log.info("train config: %s", json.dumps(record, sort_keys=True))
 
+    last_saved = [time.monotonic(), state["step"]]
+
     def checkpoint(name: str) -> None:
+        if name == "last.pt":
+            last_saved[:] = [time.monotonic(), state["step"]]
         if not dist.main:
             return  # rank 0 writes; every rank holds the same weights
         save_checkpoint(out / name, {
             "model": core.state_dict(), "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(), "state": dict(state), "config": cfg.to_dict(),
-            "model_config": cfg.model_config().to_dict(), **with_format})
+            "scheduler": sched.state_dict(), "state": dict(state), "rng": torch.get_rng_state(),
+            "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(),
+            **with_format})
+
+    def checkpoint_due() -> bool:
+        """Every ``checkpoint_every`` steps, or ``checkpoint_minutes`` after the last one.
+        Ranks decide on the step count alone where they must agree; only rank 0 writes,
+        so a time-based checkpoint needs no agreement."""
+        if cfg.checkpoint_every is not None and state["step"] % cfg.checkpoint_every == 0:
+            return True
+        return cfg.checkpoint_minutes is not None and \
+            time.monotonic() - last_saved[0] >= 60 * cfg.checkpoint_minutes
 
     pin = device.type == "cuda"  # page-locked batches copy to the GPU asynchronously
     val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
@@ -375,6 +407,10 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 if state["step"] % cfg.log_every == 0:
                     metrics_f.write(json.dumps(row) + "\n")
                     metrics_f.flush()
+                    state["metric_rows"] += 1
+                last_step = cfg.steps is not None and state["step"] >= cfg.steps
+                if not last_step and checkpoint_due():
+                    checkpoint("last.pt")
                 bar.update(1)
                 if bar.disable and dist.main:
                     _log_progress(state["step"], total, t_start, row)
@@ -390,6 +426,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                     metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"],
                                                 **v}) + "\n")
                     metrics_f.flush()
+                    state["metric_rows"] += 1
                     log.info("epoch %d: %s", state["epoch"], v)
                     if v["val_loss"] < state["best_val"]:
                         state["best_val"] = v["val_loss"]
@@ -401,6 +438,41 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     if state["skipped_steps"]:
         log.warning("%d steps skipped for non-finite gradients", state["skipped_steps"])
     return out / "last.pt"
+
+
+def _resume_checkpoint(out: Path) -> dict:
+    """``out/last.pt``; a folder without one gets an error that says what it holds."""
+    path = out / "last.pt"
+    if path.exists():
+        return load_checkpoint(path)
+    have = [n for n in ("config.json", "init.pt", "best.pt") if (out / n).exists()]
+    rows = 0
+    if (out / "metrics.jsonl").exists():
+        rows = sum(1 for line in (out / "metrics.jsonl").read_text().splitlines() if line)
+        have.append(f"metrics.jsonl ({rows} rows)")
+    if not have:
+        raise FileNotFoundError(f"{path}: no checkpoint there, and {out} holds no run: "
+                                "train without --resume")
+    raise FileNotFoundError(
+        f"{path}: no checkpoint there; {out} holds {', '.join(have)}: the run stopped before "
+        "its first checkpoint (every --checkpoint-minutes / --checkpoint-every), so there is "
+        "nothing to resume. Run the same command without --resume to start again")
+
+
+def _truncate_metrics(path: Path, rows: int) -> None:
+    """Keep the first ``rows`` lines of metrics.jsonl (those written before the checkpoint
+    being resumed), atomically."""
+    if not path.exists():
+        return
+    lines = [line for line in path.read_text().splitlines() if line]
+    if len(lines) < rows:
+        raise ValueError(f"{path}: holds {len(lines)} rows, its checkpoint counted {rows}; "
+                         "the metrics were edited or lost: train again with --overwrite")
+    if len(lines) > rows:
+        log.info("%s: dropping %d rows written after the checkpoint", path, len(lines) - rows)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(line + "\n" for line in lines[:rows]))
+        os.replace(tmp, path)
 
 
 def _log_progress(step: int, total: int, t_start: tuple[float, int], row: dict,
