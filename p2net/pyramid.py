@@ -56,12 +56,19 @@ class PyramidConfig:
         return self.conv_radius_voxels * self.voxel(level)
 
 
+#: Threads of the KD-tree queries (scipy's ``workers``): the pyramid is built while the
+#: network waits for its item, so both cores serve it; same result for any count.
+QUERY_WORKERS = 2
+
+
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float,
-                     limit: int) -> np.ndarray:
+                     limit: int, tree: cKDTree | None = None) -> np.ndarray:
     """Indices of the (at most ``limit``) nearest supports within ``radius`` of each query.
 
     Args:
         queries: (M, 3) points; supports: (N, 3) points.
+        tree: ``cKDTree(supports)`` when the caller has it (a level's tree serves its
+            neighbours, its pooling and the upsampling from the level below).
 
     Returns:
         (M, limit) int64, nearest first, padded with the shadow index N.
@@ -71,9 +78,9 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float,
         return np.zeros((0, limit), np.int64)
     if n == 0:
         return np.full((len(queries), limit), 0, np.int64)
-    tree = cKDTree(supports)
+    tree = cKDTree(supports) if tree is None else tree
     k = min(limit, n)
-    dist, idx = tree.query(queries, k=k, distance_upper_bound=radius)
+    dist, idx = tree.query(queries, k=k, distance_upper_bound=radius, workers=QUERY_WORKERS)
     idx = np.asarray(idx, np.int64).reshape(len(queries), k)  # misses come back as n
     if k < limit:
         idx = np.concatenate([idx, np.full((len(queries), limit - k), n, np.int64)], axis=1)
@@ -100,12 +107,15 @@ def build_pyramid(points: np.ndarray, cfg: PyramidConfig) -> dict[str, list[np.n
         levels.append(sub)
     out = {"points": [p.astype(np.float32) for p in levels], "neighbors": [], "pools": [],
            "upsamples": []}
+    trees = [cKDTree(p) if len(p) else None for p in levels]
     for lvl, p in enumerate(levels):
         lim = cfg.neighbor_limits[lvl]
-        out["neighbors"].append(radius_neighbors(p, p, cfg.radius(lvl), lim))
+        out["neighbors"].append(radius_neighbors(p, p, cfg.radius(lvl), lim, trees[lvl]))
         if lvl + 1 < cfg.num_levels:
-            out["pools"].append(radius_neighbors(levels[lvl + 1], p, cfg.radius(lvl), lim))
-            out["upsamples"].append(radius_neighbors(p, levels[lvl + 1], np.inf, 1))
+            out["pools"].append(radius_neighbors(levels[lvl + 1], p, cfg.radius(lvl), lim,
+                                                 trees[lvl]))
+            out["upsamples"].append(radius_neighbors(p, levels[lvl + 1], np.inf, 1,
+                                                     trees[lvl + 1]))
     return out
 
 

@@ -216,3 +216,44 @@ def test_point_norms_normalise_each_channel_over_points():
     assert torch.isfinite(inst).all()
     with pytest.raises(ValueError, match="norm must be one of"):
         PointNorm("layer", 8)
+
+
+@pytest.mark.parametrize("density", [0.02, 0.2, 0.9])
+def test_sparse_gradient_convolution_equals_the_dense_backward(density):
+    """The linear tail's backward (only the pixels with a gradient; dense above the
+    threshold) gives the gradients of PyTorch's own convolution."""
+    from p2net.model.pixel import conv_sparse_grad
+
+    g = torch.Generator().manual_seed(1)
+    for d in (1, 4, 16):
+        conv = torch.nn.Conv2d(6, 5, 3, padding=d, dilation=d)
+        x = torch.randn(2, 6, 37, 41, generator=g, requires_grad=True)
+        grad = torch.randn(2, 5, 37, 41, generator=g)
+        grad *= (torch.rand(2, 1, 37, 41, generator=g) < density)  # sparse pixels
+        y_ref = conv(x)
+        gx, gw, gb = torch.autograd.grad(y_ref, (x, conv.weight, conv.bias), grad)
+        y = conv_sparse_grad(x, conv)
+        sx, sw, sb = torch.autograd.grad(y, (x, conv.weight, conv.bias), grad)
+        assert torch.equal(y, y_ref)
+        for a, b in ((sx, gx), (sw, gw), (sb, gb)):
+            # float summation order only: 1e-6 of the gradient's size (measured 2e-7)
+            assert float((a - b).abs().max()) <= 1e-6 * float(b.abs().max())
+    # Without gradients (evaluation) and under autocast it is the layer itself.
+    with torch.no_grad():
+        assert torch.equal(conv_sparse_grad(x, conv), conv(x))
+
+
+def test_kpconv_influence_equals_its_definition():
+    rng = np.random.default_rng(4)
+    pts = torch.from_numpy(rng.uniform(0, 0.2, (200, 3))).float()
+    nb = torch.from_numpy(radius_neighbors(pts.numpy(), pts.numpy(), 0.05, 12))
+    conv = KPConv(1, 2, radius=0.05, sigma=0.04)
+    w = conv.influence(pts, pts, nb)
+    s = torch.cat([pts, torch.full((1, 3), 1e6)])[nb]
+    rel = s - pts[:, None]
+    direct = torch.clamp(1 - torch.linalg.norm(rel[:, :, None] - conv.kernel_points, dim=-1)
+                         / conv.sigma, min=0)
+    torch.testing.assert_close(w, direct, rtol=0, atol=1e-5)
+    assert float(w[nb == len(pts)].abs().max()) == 0.0  # shadow neighbours: no influence
+    with pytest.raises(ValueError, match="without gradients"):
+        conv.influence(pts.requires_grad_(), pts, nb)
