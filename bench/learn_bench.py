@@ -1,39 +1,42 @@
-"""Does P2-Net learn to match? Train on the earlier frames of a real sequence, evaluate on
-the later frames it never saw, beside the untrained network and random keypoints.
+"""Does P2-Net learn to match views it never saw? Train on real frames, evaluate on three
+kinds of test views, never mixed, beside the untrained network and random keypoints.
 
-    python bench/learn_bench.py --root DATA/7scenes --scene redkitchen --sequence seq-01 \
-        --test-from 40 [--work DIR] [--variants cpu,halving,group,uniform,crop] [--steps N]
+    bash bench/get_real_data.sh DATA
+    python bench/learn_bench.py --data DATA [--train tum|7scenes] [--variants cpu,quarter]
+        [--steps N] [--curve] [--work DIR] [--keypoints 2000]
 
-The scene is read with the 7-Scenes reader (layout ``ROOT/SCENE/seq-XX/frame-*``, split
-files listing the sequence). Frames with index < --test-from are the training pairs, the
-rest the held-out test pairs (shards of 10 frames, so the cut falls between shards).
+Training sets and their test views (frame indices: the line of TUM's rgb.txt, 7-Scenes'
+frame number; shards of 10 frames):
 
-Each variant trains the ``cpu`` preset of p2net-train with a few overrides and is scored by
-p2net-eval on the test pairs; the untrained network (same architecture, same seed) and
-random keypoints on the same descriptors are evaluated in the same run. Variants:
+``--train tum`` (default): TUM RGB-D freiburg1_xyz frames 0-499.
+  (a) adjacent: frames 500-529, the 30 frames right after the training ones;
+  (b) far: frames 650-797, at least 150 frames from every training frame;
+  (c) other source: 7-Scenes redkitchen frames 8-57 and the stairs sample (59 pairs).
+``--train 7scenes``: 7-Scenes redkitchen frames 8-39 (the earlier benchmark's training set).
+  (a) adjacent: redkitchen frames 40-57 (the earlier benchmark's "held-out" frames);
+  (b) far: none: the 50 public frames are too few;
+  (c) other source: TUM frames 650-797.
 
-- ``cpu``: the preset as shipped (KPFCNN decoder, instance norm, spaced samples over
-  half-resolution full images, whole fragments);
-- ``batch``: BatchNorm with running statistics for evaluation;
-- ``halving``: the earlier decoder (unaries to widths/2, head on width/2 channels);
-- ``group``: GroupNorm over channels instead of per-channel normalisation over points;
-- ``uniform``: correspondences drawn uniformly (no spacing);
-- ``crop``: the earlier regime: 128 px crops of the full-resolution image with the
-  fragment cut to the crop's view, uniform sampling;
-- ``quarter``: quarter-resolution images and a 2.5 cm pyramid on shards built at 2.5 cm
-  (the demo's recipe: a third of the step time, more context per pixel and point);
-- ``quarter-photo``: ``quarter`` with ``--photometric 0.3`` (colour jitter and blur of the
-  training images);
-- ``quarter-fullneg``: ``quarter`` with ``--det-negatives full`` (the detector loss's
-  hardest negatives over the whole image and fragment).
+Every view is scored with p2net-eval's metrics (IR, FMR, keypoint repeatability, recall,
+RR; the untrained network and random keypoints on the same descriptors in the same run)
+and with localisation (p2net-eval --localize, oracle retrieval: 5 cm / 5 deg recall and
+median errors): (a) and (b) of TUM against a map of the training fragments, (c) against a
+map of its own source's other frames (redkitchen 8-39 for redkitchen 40-57; TUM 500-649
+for TUM 650-797), which the network never saw either.
 
-Prints one table (markdown) and writes WORK/learn_bench.json.
+Each variant trains the ``cpu`` preset of p2net-train with overrides. ``--curve``
+evaluates the checkpoints at 1/8, 1/4, 1/2 and 1 of ``--steps`` (the run is resumed
+between them, which is exact), prints one table and, with matplotlib (the ``bench``
+extra), writes a PNG of the curve.
+
+Prints markdown tables and writes WORK/learn_bench.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -43,8 +46,8 @@ import torch
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
-from p2net.data import resolve_shards
 from p2net.evaluate import EvalConfig, evaluate
+from p2net.localize import LocalizeConfig, localize
 from p2net.train import TrainConfig, read_metrics, train
 
 VARIANTS: dict[str, dict] = {
@@ -60,109 +63,225 @@ VARIANTS: dict[str, dict] = {
                       "data.photometric": 0.3},
     "quarter-fullneg": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
                         "loss.det_negatives": "full"},
+    "quarter-lr3e-4": {"data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 3e-4},
+    "quarter-wide": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
+                     "model.point_width": 64,
+                     "model.pixel_channels": (32, 32, 64, 64, 128, 128, 128, 128, 128)},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
            "registration_recall")
+TUM = "rgbd_dataset_freiburg1_xyz"
+
+#: source -> (dataset, root under DATA, scene)
+SOURCES = {"tum": ("tum", "tum", TUM), "redkitchen": ("7scenes", "7scenes", "redkitchen"),
+           "stairs": ("7scenes", "7scenes", "stairs")}
+#: (source, first frame, last frame + 1)
+Range = tuple[str, int, int]
+SETUPS: dict[str, dict] = {
+    "tum": {
+        "train": [("tum", 0, 500)],
+        "views": {
+            "a": {"name": "adjacent (TUM 500-529)", "pairs": [("tum", 500, 530)],
+                  "map": [("tum", 0, 500)]},
+            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
+                  "map": [("tum", 0, 500)]},
+            "c": {"name": "other source (7-Scenes)",
+                  "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
+                  "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
+        },
+    },
+    "7scenes": {
+        "train": [("redkitchen", 0, 40)],
+        "views": {
+            "a": {"name": "adjacent (redkitchen 40-57)", "pairs": [("redkitchen", 40, 100)],
+                  "map": [("redkitchen", 0, 40)]},
+            "c": {"name": "other source (TUM 650-797)", "pairs": [("tum", 650, 800)],
+                  "map": [("tum", 500, 650)]},
+        },
+    },
+}
 
 
-def split_shards(root: Path, scene: str, sequence: str, test_from: int, work: Path,
-                 voxel_m: float | None = None) -> tuple[list[Path], list[Path]]:
-    """Build (or reuse) 10-frame shards of the sequence; split them at frame test_from.
-
-    ``voxel_m``: fragment voxel size (None: the p2net preset's); each size has its folder.
-    """
+def build_all(data: Path, work: Path, voxel_m: float | None) -> dict[str, list[Path]]:
+    """10-frame shards of every source at one voxel size (built once, then reused)."""
     extra = {} if voxel_m is None else {"voxel_size_m": voxel_m}
     out = work / ("pairs" if voxel_m is None else f"pairs-{voxel_m * 100:g}cm")
-    build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
-                                             split="all", frames_per_shard=10, workers=2,
-                                             **extra))
-    train_s, test_s = [], []
-    for p in resolve_shards([out / scene]):
-        r = schema.ShardReader(p)
-        attrs = r.attrs
-        r.close()
-        if attrs["sequence"] != sequence:
-            continue
-        (test_s if attrs["frame_range"][0] >= test_from else train_s).append(p)
-    if not train_s or not test_s:
-        raise SystemExit(f"--test-from {test_from} leaves no train or no test shards")
-    return train_s, test_s
+    shards = {}
+    for name, (dataset, root, scene) in SOURCES.items():
+        build_pairs(BuildPairsConfig.from_preset(
+            "p2net", dataset=dataset, root=data / root, scene=scene, out_dir=out / name,
+            split="all", frames_per_shard=10, workers=2, **extra))
+        shards[name] = schema.resolve_shards([out / name / scene])
+    return shards
 
 
-def run_variant(name: str, train_s: list[Path], test_s: list[Path], work: Path,
-                steps: int | None, keypoints: int, untrained: bool) -> dict:
+def select(shards: dict[str, list[Path]], ranges: list[Range]) -> list[Path]:
+    """The shards whose frames all lie in one of the ranges."""
+    out = []
+    for source, a, b in ranges:
+        for p in shards[source]:
+            r = schema.ShardReader(p)
+            lo, hi = r.attrs["frame_range"]
+            r.close()
+            if a <= lo and hi <= b:
+                out.append(p)
+    if not out:
+        raise SystemExit(f"no shards in {ranges}: lay the data out with bench/get_real_data.sh")
+    return out
+
+
+def score(ckpt: Path, view: dict, shards: dict, keypoints: int, untrained: bool,
+          out: Path) -> dict:
+    """Pair metrics and localisation of one checkpoint on one kind of test view."""
+    pairs = select(shards, view["pairs"])
+    res = evaluate(EvalConfig(shards=tuple(map(str, pairs)), checkpoint=ckpt,
+                              keypoints=keypoints, compare_untrained=untrained,
+                              out=out / "eval.json"))
+    queries = select(shards, view.get("queries", view["pairs"]))
+    loc = localize(LocalizeConfig(queries=tuple(map(str, queries)),
+                                  map_shards=tuple(map(str, select(shards, view["map"]))),
+                                  checkpoint=ckpt, keypoints=keypoints,
+                                  compare_untrained=untrained, out=out / "localize.json"))
+    rows = {k: v["all"] for k, v in res["summary"].items()}
+    for k, v in loc["summary"].items():
+        rows.setdefault(k, {}).update({"loc_recall": v["all"]["recall"],
+                                       "loc_median_cm": v["all"]["median_translation_cm"],
+                                       "loc_queries": v["all"]["queries"]})
+    return rows
+
+
+def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | None,
+                keypoints: int, untrained: bool, curve: bool) -> dict:
     run = work / f"run-{name}"
     over = dict(VARIANTS[name])
-    if steps is not None:
-        # --steps means that many steps: the preset's 20 epochs would stop a long run
-        # early (20 passes over 32 training pairs are 640 steps).
-        over.update(steps=steps, epochs=10_000)
-    cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
-                                  overwrite=True, **over)
-    t = time.process_time()
-    wall = time.perf_counter()
-    train(cfg)
-    train_s_cpu, train_wall = time.process_time() - t, time.perf_counter() - wall
-    res = evaluate(EvalConfig(shards=tuple(map(str, test_s)), checkpoint=run / "last.pt",
-                              keypoints=keypoints, compare_untrained=untrained,
-                              out=run / "eval.json"))
-    done = read_metrics(run)[-1]["step"]  # steps taken (the epochs may end a run first)
-    return {"variant": name, "overrides": over, "steps": done,
-            "train_wall_s": train_wall, "train_cpu_s": train_s_cpu,
-            "summary": {k: v["all"] for k, v in res["summary"].items()}}
+    train_s = select(shards, setup["train"])
+    base = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
+                                   **over)
+    total = steps if steps is not None else base.steps
+    marks = [total // 8, total // 4, total // 2, total] if curve else [total]
+    points, wall, cpu = [], 0.0, 0.0
+    for k, mark in enumerate(marks):
+        # epochs lifted: --steps means that many steps whatever the training set's size
+        cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
+                                      steps=mark, epochs=10_000, resume=k > 0,
+                                      overwrite=k == 0, **over)
+        t, c = time.perf_counter(), time.process_time()
+        train(cfg)
+        wall += time.perf_counter() - t
+        cpu += time.process_time() - c
+        done = read_metrics(run)[-1]["step"]
+        ck = run / f"step-{done}.pt"
+        shutil.copy(run / "last.pt", ck)
+        views = {}
+        for key, view in setup["views"].items():
+            # The untrained network is the same at every point: scored at the first.
+            views[key] = score(ck, view, shards, keypoints, untrained and k == 0,
+                               run / f"eval-{done}-{key}")
+        points.append({"step": done, "train_wall_s": wall, "train_cpu_s": cpu, "views": views})
+        print(table(name, points[-1:], setup), flush=True)
+    return {"variant": name, "overrides": {k: list(v) if isinstance(v, tuple) else v
+                                           for k, v in over.items()},
+            "train_pairs": len(train_s), "points": points}
 
 
-def table(results: list[dict]) -> str:
-    head = ("| variant | model | pairs | IR | FMR | KRep | Recall | RR |\n"
-            "|---|---|---|---|---|---|---|---|")
+MODELS = ("trained", "trained (random keypoints)", "untrained")
+
+
+def table(name: str, points: list[dict], setup: dict) -> str:
+    head = ("| variant | steps (train min) | view | model | IR | FMR | KRep | Recall | RR | "
+            "loc 5cm/5deg | loc median cm |\n|---|---|---|---|---|---|---|---|---|---|---|")
     rows = [head]
-    for r in results:
-        for model, m in r["summary"].items():
-            rows.append(f"| {r['variant']} ({r['steps']} steps, {r['train_wall_s'] / 60:.1f} "
-                        f"min) | {model} | {m['pairs']} | "
-                        + " | ".join(f"{m[k]:.3f}" for k in METRICS) + " |")
+    for p in points:
+        for key, view in p["views"].items():
+            for model in MODELS:
+                m = view.get(model)
+                if not m:
+                    continue
+                loc = (f"{m['loc_recall']:.3f} | {m['loc_median_cm']:.1f}"
+                       if "loc_recall" in m else "- | -")
+                rows.append(f"| {name} | {p['step']} ({p['train_wall_s'] / 60:.1f}) | "
+                            f"({key}) {setup['views'][key]['name']} | {model} | "
+                            + " | ".join(f"{m[k]:.3f}" for k in METRICS) + f" | {loc} |")
     return "\n".join(rows)
 
 
+def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
+    try:
+        import matplotlib
+    except ImportError:
+        print("matplotlib is not installed (pip install 'p2data[bench]'): no plot")
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in setup["views"] if k != "a"] or list(setup["views"])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for r in results:
+        x = [p["train_wall_s"] / 60 for p in r["points"]]
+        for key in keys:
+            style = "-" if key == "b" else "--"
+            for ax, metric in ((axes[0], "inlier_ratio"), (axes[1], "keypoint_repeatability"),
+                               (axes[2], "loc_recall")):
+                y = [p["views"][key]["trained"].get(metric, float("nan")) for p in r["points"]]
+                ax.plot(x, y, style, marker="o", label=f"{r['variant']} ({key})")
+        for key in keys:
+            y = [p["views"][key]["trained (random keypoints)"]["keypoint_repeatability"]
+                 for p in r["points"]]
+            axes[1].plot(x, y, ":", color="grey", label=f"random keypoints ({key})")
+    for ax, title in zip(axes, ("inlier ratio", "keypoint repeatability",
+                                "localisation recall (5 cm, 5 deg)"), strict=True):
+        ax.set_xlabel("training time (min, 2 CPU cores)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[1].legend(fontsize=7)
+    fig.suptitle("P2-Net on views it never saw: (b) far frames of the training sequence, "
+                 "(c) another source", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--root", type=Path, required=True)
-    ap.add_argument("--scene", default="redkitchen")
-    ap.add_argument("--sequence", default="seq-01")
-    ap.add_argument("--test-from", type=int, default=40)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="laid out by get_real_data.sh")
+    ap.add_argument("--train", choices=list(SETUPS), default="tum")
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--variants", default="cpu")
     ap.add_argument("--steps", type=int, default=None, help="Override the preset's steps.")
+    ap.add_argument("--curve", action="store_true",
+                    help="Evaluate at 1/8, 1/4, 1/2 and 1 of the steps.")
     ap.add_argument("--keypoints", type=int, default=2000)
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of the curve (--curve).")
     args = ap.parse_args()
     torch.set_num_threads(2)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
-    # The pyramid's first voxel must equal the shards' voxel size (the Dataset refuses
-    # anything else): a variant that changes it trains and is scored on its own shards,
-    # built once per voxel size.
-    splits: dict[float | None, tuple[list[Path], list[Path]]] = {}
-    results = []
-    architectures: set[tuple] = set()
+    setup = SETUPS[args.train]
+    built: dict[float | None, dict] = {}
+    results, architectures = [], set()
     for name in args.variants.split(","):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
+        # The pyramid's first voxel must equal the shards' voxel size: each size has its
+        # own shards, built once.
         voxel = VARIANTS[name].get("model.first_voxel_m")
-        if voxel not in splits:
-            splits[voxel] = split_shards(args.root, args.scene, args.sequence, args.test_from,
-                                         work, voxel)
-            print(f"train shards: {[p.name for p in splits[voxel][0]]}\n"
-                  f"test shards: {[p.name for p in splits[voxel][1]]}")
-        # The untrained network is the same for every variant of one architecture: it is
-        # evaluated with the first variant of each.
-        arch = tuple(sorted((k, v) for k, v in VARIANTS[name].items() if k.startswith("model.")))
-        untrained = arch not in architectures
+        if voxel not in built:
+            built[voxel] = build_all(args.data, work, voxel)
+        arch = tuple(sorted((k, str(v)) for k, v in VARIANTS[name].items()
+                            if k.startswith("model.")))
+        untrained = arch not in architectures  # once per architecture
         architectures.add(arch)
-        results.append(run_variant(name, *splits[voxel], work, args.steps, args.keypoints,
-                                   untrained))
-        print(table(results[-1:]), flush=True)
+        results.append(run_variant(name, setup, built[voxel], work, args.steps,
+                                   args.keypoints, untrained, args.curve))
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
-    print("\n" + table(results))
-    print(f"\nresults: {work / 'learn_bench.json'}")
+    print()
+    for r in results:
+        print(table(r["variant"], r["points"], setup) + "\n")
+    if args.curve:
+        png = plot(results, setup, args.plot or work / "learning_curve.png")
+        if png:
+            print(f"plot: {png}")
+    print(f"results: {work / 'learn_bench.json'}")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,10 @@ TRAIN_FLAGS = {
 @click.option("--seed", type=int, default=None)
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt (written at the end "
               "of every epoch and by --checkpoint-every / --checkpoint-minutes).")
+@click.option("--tensorboard", is_flag=True, default=None,
+              help="Also write loss, accuracy, learning rate, gradient norm and validation "
+                   "metrics as TensorBoard scalars to OUT/tensorboard "
+                   "(pip install 'p2data[tensorboard]').")
 @click.option("--checkpoint-every", type=int, default=None, metavar="N",
               help="Also write OUT/last.pt every N steps.")
 @click.option("--checkpoint-minutes", type=float, default=None, metavar="M",

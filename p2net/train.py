@@ -74,6 +74,9 @@ class TrainConfig:
             checkpoint continues the same seeded order from the next batch.
         workers: DataLoader processes.
         log_every: steps between metrics lines; val_every_epochs: validation interval.
+        tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
+            norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
+            (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
         fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
             them: a debugging / overfitting mode.
     """
@@ -101,6 +104,7 @@ class TrainConfig:
     workers: int = 0
     log_every: int = 1
     val_every_epochs: int = 1
+    tensorboard: bool = False
     fixed_samples: bool = False
 
     def __post_init__(self) -> None:
@@ -211,8 +215,20 @@ def build_model(cfg: TrainConfig | ModelConfig, seed: int) -> P2Net:
     return P2Net(mcfg)
 
 
-def _grads_finite(model: torch.nn.Module) -> bool:
-    return all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+def _grad_norm(model: torch.nn.Module) -> float:
+    """L2 norm of all gradients (inf or NaN when one is not finite)."""
+    norms = [p.grad.detach().norm() for p in model.parameters() if p.grad is not None]
+    return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
+
+
+def _tensorboard(log_dir: Path, purge_step: int | None):
+    """A TensorBoard SummaryWriter, or a clear error without the package."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ValueError("--tensorboard needs the tensorboard package: pip install "
+                         "'p2data[tensorboard]'") from None
+    return SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
 
 @torch.no_grad()
@@ -333,6 +349,10 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         save_checkpoint(out / "init.pt", {"model": core.state_dict(), "config": cfg.to_dict(),
                                           "model_config": cfg.model_config().to_dict(),
                                           **with_format})
+    # After a resume the events from the checkpoint's step on are purged from the view, as
+    # the metrics rows written after it are dropped.
+    tb = _tensorboard(out / "tensorboard", state["step"] if cfg.resume else None) \
+        if cfg.tensorboard and dist.main else None
     record = {**cfg.to_dict(), "world_size": dist.world}
     if dist.main:
         (out / "config.json").write_text(json.dumps(record, indent=1))
@@ -388,7 +408,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                     res = p2_loss(model(batch, scores="sampled"), batch, loss_cfg)
                 scaler.scale(res["loss"]).backward()
                 scaler.unscale_(opt)
-                finite = _grads_finite(model) and torch.isfinite(res["loss"])
+                grad_norm = _grad_norm(core)  # before clipping: what the loss asked for
+                finite = math.isfinite(grad_norm) and bool(torch.isfinite(res["loss"]))
                 if finite:
                     if cfg.grad_clip_value > 0:
                         torch.nn.utils.clip_grad_value_(core.point.parameters(),
@@ -403,11 +424,16 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 state["batch_in_epoch"] += 1
                 row = {"step": state["step"], "epoch": state["epoch"],
                        "lr": opt.param_groups[0]["lr"], "skipped_steps": state["skipped_steps"],
-                       **_mean_over_ranks({k: v.detach() for k, v in res.items()}, dist)}
+                       **_mean_over_ranks({k: v.detach() for k, v in res.items()}, dist),
+                       "grad_norm": grad_norm}
                 if state["step"] % cfg.log_every == 0:
                     metrics_f.write(json.dumps(row) + "\n")
                     metrics_f.flush()
                     state["metric_rows"] += 1
+                    if tb is not None:
+                        for k, v in row.items():
+                            if k not in ("step", "epoch"):
+                                tb.add_scalar(f"train/{k}", v, state["step"])
                 last_step = cfg.steps is not None and state["step"] >= cfg.steps
                 if not last_step and checkpoint_due():
                     checkpoint("last.pt")
@@ -427,6 +453,9 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                                                 **v}) + "\n")
                     metrics_f.flush()
                     state["metric_rows"] += 1
+                    if tb is not None:
+                        for k, x in v.items():
+                            tb.add_scalar(f"val/{k.removeprefix('val_')}", x, state["step"])
                     log.info("epoch %d: %s", state["epoch"], v)
                     if v["val_loss"] < state["best_val"]:
                         state["best_val"] = v["val_loss"]
@@ -435,6 +464,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     finally:
         metrics_f.close()
         bar.close()
+        if tb is not None:
+            tb.close()
     if state["skipped_steps"]:
         log.warning("%d steps skipped for non-finite gradients", state["skipped_steps"])
     return out / "last.pt"

@@ -248,3 +248,35 @@ def test_eval_progress_is_logged_when_not_on_a_terminal(caplog):
     assert [ln.split(",")[0] for ln in lines] == ["eval x: 10/25 pairs", "eval x: 20/25 pairs",
                                                   "eval x: 25/25 pairs"]
     assert "pairs/min" in lines[0] and "s left" in lines[0]
+
+
+def test_tensorboard_writes_the_metrics_as_scalars(synth_pairs, tmp_path):
+    pytest.importorskip("tensorboard", reason="the tensorboard extra is not installed "
+                        "(pip install 'p2data[tensorboard]')")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
+                 val_shards=(str(synth_pairs / "synth/seq-02.h5"),), out_dir=tmp_path,
+                 epochs=1, steps=None, tensorboard=True,
+                 **{"data.crop_px": 64, "data.crop_points": True}, **NARROW))
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    acc = EventAccumulator(str(tmp_path / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"train/loss", "train/accuracy", "train/lr", "train/grad_norm",
+            "val/loss", "val/accuracy"} <= tags
+    rows = [r for r in read_metrics(tmp_path) if "loss" in r]
+    got = acc.Scalars("train/loss")
+    assert [e.step for e in got] == [r["step"] for r in rows]
+    np.testing.assert_allclose([e.value for e in got], [r["loss"] for r in rows], rtol=1e-6)
+    assert all(r["grad_norm"] > 0 for r in rows)
+
+
+def test_tensorboard_without_the_extra_says_what_to_install(synth_pairs, tmp_path,
+                                                           monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    with pytest.raises(ValueError, match=r"pip install 'p2data\[tensorboard\]'"):
+        train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),), out_dir=tmp_path,
+                     steps=1, tensorboard=True, **NARROW))
