@@ -39,7 +39,7 @@ fetch_dir() {
   mkdir -p "$dest"
   # git archive reads work trees and bare directories alike.
   git --git-dir="$( [ -d "$src/.git" ] && echo "$src/.git" || echo "$src")" archive HEAD "$sub" \
-    | tar -x -C "$TMP" 2>/dev/null || true
+    2>/dev/null | tar -x -C "$TMP" 2>/dev/null || true
   cp -r "$TMP/$sub/." "$dest/"
 }
 

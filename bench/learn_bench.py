@@ -248,7 +248,9 @@ def main() -> None:
     ap.add_argument("--train", choices=list(SETUPS), default="tum")
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--variants", default="cpu")
-    ap.add_argument("--steps", type=int, default=None, help="Override the preset's steps.")
+    ap.add_argument("--steps", default=None,
+                    help="Training steps: N for every variant, or name=N,name=N (e.g. the "
+                         "steps each variant takes in the same minutes) [the preset's].")
     ap.add_argument("--curve", action="store_true",
                     help="Evaluate at 1/8, 1/4, 1/2 and 1 of the steps.")
     ap.add_argument("--keypoints", type=int, default=2000)
@@ -259,6 +261,13 @@ def main() -> None:
     setup = SETUPS[args.train]
     built: dict[float | None, dict] = {}
     results, architectures = [], set()
+    steps: dict[str, int | None] = {}
+    for part in (args.steps or "").split(","):
+        if "=" in part:
+            k, v = part.split("=", 1)
+            steps[k.strip()] = int(v)
+        elif part.strip():
+            steps = {n: int(part) for n in args.variants.split(",")}
     for name in args.variants.split(","):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
@@ -271,7 +280,7 @@ def main() -> None:
                             if k.startswith("model.")))
         untrained = arch not in architectures  # once per architecture
         architectures.add(arch)
-        results.append(run_variant(name, setup, built[voxel], work, args.steps,
+        results.append(run_variant(name, setup, built[voxel], work, steps.get(name),
                                    args.keypoints, untrained, args.curve))
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
     print()

@@ -401,7 +401,11 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
             loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler,
                                 num_workers=cfg.workers, collate_fn=collate,
                                 persistent_workers=False, pin_memory=pin)
+            t_ready = time.perf_counter()
             for batch in loader:
+                # data_s: waiting for the batch (loader); step_s: the step on the device
+                # (the metrics' float() conversions synchronise a GPU every step).
+                t_batch = time.perf_counter()
                 batch = to_device(batch, device)
                 opt.zero_grad(set_to_none=True)
                 with torch.autocast(device.type, enabled=use_amp):
@@ -425,7 +429,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 row = {"step": state["step"], "epoch": state["epoch"],
                        "lr": opt.param_groups[0]["lr"], "skipped_steps": state["skipped_steps"],
                        **_mean_over_ranks({k: v.detach() for k, v in res.items()}, dist),
-                       "grad_norm": grad_norm}
+                       "grad_norm": grad_norm, "data_s": t_batch - t_ready,
+                       "step_s": time.perf_counter() - t_batch}
                 if state["step"] % cfg.log_every == 0:
                     metrics_f.write(json.dumps(row) + "\n")
                     metrics_f.flush()
@@ -444,6 +449,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                                 d_neg=f"{row['d_neg']:.3f}", acc=f"{row['accuracy']:.2f}")
                 if cfg.steps is not None and state["step"] >= cfg.steps:
                     break
+                t_ready = time.perf_counter()
             else:
                 state["epoch"] += 1
                 state["batch_in_epoch"] = 0

@@ -280,3 +280,18 @@ def test_tensorboard_without_the_extra_says_what_to_install(synth_pairs, tmp_pat
     with pytest.raises(ValueError, match=r"pip install 'p2data\[tensorboard\]'"):
         train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),), out_dir=tmp_path,
                      steps=1, tensorboard=True, **NARROW))
+
+
+def test_gpu_check_refuses_clearly_without_cuda(tmp_path):
+    import subprocess
+    import sys
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the check would run")
+    script = Path(__file__).parents[1] / "bench/gpu_check.sh"
+    r = subprocess.run(["bash", str(script), str(tmp_path / "out")], capture_output=True,
+                       text=True, env={**__import__("os").environ, "PYTHON": sys.executable},
+                       timeout=120)
+    assert r.returncode == 3
+    assert "CUDA is not available" in r.stderr and "nothing was run" in r.stderr
+    assert not (tmp_path / "out").exists()
