@@ -254,6 +254,11 @@ def test_kpconv_influence_equals_its_definition():
     direct = torch.clamp(1 - torch.linalg.norm(rel[:, :, None] - conv.kernel_points, dim=-1)
                          / conv.sigma, min=0)
     torch.testing.assert_close(w, direct, rtol=0, atol=1e-5)
+    # Bit for bit the out-of-place expression it replaced (float rounding of the batch
+    # shows in DDP's agreement with one process: tests/test_ddp.py).
+    d2 = (rel * rel).sum(-1, keepdim=True) - 2 * rel @ conv.kernel_points.T + (
+        conv.kernel_points * conv.kernel_points).sum(-1)
+    assert torch.equal(w, torch.clamp(1.0 - torch.sqrt(d2.clamp(min=0)) / conv.sigma, min=0.0))
     assert float(w[nb == len(pts)].abs().max()) == 0.0  # shadow neighbours: no influence
     with pytest.raises(ValueError, match="without gradients"):
         conv.influence(pts.requires_grad_(), pts, nb)

@@ -62,19 +62,20 @@ class KPConv(nn.Module):
         """(M, H, K) kernel point influences max(0, 1 - |y - x - p_k| / sigma); geometry only,
         so convolutions with the same points, neighbours, radius and sigma can share it.
 
-        Points carry no gradient, so the (M, H, K) chain runs in place on one buffer (3.3x
-        faster than the out-of-place expression on 53k points x 40 neighbours; values equal
-        to 2.4e-7)."""
+        Points carry no gradient, so the (M, H, K) chain runs in place on one buffer, with
+        the same floats as the out-of-place expression (a test checks it bit for bit)."""
         if q_points.requires_grad or s_points.requires_grad:
             raise ValueError("KPConv influences take points without gradients")
         with torch.no_grad():
             s = gather_with_shadow(s_points, neighbors, 1e6)  # (M, H, 3); shadow far away
             rel = (s - q_points[:, None, :]).view(-1, 3)  # (M H, 3)
-            # |rel - p_k|^2 expanded, so no (M, H, K, 3) tensor is formed.
+            # |rel - p_k|^2 expanded, so no (M, H, K, 3) tensor is formed; the operations
+            # of the expression |rel|^2 - 2 rel.p_k + |p_k|^2, in its order, in place (the
+            # same floats as computing it out of place).
             kp = self.kernel_points
-            d2 = torch.addmm((kp * kp).sum(-1), rel, kp.T, alpha=-2.0)  # (M H, K)
-            d2.add_((rel * rel).sum(-1, keepdim=True))
-            d2.clamp_(min=0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
+            d2 = rel @ kp.T  # (M H, K)
+            d2.mul_(-2.0).add_((rel * rel).sum(-1, keepdim=True)).add_((kp * kp).sum(-1))
+            d2.clamp_(min=0).sqrt_().div_(self.sigma).neg_().add_(1.0).clamp_(min=0.0)
             return d2.view(*neighbors.shape, len(kp))
 
     def forward(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
