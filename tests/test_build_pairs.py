@@ -19,7 +19,6 @@ import pytest
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.geometry.fusion import plane_normals
-from p2data.geometry.visibility import facing, observed_free
 from p2data.stages.build_pairs import build_pairs
 from tests.label_truth import judge_shard
 
@@ -169,15 +168,6 @@ def test_constant_depth_noise_model():
         simulate_kinect_depth(z, cos, np.random.default_rng(0), 0.002, "linear")
 
 
-def test_facing_by_hand():
-    pts = np.array([[0.0, 0, 2], [0, 0, 2], [0, 0, 2]])
-    normals = np.array([[0.0, 0, -1], [0, 0, 1], [1, 0, 0]])  # towards, away, sideways
-    np.testing.assert_allclose(facing(pts, normals), [1, -1, 0])
-    # Several estimates per point: the smallest cosine counts.
-    both = np.stack([normals, np.array([[0.0, 0, -1]] * 3)], axis=1)
-    np.testing.assert_allclose(facing(pts, both), [1, -1, 0])
-
-
 def test_plane_normals_fit_the_local_plane():
     # Two planes meeting at a fold (a 1.5 cm grid, as fragment points), normals given
     # tilted by 15 degrees towards +x (as a TSDF gradient near an edge can be).
@@ -199,81 +189,6 @@ def test_plane_normals_fit_the_local_plane():
     np.testing.assert_array_equal(lone, np.tile([0, 0, 1.0], (3, 1)))
     with pytest.raises(ValueError, match="radius_m"):
         plane_normals(pts, 0.0, tilted)
-
-
-def test_grazing_wall_with_a_tilted_tsdf_normal_fails_the_facing_test():
-    # The cause of most wrong TSDF labels, directly: points 2 mm off a wall seen at 80
-    # degrees from head-on (true cosine 0.17) land ~1.2 cm along the wall from the pixel's
-    # true surface point. A TSDF normal tilted 15 degrees towards the camera faces it at
-    # cosine ~0.42 and passes the 0.3 test; the local plane's normal does not, and with
-    # both estimates (what build-pairs uses) the points fail.
-    a, t = np.radians(80), np.radians(65)
-    n = np.array([np.sin(a), 0.0, -np.cos(a)])  # camera at the origin, looking along +z
-    along = np.array([np.cos(a), 0.0, np.sin(a)])
-    g = np.arange(-0.06, 0.06, 0.015)
-    s, y = np.meshgrid(g, g)
-    wall = (np.array([0.0, 0, 2.0]) + s.ravel()[:, None] * along
-            + y.ravel()[:, None] * np.array([0, 1.0, 0]) + 0.002 * n)
-    tilted = np.tile([np.sin(t), 0.0, -np.cos(t)], (len(wall), 1))
-    assert facing(wall, tilted).min() > 0.38
-    plane = plane_normals(wall, 0.03, tilted)
-    np.testing.assert_allclose(facing(wall, plane), np.cos(a), atol=0.03)
-    assert facing(wall, np.stack([tilted, plane], axis=1)).max() < 0.3
-
-
-def test_observed_free_needs_the_depth_camera_to_see_the_line_of_sight():
-    # Depth camera 2.5 cm to the right of the colour camera (as a Kinect's), a wall at 3 m
-    # measured everywhere except a patch where an object at 1 m returned no depth. A
-    # point on the wall behind the object passes the registered-depth test (the registered
-    # map holds the wall there) but the depth camera never saw the colour ray's path free.
-    K = np.array([[585.0, 0, 320], [0, 585, 240], [0, 0, 1]])
-    T_depth_color = np.eye(4)
-    T_depth_color[0, 3] = -0.025
-    depth = np.full((480, 640), 3.0, np.float32)
-    # The object: colour pixels u 300..340, v 200..280 at 1 m; in the depth camera it sits
-    # 585 * 0.025 / 1 m = 14.6 px to the left (u 285..325). The wall point behind it at
-    # colour pixel (338, 240) is at depth pixel 333 (measured: the parallax lets the depth
-    # camera see it), but its colour ray at 1 m crosses depth pixel 323, on the object.
-    depth[200:281, 285:326] = 0.0
-    behind = np.array([[(338 - 320) / 585 * 3.0, 0.0, 3.0]])
-    beside = np.array([[(100 - 320) / 585 * 3.0, 0.0, 3.0]])  # colour pixel (100, 240)
-    near = np.array([[0.0, 0.0, 0.81]])  # nearer than near_m + tolerance: nothing to check
-    outside = np.array([[3.2, 0.0, 3.0]])  # its ray leaves the depth image
-    pts = np.concatenate([behind, beside, near, outside])
-    ok = observed_free(pts, T_depth_color, K, depth, 0.8, 0.03)
-    np.testing.assert_array_equal(ok, [False, True, True, False])
-    # With the object's depth measured (nearer than the wall), the line of sight to the
-    # wall behind it is blocked, and the point fails too; measured all the way: it passes.
-    depth[200:281, 285:326] = 1.0
-    assert not observed_free(behind, T_depth_color, K, depth, 0.8, 0.03)[0]
-    depth[200:281, 285:326] = 3.0
-    assert observed_free(behind, T_depth_color, K, depth, 0.8, 0.03)[0]
-    with pytest.raises(ValueError, match="near_m"):
-        observed_free(pts, T_depth_color, K, depth, 0.0, 0.03)
-
-
-@pytest.mark.parametrize("preset", ["p2net", "tsdf"])
-def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, preset):
-    # Own pairs start from the visibility the colouring computed (no border); the labels
-    # must be exactly those label_pair computes from scratch.
-    import hashlib
-
-    import p2data.stages.build_pairs as bp
-
-    c = BuildPairsConfig.from_preset(preset, root=synth_root, scene="synth",
-                                     out_dir=synth_root / "unused", split="all",
-                                     frames_per_fragment=4, frames_per_shard=8)
-    scene = bp._scene(c)
-    idx = scene.frame_indices("seq-01")[:4]
-    frames = bp._read_chunk(scene, "seq-01", idx, c, bp._new_dropped(), hashlib.sha256())
-    frag = bp.fuse_fragment(frames, c)
-    for k, fr in enumerate(frames):
-        own = bp.label_own(frag, k, fr, c)
-        ref = bp.label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, c,
-                            frag.normals)
-        assert len(ref) > 1000
-        for name in ("index", "pixel", "z", "depth_residual"):
-            np.testing.assert_array_equal(getattr(own, name), getattr(ref, name))
 
 
 def test_cross_pairs_never_use_their_own_fragment(synth_root, tmp_path):

@@ -36,14 +36,8 @@ from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, Scene, read_frames
 from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
-from p2data.geometry.transforms import invert_rigid, transform_points
-from p2data.geometry.visibility import (
-    Visible,
-    facing,
-    inside_image,
-    observed_free,
-    visible_points,
-)
+from p2data.geometry.transforms import invert_rigid
+from p2data.labels import LabelRules, Visible, label_own, label_pair, visible_in
 from p2data.stages.locks import output_lock
 from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
@@ -115,65 +109,10 @@ class UnitResult:
 # ---------------------------------------------------------------------------------------
 
 
-def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame: Frame,
-               cfg: BuildPairsConfig, normals_fragment: np.ndarray | None = None) -> Visible:
-    """Correspondences between a fragment and a frame's colour image.
-
-    Fragment points are moved into the colour camera (``frame.T_world_color``) and kept
-    when visible: in front, inside the image by ``border_px``, and agreeing with the
-    colour-registered depth within ``depth_tolerance_m`` with no nearer surface around
-    their projection (see :func:`p2data.geometry.visibility.visible_points`). With
-    ``normals_fragment`` (TSDF fragments) a point must also face the camera at a cosine of
-    at least ``min_view_cos``: back faces of thin objects pass the depth test within its
-    tolerance, and at grazing incidence a few millimetres off the surface move the pixel far.
-    Where depth was registered from another camera, the depth camera must also have seen
-    the colour camera's line of sight to the point as free from ``free_space_near_m`` on
-    (:func:`p2data.geometry.visibility.observed_free`): registered depth cannot show an
-    object whose depth is missing, and the background behind it would pass.
-    """
-    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
-    vis = _visible(points_fragment, normals_fragment, T_camera_fragment, frame,
-                   cfg.border_px, cfg)
-    return _line_of_sight(vis, points_fragment, T_camera_fragment, frame, cfg)
-
-
-def label_own(frag: Fragment, k: int, frame: Frame, cfg: BuildPairsConfig) -> Visible:
-    """:func:`label_pair` for the k-th frame fused into ``frag``, from the visibility its
-    colouring computed already (``frag.seen[k]``, with no border): the same labels, without
-    moving and projecting every fragment point again."""
-    vis = frag.seen[k]
-    vis = vis.take(inside_image(vis.pixel, frame.depth_color_m.shape, cfg.border_px))
-    T_camera_fragment = invert_rigid(frame.T_world_color) @ frag.T_world_fragment
-    return _line_of_sight(vis, frag.points, T_camera_fragment, frame, cfg)
-
-
-def _line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarray,
-                   frame: Frame, cfg: BuildPairsConfig) -> Visible:
-    if not (frame.registered and cfg.free_space_near_m > 0 and len(vis)):
-        return vis
-    # Only the labelled points, as float64 (not a float64 copy of the whole fragment).
-    pts = np.asarray(points[vis.index], np.float64)
-    seen = observed_free(transform_points(T_camera_fragment, pts),
-                         invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
-                         cfg.free_space_near_m, cfg.depth_tolerance_m)
-    return vis.take(seen)
-
-
-def _visible(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment: np.ndarray,
-             frame: Frame, border_px: float, cfg: BuildPairsConfig) -> Visible:
-    vis = visible_points(points, T_camera_fragment, frame.K_color, frame.depth_color_m,
-                         border_px, cfg.depth_tolerance_m)
-    if normals is None or not len(vis):
-        return vis
-    R = T_camera_fragment[:3, :3]
-    cos = facing(transform_points(T_camera_fragment, points[vis.index]),
-                 np.asarray(normals[vis.index], np.float64) @ R.T)
-    return vis.take(cos >= cfg.min_view_cos)
-
-
 def point_colors(seen: list[Visible], frames: list[Frame], n_points: int) -> np.ndarray:
     """Mean colour of each point over the frames whose colour camera sees it (0 if none),
-    from each frame's visibility of the points (:func:`_visible` with no border)."""
+    from each frame's visibility of the points (:func:`p2data.labels.visible_in` with no
+    border)."""
     sums = np.zeros((n_points, 3))
     counts = np.zeros(n_points)
     for fr, vis in zip(frames, seen, strict=True):
@@ -206,8 +145,9 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
                                                        normals)], axis=1)
     points = points.astype(np.float32)
     p64 = points.astype(np.float64)
-    seen = [_visible(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0, cfg)
-            for f in frames]
+    rules = LabelRules.from_config(cfg)
+    seen = [visible_in(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0,
+                       rules) for f in frames]
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
                     T_world_fragment, points, point_colors(seen, frames, len(points)),
                     tuple(f.frame_index for f in frames), normals, tuple(seen))
@@ -319,7 +259,8 @@ def _cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float
     step = max(1, len(frag.points) // 512)
     sub = frag.points[::step].astype(np.float64)
     normals = None if frag.normals is None else frag.normals[::step]
-    return len(label_pair(sub, frag.T_world_fragment, frame, cfg, normals)) / max(1, len(sub))
+    return len(label_pair(sub, frag.T_world_fragment, frame, LabelRules.from_config(cfg),
+                          normals)) / max(1, len(sub))
 
 
 @dataclass
@@ -388,7 +329,8 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
             out.pair_drops["fragment_dropped"] += len(frames)
         else:
             for k, fr in enumerate(frames):
-                out.add(fr, frag, label_own(frag, k, fr, cfg), cfg)
+                out.add(fr, frag, label_own(frag.seen[k], frag.points, frag.T_world_fragment,
+                                            fr, LabelRules.from_config(cfg)), cfg)
             frag.seen = None
     else:
         for fr in frames:
@@ -407,7 +349,8 @@ def _cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
             continue  # never with a fragment that contains the frame
         if _cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
             continue
-        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, cfg,
+        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
+                         LabelRules.from_config(cfg),
                          frag.normals)
         overlap = len(vis) / len(frag.points)
         if overlap < cfg.min_overlap:

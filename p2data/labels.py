@@ -1,4 +1,22 @@
-"""Which points of a cloud a camera sees, and where: the pixel-to-point labels."""
+"""The labelling rules: which points of a fragment a colour image sees, and where.
+
+docs/format.md ("How correspondences are labelled") states them; each function here names
+the rule it implements:
+
+1. in front of the camera and at least ``border_px`` inside the image
+   (:func:`inside_image`, :func:`visible_points`);
+2. the registered depth at the nearest pixel is valid and within ``depth_tolerance_m`` of
+   the point's z (:func:`visible_points`);
+3. no occluder: none of the 2x2 pixels around the projection holds a valid depth more than
+   ``depth_tolerance_m`` nearer (:func:`visible_points`);
+4. seen through free space by the depth camera, where depth was registered from another
+   camera (:func:`observed_free`, :func:`line_of_sight`);
+5. fragments with normals (TSDF): facing the camera at ``min_view_cos`` or more
+   (:func:`facing`, :func:`visible_in`).
+
+Pure functions of arrays and cameras (a :class:`~p2data.datasets.base.Frame` holds a
+frame's images and cameras): no files, no pool, no logging. The build stage composes them.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from p2data.datasets.base import Frame
 from p2data.geometry.camera import project_points
-from p2data.geometry.transforms import transform_points
+from p2data.geometry.transforms import invert_rigid, transform_points
 
 
 @dataclass(frozen=True)
@@ -35,28 +54,27 @@ class Visible:
                        self.depth_residual[keep])
 
 
-def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
-    """Cosine between each point's normal and its direction to the camera centre.
+@dataclass(frozen=True)
+class LabelRules:
+    """The rules' parameters (fields of :class:`p2data.config.BuildPairsConfig`, same names
+    and meanings)."""
 
-    Args:
-        points_camera: (N, 3) in the camera frame.
-        normals_camera: (N, 3), or (N, S, 3) for S estimates of each point's normal, in the
-            camera frame (of unit length, pointing into free space).
+    border_px: float
+    depth_tolerance_m: float
+    min_view_cos: float
+    free_space_near_m: float
 
-    Returns:
-        (N,) cosines: 1 seen head-on, 0 at grazing incidence, < 0 a back face; with several
-        estimates, the smallest (a point faces the camera only when every estimate does).
-    """
-    dist = np.maximum(np.linalg.norm(points_camera, axis=1), 1e-12)
-    n = np.asarray(normals_camera)
-    if n.ndim == 2:
-        return -(n * points_camera).sum(axis=1) / dist
-    return (-(n * points_camera[:, None, :]).sum(axis=2) / dist[:, None]).min(axis=1)
+    @classmethod
+    def from_config(cls, cfg) -> LabelRules:
+        """The rules of a build config."""
+        return cls(cfg.border_px, cfg.depth_tolerance_m, cfg.min_view_cos,
+                   cfg.free_space_near_m)
 
 
 def inside_image(uv: np.ndarray, shape_hw: tuple[int, int], border_px: float) -> np.ndarray:
     """(N,) whether sub-pixel positions (N, 2) lie at least ``border_px`` inside an image of
-    ``shape_hw`` (pixel centres at integers: the image spans 0 .. W - 1)."""
+    ``shape_hw`` (pixel centres at integers: the image spans 0 .. W - 1): rule 1's image
+    test."""
     h, w = shape_hw
     return ((uv[:, 0] >= border_px) & (uv[:, 0] <= w - 1 - border_px)
             & (uv[:, 1] >= border_px) & (uv[:, 1] <= h - 1 - border_px))
@@ -70,7 +88,9 @@ def visible_points(
     border_px: float,
     depth_tolerance_m: float,
 ) -> Visible:
-    """Points of a cloud that a camera with a depth map sees, with their pixels.
+    """Points of a cloud that a camera with a depth map sees, with their pixels: rules 1
+    (in front, inside the image by ``border_px``), 2 (the depth at the nearest pixel agrees
+    within ``depth_tolerance_m``) and 3 (no occluder in the 2x2 pixels around).
 
     A point is visible when it is in front of the camera, projects inside the image at
     least ``border_px`` from its edge, the depth at its nearest pixel is valid and agrees
@@ -121,7 +141,8 @@ def visible_points(
 
 def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: np.ndarray,
                   depth_m: np.ndarray, near_m: float, tolerance_m: float) -> np.ndarray:
-    """Whether the depth camera saw the colour camera's line of sight to each point as free.
+    """Whether the depth camera saw the colour camera's line of sight to each point as free:
+    rule 4.
 
     Registering depth into the colour camera cannot show a surface the depth camera did
     not measure: a near object whose depth is missing (grazing incidence, dark material,
@@ -186,3 +207,83 @@ def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: 
         k += 1
         active = active[seen & (k < count)]
     return ok
+
+
+def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
+    """Cosine between each point's normal and its direction to the camera centre (rule 5
+    keeps points at ``min_view_cos`` or more).
+
+    Args:
+        points_camera: (N, 3) in the camera frame.
+        normals_camera: (N, 3), or (N, S, 3) for S estimates of each point's normal, in the
+            camera frame (of unit length, pointing into free space).
+
+    Returns:
+        (N,) cosines: 1 seen head-on, 0 at grazing incidence, < 0 a back face; with several
+        estimates, the smallest (a point faces the camera only when every estimate does).
+    """
+    dist = np.maximum(np.linalg.norm(points_camera, axis=1), 1e-12)
+    n = np.asarray(normals_camera)
+    if n.ndim == 2:
+        return -(n * points_camera).sum(axis=1) / dist
+    return (-(n * points_camera[:, None, :]).sum(axis=2) / dist[:, None]).min(axis=1)
+
+
+def visible_in(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment: np.ndarray,
+               frame: Frame, border_px: float, rules: LabelRules) -> Visible:
+    """Rules 1-3 in the frame's colour camera (its registered depth), and rule 5 where the
+    points have normals."""
+    vis = visible_points(points, T_camera_fragment, frame.K_color, frame.depth_color_m,
+                         border_px, rules.depth_tolerance_m)
+    if normals is None or not len(vis):
+        return vis
+    R = T_camera_fragment[:3, :3]
+    cos = facing(transform_points(T_camera_fragment, points[vis.index]),
+                 np.asarray(normals[vis.index], np.float64) @ R.T)
+    return vis.take(cos >= rules.min_view_cos)
+
+
+def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame: Frame,
+               rules: LabelRules, normals_fragment: np.ndarray | None = None) -> Visible:
+    """Correspondences between a fragment and a frame's colour image.
+
+    Fragment points are moved into the colour camera (``frame.T_world_color``) and kept
+    when visible: in front, inside the image by ``border_px``, and agreeing with the
+    colour-registered depth within ``depth_tolerance_m`` with no nearer surface around
+    their projection (rules 1-3, :func:`visible_points`). With
+    ``normals_fragment`` (TSDF fragments) a point must also face the camera at a cosine of
+    at least ``min_view_cos`` (rule 5): back faces of thin objects pass the depth test within its
+    tolerance, and at grazing incidence a few millimetres off the surface move the pixel far.
+    Where depth was registered from another camera, the depth camera must also have seen
+    the colour camera's line of sight to the point as free from ``free_space_near_m`` on
+    (rule 4, :func:`observed_free`): registered depth cannot show an
+    object whose depth is missing, and the background behind it would pass.
+    """
+    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
+    vis = visible_in(points_fragment, normals_fragment, T_camera_fragment, frame,
+                   rules.border_px, rules)
+    return line_of_sight(vis, points_fragment, T_camera_fragment, frame, rules)
+
+
+def label_own(seen: Visible, points_fragment: np.ndarray, T_world_fragment: np.ndarray,
+              frame: Frame, rules: LabelRules) -> Visible:
+    """:func:`label_pair` for a frame fused into the fragment, from the visibility its
+    colouring computed already (``seen``: :func:`visible_in` with no border): the same
+    labels, without moving and projecting every fragment point again."""
+    vis = seen.take(inside_image(seen.pixel, frame.depth_color_m.shape, rules.border_px))
+    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
+    return line_of_sight(vis, points_fragment, T_camera_fragment, frame, rules)
+
+
+def line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarray,
+                  frame: Frame, rules: LabelRules) -> Visible:
+    """Rule 4 on visible points: those whose line of sight the depth camera saw free (where
+    depth was registered from another camera and ``free_space_near_m`` > 0)."""
+    if not (frame.registered and rules.free_space_near_m > 0 and len(vis)):
+        return vis
+    # Only the labelled points, as float64 (not a float64 copy of the whole fragment).
+    pts = np.asarray(points[vis.index], np.float64)
+    seen = observed_free(transform_points(T_camera_fragment, pts),
+                         invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
+                         rules.free_space_near_m, rules.depth_tolerance_m)
+    return vis.take(seen)
