@@ -23,6 +23,8 @@ import cv2
 import h5py
 import numpy as np
 
+from p2data import build_manifest
+
 FORMAT = "p2data.shard"
 #: The version written. Readers read every version in READS: a major version changes how
 #: data is stored; minor versions only add fields (fields newer than a file read as their
@@ -615,9 +617,7 @@ def resolve_shards(paths: list[str | Path]) -> list[Path]:
         if path.is_dir():
             found = sorted(path.rglob("*.h5"))
         elif path.name.endswith(".json") and path.is_file():
-            m = json.loads(path.read_text())
-            found = [path.parent / s["path"] for sc in m.get("scenes", {}).values()
-                     for s in sc.get("shards", [])]
+            found = build_manifest.shard_paths(path)
         elif path.is_file():
             found = [path]
         else:
@@ -643,7 +643,7 @@ def _diagnose(path: Path, err: OSError) -> str:
             doc = json.loads(path.read_text("utf-8"))
         except (ValueError, UnicodeDecodeError):
             doc = None
-        if isinstance(doc, dict) and doc.get("format") == "p2data.manifest":
+        if isinstance(doc, dict) and doc.get("format") == build_manifest.FORMAT:
             return (f"{path}: is a build manifest, not a shard: pass the shards it lists "
                     f"(<out>/<scene>/*.h5); p2net-train and p2net-eval --shards also take "
                     f"the manifest itself")

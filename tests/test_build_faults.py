@@ -90,7 +90,7 @@ def test_disk_full_mid_build_keeps_complete_shards_and_resumes(synth_root, tmp_p
 
 
 def test_progress_is_logged_per_shard(synth_root, tmp_path, caplog):
-    caplog.set_level("INFO", logger="p2data.stages.build_pairs")
+    caplog.set_level("INFO", logger="p2data.stages")
     bp.build_pairs(_cfg(synth_root, tmp_path / "out"))
     lines = [r.getMessage() for r in caplog.records if r.getMessage().endswith("/4)")]
     assert len(lines) == 4 and lines[-1].endswith("(4/4)")

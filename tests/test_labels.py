@@ -150,15 +150,15 @@ def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, p
     # must be exactly those label_pair computes from scratch.
     import hashlib
 
-    import p2data.stages.build_pairs as bp
+    from p2data.stages.build import chunks, plan
 
     c = BuildPairsConfig.from_preset(preset, root=synth_root, scene="synth",
                                      out_dir=synth_root / "unused", split="all",
                                      frames_per_fragment=4, frames_per_shard=8)
-    scene = bp._scene(c)
+    scene = plan.build_scene(c)
     idx = scene.frame_indices("seq-01")[:4]
-    frames = bp._read_chunk(scene, "seq-01", idx, c, bp._new_dropped(), hashlib.sha256())
-    frag = bp.fuse_fragment(frames, c)
+    frames = chunks.read_chunk(scene, "seq-01", idx, c, chunks.new_dropped(), hashlib.sha256())
+    frag = chunks.fuse_fragment(frames, c)
     rules = LabelRules.from_config(c)
     for k, fr in enumerate(frames):
         own = label_own(frag.seen[k], frag.points, frag.T_world_fragment, fr, rules)

@@ -66,3 +66,19 @@ def test_other_format_version_and_folders(synth_pairs, tmp_path):
         schema.open_shard(tmp_path)
     with pytest.raises(FileNotFoundError, match="no such shard"):
         schema.open_shard(tmp_path / "missing.h5")
+
+
+def test_a_manifest_copied_away_from_its_shards_names_itself(synth_pairs, tmp_path):
+    from p2data.schema import resolve_shards
+
+    away = tmp_path / "s" / "manifest.json"
+    away.parent.mkdir()
+    away.write_text((synth_pairs / "manifest.json").read_text())
+    with pytest.raises(FileNotFoundError) as e:
+        resolve_shards([away])
+    msg = str(e.value)
+    assert str(away) in msg and "synth/seq-01.h5" in msg and str(away.parent) in msg
+    assert "keep manifest.json beside" in msg
+    (tmp_path / "not.json").write_text('{"format": "something"}')
+    with pytest.raises(ValueError, match="is not a build manifest"):
+        resolve_shards([tmp_path / "not.json"])

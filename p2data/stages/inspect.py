@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from p2data import schema
+from p2data import build_manifest, schema
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 
@@ -79,28 +78,10 @@ def format_summary(s: dict) -> str:
     ])
 
 
-def find_manifest_entry(path: Path) -> tuple[Path, dict] | None:
-    """The manifest entry of a shard, from manifest.json beside it or one folder up."""
-    path = Path(path).resolve()
-    for d in (path.parent, path.parent.parent):
-        m = d / "manifest.json"
-        if not m.exists():
-            continue
-        try:
-            manifest = json.loads(m.read_text())
-        except ValueError:
-            continue
-        for scene in manifest.get("scenes", {}).values():
-            for s in scene.get("shards", []):
-                if (d / s["path"]).resolve() == path:
-                    return m, s
-    return None
-
-
 def verify(path: Path) -> list[str]:
     """Every problem found: schema, dtypes, bounds, offsets, rigid poses, checksums."""
     problems = schema.validate(path, full=True)
-    entry = find_manifest_entry(path)
+    entry = build_manifest.find_entry(path)
     if entry is not None:
         manifest, s = entry
         sha = schema.file_sha256(path)
