@@ -97,9 +97,12 @@ class ShardPairDataset(Dataset):
         self.epoch = 0
         counts = []
         for p in self.paths:
-            with schema.open_shard(p) as f:  # closed again before any DataLoader forks
-                counts.append(int(f["pairs/frame"].shape[0]))
-                check_voxel_size(p, schema.read_attrs(f), self.pyramid.first_voxel_m)
+            r = schema.ShardReader(p)
+            try:  # closed again before any DataLoader forks
+                counts.append(len(r))
+                check_voxel_size(p, r.attrs, self.pyramid.first_voxel_m)
+            finally:
+                r.close()
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._readers: dict[int, schema.ShardReader] = {}
 

@@ -43,7 +43,7 @@ class EvalPairs(Dataset):
         for s, p in enumerate(self.paths):
             r = schema.ShardReader(p)
             try:
-                frag = np.asarray(r.file["pairs/fragment"][()]) if len(r) else []
+                frag = r.pair_fragments()
                 self.index += [(s, j, int(f)) for j, f in enumerate(frag)]
             finally:
                 r.close()

@@ -21,34 +21,34 @@ def _stats(x: np.ndarray) -> dict:
 
 def summarize(path: Path) -> dict:
     """Counts, attributes and per-pair statistics of a shard."""
-    with schema.open_shard(path) as f:
-        a = schema.read_attrs(f)
-        counts = np.diff(f["pairs/corr_offsets"][()])
-        overlap = f["pairs/overlap"][()]
-        residual = f["corr/depth_residual"][()]
-        cfg = a.get("config", {})
-        keys = ("preset", "fragments", "frames_per_fragment", "voxel_size_m", "pairs",
-                "across_sequences", "calibration", "depth_tolerance_m", "border_px",
-                "min_correspondences", "free_space_near_m")
-        return {
-            "path": str(path),
-            "scene": a.get("scene"), "sequence": a.get("sequence"), "split": a.get("split"),
-            "part": a.get("part"), "frame_range": a.get("frame_range"),
-            "dataset": a.get("dataset"),
-            "format": a.get("format"), "format_version": a.get("format_version"),
-            "format_minor": a.get("format_minor", 0),
-            "created_with": a.get("created_with"),
-            "config": {k: cfg.get(k) for k in keys},
-            "fragments": int(f["fragments/T_world_fragment"].shape[0]),
-            "points": int(f["fragments/points"].shape[0]),
-            "pairs": int(len(counts)),
-            "correspondences": int(f["corr/point"].shape[0]),
-            "correspondences_per_pair": _stats(counts),
-            "overlap": _stats(overlap),
-            "abs_depth_residual_m": _stats(np.abs(residual)),
-            "safe_radius_px": a.get("safe_radius_px"), "safe_radius_m": a.get("safe_radius_m"),
-            "dropped": a.get("dropped"),
-        }
+    r = schema.ShardReader(path)
+    try:
+        a, n = r.attrs, r.sizes()
+        t = r.pair_table()
+        counts, overlap, residual = t["correspondences"], t["overlap"], r.depth_residuals()
+    finally:
+        r.close()
+    cfg = a.get("config", {})
+    keys = ("preset", "fragments", "frames_per_fragment", "voxel_size_m", "pairs",
+            "across_sequences", "calibration", "depth_tolerance_m", "border_px",
+            "min_correspondences", "free_space_near_m")
+    return {
+        "path": str(path),
+        "scene": a.get("scene"), "sequence": a.get("sequence"), "split": a.get("split"),
+        "part": a.get("part"), "frame_range": a.get("frame_range"),
+        "dataset": a.get("dataset"),
+        "format": a.get("format"), "format_version": a.get("format_version"),
+        "format_minor": a.get("format_minor", 0),
+        "created_with": a.get("created_with"),
+        "config": {k: cfg.get(k) for k in keys},
+        "fragments": n["fragments"], "points": n["points"], "pairs": n["pairs"],
+        "correspondences": n["correspondences"],
+        "correspondences_per_pair": _stats(counts),
+        "overlap": _stats(overlap),
+        "abs_depth_residual_m": _stats(np.abs(residual)),
+        "safe_radius_px": a.get("safe_radius_px"), "safe_radius_m": a.get("safe_radius_m"),
+        "dropped": a.get("dropped"),
+    }
 
 
 def format_summary(s: dict) -> str:

@@ -1,0 +1,160 @@
+"""The shard layout: every dataset and root attribute with its dtype, shape, unit and the
+versions that hold it. The writer, the reader, the validator and a test of docs/format.md
+are driven by these tables; nothing else names an HDF5 key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+
+FORMAT = "p2data.shard"
+
+
+#: The version written. Readers read every version in READS: a major version changes how
+#: data is stored; minor versions only add fields (fields newer than a file read as their
+#: default).
+FORMAT_VERSION = 2
+
+
+FORMAT_MINOR = 0
+
+
+READS = (1, 2)
+
+
+@dataclass(frozen=True)
+class Field:
+    """One dataset of the shard.
+
+    Attributes:
+        name: HDF5 path.
+        dtype: numpy dtype (``str`` for variable-length UTF-8 strings).
+        shape: symbolic shape; first entry is the row count symbol.
+        unit: physical unit or meaning of the values.
+        doc: one line of description.
+        since: the (major, minor) version that added the field (older shards lack it).
+        until: the last major version that holds it (None: still written).
+    """
+
+    name: str
+    dtype: str
+    shape: tuple[str, ...]
+    unit: str
+    doc: str
+    since: tuple[int, int] = (1, 0)
+    until: int | None = None
+
+    def in_version(self, major: int, minor: int) -> bool:
+        return self.since <= (major, minor) and (self.until is None or major <= self.until)
+
+
+@dataclass(frozen=True)
+class Attr:
+    """One root attribute of the shard (``since``: the version that added it)."""
+
+    name: str
+    kind: str
+    doc: str
+    since: tuple[int, int] = (1, 0)
+
+
+# Row-count symbols: P points, F fragments, N pairs, M correspondences.
+FIELDS: tuple[Field, ...] = (
+    Field("fragments/points", "float32", ("P", "3"), "m",
+          "fragment points in the fragment frame (first fused depth camera), fragments "
+          "concatenated"),
+    Field("fragments/colors", "uint8", ("P", "3"), "RGB",
+          "mean colour of each point over the chunk frames that see it (0 if none)"),
+    Field("fragments/offsets", "int64", ("F+1",), "row",
+          "fragment f owns points[offsets[f]:offsets[f+1]]"),
+    Field("fragments/T_world_fragment", "float64", ("F", "4", "4"), "m",
+          "fragment-to-world pose (= T_world_depth of the first fused frame)"),
+    Field("fragments/source_frames", "int32", ("F", "2"), "frame index",
+          "first and last frame fused, inclusive"),
+    Field("fragments/sequence", "str", ("F",), "name",
+          "sequence the fragment was fused from (differs from the shard's in cross-sequence "
+          "pairs)"),
+    Field("pairs/frame", "int32", ("N",), "frame index",
+          "frame of the shard's sequence the image comes from"),
+    Field("pairs/fragment", "int32", ("N",), "row", "row in fragments/ of the paired fragment"),
+    Field("pairs/K", "float64", ("N", "3", "3"), "px", "colour camera intrinsics"),
+    Field("pairs/T_world_camera", "float64", ("N", "4", "4"), "m",
+          "colour camera-to-world pose"),
+    Field("pairs/image", "uint8", ("N", "H", "W", "3"), "RGB", "colour image, lossless "
+          "(version 1 only)", until=1),
+    Field("pairs/depth", "float32", ("N", "H", "W"), "m",
+          "depth registered into the colour camera (z-depth), 0 = invalid (version 1 only)",
+          until=1),
+    Field("pairs/image_bytes", "uint8", ("B",), "bytes",
+          "the colour images' encoded files, concatenated: the source's own PNG/JPEG bytes "
+          "when it stores the image as it is, else lossless PNG (since 2.0)", since=(2, 0)),
+    Field("pairs/image_offsets", "int64", ("N+1",), "byte",
+          "pair n's image is image_bytes[image_offsets[n]:image_offsets[n+1]] (since 2.0)",
+          since=(2, 0)),
+    Field("pairs/depth_units", "uint16", ("N", "H", "W"), "1/depth_units_per_m m",
+          "depth registered into the colour camera (z-depth) in the source's depth units "
+          "(attribute depth_units_per_m), 0 = invalid (since 2.0)", since=(2, 0)),
+    Field("pairs/overlap", "float32", ("N",), "fraction",
+          "labelled points / fragment points"),
+    Field("pairs/image_name", "str", ("N",), "path",
+          "the colour image's file inside the scene, e.g. seq-01/frame-000123.color.png or "
+          "rgb/1305031102.175304.png", since=(1, 1)),
+    Field("pairs/timestamp", "float64", ("N",), "s",
+          "capture time of the colour image (NaN: the source has no timestamps)",
+          since=(1, 1)),
+    Field("pairs/corr_offsets", "int64", ("N+1",), "row",
+          "pair n owns corr rows corr_offsets[n]:corr_offsets[n+1]"),
+    Field("corr/pixel", "float32", ("M", "2"), "px", "sub-pixel (u, v) of the point in the image"),
+    Field("corr/point", "int32", ("M",), "row",
+          "index of the point within its pair's fragment (local, 0-based)"),
+    Field("corr/depth_residual", "float32", ("M",), "m",
+          "point z in the colour camera minus registered depth at its pixel"),
+)
+
+
+ATTRS: tuple[Attr, ...] = (
+    Attr("format", "str", f'always "{FORMAT}"'),
+    Attr("format_version", "int", f"layout version, {FORMAT_VERSION} here"),
+    Attr("format_minor", "int", f"minor version, {FORMAT_MINOR} here (absent: 0); minor "
+         "versions only add fields", since=(1, 1)),
+    Attr("depth_units_per_m", "float", "pairs/depth_units / this = metres: 1000 (millimetres) "
+         "for 7-Scenes, 12-Scenes and ScanNet, 5000 for TUM RGB-D (since 2.0)", since=(2, 0)),
+    Attr("dataset", "str", 'source dataset, e.g. "7scenes"'),
+    Attr("scene", "str", "scene name"),
+    Attr("sequence", "str", "sequence of the images, e.g. seq-01"),
+    Attr("split", "str", "train or test"),
+    Attr("part", "int", "index of this shard within its sequence (0-based)"),
+    Attr("frame_range", "int[2]", "first and last+1 frame index covered by this shard"),
+    Attr("config", "json", "the resolved build config that made the shard"),
+    Attr("seed", "int", "seed of the build"),
+    Attr("created_with", "str", 'package and version, e.g. "p2data 0.1.0"'),
+    Attr("safe_radius_px", "float", "R_I of the P2-Net loss, pixels"),
+    Attr("safe_radius_m", "float", "R_P of the P2-Net loss, metres"),
+    Attr("calibration", "json", "intrinsics and depth-to-colour extrinsics used"),
+    Attr("dropped", "json", "items left out while building this shard, with reasons"),
+    Attr("input_digest", "str", "sha256 over the input files read for this shard"),
+)
+
+
+FIELD_BY_NAME = {f.name: f for f in FIELDS}
+
+
+#: The fields a shard of the current version holds.
+WRITTEN = tuple(f for f in FIELDS if f.in_version(FORMAT_VERSION, FORMAT_MINOR))
+
+
+_JSON_ATTRS = {a.name for a in ATTRS if a.kind == "json"}
+
+
+_STR = h5py.string_dtype("utf-8")
+
+
+def _dtype(f: Field):
+    return _STR if f.dtype == "str" else np.dtype(f.dtype)
+
+
+def _tail_shape(f: Field, image_hw: tuple[int, int]) -> tuple[int, ...]:
+    sizes = {"H": image_hw[0], "W": image_hw[1]}
+    return tuple(int(sizes.get(s, s)) for s in f.shape[1:])

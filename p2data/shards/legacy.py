@@ -1,0 +1,37 @@
+"""Earlier layout versions: writing a shard in the 1.x layout (raw images, float depth)
+for tools that read only 1.x (and as bench/build_pairs.py's 1.x baseline). Reading every
+version is :class:`p2data.shards.read.ShardReader`'s job."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from p2data.shards.read import ShardReader
+
+
+def write_version_1(src: str | Path, dst: str | Path) -> Path:
+    """Copy a shard into the 1.1 layout (raw uint8 images, float32 metre depth), for tools
+    that read only 1.x shards (and as the 1.x baseline of bench/build_pairs.py)."""
+    r = ShardReader(src)
+    if r.version == 1:
+        r.close()
+        shutil.copy(src, dst)
+        return Path(dst)
+    images = np.stack([r.image(i) for i in range(len(r))])
+    depths = np.stack([r.depth(i) for i in range(len(r))])
+    r.close()
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        for k in ("pairs/image_bytes", "pairs/image_offsets", "pairs/depth_units"):
+            del f[k]
+        del f.attrs["depth_units_per_m"]
+        for k, v in (("pairs/image", images), ("pairs/depth", depths)):
+            f.create_dataset(k, data=v, chunks=(1, *v.shape[1:]), compression="lzf",
+                             shuffle=True, fletcher32=True, track_times=False)
+        f.attrs["format_version"] = 1
+        f.attrs["format_minor"] = 1
+    return Path(dst)

@@ -1,0 +1,374 @@
+"""Reading shards through the one gateway: :func:`open_shard` (format and version checked,
+clear errors for what is not a shard), :class:`ShardReader`, and :func:`resolve_shards`,
+what every ``--shards`` option takes."""
+
+from __future__ import annotations
+
+import glob
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from p2data import build_manifest
+from p2data.shards.codecs import decode_image, depth_to_units, encode_png
+from p2data.shards.layout import _JSON_ATTRS, FORMAT, READS
+
+
+def read_attrs(f: h5py.File) -> dict:
+    """Root attributes with JSON ones decoded."""
+    out = {}
+    for k, v in f.attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        if k in _JSON_ATTRS and isinstance(v, str):
+            v = json.loads(v)
+        elif isinstance(v, np.generic):
+            v = v.item()
+        elif isinstance(v, np.ndarray):
+            v = v.tolist()
+        out[k] = v
+    return out
+
+
+class FormatVersionError(ValueError):
+    """The shard was written in a layout version this code does not read."""
+
+
+@dataclass(frozen=True)
+class PairData:
+    """One pair read from a shard (see :data:`FIELDS` for meanings and units)."""
+
+    frame: int
+    fragment: int
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image: np.ndarray
+    depth: np.ndarray
+    overlap: float
+    pixel: np.ndarray
+    point: np.ndarray
+    depth_residual: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    T_world_fragment: np.ndarray
+    image_name: str = ""
+    timestamp_s: float = float("nan")
+
+
+class ShardReader:
+    """Read a shard lazily: ``len(reader)`` pairs, ``reader[i]`` -> :class:`PairData`.
+
+    The file is opened on first access (so a reader made before a DataLoader forks opens
+    its own handle in each worker) and refused when its format or version differ.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._f: h5py.File | None = None
+        self._attrs: dict | None = None
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
+
+    @property
+    def file(self) -> h5py.File:
+        if self._f is None:
+            self._f = open_shard(self.path)
+        return self._f
+
+    @property
+    def attrs(self) -> dict:
+        """Root attributes, JSON decoded (read once per open file)."""
+        if self._attrs is None:
+            self._attrs = read_attrs(self.file)
+        return self._attrs
+
+    def __len__(self) -> int:
+        return int(self.file["pairs/frame"].shape[0])
+
+    def fragment_points(self, fragment: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (P, 3) float32 in the fragment frame, colours (P, 3) uint8)."""
+        off = self.file["fragments/offsets"]
+        a, b = int(off[fragment]), int(off[fragment + 1])
+        return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
+
+    def correspondences(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(pixel (M, 2) float32, point (M,) int32) of pair i, without reading its image."""
+        co = self.file["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        return self.file["corr/pixel"][a:b], self.file["corr/point"][a:b]
+
+    def __getitem__(self, i: int) -> PairData:
+        f = self.file
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"pair {i} out of range for {self.path} ({n} pairs)")
+        i %= n
+        co = f["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        frag = int(f["pairs/fragment"][i])
+        points, colors = self.fragment_points(frag)
+        return PairData(
+            frame=int(f["pairs/frame"][i]),
+            fragment=frag,
+            K=f["pairs/K"][i],
+            T_world_camera=f["pairs/T_world_camera"][i],
+            image=self.image(i),
+            depth=self.depth(i),
+            overlap=float(f["pairs/overlap"][i]),
+            pixel=f["corr/pixel"][a:b],
+            point=f["corr/point"][a:b],
+            depth_residual=f["corr/depth_residual"][a:b],
+            points=points,
+            colors=colors,
+            T_world_fragment=f["fragments/T_world_fragment"][frag],
+            image_name=self.image_name(i),
+            timestamp_s=float(f["pairs/timestamp"][i]) if "pairs/timestamp" in f else
+            float("nan"),
+        )
+
+    @property
+    def version(self) -> int:
+        return int(self.attrs["format_version"])
+
+    def image(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of pair i (decoded from its stored file in version 2)."""
+        f = self.file
+        if self.version == 1:
+            return f["pairs/image"][i]
+        off = f["pairs/image_offsets"]
+        return decode_image(f["pairs/image_bytes"][int(off[i]):int(off[i + 1])],
+                            f"{self.path} pair {i}")
+
+    def image_bytes(self, i: int) -> bytes:
+        """The stored encoded file of pair i's image (version 2; PNG of it in version 1)."""
+        f = self.file
+        if self.version == 1:
+            return encode_png(f["pairs/image"][i])
+        off = f["pairs/image_offsets"]
+        return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
+
+    def depth_units(self, i: int) -> tuple[np.ndarray, float]:
+        """(depth (H, W) uint16, units per metre) of pair i as stored: the source's units
+        in version 2 (0 = invalid); version 1's float metres rounded to millimetres."""
+        if self.version == 1:
+            return depth_to_units(self.file["pairs/depth"][i], 1000.0), 1000.0
+        return self.file["pairs/depth_units"][i], float(self.attrs["depth_units_per_m"])
+
+    def depth(self, i: int) -> np.ndarray:
+        """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
+        f = self.file
+        if self.version == 1:
+            return f["pairs/depth"][i]
+        units = np.float32(self.attrs["depth_units_per_m"])
+        return f["pairs/depth_units"][i].astype(np.float32) / units
+
+    def image_name(self, i: int) -> str:
+        """The colour image's name inside the scene ("" in shards older than minor 1)."""
+        if "pairs/image_name" not in self.file:
+            return ""
+        v = self.file["pairs/image_name"][i]
+        return v.decode() if isinstance(v, bytes) else str(v)
+
+    def sizes(self) -> dict[str, int]:
+        """Row counts without reading data: fragments, points, pairs, correspondences."""
+        f = self.file
+        return {"fragments": int(f["fragments/T_world_fragment"].shape[0]),
+                "points": int(f["fragments/points"].shape[0]),
+                "pairs": int(f["pairs/frame"].shape[0]),
+                "correspondences": int(f["corr/point"].shape[0])}
+
+    def pair_fragments(self) -> np.ndarray:
+        """(N,) int64 row in ``fragments/`` of every pair's fragment."""
+        return self.file["pairs/fragment"][()].astype(np.int64)
+
+    def depth_residuals(self) -> np.ndarray:
+        """(M,) float32 depth residual of every correspondence of the shard (m)."""
+        return self.file["corr/depth_residual"][()]
+
+    def pair_table(self) -> dict[str, np.ndarray]:
+        """Every pair's small fields at once, without images, depth or labels: ``frame``,
+        ``fragment`` (N,) int; ``K`` (N, 3, 3); ``T_world_camera`` (N, 4, 4); ``overlap``
+        (N,); ``correspondences`` (N,) int (labels per pair); ``image_name`` list of str;
+        ``image_hw`` (H, W) of every image of the shard."""
+        f = self.file
+        n = len(self)
+        names = [self.image_name(i) for i in range(n)] if "pairs/image_name" in f else \
+            [""] * n
+        hw = f["pairs/image"].shape[1:3] if self.version == 1 else \
+            f["pairs/depth_units"].shape[1:3]
+        return {"frame": f["pairs/frame"][()].astype(np.int64),
+                "fragment": f["pairs/fragment"][()].astype(np.int64),
+                "K": f["pairs/K"][()], "T_world_camera": f["pairs/T_world_camera"][()],
+                "overlap": f["pairs/overlap"][()],
+                "correspondences": np.diff(f["pairs/corr_offsets"][()]),
+                "image_name": names, "image_hw": (int(hw[0]), int(hw[1]))}
+
+    def fragment_table(self) -> dict[str, np.ndarray]:
+        """Every fragment's small fields: ``sequence`` list of str, ``source_frames``
+        (F, 2) int (first, last), ``points`` (F,) int (point counts), ``T_world_fragment``
+        (F, 4, 4)."""
+        f = self.file
+        seqs = [s.decode() if isinstance(s, bytes) else str(s)
+                for s in f["fragments/sequence"][()]]
+        return {"sequence": seqs,
+                "source_frames": f["fragments/source_frames"][()].astype(np.int64),
+                "points": np.diff(f["fragments/offsets"][()]),
+                "T_world_fragment": f["fragments/T_world_fragment"][()]}
+
+    def labels(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pixel (M, 2) float32 (u, v), point (M,) int32, depth_residual (M,) float32) of
+        pair i, without reading its image."""
+        co = self.file["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
+        f = self.file
+        return f["corr/pixel"][a:b], f["corr/point"][a:b], f["corr/depth_residual"][a:b]
+
+    def pair_camera(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(K (3, 3), T_world_camera (4, 4)) of pair i, without reading its image."""
+        return self.file["pairs/K"][i], self.file["pairs/T_world_camera"][i]
+
+    def pair_fragment(self, i: int) -> int:
+        """Index of pair i's fragment in this shard."""
+        return int(self.file["pairs/fragment"][i])
+
+    def image_ref(self, i: int) -> tuple[str, str, int]:
+        """(scene, sequence, frame index) of pair i's colour image."""
+        a = self.attrs
+        return str(a["scene"]), str(a["sequence"]), int(self.file["pairs/frame"][i])
+
+    def fragment_ref(self, fragment: int) -> tuple[str, str, int, int]:
+        """(scene, sequence, first frame, last frame) of a fragment of this shard."""
+        f = self.file
+        seq = f["fragments/sequence"][fragment]
+        first, last = (int(x) for x in f["fragments/source_frames"][fragment])
+        return (str(self.attrs["scene"]), seq.decode() if isinstance(seq, bytes) else str(seq),
+                first, last)
+
+    def fragment_pose(self, fragment: int) -> np.ndarray:
+        """T_world_fragment (4, 4) of a fragment."""
+        return self.file["fragments/T_world_fragment"][fragment]
+
+    def num_fragments(self) -> int:
+        return int(self.file["fragments/offsets"].shape[0]) - 1
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f, self._attrs = None, None
+
+
+class NotAShard(FormatVersionError):
+    """A path given as a shard is something else (a manifest, not HDF5, truncated...)."""
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+REBUILD = ("rebuild it with `p2data build-pairs ... --overwrite` (or re-run the same build: "
+           "it rebuilds shards that do not validate and keeps the others)")
+
+
+def open_shard(path: str | Path) -> h5py.File:
+    """Open a shard for reading: the one place that does (reader, validator, inspect,
+    the p2net Dataset).
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        NotAShard: a folder, a build manifest, a file that is not HDF5, or a truncated one
+            (the message names the file, says what it is and what to do).
+        FormatVersionError: a shard of a version this p2data does not read.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such shard")
+    if path.is_dir():
+        raise NotAShard(f"{path}: is a folder, not a shard: pass its shards ({path}/*.h5)")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise NotAShard(_diagnose(path, e)) from None
+    try:
+        check_format(f, path)
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def resolve_shards(paths: list[str | Path]) -> list[Path]:
+    """Shard files from files, folders (searched recursively), globs or a manifest.json:
+    what every ``--shards`` option takes (training, evaluation, export).
+
+    Raises:
+        FileNotFoundError: a path matches nothing (the message names it).
+    """
+    out: list[Path] = []
+    for p in map(str, paths):
+        path = Path(p)
+        if path.is_dir():
+            found = sorted(path.rglob("*.h5"))
+        elif path.name.endswith(".json") and path.is_file():
+            found = build_manifest.shard_paths(path)
+        elif path.is_file():
+            found = [path]
+        else:
+            found = sorted(Path(x) for x in glob.glob(p, recursive=True))
+        if not found:
+            raise FileNotFoundError(f"{p}: no shards there (give .h5 files, folders, globs or "
+                                    "a build manifest.json; make shards with p2data build-pairs)")
+        out += found
+    seen, unique = set(), []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            unique.append(p)
+    return unique
+
+
+def _diagnose(path: Path, err: OSError) -> str:
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    text = head.lstrip()
+    if text[:1] in (b"{", b"["):
+        try:
+            doc = json.loads(path.read_text("utf-8"))
+        except (ValueError, UnicodeDecodeError):
+            doc = None
+        if isinstance(doc, dict) and doc.get("format") == build_manifest.FORMAT:
+            return (f"{path}: is a build manifest, not a shard: pass the shards it lists "
+                    f"(<out>/<scene>/*.h5); p2net-train and p2net-eval --shards also take "
+                    f"the manifest itself")
+        return f"{path}: is a JSON file, not a shard: pass a .h5 shard of p2data build-pairs"
+    if not head.startswith(_HDF5_SIGNATURE):
+        kind = "a text file" if head and all(32 <= c < 127 or c in (9, 10, 13) for c in head) \
+            else "empty" if not head else "not an HDF5 file"
+        return (f"{path}: is {kind}, not a shard (HDF5 files start with {_HDF5_SIGNATURE!r}, "
+                f"this one with {head[:8]!r}): pass a .h5 shard written by p2data build-pairs")
+    m = re.search(r"eof = (\d+).*stored_eof = (\d+)", str(err))
+    if m:
+        return (f"{path}: is truncated ({int(m.group(1)):,} of {int(m.group(2)):,} bytes): the "
+                f"build or the copy was interrupted; {REBUILD}")
+    return f"{path}: cannot be read as HDF5 ({err}); {REBUILD}"
+
+
+def check_format(f: h5py.File, path: str | Path) -> None:
+    """Raise FormatVersionError unless ``f`` is a shard of this layout version."""
+    fmt = f.attrs.get("format")
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    if fmt != FORMAT:
+        raise FormatVersionError(f"{path}: not a p2data shard (format attribute is {fmt!r})")
+    version = int(f.attrs.get("format_version", -1))
+    if version not in READS:
+        raise FormatVersionError(
+            f"{path}: shard format_version {version}, this p2data reads versions "
+            f"{', '.join(map(str, READS))}; rebuild the shard with `p2data build-pairs "
+            "--overwrite` or use the p2data release that wrote it"
+        )

@@ -1,0 +1,174 @@
+"""Checking a shard against the layout: attributes, presence, dtypes and shapes of every
+field, consistent row counts, offsets, index bounds, rigid poses, and (in full) every byte
+through HDF5's checksums."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from p2data.shards.codecs import decode_image
+from p2data.shards.layout import ATTRS, FIELDS, _dtype
+from p2data.shards.read import FormatVersionError, open_shard, read_attrs
+
+
+def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
+    R = T[:, :3, :3]
+    dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).reshape(len(T), -1).max(axis=1)
+    bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
+    return np.isfinite(T).reshape(len(T), -1).all(1) & (dev < tol) & (bottom < tol) & (
+        np.linalg.det(R) > 0)
+
+
+def validate(path: str | Path, full: bool = True) -> list[str]:
+    """Check a shard against this schema; returns the problems found (empty = valid).
+
+    Checks attributes, presence, dtypes and shapes of every field, consistent row counts,
+    monotone offsets, index bounds and rigid poses. With ``full`` every dataset is read
+    completely, so HDF5's fletcher32 checksums catch flipped bytes in stored data.
+    """
+    problems: list[str] = []
+    try:
+        f = open_shard(path)
+    except (FormatVersionError, FileNotFoundError) as e:
+        return [str(e)]
+    with f:
+        version = (int(f.attrs["format_version"]), int(f.attrs.get("format_minor", 0)))
+        for a in ATTRS:
+            if a.since <= version and a.name not in f.attrs:
+                problems.append(f"missing root attribute {a.name!r}")
+        try:
+            attrs = read_attrs(f)
+        except (ValueError, UnicodeDecodeError) as e:
+            problems.append(f"attributes cannot be decoded: {e}")
+            attrs = {}
+        sizes: dict[str, int] = {}
+        arrays: dict[str, np.ndarray] = {}
+        for fld in FIELDS:
+            if not fld.in_version(*version):
+                continue  # not a field of this shard's version
+            if fld.name not in f:
+                problems.append(f"missing dataset {fld.name}")
+                continue
+            ds = f[fld.name]
+            want = _dtype(fld)
+            if fld.dtype == "str":
+                if h5py.check_string_dtype(ds.dtype) is None:
+                    problems.append(f"{fld.name}: dtype {ds.dtype}, expected utf-8 string")
+            elif ds.dtype != want:
+                problems.append(f"{fld.name}: dtype {ds.dtype}, expected {want}")
+            sym = fld.shape[0]
+            n = ds.shape[0] - (1 if sym.endswith("+1") else 0)
+            base = sym.removesuffix("+1")
+            if base in sizes and sizes[base] != n:
+                problems.append(f"{fld.name}: {ds.shape[0]} rows, inconsistent with {base} = "
+                                f"{sizes[base]}")
+            sizes.setdefault(base, n)
+            tail = ds.shape[1:]
+            if len(tail) != len(fld.shape) - 1 or any(
+                    s.isdigit() and int(s) != t for s, t in zip(fld.shape[1:], tail, strict=False)):
+                problems.append(f"{fld.name}: shape {ds.shape}, expected "
+                                f"({', '.join(fld.shape)})")
+                continue
+            if full or fld.name not in ("pairs/image", "pairs/depth", "pairs/depth_units",
+                                        "pairs/image_bytes"):
+                try:
+                    arrays[fld.name] = ds[()]
+                except OSError as e:
+                    problems.append(f"{fld.name}: stored data is corrupt ({e})")
+            elif len(ds):
+                try:
+                    ds[0]
+                except OSError as e:
+                    problems.append(f"{fld.name}: stored data is corrupt ({e})")
+        if problems:
+            return problems
+        if version[0] == 1:
+            hw = f["pairs/image"].shape[1:3]
+            if hw != f["pairs/depth"].shape[1:3]:
+                problems.append("pairs/image and pairs/depth differ in image size")
+        else:
+            hw = f["pairs/depth_units"].shape[1:3]
+            problems += _check_images(f, arrays, sizes, hw, full)
+            u = attrs.get("depth_units_per_m")
+            if not isinstance(u, float | int) or u <= 0:
+                problems.append(f"depth_units_per_m must be a positive number, got {u!r}")
+        problems += _check_indices(arrays, sizes, hw)
+        sr = attrs.get("safe_radius_px")
+        if not isinstance(sr, float | int) or sr <= 0:
+            problems.append(f"safe_radius_px must be a positive number, got {sr!r}")
+        sm = attrs.get("safe_radius_m")
+        if not isinstance(sm, float | int) or sm <= 0:
+            problems.append(f"safe_radius_m must be a positive number, got {sm!r}")
+    return problems
+
+
+def _check_images(f: h5py.File, a: dict[str, np.ndarray], sizes: dict[str, int],
+                  hw: tuple[int, int], full: bool) -> list[str]:
+    """Version 2: image offsets cover the bytes; with ``full`` every image decodes to the
+    depth's size (the first one otherwise)."""
+    off = a["pairs/image_offsets"]
+    if len(off) == 0 or off[0] != 0 or off[-1] != sizes["B"] or np.any(np.diff(off) <= 0):
+        return [f"pairs/image_offsets must rise strictly from 0 to {sizes['B']}"]
+    data = a.get("pairs/image_bytes")
+    for n in range(len(off) - 1 if full else min(1, len(off) - 1)):
+        blob = data[off[n]:off[n + 1]] if data is not None else \
+            f["pairs/image_bytes"][int(off[n]):int(off[n + 1])]
+        try:
+            shape = decode_image(blob, f"pair {n}").shape
+        except ValueError as e:
+            return [f"pairs/image_bytes: {e}"]
+        if shape[:2] != tuple(hw):
+            return [f"pairs/image_bytes: pair {n}'s image is {shape[1]}x{shape[0]}, its depth "
+                    f"{hw[1]}x{hw[0]}"]
+    return []
+
+
+def _check_indices(a: dict[str, np.ndarray], sizes: dict[str, int],
+                   image_hw: tuple[int, int]) -> list[str]:
+    problems = []
+    for name, total in (("fragments/offsets", sizes["P"]), ("pairs/corr_offsets", sizes["M"])):
+        off = a[name]
+        if len(off) == 0 or off[0] != 0 or off[-1] != total or np.any(np.diff(off) < 0):
+            problems.append(f"{name} must rise monotonically from 0 to {total}")
+    if problems:
+        return problems
+    frag = a["pairs/fragment"]
+    if len(frag) and (frag.min() < 0 or frag.max() >= sizes["F"]):
+        problems.append(f"pairs/fragment outside [0, {sizes['F']})")
+        return problems
+    sf = a["fragments/source_frames"]
+    if len(sf) and np.any(sf[:, 1] < sf[:, 0]):
+        problems.append("fragments/source_frames: last frame before first")
+    for name in ("fragments/T_world_fragment", "pairs/T_world_camera"):
+        bad = np.nonzero(~_rigid_ok(a[name]))[0]
+        if len(bad):
+            problems.append(f"{name}: rows {bad[:10].tolist()} are not rigid transforms")
+    K = a["pairs/K"]
+    if len(K) and not (np.all(K[:, 0, 0] > 0) and np.all(K[:, 1, 1] > 0)):
+        problems.append("pairs/K: non-positive focal length")
+    # Correspondences: local point index within the pair's fragment, pixel inside the image.
+    co = a["pairs/corr_offsets"]
+    counts = np.diff(co)
+    n_pts = np.diff(a["fragments/offsets"])[frag] if len(frag) else np.zeros(0, np.int64)
+    limit = np.repeat(n_pts, counts)
+    pt = a["corr/point"]
+    if len(pt) and (pt.min() < 0 or np.any(pt >= limit)):
+        problems.append("corr/point: index outside its pair's fragment")
+    pair_of = np.repeat(np.arange(len(counts)), counts)
+    if len(pt):
+        key = pair_of.astype(np.int64) * (int(limit.max()) + 1) + pt
+        if len(np.unique(key)) != len(key):
+            problems.append("corr/point: a point appears twice in one pair")
+    px = a["corr/pixel"]
+    if len(px):
+        h, w = image_hw
+        if not np.all(np.isfinite(px)) or px.min() < -0.5 or np.any(px[:, 0] >= w - 0.5) or \
+                np.any(px[:, 1] >= h - 0.5):
+            problems.append("corr/pixel: outside the image")
+    ov = a["pairs/overlap"]
+    if len(ov) and (np.any(ov < 0) or np.any(ov > 1)):
+        problems.append("pairs/overlap outside [0, 1]")
+    return problems

@@ -1,0 +1,171 @@
+"""Writing a shard: :class:`ShardWriter` appends fragments and pairs, chunked, compressed
+and checksummed as :mod:`p2data.shards.layout` says."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from p2data.shards.codecs import depth_to_units, encode_png
+from p2data.shards.layout import (
+    _JSON_ATTRS,
+    FORMAT,
+    FORMAT_MINOR,
+    FORMAT_VERSION,
+    WRITTEN,
+    _dtype,
+    _tail_shape,
+)
+
+
+class ShardWriter:
+    """Append fragments and pairs to a new shard, then ``close()``.
+
+    Datasets are chunked, compressed (lzf + shuffle) and checksummed (fletcher32), so a
+    flipped byte in stored data is reported on read. Nothing is held in memory beyond the
+    current item: peak memory does not grow with the shard.
+
+    Args:
+        path: file to create (the caller renames it into place when complete).
+        attrs: root attributes (see :data:`ATTRS`); ``format`` and ``format_version`` are set
+            here.
+        image_hw: (H, W) of the images.
+    """
+
+    def __init__(self, path: Path, attrs: dict, image_hw: tuple[int, int]) -> None:
+        self.path = Path(path)
+        self.image_hw = image_hw
+        self.depth_units_per_m = float(attrs.get("depth_units_per_m", 1000.0))
+        if not self.depth_units_per_m > 0:
+            raise ValueError(f"depth_units_per_m must be > 0, got {self.depth_units_per_m}")
+        self.f = h5py.File(self.path, "w", track_order=True)
+        self.f.attrs["format"] = FORMAT
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["format_minor"] = FORMAT_MINOR
+        for k, v in {**attrs, "depth_units_per_m": self.depth_units_per_m}.items():
+            self.set_attr(k, v)
+        for fld in WRITTEN:
+            tail = _tail_shape(fld, image_hw)
+            rows = 1 if fld.shape[0].endswith("+1") else 0
+            if fld.name == "pairs/depth_units":
+                chunks = (1, *tail)
+            else:
+                chunks = (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
+            # Variable-length strings cannot be filtered; encoded images are compressed
+            # already (checksummed only); everything else is compressed and checksummed.
+            # lzf (built into h5py) compresses depth twice as fast as gzip -1 at 25 % more
+            # bytes: writing is a large part of a build's cost.
+            filters = {} if fld.dtype == "str" else {"fletcher32": True} \
+                if fld.name == "pairs/image_bytes" else {
+                    "compression": "lzf", "shuffle": True, "fletcher32": True}
+            self.f.create_dataset(
+                fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
+                chunks=chunks, track_times=False, **filters,
+            )
+        self.n_fragments = 0
+        self.n_points = 0
+        self.n_pairs = 0
+        self.n_corr = 0
+        self.n_image_bytes = 0
+        self._buffers: dict[str, list[np.ndarray]] = {f.name: [] for f in WRITTEN}
+        self._buffered: dict[str, int] = {f.name: 0 for f in WRITTEN}
+
+    #: Written at once (one depth map per chunk); everything else is buffered, so that
+    #: chunks are compressed once instead of being rewritten on every small append
+    #: (measured: 15 ms per pair for the one-row datasets alone).
+    _DIRECT = ("pairs/depth_units",)
+    _FLUSH_ROWS = 1 << 18
+
+    def _append(self, name: str, values: np.ndarray) -> None:
+        if name in self._DIRECT:
+            self._write(name, values)
+            return
+        self._buffers[name].append(values)
+        self._buffered[name] += len(values)
+        if self._buffered[name] >= self._FLUSH_ROWS:
+            self._flush(name)
+
+    def _flush(self, name: str) -> None:
+        if self._buffers[name]:
+            self._write(name, np.concatenate(self._buffers[name]))
+            self._buffers[name], self._buffered[name] = [], 0
+
+    def _write(self, name: str, values: np.ndarray) -> None:
+        ds = self.f[name]
+        n = ds.shape[0]
+        ds.resize(n + len(values), axis=0)
+        ds[n:] = values
+
+    def add_fragment(self, points: np.ndarray, colors: np.ndarray, T_world_fragment: np.ndarray,
+                     source_frames: tuple[int, int], sequence: str) -> int:
+        """Append one fragment; returns its row."""
+        points = np.asarray(points, np.float32).reshape(-1, 3)
+        colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+        if len(points) != len(colors):
+            raise ValueError(f"points ({len(points)}) and colors ({len(colors)}) differ in length")
+        self._append("fragments/points", points)
+        self._append("fragments/colors", colors)
+        self.n_points += len(points)
+        self._append("fragments/offsets", np.array([self.n_points], np.int64))
+        self._append("fragments/T_world_fragment", np.asarray(T_world_fragment, np.float64)[None])
+        self._append("fragments/source_frames", np.array([source_frames], np.int32))
+        self._append("fragments/sequence", np.array([sequence], dtype=object))
+        self.n_fragments += 1
+        return self.n_fragments - 1
+
+    def add_pair(self, frame: int, fragment: int, K: np.ndarray, T_world_camera: np.ndarray,
+                 image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
+                 point: np.ndarray, depth_residual: np.ndarray, image_name: str = "",
+                 timestamp_s: float = float("nan"), image_encoded: bytes | None = None,
+                 depth_units: np.ndarray | None = None) -> int:
+        """Append one pair with its correspondences; returns its row.
+
+        Args:
+            image: (H, W, 3) uint8 RGB; stored as ``image_encoded`` (the source's PNG/JPEG
+                bytes, which must decode to ``image``) when given, else as lossless PNG.
+            depth: (H, W) float32 metres, 0 = invalid; stored in ``depth_units_per_m`` units
+                (depths beyond the uint16 range are stored as invalid).
+            depth_units: ``depth_to_units(depth, depth_units_per_m)`` when the caller has it
+                (then ``depth`` is not used).
+        """
+        if not 0 <= fragment < self.n_fragments:
+            raise ValueError(f"fragment {fragment} not written yet (have {self.n_fragments})")
+        m = len(point)
+        if pixel.shape != (m, 2) or depth_residual.shape != (m,):
+            raise ValueError(f"pixel {pixel.shape} / depth_residual {depth_residual.shape} do "
+                             f"not match point ({m},)")
+        self._append("pairs/frame", np.array([frame], np.int32))
+        self._append("pairs/fragment", np.array([fragment], np.int32))
+        self._append("pairs/K", np.asarray(K, np.float64)[None])
+        self._append("pairs/T_world_camera", np.asarray(T_world_camera, np.float64)[None])
+        enc = image_encoded if image_encoded is not None else encode_png(image)
+        self._append("pairs/image_bytes", np.frombuffer(enc, np.uint8))
+        self.n_image_bytes += len(enc)
+        self._append("pairs/image_offsets", np.array([self.n_image_bytes], np.int64))
+        if depth_units is None:
+            depth_units = depth_to_units(depth, self.depth_units_per_m)
+        self._append("pairs/depth_units", np.asarray(depth_units, np.uint16)[None])
+        self._append("pairs/overlap", np.array([overlap], np.float32))
+        self._append("pairs/image_name", np.array([image_name], dtype=object))
+        self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
+        self._append("corr/pixel", np.asarray(pixel, np.float32))
+        self._append("corr/point", np.asarray(point, np.int32))
+        self._append("corr/depth_residual", np.asarray(depth_residual, np.float32))
+        self.n_corr += m
+        self._append("pairs/corr_offsets", np.array([self.n_corr], np.int64))
+        self.n_pairs += 1
+        return self.n_pairs - 1
+
+    def set_attr(self, name: str, value) -> None:
+        """Set a root attribute; the JSON ones (config, calibration, dropped) are encoded."""
+        self.f.attrs[name] = json.dumps(value, sort_keys=True) if name in _JSON_ATTRS else value
+
+    def close(self) -> None:
+        """Write what is buffered and close the file."""
+        if self.f.id.valid:
+            for name in self._buffers:
+                self._flush(name)
+            self.f.close()
