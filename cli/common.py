@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 
 import click
 
 from p2data.errors import DatasetError
-from p2data.schema import FormatVersionError
+from p2data.schema import UNCLOSED, FormatVersionError
 from p2data.stages.locks import OutputLocked
 
 #: Exit code for bad input or usage (1 is "ran, found problems").
@@ -99,6 +100,12 @@ def fail_cleanly(f):
         except (DatasetError, FileExistsError, FormatVersionError, ValueError, OSError,
                 OutputLocked) as e:
             click.echo(f"error: {e}", err=True)
+            if UNCLOSED:
+                # A shard HDF5 could not close (full disk): finalising it at exit would
+                # crash the interpreter (SIGSEGV) after this message; leave at once.
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(EXIT_BAD_INPUT)
             sys.exit(EXIT_BAD_INPUT)
 
     return wrapper

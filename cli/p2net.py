@@ -1,4 +1,5 @@
-"""`p2net-train` and `p2net-eval`: thin wrappers around p2net.train and p2net.evaluate."""
+"""`p2net-train` and `p2net-eval`: thin wrappers around p2net.train, p2net.evaluate and
+p2net.localize (cli/p2net_train.py is the torchrun entry of p2net-train)."""
 
 from __future__ import annotations
 
@@ -165,8 +166,9 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     map_opts = {k: kw.pop(k) for k in ("map_shards", "map_fragments", "retrieval",
                                        "retrieval_top_k") if k in kw}
     if localize:
-        from p2net.localize import LocalizeConfig, format_localization_table
+        from p2net.localize import LocalizeConfig
         from p2net.localize import localize as run
+        from p2net.report import format_localization_table
 
         for k in ("max_pairs", "workers", "export_features"):
             if kw.pop(k, None) is not None:
@@ -180,7 +182,8 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     if map_opts:
         raise click.UsageError("--map-shards, --map-fragments and --retrieval need "
                                "--localize")
-    from p2net.evaluate import EvalConfig, evaluate, format_table
+    from p2net.evaluate import EvalConfig, evaluate
+    from p2net.report import format_table
 
     res = evaluate(EvalConfig(**kw))
     click.echo(json.dumps(res["summary"], indent=1) if as_json else format_table(res))

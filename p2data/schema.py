@@ -39,12 +39,12 @@ from p2data.shards.read import (
     resolve_shards,
 )
 from p2data.shards.validate import validate
-from p2data.shards.write import ShardWriter
+from p2data.shards.write import UNCLOSED, ShardWriter
 
 __all__ = [
     "ATTRS", "FIELD_BY_NAME", "FIELDS", "FORMAT", "FORMAT_MINOR", "FORMAT_VERSION", "READS",
     "REBUILD", "WRITTEN", "Attr", "Field", "FormatVersionError", "NotAShard", "PairData",
-    "ShardReader", "ShardWriter", "check_format", "content_hash", "decode_image",
+    "ShardReader", "ShardWriter", "UNCLOSED", "check_format", "content_hash", "decode_image",
     "depth_to_units", "encode_png", "file_sha256", "iter_content", "open_shard", "read_attrs",
     "resolve_shards", "validate", "write_version_1",
 ]

@@ -42,28 +42,21 @@ import torch
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.progress import progress
 from p2data.schema import resolve_shards
 from p2net import retrieval
+from p2net.checkpoints import pick_device
 from p2net.eval_data import EvalPairs, nearest_pixel
-from p2net.evaluate import (
-    EvalConfig,
-    Thresholds,
-    load_models,
-    pnp_pose,
-    pose_errors,
-    progress,
-    top_keypoints,
-    write_json,
-)
+from p2net.extract import load_models
 from p2net.matching import mutual_nn
+from p2net.metrics import Thresholds, pnp_pose, pose_errors, top_keypoints
 from p2net.model.p2net import ModelConfig
 from p2net.pyramid import build_pyramid
-from p2net.train import pick_device
+from p2net.report import summarize_localization, write_json
+from p2net.retrieval import ORACLE
 
 log = logging.getLogger(__name__)
 
-#: ``--retrieval`` value of the ground-truth overlap retrieval.
-ORACLE = "oracle"
 #: Row of the trivial baseline (see :func:`_retrieval_pose`).
 RETRIEVAL = "retrieval pose (best candidate's frame)"
 #: Map points per fragment used to count overlap (every n-th point).
@@ -214,12 +207,11 @@ def localize(cfg: LocalizeConfig) -> dict:
     """Localise every query image; per-scene median errors and 5 cm / 5 deg recall."""
     device = pick_device(cfg.device)
     th = cfg.thresholds
-    ecfg = EvalConfig(shards=cfg.queries, checkpoint=cfg.checkpoint, features=cfg.features,
-                      keypoints=cfg.keypoints, compare_untrained=cfg.compare_untrained,
-                      resize=cfg.resize, precision=cfg.precision, thresholds=th)
     models, ck, resize, point_features = ([], {}, 1.0, "ones")
     if cfg.checkpoint is not None:
-        models, ck, resize, point_features = load_models(ecfg, device)
+        models, ck, resize, point_features = load_models(
+            cfg.checkpoint, device, th, cfg.keypoints, cfg.precision, cfg.compare_untrained,
+            cfg.resize)
     pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
     frags = read_map(list(cfg.map_shards))
     pick = Retrieval(cfg, frags)  # a bad pairs file fails here, before any features
@@ -324,43 +316,3 @@ def _map_keypoints(fr: MapFragment, xyz: np.ndarray, desc: np.ndarray,
     """(world positions, descriptors) of a map fragment's best k keypoints, kept once."""
     keep = top_keypoints(len(xyz), scores, k)
     return transform_points(fr.T_world_fragment, xyz[keep]), desc[keep]
-
-
-def summarize_localization(rows: list[dict], th: Thresholds) -> dict[str, dict]:
-    """Per scene and over all: queries, median errors (cm, deg), recall within the
-    thresholds' localisation distance and angle (5 cm, 5 deg)."""
-    by: dict[str, list[dict]] = defaultdict(list)
-    for r in rows:
-        by[r["scene"]].append(r)
-    by["all"] = list(rows)
-
-    def one(rs):
-        t = np.array([r["translation_error_m"] for r in rs], np.float64)
-        a = np.array([r["rotation_error_deg"] for r in rs], np.float64)
-        ok = (t < th.localization_m) & (a < th.localization_deg)
-        return {"queries": len(rs), "median_translation_cm": float(np.median(t) * 100)
-                if len(rs) else float("inf"),
-                "median_rotation_deg": float(np.median(a)) if len(rs) else float("inf"),
-                "recall": float(ok.mean()) if len(rs) else 0.0}
-
-    return {sc: one(rs) for sc, rs in sorted(by.items(), key=lambda x: x[0] == "all")}
-
-
-def format_localization_table(results: dict) -> str:
-    th = results["thresholds"]
-    width = max([12] + [len(m) for m in results["summary"]])
-    head = (f"{'method':<{width}} {'scene':<12} {'queries':>7} {'median cm':>10} "
-            f"{'median deg':>10} {'recall':>7}")
-    lines = [head, "-" * len(head)]
-    for name, scenes in results["summary"].items():
-        for sc, v in scenes.items():
-            lines.append(f"{name:<{width}} {sc:<12} {v['queries']:>7} "
-                         f"{v['median_translation_cm']:>10.2f} {v['median_rotation_deg']:>10.2f}"
-                         f" {v['recall']:>7.3f}")
-    per = f"{results['map_fragments']} by " if results.get("retrieval", ORACLE) == ORACLE \
-        else ""
-    lines.append(f"map: {results['map_size']} fragments; candidates per query: "
-                 f"{per}{results['candidates']}; recall: within "
-                 f"{th['localization_m'] * 100:.0f} cm and {th['localization_deg']:.0f} deg; "
-                 f"PnP-RANSAC {th['pnp_reprojection_px']} px, {th['pnp_iterations']} iterations")
-    return "\n".join(lines)

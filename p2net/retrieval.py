@@ -16,6 +16,9 @@ from pathlib import Path
 from p2data import features as ff
 from p2data import schema
 
+#: ``--retrieval`` value of the ground-truth overlap retrieval (an oracle).
+ORACLE = "oracle"
+
 
 class RetrievalError(ValueError):
     """A pairs file that does not fit the shards (the message names the file, the line and

@@ -14,7 +14,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -23,196 +23,16 @@ from tqdm import tqdm
 
 import p2data
 from p2data import schema
-from p2net.data import POINT_FEATURES, DataConfig, EpochSampler, ShardPairDataset, collate
+from p2net.checkpoints import build_model, load_checkpoint, pick_device, save_checkpoint, to_device
+from p2net.data import EpochSampler, ShardPairDataset, collate
 from p2net.losses import LossConfig, p2_loss
-from p2net.model.p2net import ModelConfig, P2Net
+from p2net.model.p2net import P2Net
+from p2net.train_config import TRAIN_PRESETS, TrainConfig
+
+__all__ = ["TRAIN_PRESETS", "TrainConfig", "build_model", "load_checkpoint", "pick_device",
+           "read_metrics", "save_checkpoint", "to_device", "train"]
 
 log = logging.getLogger(__name__)
-
-
-#: Named recipes of `p2net-train`: every field they set is printed in config.json and any
-#: flag overrides it. Dotted keys set fields of the composed configs.
-TRAIN_PRESETS: dict[str, dict] = {
-    # The paper's network and regime, for a GPU: full widths, full 480x640 images, whole
-    # fragments, Adam 1e-4 with the official code's decay, 5 mm jitter, 20 epochs.
-    "paper": {},
-    # What a laptop runs in <= 20 minutes on 2 cores: half-resolution images (K scaled),
-    # whole fragments, narrow branches, a larger learning rate for the short run.
-    "cpu": {"model.point_width": 32, "model.pixel_channels": (16, 16, 32, 32, 64, 64, 64, 64,
-                                                               128),
-            "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320},
-}
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """`p2net-train`: the model, data and loss configs plus the optimisation.
-
-    Attributes:
-        shards: training shards (files, folders, globs or a manifest.json).
-        out_dir: run folder (checkpoints, metrics.jsonl, config.json).
-        val_shards: validation shards (must not overlap the training ones).
-        model, data, loss: the composed configs (each holds its own defaults; the Dataset's
-            pyramid derives from ``model``).
-        preset: the recipe the values came from (recorded only).
-        epochs: passes over the data; steps: stop after this many optimiser steps (None:
-            run all epochs).
-        batch_size, lr, weight_decay.
-        lr_decay_steps: the learning rate decays exponentially per step by 0.1 over this many
-            steps (the official code: 240,000); None keeps it constant.
-        grad_clip_value: point-branch gradients clipped to +-this (the official code: 100;
-            0 = off).
-        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        seed: seeds the weights, the data order and every sample.
-        resume: continue from out_dir/last.pt. overwrite: start again in a folder that
-            holds a run (otherwise refused, so a run is never replaced by accident).
-        checkpoint_every: also write ``last.pt`` every this many steps (None: no step
-            interval).
-        checkpoint_minutes: also write ``last.pt`` when this many minutes passed since the
-            last one (None: no time interval). With the default a kill loses at most 5
-            minutes of training on either preset, not an epoch. A resume from any
-            checkpoint continues the same seeded order from the next batch.
-        workers: DataLoader processes.
-        log_every: steps between metrics lines; val_every_epochs: validation interval.
-        tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
-            norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
-            (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
-        fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
-            them: a debugging / overfitting mode.
-    """
-
-    shards: tuple[str, ...]
-    out_dir: Path
-    val_shards: tuple[str, ...] = ()
-    model: ModelConfig = ModelConfig()
-    data: DataConfig = DataConfig()
-    loss: LossConfig = LossConfig()
-    preset: str | None = None
-    epochs: int = 20
-    steps: int | None = None
-    batch_size: int = 1
-    lr: float = 1e-4
-    lr_decay_steps: int | None = 240000
-    weight_decay: float = 0.0
-    grad_clip_value: float = 100.0
-    device: str = "auto"
-    seed: int = 0
-    resume: bool = False
-    overwrite: bool = False
-    checkpoint_every: int | None = None
-    checkpoint_minutes: float | None = 5.0
-    workers: int = 0
-    log_every: int = 1
-    val_every_epochs: int = 1
-    tensorboard: bool = False
-    fixed_samples: bool = False
-
-    def __post_init__(self) -> None:
-        if not self.shards:
-            raise ValueError("give at least one training shard (--shards)")
-        for name in ("epochs", "batch_size", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.checkpoint_minutes is not None and not self.checkpoint_minutes > 0:
-            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
-        for name in ("steps", "lr_decay_steps", "checkpoint_every"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.resume and self.overwrite:
-            raise ValueError("--resume and --overwrite exclude each other")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
-        if POINT_FEATURES[self.data.point_features] != self.model.point_in_channels:
-            raise ValueError(f"point_features {self.data.point_features!r} gives "
-                             f"{POINT_FEATURES[self.data.point_features]} input channels, the "
-                             f"model takes {self.model.point_in_channels}")
-
-    @classmethod
-    def from_preset(cls, name: str | None, **overrides) -> TrainConfig:
-        """A preset's values, then ``overrides`` (flat fields or dotted ``model.x`` keys).
-
-        ``data.point_features`` also sets the model's input channels.
-        """
-        if name is not None and name not in TRAIN_PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose one of "
-                             f"{', '.join(TRAIN_PRESETS)}")
-        values = {**(TRAIN_PRESETS[name] if name else {}), **overrides}
-        nested: dict[str, dict] = {"model": {}, "data": {}, "loss": {}}
-        flat = {"preset": name}
-        for k, v in values.items():
-            head, _, tail = k.partition(".")
-            if tail:
-                if head not in nested:
-                    raise ValueError(f"unknown config group {head!r} in {k!r}")
-                nested[head][tail] = v
-            else:
-                flat[k] = v
-        if "point_features" in nested["data"]:
-            nested["model"].setdefault("point_in_channels",
-                                       POINT_FEATURES[nested["data"]["point_features"]])
-        return cls(model=ModelConfig(**nested["model"]), data=DataConfig(**nested["data"]),
-                   loss=LossConfig(**nested["loss"]), **flat)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["out_dir"] = str(self.out_dir)
-        d["shards"], d["val_shards"] = list(self.shards), list(self.val_shards)
-        d["model"] = self.model.to_dict()
-        return d
-
-    def model_config(self) -> ModelConfig:
-        return self.model
-
-    def data_config(self, train: bool) -> DataConfig:
-        """The training items (seeded by ``seed``), or validation items: no jitter, no
-        photometric augmentation, another seed."""
-        if train:
-            return replace(self.data, seed=self.seed)
-        return replace(self.data, seed=self.seed + 1, jitter_sigma_m=0.0, photometric=0.0)
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda, but no CUDA device is available")
-    return torch.device(name)
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    """Move a collated batch's tensors (and lists of tensors) to ``device``; non-blocking
-    from pinned memory on CUDA."""
-    nb = device.type == "cuda"
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            out[k] = v.to(device, non_blocking=nb)
-        elif isinstance(v, list):
-            out[k] = [x.to(device, non_blocking=nb) for x in v]
-        else:
-            out[k] = v
-    return out
-
-
-def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary name, then rename: a checkpoint is whole or absent."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, map_location="cpu") -> dict:
-    """Load a checkpoint of ours (tensors, numbers, strings, dicts only: weights_only)."""
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no checkpoint there") from None
-
-
-def build_model(cfg: TrainConfig | ModelConfig, seed: int) -> P2Net:
-    torch.manual_seed(seed)
-    mcfg = cfg.model_config() if isinstance(cfg, TrainConfig) else cfg
-    return P2Net(mcfg)
 
 
 def _grad_norm(model: torch.nn.Module) -> float:
@@ -541,12 +361,3 @@ def read_metrics(run_dir: Path) -> list[dict]:
     """The rows of RUN_DIR/metrics.jsonl."""
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text()
             .splitlines() if line.strip()]
-
-
-
-if __name__ == "__main__":
-    # `torchrun --nproc_per_node N -m p2net.train --shards ... --out RUN`: the p2net-train
-    # command, one process per rank (the CLI is the only way in, as for p2net-train).
-    from cli.p2net import train_main
-
-    train_main()

@@ -95,3 +95,28 @@ def test_progress_is_logged_per_shard(synth_root, tmp_path, caplog):
     lines = [r.getMessage() for r in caplog.records if r.getMessage().endswith("/4)")]
     assert len(lines) == 4 and lines[-1].endswith("(4/4)")
     assert "seq-02-part001.h5: 3 pairs" in lines[-1]
+
+
+def test_a_real_write_failure_exits_with_the_error_not_a_crash(synth_root, tmp_path):
+    # A real failing filesystem for the shard: the process may write at most 3 MB per file
+    # (RLIMIT_FSIZE, as a nearly full disk), so HDF5's writes and its close fail. HDF5
+    # then crashed the interpreter at exit (SIGSEGV, 139) after the right message; the CLI
+    # must leave with its own error code, its temporary shard and lock gone.
+    script = ("import resource, signal, sys\n"
+              "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))\n"
+              "from cli.main import main\n"
+              "main()\n")
+    out = tmp_path / "out"
+    args = ["build-pairs", "--root", str(synth_root), "--scene", "synth", "--split", "all",
+            "--out", str(out), "-q"]
+    r = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
+                       timeout=600, cwd=Path(__file__).parents[1])
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "the shard could not be written" in r.stderr and "re-run resumes" in r.stderr
+    assert not [p for p in (out / "synth").iterdir() if p.name.startswith(".")]
+    # Without the limit the same command builds the shards.
+    r = subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True,
+                       text=True, timeout=600, cwd=Path(__file__).parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert all(schema.validate(p) == [] for p in (out / "synth").glob("*.h5"))

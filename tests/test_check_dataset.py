@@ -68,6 +68,12 @@ def test_broken_files_are_listed_and_exit_1(tmp_path, synth_root):
     paths = sorted(p["path"] for p in q["problems"])
     assert paths[0].endswith("frame-000002.pose.txt") and paths[1].endswith(
         "frame-000003.depth.png")
+    # The printed report names the file of every problem line.
+    text = run_cli("check-dataset", "--root", str(root)).output
+    bad = [line for line in text.splitlines() if line.strip().startswith("! ")
+           and "frames missing" not in line]
+    assert len(bad) == 2 and all("frame-00000" in line for line in bad), bad
+    assert any(line.endswith("frame-000002.pose.txt: file is missing") for line in bad)
 
 
 def test_zip_download_checks_the_same(tmp_path, real_root):

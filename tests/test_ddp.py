@@ -1,4 +1,4 @@
-"""torchrun -m p2net.train: 2 gloo processes with batch 1 take the steps of 1 process with
+"""torchrun -m cli.p2net_train: 2 gloo processes with batch 1 take the steps of 1 process with
 batch 2 (same seed), and rank 0 alone writes the run."""
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_pairs, 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     ddp = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-         "--master_port", "29533", "-m", "p2net.train", "--shards", shard,
+         "--master_port", "29533", "-m", "cli.p2net_train", "--shards", shard,
          "--out", str(tmp_path / "ddp"), "--batch-size", "1", *ARGS],
         capture_output=True, text=True, env=env, timeout=600)
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     one = subprocess.run(
-        [sys.executable, "-m", "p2net.train", "--shards", shard, "--out", str(tmp_path / "one"),
+        [sys.executable, "-m", "cli.p2net_train", "--shards", shard, "--out", str(tmp_path / "one"),
          "--batch-size", "2", *ARGS], capture_output=True, text=True, env=env, timeout=600)
     assert one.returncode == 0, one.stderr[-3000:]
     a = load_checkpoint(tmp_path / "ddp/last.pt")

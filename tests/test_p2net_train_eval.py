@@ -18,7 +18,8 @@ from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.geometry.camera import intrinsics_matrix
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.synth import synth_scene
-from p2net.evaluate import Thresholds, detect_2d, detect_3d, mutual_nn, pair_metrics
+from p2net.matching import detect_2d, detect_3d, mutual_nn
+from p2net.metrics import Thresholds, pair_metrics
 from p2net.train import TrainConfig, load_checkpoint, read_metrics, train
 
 NARROW = {"model.point_width": 16, "model.pixel_channels": (8, 8, 16, 16, 32, 32, 32, 32, 64)}
@@ -240,7 +241,7 @@ def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
 
 
 def test_eval_progress_is_logged_when_not_on_a_terminal(caplog):
-    from p2net.evaluate import progress
+    from p2data.progress import progress
 
     caplog.set_level("INFO", logger="p2net.evaluate")
     assert list(progress(range(25), 25, "eval x", every=10)) == list(range(25))

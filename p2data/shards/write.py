@@ -164,8 +164,29 @@ class ShardWriter:
         self.f.attrs[name] = json.dumps(value, sort_keys=True) if name in _JSON_ATTRS else value
 
     def close(self) -> None:
-        """Write what is buffered and close the file."""
+        """Write what is buffered and close the file.
+
+        If HDF5 cannot flush it (a full disk, a size limit), the file stays open inside
+        HDF5 for good and is recorded in :data:`UNCLOSED`: HDF5 crashes (SIGSEGV) when it
+        finalises such a file at interpreter exit, so a process holding one must end with
+        ``os._exit``, as the CLI does.
+        """
         if self.f.id.valid:
-            for name in self._buffers:
-                self._flush(name)
-            self.f.close()
+            try:
+                for name in self._buffers:
+                    self._flush(name)
+                self.f.close()
+            except (OSError, RuntimeError):
+                UNCLOSED.append(self.f)
+                raise
+
+    def abandon(self) -> None:
+        """Close a shard that will not be kept (after a failed write: errors ignored)."""
+        try:
+            self.close()
+        except (OSError, RuntimeError):
+            pass
+
+
+#: HDF5 files whose close failed (see :meth:`ShardWriter.abandon`).
+UNCLOSED: list[h5py.File] = []

@@ -191,8 +191,13 @@ def check_dataset(cfg: CheckDatasetConfig) -> DatasetReport:
                                      for n in names])
 
 
+def _line(p: Problem) -> str:
+    """A problem with its file (reasons from readers often name it already)."""
+    return p.reason if not p.path or p.path in p.reason else f"{p.path}: {p.reason}"
+
+
 def format_report(report: DatasetReport) -> str:
-    """Human-readable report."""
+    """Human-readable report: every problem line names its file."""
     lines = [f"dataset root: {report.root}"]
     for s in report.scenes:
         status = "OK" if s.ok else "PROBLEMS"
@@ -201,7 +206,7 @@ def format_report(report: DatasetReport) -> str:
         for which, seqs in s.splits.items():
             lines.append(f"  {which}: {', '.join(seqs) or '-'}")
         for p in s.problems:
-            lines.append(f"  ! {p.reason}")
+            lines.append(f"  ! {_line(p)}")
         if s.sequences:
             lines.append(f"  {'sequence':<9} {'split':<6} {'found':>6} {'expected':>9} "
                          f"{'ok':>6} {'bad':>5} {'invalid depth':>14}")
@@ -215,7 +220,7 @@ def format_report(report: DatasetReport) -> str:
                 lines.append(f"  ! {q.sequence}: {len(q.missing_frames)} frames missing "
                              f"({_ranges(q.missing_frames)})")
             for p in q.problems[:20]:
-                lines.append(f"  ! {p.reason}")
+                lines.append(f"  ! {_line(p)}")
             if len(q.problems) > 20:
                 lines.append(f"  ! ... and {len(q.problems) - 20} more problems in {q.sequence}")
     lines.append("\nresult: " + ("OK" if report.ok else "PROBLEMS FOUND"))

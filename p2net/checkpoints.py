@@ -1,0 +1,57 @@
+"""Model construction, devices and checkpoints: what training, evaluation and localisation
+share about a network (no training loop, no metrics here)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from p2net.model.p2net import ModelConfig, P2Net
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda, but no CUDA device is available")
+    return torch.device(name)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    """Move a collated batch's tensors (and lists of tensors) to ``device``; non-blocking
+    from pinned memory on CUDA."""
+    nb = device.type == "cuda"
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v.to(device, non_blocking=nb)
+        elif isinstance(v, list):
+            out[k] = [x.to(device, non_blocking=nb) for x in v]
+        else:
+            out[k] = v
+    return out
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary name, then rename: a checkpoint is whole or absent."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, map_location="cpu") -> dict:
+    """Load a checkpoint of ours (tensors, numbers, strings, dicts only: weights_only)."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no checkpoint there") from None
+
+
+def build_model(cfg, seed: int) -> P2Net:
+    """The network of a :class:`p2net.train_config.TrainConfig` or a ModelConfig, with the
+    initial weights of ``seed``."""
+    torch.manual_seed(seed)
+    mcfg = cfg if isinstance(cfg, ModelConfig) else cfg.model_config()
+    return P2Net(mcfg)

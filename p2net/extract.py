@@ -1,0 +1,152 @@
+"""Our network as a feature extractor: keypoints (hard detection) and descriptors per image
+and per fragment, the random-keypoint baseline on the same descriptors, and the loading of
+a checkpoint (with its untrained twin) for evaluation and localisation."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from p2data import features as ff
+from p2net.checkpoints import build_model, load_checkpoint
+from p2net.data import POINT_FEATURES
+from p2net.eval_data import cloud_batch, nearest_pixel, to_shard_pixels
+from p2net.matching import detect_2d, detect_3d
+from p2net.metrics import Thresholds
+from p2net.model.detection import score_2d
+from p2net.model.p2net import ModelConfig, P2Net
+
+
+def _first(feats, n: int):
+    """The first n keypoints of Image- or FragmentFeatures (ordered by score)."""
+    return dataclasses.replace(feats, **{
+        k: v[:n] for k, v in vars(feats).items() if isinstance(v, np.ndarray)})
+
+
+class ModelFeatures:
+    """Our network as a feature extractor for evaluation.
+
+    The pixel branch runs once per image and the point branch once per fragment (pairs
+    that share them reuse the result: evaluation items come in shard order, so the last
+    one is cached); hard detection gives the keypoints. ``image``/``fragment`` also return
+    the dense descriptors, from which the random-keypoint baseline draws.
+
+    Args:
+        precision: ``fp32``, or ``bf16`` (autocast; on CPUs with AMX about 3x faster
+            convolutions, descriptors within cosine 0.99999 of fp32's).
+    """
+
+    def __init__(self, model: P2Net, device: torch.device, th: Thresholds, keypoints: int,
+                 precision: str = "fp32") -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+        self.model = model.eval().to(device)
+        # NHWC convolutions are ~1.35x faster with oneDNN on CPU (bench/eval_bench.py).
+        self.model.pixel.to(memory_format=torch.channels_last)
+        self.device, self.th, self.k, self.precision = device, th, keypoints, precision
+        self._image: tuple[str | None, tuple] = (None, ())
+        self._fragment: tuple[str | None, tuple] = (None, ())
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16,
+                              enabled=self.precision == "bf16")
+
+    @torch.inference_mode()
+    def image(self, item: dict, need_depth: bool = True
+              ) -> tuple[ff.ImageFeatures, torch.Tensor, torch.Tensor]:
+        """(features with (u, v) in the shard's pixels, (D, h, w) descriptor map, (h, w)
+        bool candidate pixels: those whose shard pixel has valid depth, or every pixel
+        without ``need_depth`` (localisation: a query is an RGB image)."""
+        if self._image[0] == (item["image_key"], need_depth):
+            return self._image[1]
+        x = torch.from_numpy(item["image"])[None].to(self.device)
+        x = x.contiguous(memory_format=torch.channels_last)
+        if self.precision == "bf16":
+            # All but the last convolution in bfloat16; the last one, the normalisation and
+            # the scores in float32: bfloat16 outputs (8-bit mantissa) would tie
+            # neighbouring values and change which pixels are local maxima.
+            layers = self.model.pixel.net
+            with self._autocast():
+                x = layers[:-1](x)
+            f2 = layers[-1](x.float())
+            out = {"desc_2d": F.normalize(f2, dim=1), "score_2d": score_2d(f2)}
+        else:
+            out = self.model.image_outputs(x)
+        desc, score = out["desc_2d"][0].float(), out["score_2d"][0].float()
+        h, w = score.shape
+        if need_depth:
+            v, u = np.mgrid[0:h, 0:w]
+            full = nearest_pixel(to_shard_pixels(np.stack([u.ravel(), v.ravel()], 1),
+                                                 item["scale"]))
+            depth = item["depth"]
+            full = np.minimum(full, [depth.shape[1] - 1, depth.shape[0] - 1])
+            valid = torch.from_numpy((depth[full[:, 1], full[:, 0]] > 0).reshape(h, w))
+        else:
+            valid = torch.ones((h, w), dtype=torch.bool)
+        kp = detect_2d(desc, score, valid.to(self.device), self.k,
+                       self.th.edge_ratio).cpu()
+        feats = ff.ImageFeatures(
+            to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
+            desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
+        self._image = ((item["image_key"], need_depth), (feats, desc, valid))
+        return self._image[1]
+
+    @torch.inference_mode()
+    def fragment(self, item: dict) -> tuple[ff.FragmentFeatures, torch.Tensor]:
+        """(features with point indices, (N, D) descriptors of every point)."""
+        if self._fragment[0] == item["fragment_key"]:
+            return self._fragment[1]
+        if item.get("cloud") is None:
+            raise RuntimeError(f"{item['shard']} pair {item['pair']}: no cloud for a new "
+                               f"fragment (items must come in order)")
+        batch = cloud_batch(item["cloud"], self.device)
+        with self._autocast():
+            out = self.model.point_outputs(batch)
+        desc, score = out["desc_3d"].float(), out["score_3d"].float()
+        kp = detect_3d(desc, score, batch["neighbors"][0], self.k,
+                       self.th.min_neighbor_fraction)
+        feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
+                                    scores=score[kp].cpu().numpy())
+        self._fragment = (item["fragment_key"], (feats, desc.cpu()))
+        return self._fragment[1]
+
+    def random(self, item: dict, n2: int, n3: int, rng: np.random.Generator
+               ) -> tuple[ff.ImageFeatures, ff.FragmentFeatures]:
+        """The random-keypoint baseline on the same descriptors: as many keypoints per side
+        as the detector kept (repeatability and recall depend on the count), uniformly
+        among the same candidates (valid-depth pixels, all points)."""
+        _, dmap, valid = self.image(item)
+        _, d3 = self.fragment(item)
+        vv, uu = np.nonzero(valid.numpy())
+        r2 = rng.choice(len(uu), size=min(n2, len(uu)), replace=False)
+        r3 = rng.choice(len(d3), size=min(n3, len(d3)), replace=False)
+        pix = np.stack([uu[r2], vv[r2]], 1)
+        im = ff.ImageFeatures(to_shard_pixels(pix.astype(np.float64), item["scale"]),
+                              dmap[:, pix[:, 1], pix[:, 0]].T.cpu().numpy())
+        return im, ff.FragmentFeatures(d3[r3].numpy(), indices=r3.astype(np.int64))
+
+
+def load_models(checkpoint: str | Path, device: torch.device, thresholds: Thresholds,
+                keypoints: int, precision: str = "fp32", compare_untrained: bool = False,
+                resize: float | None = None
+                ) -> tuple[list[tuple[str, ModelFeatures]], dict, float, str]:
+    """([(name, extractor)], checkpoint, input scale, point features) of a checkpoint:
+    the trained network, and its untrained twin (same seed) with ``compare_untrained``.
+    ``resize``: the input scale (None: the one the checkpoint was trained at)."""
+    ck = load_checkpoint(Path(checkpoint))
+    mcfg = ModelConfig.from_dict(ck["model_config"])
+    model = P2Net(mcfg)
+    model.load_state_dict(ck["model"])
+    models = [("trained", ModelFeatures(model, device, thresholds, keypoints,
+                                        precision))]
+    if compare_untrained:
+        init = build_model(mcfg, int(ck["config"].get("seed", 0)))
+        models.append(("untrained", ModelFeatures(init, device, thresholds,
+                                                  keypoints, precision)))
+    trained_resize = float(ck["config"].get("data", {}).get("resize", 1.0))
+    features = {v: k for k, v in POINT_FEATURES.items()}[mcfg.point_in_channels]
+    return models, ck, trained_resize if resize is None else resize, features

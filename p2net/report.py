@@ -1,0 +1,100 @@
+"""Reports of evaluation and localisation: metric means per scene, the printed tables and
+the atomic JSON writer (progress lines come from :mod:`p2data.progress`)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from p2net.metrics import METRICS, Thresholds
+from p2net.retrieval import ORACLE
+
+
+def write_json(path: str | Path, doc: dict) -> None:
+    """Write results atomically (a temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
+
+
+def summarize(rows: list[dict]) -> dict[str, dict]:
+    """Metric means per scene and over all pairs."""
+    by_scene: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_scene[r["scene"]].append(r)
+    out = {sc: {m: float(np.mean([r[m] for r in rs])) for m in METRICS} | {"pairs": len(rs)}
+           for sc, rs in sorted(by_scene.items())}
+    out["all"] = {m: float(np.mean([r[m] for r in rows])) if rows else 0.0 for m in METRICS} | {
+        "pairs": len(rows)}
+    return out
+
+
+def format_table(results: dict) -> str:
+    """Printable table: one row per model and scene."""
+    short = {"feature_matching_recall": "FMR", "inlier_ratio": "IR",
+             "keypoint_repeatability": "KRep", "recall": "Recall",
+             "registration_recall": "RR", "localization_accuracy": "Loc"}
+    width = max([34] + [len(m) for m in results["summary"]])
+    head = f"{'model':<{width}} {'scene':<12} {'pairs':>5} " + " ".join(
+        f"{short[m]:>7}" for m in METRICS)
+    lines = [head, "-" * len(head)]
+    for model, scenes in results["summary"].items():
+        for sc, vals in scenes.items():
+            lines.append(f"{model:<{width}} {sc:<12} {vals['pairs']:>5} "
+                         + " ".join(f"{vals[m]:>7.3f}" for m in METRICS))
+    th = results["thresholds"]
+    lines.append(
+        f"thresholds: inlier {th['inlier_m'] * 100:.1f} cm, FMR inlier ratio > "
+        f"{th['fmr_inlier_ratio']}, repeatability {th['repeatability_m'] * 100:.0f} cm, "
+        f"RR RMSE < {th['registration_rmse_m'] * 100:.0f} cm (PnP-RANSAC "
+        f"{th['pnp_reprojection_px']} px), localisation {th['localization_m'] * 100:.0f} cm / "
+        f"{th['localization_deg']:.0f} deg; keypoints per side: {results['keypoints']}")
+    if results.get("missing_pairs"):
+        lines.append(f"features file: no features for {len(results['missing_pairs'])} pairs "
+                     f"(e.g. {results['missing_pairs'][0]})")
+    return "\n".join(lines)
+
+
+def summarize_localization(rows: list[dict], th: Thresholds) -> dict[str, dict]:
+    """Per scene and over all: queries, median errors (cm, deg), recall within the
+    thresholds' localisation distance and angle (5 cm, 5 deg)."""
+    by: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by[r["scene"]].append(r)
+    by["all"] = list(rows)
+
+    def one(rs):
+        t = np.array([r["translation_error_m"] for r in rs], np.float64)
+        a = np.array([r["rotation_error_deg"] for r in rs], np.float64)
+        ok = (t < th.localization_m) & (a < th.localization_deg)
+        return {"queries": len(rs), "median_translation_cm": float(np.median(t) * 100)
+                if len(rs) else float("inf"),
+                "median_rotation_deg": float(np.median(a)) if len(rs) else float("inf"),
+                "recall": float(ok.mean()) if len(rs) else 0.0}
+
+    return {sc: one(rs) for sc, rs in sorted(by.items(), key=lambda x: x[0] == "all")}
+
+
+def format_localization_table(results: dict) -> str:
+    th = results["thresholds"]
+    width = max([12] + [len(m) for m in results["summary"]])
+    head = (f"{'method':<{width}} {'scene':<12} {'queries':>7} {'median cm':>10} "
+            f"{'median deg':>10} {'recall':>7}")
+    lines = [head, "-" * len(head)]
+    for name, scenes in results["summary"].items():
+        for sc, v in scenes.items():
+            lines.append(f"{name:<{width}} {sc:<12} {v['queries']:>7} "
+                         f"{v['median_translation_cm']:>10.2f} {v['median_rotation_deg']:>10.2f}"
+                         f" {v['recall']:>7.3f}")
+    per = f"{results['map_fragments']} by " if results.get("retrieval", ORACLE) == ORACLE \
+        else ""
+    lines.append(f"map: {results['map_size']} fragments; candidates per query: "
+                 f"{per}{results['candidates']}; recall: within "
+                 f"{th['localization_m'] * 100:.0f} cm and {th['localization_deg']:.0f} deg; "
+                 f"PnP-RANSAC {th['pnp_reprojection_px']} px, {th['pnp_iterations']} iterations")
+    return "\n".join(lines)
