@@ -1,0 +1,238 @@
+"""The work of a build: read a chunk of frames, fuse its fragment and label its pairs
+(the labelling rules are :mod:`p2data.labels`). Runs in the worker processes; results
+travel to the process that writes the shard."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import resource
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.datasets.base import Frame, read_frames
+from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
+from p2data.geometry.transforms import invert_rigid
+from p2data.labels import LabelRules, Visible, label_own, label_pair, visible_in
+from p2data.stages.build.plan import build_scene, chunks_in
+
+log = logging.getLogger(__name__)
+
+@dataclass
+class Fragment:
+    """A fused fragment (points in its own frame: the first fused depth camera)."""
+
+    sequence: str
+    source_frames: tuple[int, int]
+    T_world_fragment: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    frame_indices: tuple[int, ...] = ()
+    #: (P, 3) unit normals into free space when the fusion gives them (TSDF), or (P, S, 3)
+    #: for S estimates of each (a point faces a camera when every estimate does), else
+    #: None; used by the labels, not stored.
+    normals: np.ndarray | None = None
+    #: Visibility of the points in each fused frame's colour camera (no border), as the
+    #: colouring computed it; the own pairs' labels start from it. Not sent between
+    #: processes (None once the fragment's own labels are made).
+    seen: tuple[Visible, ...] | None = None
+
+
+def point_colors(seen: list[Visible], frames: list[Frame], n_points: int) -> np.ndarray:
+    """Mean colour of each point over the frames whose colour camera sees it (0 if none),
+    from each frame's visibility of the points (:func:`p2data.labels.visible_in` with no
+    border)."""
+    sums = np.zeros((n_points, 3))
+    counts = np.zeros(n_points)
+    for fr, vis in zip(frames, seen, strict=True):
+        col = np.rint(vis.pixel).astype(np.int64)
+        sums[vis.index] += fr.color[col[:, 1], col[:, 0]]
+        counts[vis.index] += 1
+    out = np.zeros((n_points, 3), np.uint8)
+    lit = counts > 0
+    out[lit] = np.rint(sums[lit] / counts[lit, None]).astype(np.uint8)
+    return out
+
+
+def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
+    """Fuse a chunk of frames into a fragment in the first frame's depth camera."""
+    T_world_fragment = frames[0].T_world_depth
+    T_fragment_world = invert_rigid(T_world_fragment)
+    T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
+    normals = None
+    if cfg.fragments == "backproject":
+        points = backproject_fuse([f.points_depth for f in frames], T_fd, cfg.voxel_size_m,
+                                  cfg.depth_max_m)
+    else:
+        points, normals = tsdf_fuse([f.depth_m for f in frames], frames[0].K_depth, T_fd,
+                                    cfg.tsdf_voxel_size_m, cfg.tsdf_trunc_voxels,
+                                    cfg.depth_max_m, cfg.voxel_size_m)
+        if cfg.plane_normal_radius_m > 0:
+            # The TSDF gradient and the local plane: at grazing incidence a gradient tilted
+            # by 10 degrees passes points whose pixel lands centimetres away.
+            normals = np.stack([normals, plane_normals(points, cfg.plane_normal_radius_m,
+                                                       normals)], axis=1)
+    points = points.astype(np.float32)
+    p64 = points.astype(np.float64)
+    rules = LabelRules.from_config(cfg)
+    seen = [visible_in(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0,
+                       rules) for f in frames]
+    return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
+                    T_world_fragment, points, point_colors(seen, frames, len(points)),
+                    tuple(f.frame_index for f in frames), normals, tuple(seen))
+
+
+def read_chunk(scene, seq, idx, cfg, dropped, digest):
+    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
+    for s in skipped:
+        dropped["frames"].append(s.to_dict())
+    for f in frames:
+        digest.update(f"{f.id}:{f.source_sha256}\n".encode())
+    return frames
+
+
+def new_dropped() -> dict:
+    return {"frames": [], "fragments": [], "pairs": []}
+
+
+def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop: int
+                               ) -> tuple[list[Fragment], dict]:
+    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass)."""
+    scene = build_scene(cfg)
+    dropped = new_dropped()
+    out = []
+    for a, idx in chunks_in(scene, seq, start, stop, cfg.frames_per_fragment):
+        frames = read_chunk(scene, seq, idx, cfg, dropped, hashlib.sha256())
+        frag = fragment_or_drop(frames, seq, a, cfg, dropped)
+        if frag is not None:
+            frag.seen = None  # sent to other processes; their frames are others
+            out.append(frag)
+    return out, dropped
+
+
+def fragment_or_drop(frames, seq, a, cfg, dropped) -> Fragment | None:
+    if not frames:
+        dropped["fragments"].append({"sequence": seq, "first_frame": a,
+                                     "reason": "no_readable_frames"})
+        return None
+    frag = fuse_fragment(frames, cfg)
+    if len(frag.points) < cfg.min_fragment_points:
+        dropped["fragments"].append({"sequence": seq, "first_frame": a,
+                                     "reason": "too_few_points", "points": len(frag.points)})
+        return None
+    return frag
+
+
+def cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float:
+    """Overlap estimated on at most 512 evenly spaced points (to skip hopeless pairs)."""
+    step = max(1, len(frag.points) // 512)
+    sub = frag.points[::step].astype(np.float64)
+    normals = None if frag.normals is None else frag.normals[::step]
+    return len(label_pair(sub, frag.T_world_fragment, frame, LabelRules.from_config(cfg),
+                          normals)) / max(1, len(sub))
+
+
+@dataclass
+class PairRecord:
+    """One labelled pair as computed by a worker, ready for the shard writer."""
+
+    fragment: tuple[str, int]
+    frame_index: int
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image: np.ndarray
+    depth: np.ndarray
+    overlap: float
+    pixel: np.ndarray
+    point: np.ndarray
+    depth_residual: np.ndarray
+    image_name: str
+    timestamp_s: float
+    image_encoded: bytes | None
+
+
+@dataclass
+class ChunkResult:
+    """What one chunk of frames contributes to its shard (a unit of parallel work)."""
+
+    digest_lines: list[bytes] = field(default_factory=list)
+    dropped: dict = field(default_factory=new_dropped)
+    pair_drops: Counter = field(default_factory=Counter)
+    fragments: dict[tuple[str, int], Fragment] = field(default_factory=dict)
+    pairs: list[PairRecord] = field(default_factory=list)
+    seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    peak_rss_mb: float = 0.0
+
+    def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig) -> None:
+        if len(vis) < cfg.min_correspondences:
+            self.pair_drops["too_few_correspondences"] += 1
+            return
+        key = (frag.sequence, frag.source_frames[0])
+        self.fragments.setdefault(key, frag)
+        self.pairs.append(PairRecord(
+            key, frame.frame_index, frame.K_color, frame.T_world_color,
+            # the decoded image only where there are no source bytes to store
+            frame.color if frame.color_encoded is None else None,
+            # in the shard's units already: half the bytes a worker sends the writer
+            schema.depth_to_units(frame.depth_color_m, float(build_scene(cfg).depth_units_per_m)),
+            len(vis) / len(frag.points), vis.pixel.astype(np.float32),
+            vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
+            frame.image_name, frame.timestamp_s, frame.color_encoded))
+
+
+def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
+                foreign: list[Fragment] | None = None) -> ChunkResult:
+    """Read, fuse and label one chunk of frames: ``own`` pairs with the chunk's fragment,
+    or ``cross`` pairs with the candidate fragments ``foreign``."""
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    scene = build_scene(cfg)
+    out = ChunkResult()
+    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
+    out.dropped["frames"] = [s.to_dict() for s in skipped]
+    out.digest_lines = [f"{f.id}:{f.source_sha256}\n".encode() for f in frames]
+    if cfg.pairs == "own":
+        frag = fragment_or_drop(frames, seq, a, cfg, out.dropped)
+        if frag is None:
+            out.pair_drops["fragment_dropped"] += len(frames)
+        else:
+            for k, fr in enumerate(frames):
+                out.add(fr, frag, label_own(frag.seen[k], frag.points, frag.T_world_fragment,
+                                            fr, LabelRules.from_config(cfg)), cfg)
+            frag.seen = None
+    else:
+        for fr in frames:
+            cross_pairs(fr, foreign or [], cfg, out)
+    out.seconds = time.perf_counter() - t_wall
+    out.cpu_seconds = time.process_time() - t_cpu
+    out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
+                 out: ChunkResult) -> None:
+    scored = []
+    for k, frag in enumerate(foreign):
+        if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
+            continue  # never with a fragment that contains the frame
+        if cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
+            continue
+        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
+                         LabelRules.from_config(cfg),
+                         frag.normals)
+        overlap = len(vis) / len(frag.points)
+        if overlap < cfg.min_overlap:
+            out.pair_drops["low_overlap"] += 1
+            continue
+        scored.append((-overlap, k, vis))
+    scored.sort(key=lambda s: (s[0], s[1]))
+    out.pair_drops["over_max_pairs_per_frame"] += max(0, len(scored) - cfg.max_pairs_per_frame)
+    if not scored:
+        out.pair_drops["no_fragment_overlaps"] += 1
+    for _, k, vis in scored[: cfg.max_pairs_per_frame]:
+        out.add(fr, foreign[k], vis, cfg)

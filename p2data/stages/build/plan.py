@@ -1,0 +1,92 @@
+"""Planning a build: the scene reader of each process, frames found vs expected, and the
+units of work (one per shard: a sequence, or a part of ``frames_per_shard`` frames of a
+long one), each cut into chunks of ``frames_per_fragment`` frames."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from p2data.config import BuildPairsConfig
+from p2data.datasets.base import Scene
+from p2data.datasets.registry import open_scene
+
+log = logging.getLogger(__name__)
+
+@dataclass(frozen=True)
+class Unit:
+    """One shard's worth of work: frames [start, stop) of a sequence."""
+
+    sequence: str
+    split: str
+    part: int
+    start: int
+    stop: int
+    n_parts: int
+
+    @property
+    def filename(self) -> str:
+        return f"{self.sequence}.h5" if self.n_parts == 1 else \
+            f"{self.sequence}-part{self.part:03d}.h5"
+
+
+SCENES: dict[tuple, Scene] = {}
+
+
+def scene_key(cfg: BuildPairsConfig) -> tuple:
+    return (cfg.dataset, str(cfg.root), cfg.scene, cfg.calibration)
+
+
+def build_scene(cfg: BuildPairsConfig) -> Scene:
+    """The scene reader of this process (opened once per worker)."""
+    key = scene_key(cfg)
+    if key not in SCENES:
+        SCENES[key] = open_scene(cfg.dataset, cfg.root, cfg.scene, cfg.calibration)
+    return SCENES[key]
+
+
+def frame_counts(scene: Scene, chosen: list[tuple[str, str]]) -> list[dict]:
+    """Frames found vs expected (manifest or generator record) for each sequence built
+    (``chosen``: :func:`selected_sequences`)."""
+    out = []
+    for seq, split in chosen:
+        found, expected = len(scene.frame_indices(seq)), scene.expected_frames(seq)
+        if expected is not None and found != expected:
+            log.warning("%s/%s: %d frames found, %d expected (see p2data check-dataset)",
+                        scene.scene, seq, found, expected)
+        out.append({"sequence": seq, "split": split, "frames_found": found,
+                    "frames_expected": expected,
+                    "complete": expected is None or found == expected})
+    return out
+
+
+def plan_units(scene: Scene, cfg: BuildPairsConfig, chosen: list[tuple[str, str]]
+               ) -> list[Unit]:
+    """Split every chosen (sequence, split) into shard-sized units."""
+    units = []
+    for seq, split in chosen:
+        indices = scene.frame_indices(seq)
+        # Parts are aligned to multiples of frames_per_shard, so a sequence whose frame
+        # numbers start late (12-Scenes numbers frames across its sequences) has no empty
+        # leading parts.
+        first = indices[0] // cfg.frames_per_shard * cfg.frames_per_shard
+        end = indices[-1] + 1
+        n_parts = -(-(end - first) // cfg.frames_per_shard)
+        for p in range(n_parts):
+            a = first + p * cfg.frames_per_shard
+            units.append(Unit(seq, split, p, a, min(end, a + cfg.frames_per_shard), n_parts))
+    return units
+
+
+def chunks_in(scene: Scene, seq: str, start: int, stop: int, step: int):
+    present = [i for i in scene.frame_indices(seq) if start <= i < stop]
+    for a in range(start, stop, step):
+        idx = [i for i in present if a <= i < a + step]
+        if idx:
+            yield a, idx
+
+
+def unit_chunks(cfg: BuildPairsConfig, unit: Unit) -> list[tuple[int, list[int]]]:
+    """(first frame, frame indices) of every chunk of a unit."""
+    return list(chunks_in(build_scene(cfg), unit.sequence, unit.start, unit.stop,
+                        cfg.frames_per_fragment))
