@@ -253,5 +253,19 @@ def export_cmd(shards: tuple[str, ...], **kwargs) -> None:
                + f"; {path}")
 
 
+@main.command("report")
+@click.argument("build", type=click.Path(path_type=Path, exists=True))
+@click.option("--out", "report_dir", type=click.Path(path_type=Path), default=None,
+              help="Folder of the card (README.md and figures) [default: BUILD/report].")
+@subcommand_verbosity
+@fail_cleanly
+def report_cmd(build: Path, report_dir: Path | None) -> None:
+    """Write a dataset card of a build: per-sequence counts, distributions, label heat maps,
+    rendered pairs, what was dropped, the config and the source's licence."""
+    from p2data.stages.report import write_card
+
+    click.echo(f"dataset card: {write_card(build, report_dir)}")
+
+
 if __name__ == "__main__":
     main()

@@ -43,10 +43,15 @@ def shard_paths(path: str | Path) -> list[Path]:
         FileNotFoundError: a listed shard is not there (the message names the manifest, the
             shard and where it was looked for).
     """
+    return [p for scene in read(path).get("scenes", {}) for p in shard_paths_of(path, scene)]
+
+
+def shard_paths_of(path: str | Path, scene: str) -> list[Path]:
+    """The shards of one scene of a manifest (see :func:`shard_paths`)."""
     path = Path(path)
     out = []
-    for scene in read(path).get("scenes", {}).values():
-        for s in scene.get("shards", []):
+    for entry in [read(path).get("scenes", {}).get(scene, {})]:
+        for s in entry.get("shards", []):
             p = path.parent / s["path"]
             if not p.exists():
                 raise FileNotFoundError(

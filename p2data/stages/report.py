@@ -1,0 +1,367 @@
+"""`p2data report`: a dataset card for a build: what it holds, where its labels are, what
+was dropped, and where the source data comes from.
+
+Reads a build (``<out>/manifest.json`` through :mod:`p2data.build_manifest`, its shards
+through :mod:`p2data.schema`), never rebuilds, and writes ``REPORT_DIR/README.md`` with PNG
+figures beside it. Figures use matplotlib (``pip install 'p2data[report]'``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+import p2data
+from p2data import build_manifest, schema
+from p2data.progress import progress
+from p2data.stages.inspect import render_pair
+
+log = logging.getLogger(__name__)
+
+#: Figure size in pixels (width, height): readable at the width of a GitHub page.
+FIGURE_PX = (800, 280)
+#: Pixels per heat-map cell.
+CELL_PX = 16
+#: Rendered pairs per card.
+RENDERED = 3
+
+
+@dataclass
+class SceneStats:
+    """Everything the card counts for one scene of a build."""
+
+    scene: str
+    entry: dict
+    attrs: dict = field(default_factory=dict)
+    rows: list[dict] = field(default_factory=list)  # per sequence
+    overlap: list[np.ndarray] = field(default_factory=list)
+    corr_per_pair: list[np.ndarray] = field(default_factory=list)
+    coverage: list[float] = field(default_factory=list)
+    residual_m: list[np.ndarray] = field(default_factory=list)
+    distance_m: list[np.ndarray] = field(default_factory=list)
+    labelled: np.ndarray | None = None  # (rows, cols) pairs with a label in the cell
+    missing: np.ndarray | None = None  # pairs with valid depth but no label in the cell
+    image_hw: tuple[int, int] | None = None
+    pairs: int = 0
+    shards: list[Path] = field(default_factory=list)
+
+
+def _manifest(build: Path) -> tuple[Path, dict]:
+    path = Path(build) / build_manifest.MANIFEST
+    if Path(build).is_file():
+        path = Path(build)
+    if not path.exists():
+        raise ValueError(
+            f"{build}: is not a build (no {build_manifest.MANIFEST}): give the --out folder "
+            "of p2data build-pairs, which holds manifest.json and one folder of shards per "
+            "scene")
+    return path, build_manifest.read(path)
+
+
+def collect(build: Path) -> tuple[Path, dict, list[SceneStats]]:
+    """Count everything the card shows, scene by scene (one pass over the shards)."""
+    path, doc = _manifest(build)
+    scenes = []
+    for name, entry in doc.get("scenes", {}).items():
+        st = SceneStats(name, entry)
+        shards = build_manifest.shard_paths_of(path, name)
+        st.shards = shards
+        by_seq: dict[str, dict] = {}
+        for c in entry.get("frame_counts", []):
+            by_seq[c["sequence"]] = {"sequence": c["sequence"], "split": c["split"],
+                                     "frames_found": c["frames_found"],
+                                     "frames_expected": c["frames_expected"],
+                                     "pairs": 0, "fragments": 0, "correspondences": 0}
+        for p in progress(shards, len(shards), f"report {name}", every=5, unit="shard"):
+            _count_shard(p, st, by_seq)
+        st.rows = list(by_seq.values())
+        scenes.append(st)
+    return path, doc, scenes
+
+
+def _count_shard(path: Path, st: SceneStats, by_seq: dict[str, dict]) -> None:
+    r = schema.ShardReader(path)
+    try:
+        a, n, t = r.attrs, r.sizes(), r.pair_table()
+        st.attrs = st.attrs or a
+        row = by_seq.setdefault(a["sequence"], {
+            "sequence": a["sequence"], "split": a["split"], "frames_found": None,
+            "frames_expected": None, "pairs": 0, "fragments": 0, "correspondences": 0})
+        row["pairs"] += n["pairs"]
+        row["fragments"] += n["fragments"]
+        row["correspondences"] += n["correspondences"]
+        st.pairs += n["pairs"]
+        st.overlap.append(t["overlap"])
+        st.corr_per_pair.append(t["correspondences"])
+        h, w = t["image_hw"]
+        gh, gw = -(-h // CELL_PX), -(-w // CELL_PX)
+        if st.labelled is None:
+            st.image_hw = (h, w)
+            st.labelled, st.missing = np.zeros((gh, gw)), np.zeros((gh, gw))
+        for i in range(n["pairs"]):
+            units, _ = r.depth_units(i)
+            valid = units > 0
+            st.coverage.append(float(valid.mean()))
+            pixel, _, residual = r.labels(i)
+            px = np.rint(pixel).astype(np.int64)
+            z = units[px[:, 1], px[:, 0]].astype(np.float64) / float(a["depth_units_per_m"])
+            st.residual_m.append(np.abs(residual))
+            st.distance_m.append(z + residual)  # the labelled point's z in the camera
+            if (h, w) != st.image_hw:
+                continue  # heat maps need one image size
+            lab = np.zeros((gh, gw), bool)
+            lab[px[:, 1] // CELL_PX, px[:, 0] // CELL_PX] = True
+            has_depth = np.zeros((gh, gw), bool)
+            vr, vc = np.nonzero(valid)
+            has_depth[vr // CELL_PX, vc // CELL_PX] = True
+            st.labelled += lab
+            st.missing += has_depth & ~lab
+    finally:
+        r.close()
+
+
+def _pct(x: np.ndarray) -> str:
+    if not len(x):
+        return "none"
+    p5, med, p95 = np.percentile(x, [5, 50, 95])
+    return f"median {med:.4g}, 5th {p5:.4g}, 95th {p95:.4g}"
+
+
+def _figures(st: SceneStats, out: Path) -> dict[str, str]:
+    """Histograms and heat maps of one scene: {key: file name}."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValueError("p2data report draws its figures with matplotlib: pip install "
+                         "'p2data[report]'") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dpi = 100
+    size = (FIGURE_PX[0] / dpi, FIGURE_PX[1] / dpi)
+    files = {}
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in (
+        ("overlap", st.overlap), ("corr", st.corr_per_pair), ("residual", st.residual_m),
+        ("distance", st.distance_m))}
+    hists = [("overlap", cat["overlap"], "overlap (labelled points / fragment points)",
+              "pairs"),
+             ("correspondences", cat["corr"], "correspondences per pair", "pairs"),
+             ("coverage", np.asarray(st.coverage), "registered depth coverage (share of "
+              "pixels with depth)", "pairs"),
+             ("residual", cat["residual"] * 1000, "|depth residual| of the labels (mm)",
+              "labels"),
+             ("distance", cat["distance"], "distance of the labelled points from the "
+              "camera, z (m)", "labels")]
+    for key, values, xlabel, ylabel in hists:
+        fig, ax = plt.subplots(figsize=size, dpi=dpi)
+        ax.hist(values, bins=50, color="#3b75af")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        name = f"{_slug(st.scene)}-{key}.png"
+        fig.savefig(out / name, dpi=dpi)
+        plt.close(fig)
+        files[key] = name
+    if st.labelled is not None and st.pairs:
+        fig, axes = plt.subplots(1, 2, figsize=size, dpi=dpi)
+        h, w = st.image_hw
+        for ax, grid, title in ((axes[0], st.labelled, "pairs with a label in the cell"),
+                                (axes[1], st.missing, "pairs with depth but no label")):
+            im = ax.imshow(grid / st.pairs, extent=(0, w, h, 0), vmin=0, vmax=1,
+                           cmap="viridis", aspect="equal")
+            ax.set_title(f"{title} (share)", fontsize=9)
+            ax.set_xlabel("u (px)")
+            ax.set_ylabel("v (px)")
+            fig.colorbar(im, ax=ax, fraction=0.046)
+        fig.tight_layout()
+        name = f"{_slug(st.scene)}-heatmaps.png"
+        fig.savefig(out / name, dpi=dpi)
+        plt.close(fig)
+        files["heatmaps"] = name
+    return files
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name)
+
+
+def source_terms(dataset: str) -> dict:
+    """The licence block of the source's data manifest ({} for sources without one)."""
+    base = dataset.removesuffix("-layout")
+    try:
+        text = resources.files("data_manifests").joinpath(f"{base}.json").read_text("utf-8")
+    except (FileNotFoundError, OSError):
+        return {}
+    return json.loads(text).get("licence", {})
+
+
+def _notes(cfg: dict, dataset: str, calibration: dict) -> list[str]:
+    """What a reader must know before using the data, from the build's own config."""
+    notes = []
+    if cfg.get("calibration") == "raw":
+        notes.append("Calibration `raw`: colour and depth are treated as one camera, as "
+                     "P2-Net did. The labels reproduce P2-Net's, with its error: on 7-Scenes "
+                     "the colour camera sits 2.6 cm from the depth camera, so labels land "
+                     "centimetres off (docs/conventions.md).")
+    else:
+        notes.append(f"Calibration `{cfg.get('calibration')}`: labels use the colour camera's "
+                     "pose and depth in the colour camera (registered by p2data, or by the "
+                     "source where it ships registered depth, as TUM RGB-D does; "
+                     "docs/conventions.md).")
+    if cfg.get("pairs") == "cross":
+        notes.append("Pairs are `cross`: images with fragments of other chunks"
+                     + (" and other sequences" if cfg.get("across_sequences") else "")
+                     + ". A build of `own` pairs of the same frames shares these images: do "
+                     "not treat the two builds as independent data.")
+    else:
+        notes.append("Pairs are `own`: each image with the fragment fused from its own chunk "
+                     f"of {cfg.get('frames_per_fragment')} frames, which includes the image's "
+                     "own depth frame; the next frames of a training sequence show the same "
+                     "views, so test on other sequences.")
+    notes.append(f"Labels: rules 1-5 of docs/format.md with depth tolerance "
+                 f"{cfg.get('depth_tolerance_m')} m, border {cfg.get('border_px')} px, "
+                 f"line-of-sight check from {cfg.get('free_space_near_m')} m; fragments are "
+                 f"{cfg.get('fragments')} at {cfg.get('voxel_size_m')} m voxels.")
+    if dataset.endswith("-layout"):
+        notes.append(f"The scene is synthetic (p2data synth) in the layout of "
+                     f"{dataset.removesuffix('-layout')}: its true mesh is known.")
+    return notes
+
+
+def write_card(build: str | Path, report_dir: str | Path | None = None) -> Path:
+    """Write the dataset card of a build; returns the path of its README.md.
+
+    Args:
+        build: the build's ``--out`` folder (or its manifest.json).
+        report_dir: where to write (default: ``<build>/report``).
+
+    Raises:
+        ValueError: ``build`` is not a build, or matplotlib is missing.
+    """
+    path, doc, scenes = collect(Path(build))
+    out = Path(report_dir) if report_dir is not None else path.parent / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# Dataset card: {', '.join(s.scene for s in scenes) or 'empty build'}", "",
+             f"Build `{path.parent}` (manifest `{path.name}`, written {doc.get('created_at')} "
+             f"by {doc.get('created_with')}); card by p2data {p2data.__version__}. Figures "
+             f"are {FIGURE_PX[0]} x {FIGURE_PX[1]} px; rendered pairs are the image and the "
+             "projected fragment side by side.", ""]
+    for st in scenes:
+        lines += _scene_section(st, out)
+    text = "\n".join(lines) + "\n"
+    card = out / "README.md"
+    tmp = out / ".README.md.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, card)
+    log.info("%s: dataset card of %d scenes", card, len(scenes))
+    return card
+
+
+def _scene_section(st: SceneStats, out: Path) -> list[str]:
+    e, a = st.entry, st.attrs
+    cfg = e.get("config", {})
+    dataset = a.get("dataset") or e.get("dataset", "?")  # shards say "-layout" for synth
+    lines = [f"## Scene `{st.scene}`", "", f"Source: {e.get('source', '?')}", "",
+             "| sequence | split | frames found | frames expected | pairs | fragments | "
+             "correspondences |", "|---|---|---|---|---|---|---|"]
+    for r in st.rows:
+        lines.append(f"| {r['sequence']} | {r['split']} | {r['frames_found']} | "
+                     f"{r['frames_expected'] if r['frames_expected'] is not None else '?'} | "
+                     f"{r['pairs']} | {r['fragments']} | {r['correspondences']} |")
+    tot = e.get("totals", {})
+    lines += [f"| all | | {sum(r['frames_found'] or 0 for r in st.rows)} | | "
+              f"{sum(r['pairs'] for r in st.rows)} | {sum(r['fragments'] for r in st.rows)} | "
+              f"{sum(r['correspondences'] for r in st.rows)} |", ""]
+    if tot and tot.get("pairs") != sum(r["pairs"] for r in st.rows):
+        lines += [f"(The manifest's totals say {tot.get('pairs')} pairs: some shards it "
+                  "lists were not readable.)", ""]
+    files = _figures(st, out)
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in (
+        ("overlap", st.overlap), ("corr", st.corr_per_pair), ("residual", st.residual_m),
+        ("distance", st.distance_m))}
+    lines += ["### Distributions", "",
+              f"- overlap: {_pct(cat['overlap'])}",
+              f"- correspondences per pair: {_pct(cat['corr'])}",
+              f"- registered depth coverage: {_pct(np.asarray(st.coverage))}",
+              f"- |depth residual| (mm): {_pct(cat['residual'] * 1000)}",
+              f"- distance of labelled points from the camera (m): {_pct(cat['distance'])}",
+              ""]
+    for key in ("overlap", "correspondences", "coverage", "residual", "distance"):
+        lines.append(f"![{key}]({files[key]})")
+    lines.append("")
+    if "heatmaps" in files:
+        lines += ["### Where the labels are", "",
+                  f"Left: the share of pairs with a labelled pixel in each {CELL_PX} x "
+                  f"{CELL_PX} px cell; right: the share of pairs whose registered depth is "
+                  "valid in the cell but which have no label there (the border, depth edges "
+                  "and surfaces the fragment does not hold).", "",
+                  f"![heat maps]({files['heatmaps']})", ""]
+    lines += _rendered(st, out)
+    lines += _dropped(e)
+    calib = a.get("calibration", {})
+    lines += ["### Build", "", f"Preset `{cfg.get('preset')}`; config:", "", "```",
+              json.dumps(cfg, indent=1, sort_keys=True), "```", "",
+              f"Calibration `{calib.get('name', cfg.get('calibration'))}`: K colour "
+              f"{calib.get('K_color')}, K depth {calib.get('K_depth')}, T_color_depth "
+              f"{calib.get('T_color_depth')}.", ""]
+    terms = source_terms(dataset)
+    lines += ["### Source and licence", "", f"Dataset `{dataset}`, read by p2data "
+              f"{a.get('created_with', '?').removeprefix('p2data ')}."]
+    if dataset.endswith("-layout"):
+        lines.append("A synthetic scene written by `p2data synth`: no dataset licence applies.")
+    elif terms:
+        lines += [f"- licence: {terms['name']} ({terms['where']}); {terms['allows']}.",
+                  f"- dataset page: {terms['url']}", f"- cite: {terms['citation']}"]
+    else:
+        lines.append("- licence: as stated by the capture's owner (a folder source).")
+    lines += ["", "### Before you use it", ""]
+    lines += [f"- {n}" for n in _notes(cfg, dataset, calib)]
+    return lines + [""]
+
+
+def _rendered(st: SceneStats, out: Path) -> list[str]:
+    """The inspect --render picture of a few evenly spaced pairs."""
+    chosen = []
+    counts = []
+    for p in st.shards:
+        r = schema.ShardReader(p)
+        counts.append(len(r))
+        r.close()
+    total = sum(counts)
+    if not total:
+        return []
+    for g in sorted({int(x) for x in np.linspace(0, total - 1, min(RENDERED, total))}):
+        s = int(np.searchsorted(np.cumsum(counts), g, side="right"))
+        chosen.append((st.shards[s], g - int(sum(counts[:s]))))
+    lines = ["### Rendered pairs", "", "Left: the image, labelled pixels coloured by depth; "
+             "right: every fragment point projected into the camera.", ""]
+    for shard, i in chosen:
+        name = f"{_slug(st.scene)}-{shard.stem}-pair{i}.png"
+        render_pair(shard, i, out / name)
+        lines.append(f"![{shard.name} pair {i}]({name})")
+    return lines + [""]
+
+
+def _dropped(e: dict) -> list[str]:
+    counts = e.get("dropped_counts", {})
+    lines = ["### What was dropped", ""]
+    if not counts:
+        return lines + ["Nothing: every frame was read and every fragment kept.", ""]
+    lines += ["| kind | reason | count |", "|---|---|---|"]
+    for k, c in sorted(counts.items()):
+        kind, _, reason = k.partition(":")
+        lines.append(f"| {kind} | {reason} | {c} |")
+    frames = [d for d in e.get("dropped", []) if d.get("kind") == "frame"]
+    if frames:
+        lines += ["", "Dropped frames: " + ", ".join(
+            f"{d.get('sequence')}/{d.get('frame_index', d.get('frame'))} "
+            f"({d.get('problem')})" for d in frames[:30])
+            + (f", ... ({len(frames)} in all)" if len(frames) > 30 else "")]
+    return lines + [""]

@@ -1,0 +1,91 @@
+"""p2data report: the dataset card of a synthetic build, its numbers against direct counts
+over the shards, its figures, dropped frames by reason, and what is not a build."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli.main import main
+from p2data import schema
+from p2data.config import BuildPairsConfig
+from p2data.stages.build_pairs import build_pairs
+from p2data.stages.report import FIGURE_PX, write_card
+
+SECTIONS = ("## Scene `synth`", "### Distributions", "### Where the labels are",
+            "### Rendered pairs", "### What was dropped", "### Build",
+            "### Source and licence", "### Before you use it")
+
+
+@pytest.fixture(scope="module")
+def card(synth_pairs, tmp_path_factory) -> Path:
+    return write_card(synth_pairs, tmp_path_factory.mktemp("card"))
+
+
+def test_every_section_and_the_counts_of_the_shards(card, synth_pairs):
+    text = card.read_text()
+    for s in SECTIONS:
+        assert s in text, s
+    overlaps, corr = [], []
+    for shard in sorted((synth_pairs / "synth").glob("*.h5")):
+        r = schema.ShardReader(shard)
+        n, t, a = r.sizes(), r.pair_table(), r.attrs
+        r.close()
+        row = (f"| {a['sequence']} | {a['split']} | 8 | 8 | {n['pairs']} | "
+               f"{n['fragments']} | {n['correspondences']} |")
+        assert row in text, row
+        overlaps.append(t["overlap"])
+        corr.append(t["correspondences"])
+    med = float(np.median(np.concatenate(overlaps)))
+    assert f"- overlap: median {med:.4g}," in text
+    assert f"- correspondences per pair: median {float(np.median(np.concatenate(corr))):.4g}," \
+        in text
+    assert "Nothing: every frame was read" in text
+    assert "synthetic (p2data synth)" in text and "no dataset licence applies" in text
+    assert "Pairs are `own`" in text and "Calibration `registered`" in text
+
+
+def test_figures_exist_at_the_stated_size(card):
+    text = card.read_text()
+    assert f"Figures are {FIGURE_PX[0]} x {FIGURE_PX[1]} px" in text
+    names = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
+    assert len(names) == 5 + 1 + 3  # histograms, heat maps, three rendered pairs
+    for name in names:
+        img = cv2.imread(str(card.parent / name))
+        assert img is not None and img.size and img.std() > 0, name
+        if "pair" in name:  # the inspect --render picture: image, gap, fragment
+            assert img.shape[:2] == (480, 2 * 640 + 8), (name, img.shape)
+        else:
+            assert img.shape[:2] == (FIGURE_PX[1], FIGURE_PX[0]), (name, img.shape)
+
+
+def test_dropped_frames_are_listed_by_reason(synth_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    (root / "synth/seq-01/frame-000003.depth.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene="synth",
+                                             out_dir=tmp_path / "out", split="all",
+                                             on_error="skip"))
+    text = write_card(tmp_path / "out").read_text()
+    assert "| frame | corrupt_png | 1 |" in text
+    assert "Dropped frames: seq-01/3 (corrupt_png)" in text
+    assert (tmp_path / "out/report/README.md").exists()  # the default folder
+
+
+def test_a_folder_that_is_not_a_build(tmp_path):
+    with pytest.raises(ValueError, match="is not a build .no manifest.json.: give the --out"):
+        write_card(tmp_path)
+    r = CliRunner().invoke(main, ["report", str(tmp_path)])
+    assert r.exit_code == 2 and "is not a build" in r.output
+
+
+def test_cli_report(synth_pairs, tmp_path):
+    r = CliRunner().invoke(main, ["report", str(synth_pairs), "--out", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "c/README.md").is_file() and "dataset card:" in r.output
