@@ -12,12 +12,14 @@ then compare with our shards in our environment (``bench/export_agreement.py``).
 
 - ``vision3d``: ``SevenScenes2D3DHardPairDataset(EXPORT_DIR, subset,
   return_corr_indices=True)`` (mutual nearest neighbours, 8 px, 3.75 cm: its defaults),
-  item by item. Its compiled extension ``vision3d.ext`` is not built: the 7-Scenes loader
-  calls none of its functions, so a stand-in module whose functions raise is registered
-  (importing ``vision3d.array_ops`` asserts the names exist), and the 7-Scenes module is
-  imported without the datasets package's ``__init__`` (which imports every other
-  dataset and their dependencies). Saved per item: the
-  loader's correspondences, its back-projected depth (``back_project(...,
+  item by item; for an export of RGB-D Scenes v2 shards (``metadata/<subset>.pkl``, no
+  ``-full``) ``RGBDScenes2D3DHardPairDataset`` of ``rgbdscenes/rgbdscenes.py`` the same
+  way, and its ``image_id`` / ``cloud_id`` are saved too. Its compiled extension
+  ``vision3d.ext`` is not built: neither class calls any of its functions, so a stand-in
+  module whose functions raise is registered (importing ``vision3d.array_ops`` asserts the
+  names exist), and the class's module is imported without the datasets package's
+  ``__init__`` (which imports every other dataset and their dependencies). Saved per item:
+  the loader's correspondences, its back-projected depth (``back_project(...,
   return_matrix=True)``) and its transformed cloud (``apply_transform``), so that every
   3D residual is computed with the loader's own geometry.
 - ``p2net``: ``data.dl_p2net.P2NETMatchDataset`` (``--mode train``) or
@@ -71,13 +73,21 @@ def run_vision3d(args) -> dict:
     # package (and with them open3d 0.11, ipdb, ...): import the 7-Scenes module alone.
     _package_without_init("vision3d.datasets.registration",
                           root / "vision3d/datasets/registration")
-    hard = importlib.import_module("vision3d.datasets.registration.sevenscenes.sevenscenes_hard")
+    rgbd = (Path(args.export) / f"metadata/{args.subset}.pkl").is_file()
+    if rgbd:
+        mod = importlib.import_module("vision3d.datasets.registration.rgbdscenes.rgbdscenes")
+        cls = mod.RGBDScenes2D3DHardPairDataset
+    else:
+        mod = importlib.import_module(
+            "vision3d.datasets.registration.sevenscenes.sevenscenes_hard")
+        cls = mod.SevenScenes2D3DHardPairDataset
+    print(f"loader: {cls.__module__}.{cls.__name__}", flush=True)
     ops = importlib.import_module("vision3d.array_ops")
-    ds = hard.SevenScenes2D3DHardPairDataset(str(args.export), args.subset,
-                                             return_corr_indices=True)
+    ds = cls(str(args.export), args.subset, return_corr_indices=True)
     n = len(ds) if args.max_items is None else min(len(ds), args.max_items)
     out: dict[str, list] = {k: [] for k in ("image_file", "cloud_file", "pixels", "indices",
-                                            "point_map", "cloud_in_camera", "image_hw")}
+                                            "point_map", "cloud_in_camera", "image_hw",
+                                            "image_id", "cloud_id", "scene_name")}
     for i in range(n):
         d = ds[i]
         pm = ops.back_project(d["depth"].astype(np.float64), d["intrinsics"].astype(np.float64),
@@ -91,6 +101,9 @@ def run_vision3d(args) -> dict:
         out["point_map"].append(pm.astype(np.float32))
         out["cloud_in_camera"].append(cam.astype(np.float32))
         out["image_hw"].append((int(d["image_h"]), int(d["image_w"])))
+        out["image_id"].append(str(d["image_id"]))
+        out["cloud_id"].append(str(d["cloud_id"]))
+        out["scene_name"].append(str(d["scene_name"]))
         print(f"{i + 1}/{n} {d['image_file']} x {d['cloud_file']}: "
               f"{len(d['pcd_corr_indices'])} correspondences", flush=True)
     return out

@@ -61,7 +61,8 @@ def main(verbose: int, quiet: int) -> None:
               help="Objects in the middle of the room.")
 @click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="7scenes",
               show_default=True, help="Source layout to write (12scenes: one room; scannet, "
-              "scannet-sens: one scan SCENE_NN per sequence).")
+              "scannet-sens: one scan SCENE_NN per sequence; rgbdscenes: imgs/scene_NN/ and "
+              "pc/NN.pose).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")
 @subcommand_verbosity
 @fail_cleanly
@@ -130,9 +131,9 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help=f"Dataset root [7scenes default: ${ROOT_ENV}, else ./data/7scenes].")
 @_dataset_option
-@click.option("--split", type=click.Choice(["train", "test", "all"]), default="train",
+@click.option("--split", type=click.Choice(["train", "val", "test", "all"]), default="train",
               show_default=True, help="Sources without a train/test split (tum, scannet, "
-              "folder) need --split all.")
+              "folder) need --split all; val: rgbdscenes (scenes 9-10).")
 @click.option("--sequences", callback=_sequence_list, default=None, metavar="A,B",
               help="Only these sequences of the split (comma separated).")
 @click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)), default="p2net",

@@ -9,11 +9,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 #: The sources ``--dataset`` names (readers in p2data/datasets/; 7scenes is the default).
-DATASETS = ("7scenes", "tum", "12scenes", "scannet", "folder")
+DATASETS = ("7scenes", "tum", "12scenes", "scannet", "rgbdscenes", "folder")
 
 
 #: Layouts `p2data synth --layout` writes.
-SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens")
+SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens", "rgbdscenes")
 
 
 def _to_jsonable(d: dict) -> dict:
@@ -48,7 +48,8 @@ class SynthConfig:
             info.txt, split.txt, data/; 1296x968 JPEG colour beside 640x480 depth),
             ``scannet`` (exported scans ``<scene>_NN/``: color/, depth/, pose/, intrinsic/)
             or ``scannet-sens`` (scans ``<scene>_NN/<scene>_NN.sens``), one scan per
-            sequence.
+            sequence, or ``rgbdscenes`` (``imgs/scene_NN/``, ``pc/NN.pose``; train videos
+            from scene_01, test videos from scene_11).
         overwrite: replace an existing scene.
     """
 
@@ -88,6 +89,10 @@ class SynthConfig:
         if self.layout not in SYNTH_LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(SYNTH_LAYOUTS)}, got "
                              f"{self.layout!r}")
+        if self.layout == "rgbdscenes" and (self.sequences - self.test_sequences > 10
+                                            or self.test_sequences > 4):
+            raise ValueError("the RGB-D Scenes v2 layout numbers train and val videos 1-10 "
+                             "and test videos 11-14: at most 10 train and 4 test sequences")
         if self.layout == "12scenes" and self.sequences > 1 and self.test_sequences != 1:
             raise ValueError("the 12-Scenes layout holds exactly one test sequence (the first "
                              "of split.txt): use test_sequences=1")
@@ -149,7 +154,7 @@ class BuildPairsConfig:
         sequences: build only these sequences of the split (empty: all of them); a
             selection, so it is not stored in the shards (a shard does not depend on it).
         out_dir: output root; shards go to ``out_dir/scene/``.
-        split: ``train``, ``test`` or ``all``.
+        split: ``train``, ``val`` (rgbdscenes, ScanNet), ``test`` or ``all``.
         preset: name of the preset the defaults came from (recorded).
         workers: processes (1 = in this process). Does not change the output.
         executor: ``local`` (a process pool of ``workers``) or ``ray`` (every shard a Ray
@@ -237,7 +242,7 @@ class BuildPairsConfig:
                 "ray_address")
 
     def __post_init__(self) -> None:
-        choices = {"split": ("train", "test", "all"), "on_error": ("fail", "skip"),
+        choices = {"split": ("train", "val", "test", "all"), "on_error": ("fail", "skip"),
                    "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
                    "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS),
                    "dataset": DATASETS, "executor": ("local", "ray")}

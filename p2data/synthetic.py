@@ -289,9 +289,10 @@ def trajectory(scene: SynthScene, rng: np.random.Generator, frames: int, start_a
 
 
 def simulate_kinect_depth(z_m: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator,
-                          noise_sigma_m: float = 0.0, noise_model: str = "quadratic"
-                          ) -> np.ndarray:
-    """Turn a perfect z-depth render into a Kinect-like uint16 millimetre image.
+                          noise_sigma_m: float = 0.0, noise_model: str = "quadratic",
+                          units_per_m: float = 1000.0) -> np.ndarray:
+    """Turn a perfect z-depth render into a Kinect-like uint16 image (millimetres unless
+    ``units_per_m`` says otherwise: RGB-D Scenes v2 stores 1/10 mm).
 
     Invalid pixels as in real 7-Scenes files: 0 for no return (nothing hit, too near,
     grazing incidence, random dropouts, an 8-column band on the right border) and 65535
@@ -304,9 +305,10 @@ def simulate_kinect_depth(z_m: np.ndarray, cos_incidence: np.ndarray, rng: np.ra
         noise_sigma_m: standard deviation of depth noise; 0 = none.
         noise_model: ``quadratic`` (the sigma is at 1 m and grows with z^2, as a Kinect's
             does) or ``constant`` (the same sigma at every depth).
+        units_per_m: the image's depth unit; MAX_RANGE_M must fit below 65535 units.
 
     Returns:
-        (H, W) uint16 millimetres.
+        (H, W) uint16 depth in 1 / ``units_per_m`` metres.
     """
     z = z_m.astype(np.float64)
     if noise_model not in DEPTH_NOISE_MODELS:
@@ -315,7 +317,9 @@ def simulate_kinect_depth(z_m: np.ndarray, cos_incidence: np.ndarray, rng: np.ra
     if noise_sigma_m > 0:
         scale = z**2 if noise_model == "quadratic" else 1.0
         z = z + rng.normal(0.0, 1.0, size=z.shape) * noise_sigma_m * scale
-    mm = np.clip(np.rint(z * 1000.0), 0, 65534).astype(np.uint16)
+    if MAX_RANGE_M * units_per_m >= 65535:
+        raise ValueError(f"units_per_m {units_per_m}: {MAX_RANGE_M} m does not fit in uint16")
+    mm = np.clip(np.rint(z * units_per_m), 0, 65534).astype(np.uint16)
     mm[(z_m <= 0) | (z_m < MIN_RANGE_M) | (cos_incidence < GRAZING_COS)] = 0
     mm[z_m > MAX_RANGE_M] = 65535
     mm[:, -RIGHT_BAND_PX:] = 0
@@ -333,7 +337,7 @@ class RenderedFrame:
     """What the simulated Kinect sees at one instant."""
 
     color_rgb: np.ndarray  # (H, W, 3) uint8
-    depth_mm: np.ndarray  # (H, W) uint16, Kinect-like invalids
+    depth_raw: np.ndarray  # (H, W) uint16 in the layout's depth unit, Kinect-like invalids
     T_world_depth: np.ndarray  # (4, 4)
     T_world_color: np.ndarray  # (4, 4)
 
@@ -343,7 +347,7 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
                  rng: np.random.Generator, height: int = 480, width: int = 640,
                  noise_sigma_m: float = 0.0,
                  color_hw: tuple[int, int] | None = None,
-                 noise_model: str = "quadratic") -> RenderedFrame:
+                 noise_model: str = "quadratic", units_per_m: float = 1000.0) -> RenderedFrame:
     """Render the depth camera and the colour camera beside it.
 
     Args:
@@ -353,13 +357,14 @@ def render_frame(scene: SynthScene, rc: o3d.t.geometry.RaycastingScene, T_world_
         T_color_depth: (4, 4) depth-to-colour extrinsics (the Kinect calibration).
         rng: randomness of the depth sensor model.
         height, width: depth image size; color_hw: colour image size (default the same).
+        units_per_m: the depth image's unit (1000: millimetres).
     """
     ch, cw = color_hw or (height, width)
     T_world_color = T_world_depth @ invert_rigid(T_color_depth)
     d = render(rc, K_depth, T_world_depth, height, width)
-    depth_mm = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m,
-                                     noise_model)
+    depth_raw = simulate_kinect_depth(d.depth_m, d.cos_incidence, rng, noise_sigma_m,
+                                      noise_model, units_per_m)
     c = render(rc, K_color, T_world_color, ch, cw)
     rgb = shade(scene, c.points_world.reshape(-1, 3), c.triangle_ids.reshape(-1),
                 c.normals_world.reshape(-1, 3)).reshape(ch, cw, 3)
-    return RenderedFrame(rgb, depth_mm, T_world_depth, T_world_color)
+    return RenderedFrame(rgb, depth_raw, T_world_depth, T_world_color)

@@ -46,7 +46,11 @@ def judge_shard(shard: Path, scene_dir: Path,
         # Frame numbers of layouts that number frames across sequences (12-Scenes).
         k = truth["frame_numbers"].index(p.frame) if "frame_numbers" in truth else p.frame
         T_true = np.array(truth["T_world_color"][k])
-        pts_world = transform_points(p.T_world_fragment, p.points[p.point].astype(np.float64))
+        # Layouts whose sequences have their own world frames (RGB-D Scenes v2) record
+        # each one's place in the mesh's frame.
+        T_mesh_world = np.array(truth.get("T_mesh_world", np.eye(4)))
+        pts_world = transform_points(T_mesh_world @ p.T_world_fragment,
+                                     p.points[p.point].astype(np.float64))
         pts_cam = transform_points(invert_rigid(T_true), pts_world)
         uv_true, z = project_points(pts_cam, K_true)
         out["reproj_px"].append(np.linalg.norm(uv_true - p.pixel, axis=1))

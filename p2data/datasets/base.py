@@ -23,7 +23,7 @@ from p2data.errors import DatasetError, SkippedItem, UnusableFrame
 from p2data.geometry.camera import backproject_depth
 from p2data.geometry.registration import register_depth
 
-Split = Literal["train", "test", "all"]
+Split = Literal["train", "val", "test", "all"]
 OnError = Literal["fail", "skip"]
 
 #: The split of every sequence of a source that has no official train/test split.
@@ -104,6 +104,10 @@ class Scene(Protocol):
             ``(NO_SPLIT,)`` when it has none.
         depth_units_per_m: the source's depth unit (1000: millimetres); shards store the
             registered depth in it.
+
+    Optional: ``shared_world`` (bool, True when absent): whether all sequences of the scene
+    share one world frame; a source without one (RGB-D Scenes v2) sets it False and the
+    build refuses pairs across sequences.
     """
 
     dataset: str

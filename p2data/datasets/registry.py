@@ -14,7 +14,7 @@ __all__ = ["DATASETS", "find_scenes", "open_scene", "selected_sequences"]
 
 def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[str]]]]:
     # Imported here so that a source's module is loaded only when it is used.
-    from p2data.datasets import folder, scannet, sevenscenes, tum, twelvescenes
+    from p2data.datasets import folder, rgbdscenes, scannet, sevenscenes, tum, twelvescenes
 
     return {
         "7scenes": (sevenscenes.open_scene, sevenscenes.find_scenes),
@@ -22,6 +22,7 @@ def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[st
         "12scenes": (twelvescenes.open_scene, twelvescenes.find_scenes),
         "scannet": (lambda root, scene, calibration: scannet.open_scene(root, scene),
                     scannet.find_scenes),
+        "rgbdscenes": (rgbdscenes.open_scene, rgbdscenes.find_scenes),
         "folder": (lambda root, scene, calibration: folder.open_scene(root, scene),
                    folder.find_scenes),
     }
@@ -58,13 +59,18 @@ def selected_sequences(scene: Scene, split: str, sequences: tuple[str, ...] = ()
     """(sequence, split) of everything to build, in split order.
 
     Args:
-        split: ``train``, ``test`` or ``all``.
+        split: ``train``, ``val`` (sources that define one), ``test`` or ``all``.
         sequences: restrict to these (empty: every sequence of the split).
 
     Raises:
         DatasetError: ``sequences`` names one the split does not list, or the split lists
             one that is not there (the message says to pass --sequences or fix the split).
     """
+    if split not in (*scene.split_names, "all") and "train" in scene.split_names:
+        raise DatasetError(scene.describe(), "no_split",
+                           f"{scene.dataset} has no {split} split (its splits: "
+                           f"{', '.join(scene.split_names)})",
+                           f"pass --split {', '.join(scene.split_names)} or all")
     if split == "all":
         listed = [(s, scene.split_of(s)) for s in scene.split("all")]
     else:
@@ -77,6 +83,10 @@ def selected_sequences(scene: Scene, split: str, sequences: tuple[str, ...] = ()
                            f"does not list (it lists {', '.join(names) or 'nothing'})",
                            "pass sequences of the split, or another --split")
     chosen = [(s, w) for s, w in listed if not sequences or s in sequences]
+    if not chosen:
+        raise DatasetError(scene.describe(), "empty_split",
+                           f"the {split} split of {scene.scene} lists no sequence",
+                           "pass another --split (or --split all)")
     for s, which in chosen:
         if not scene.has_sequence(s) or not scene.frame_indices(s):
             raise DatasetError(scene.sequence_path(s), "missing_sequence",

@@ -321,8 +321,8 @@ class ScanNetScene:
     def split(self, which: str) -> list[str]:
         if which == "all":
             return [self.scene]
-        if which not in ("train", "test"):
-            raise ValueError(f"split must be train, test or all, got {which!r}")
+        if which not in ("train", "val", "test"):
+            raise ValueError(f"split must be train, val, test or all, got {which!r}")
         if self.official_split == which:
             return [self.scene]
         where = f"is in ScanNet v2's official {self.official_split} split" \

@@ -350,8 +350,8 @@ class TumScene:
     def split(self, which: str) -> list[str]:
         if which == "all":
             return [self.scene]
-        if which not in ("train", "test"):
-            raise ValueError(f"split must be train, test or all, got {which!r}")
+        if which not in ("train", "val", "test"):
+            raise ValueError(f"split must be train, val, test or all, got {which!r}")
         raise DatasetError(self.seq.folder, "no_split",
                            f"TUM RGB-D has no official {which} split",
                            "pass --split all (and --sequences to choose)")

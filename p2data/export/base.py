@@ -88,6 +88,12 @@ class PairRow:
         return image_key(self.scene, self.sequence, self.frame)
 
     @property
+    def source(self) -> str:
+        """The source reader's name (shards of a look-alike, e.g. a synthetic scene, say
+        ``<source>-layout``)."""
+        return self.dataset.removesuffix("-layout")
+
+    @property
     def own(self) -> bool:
         """An own pair: the image with the fragment fused from its own frame."""
         return self.fragment.holds(self.sequence, self.frame)

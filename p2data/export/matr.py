@@ -23,11 +23,27 @@ skimage, ``read_depth_image``: the PNG's values as float) and ``vision3d/array_o
 The loader derives ids by splitting a file name on '/', '.' and '_' (``_get_frame_name``:
 ``<scene>/<seq>/<kind>_<id>``; the sequence id is what follows the last '-'), so scene and
 sequence names are written with '/', '.' and other unsafe characters replaced by '-'.
+
+Shards of RGB-D Scenes v2 (``dataset`` ``rgbdscenes``) are written for the other class,
+``RGBDScenes2D3DHardPairDataset`` (``vision3d/datasets/registration/rgbdscenes/
+rgbdscenes.py``, same commit), which reads differently::
+
+    DIR/metadata/{train,val,test}.pkl          (no -full, no trainval) the same dict keys
+    DIR/data/<scene>-<video>/camera-intrinsics.txt, e.g. rgbd-scenes-v2-scene_11/
+    DIR/data/<scene>-<video>/color_<frame:06d>.png, depth_<frame:06d>.png,
+                             cloud_<first:06d>-<last:06d>.npy
+
+Its ids are the file's base name up to the first '.', after its first '_' (``image_id``
+``000005``, ``cloud_id`` ``000000-000004``), and its test script writes results to
+``<scene_name>/<image_id>_<cloud_id>.npz``: so every video is its own ``scene_name`` (the
+name P2-Net and 3DMatch give it), or frames of two videos would overwrite each other's
+results. Its subsets are the source's own split (scenes 1-8 train, 9-10 val, 11-14 test).
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -50,11 +66,19 @@ from p2data.progress import progress
 log = logging.getLogger(__name__)
 
 NAME = "2d3dmatr"
-PEER_LOADER = ("github.com/qinzheng93/vision3d@7c61728 "
-               "vision3d/datasets/registration/sevenscenes/sevenscenes_hard.py "
-               "(SevenScenes2D3DHardPairDataset)")
-#: The subsets the loader takes (``trainval`` = train + val).
+LOADER_7SCENES = ("github.com/qinzheng93/vision3d@7c61728 "
+                  "vision3d/datasets/registration/sevenscenes/sevenscenes_hard.py "
+                  "(SevenScenes2D3DHardPairDataset)")
+LOADER_RGBDSCENES = ("github.com/qinzheng93/vision3d@7c61728 "
+                     "vision3d/datasets/registration/rgbdscenes/rgbdscenes.py "
+                     "(RGBDScenes2D3DHardPairDataset)")
+PEER_LOADER = f"{LOADER_7SCENES}; rgbdscenes shards: {LOADER_RGBDSCENES}"
+#: The subsets the 7-Scenes class takes (``trainval`` = train + val).
 SUBSETS = ("train", "val", "test", "trainval")
+#: The subsets the RGB-D Scenes class takes (``metadata/<subset>.pkl``).
+RGBDSCENES_SUBSETS = ("train", "val", "test")
+#: Sources written for the RGB-D Scenes class.
+RGBDSCENES = "rgbdscenes"
 
 
 def val_sequences(pairs: list[PairRow], rule: str) -> set[tuple[str, str]]:
@@ -94,16 +118,28 @@ def _safe(name: str) -> str:
     return safe_component(name, "A-Za-z0-9_+-")
 
 
+def scene_name(p: PairRow) -> str:
+    """The loader's ``scene_name``: the scene (7-Scenes class), or scene and video
+    (RGB-D Scenes class: ``rgbd-scenes-v2-scene_11``)."""
+    if p.source == RGBDSCENES:
+        return _safe(f"{p.scene}-{p.sequence}")
+    return _safe(p.scene)
+
+
+def _folder(dataset: str, scene: str, sequence: str) -> str:
+    if dataset == RGBDSCENES:
+        return _safe(f"{scene}-{sequence}")
+    return f"{_safe(scene)}/{_safe(sequence)}"
+
+
 def _names(p: PairRow, ext: str) -> tuple[str, str]:
-    scene, seq = _safe(p.scene), _safe(p.sequence)
-    base = f"{scene}/{seq}"
+    base = _folder(p.source, p.scene, p.sequence)
     return f"{base}/color_{p.frame:06d}.{ext}", f"{base}/depth_{p.frame:06d}.png"
 
 
 def _cloud_name(p: PairRow) -> str:
     fr = p.fragment
-    return (f"{_safe(fr.scene)}/{_safe(fr.sequence)}/"
-            f"cloud_{fr.first:06d}-{fr.last:06d}.npy")
+    return f"{_folder(p.source, fr.scene, fr.sequence)}/cloud_{fr.first:06d}-{fr.last:06d}.npy"
 
 
 def _npy_bytes(points: np.ndarray) -> bytes:
@@ -114,12 +150,38 @@ def _npy_bytes(points: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _layout(pairs: list[PairRow]) -> str:
+    """``rgbdscenes`` or ``7scenes``: which loader class the shards are written for.
+
+    Raises:
+        ExportError: RGB-D Scenes v2 shards mixed with another source's.
+    """
+    datasets = sorted({p.source for p in pairs})
+    if RGBDSCENES not in datasets:
+        return "7scenes"
+    if len(datasets) > 1:
+        others = ", ".join(d for d in datasets if d != RGBDSCENES)
+        raise ExportError(f"the shards mix rgbdscenes with {others}: vision3d reads RGB-D "
+                          "Scenes v2 with its own class and layout; export them to separate "
+                          "folders")
+    return RGBDSCENES
+
+
 def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOut) -> dict:
     """Write the 2D3D-MATR layout of every pair (own and cross pairs alike); returns the
     counts for export.json."""
-    pairs, cams = one_camera_per_scene(inputs.pairs, cfg.intrinsics_mismatch, left)
-    val = val_sequences(pairs, cfg.val_sequences)
-    subsets: dict[str, list[dict]] = {s: [] for s in SUBSETS}
+    layout = _layout(inputs.pairs)
+    rgbd = layout == RGBDSCENES
+    # The RGB-D Scenes class keys cameras by scene_name: one per video.
+    keyed = [replace(p, scene=scene_name(p)) for p in inputs.pairs] if rgbd else inputs.pairs
+    pairs, cams = one_camera_per_scene(keyed, cfg.intrinsics_mismatch, left)
+    if rgbd:
+        originals = {(p.shard, p.index): p for p in inputs.pairs}
+        pairs = [originals[(p.shard, p.index)] for p in pairs]
+    # RGB-D Scenes v2 has its own val split: "last" moves nothing there.
+    rule = "none" if rgbd and cfg.val_sequences == "last" else cfg.val_sequences
+    val = val_sequences(pairs, rule)
+    subsets: dict[str, list[dict]] = {s: [] for s in (RGBDSCENES_SUBSETS if rgbd else SUBSETS)}
     images: dict[str, tuple[str, str]] = {}
     clouds: dict[str, str] = {}
     renamed = {n: _safe(n) for p in pairs for n in (p.scene, p.sequence) if _safe(n) != n}
@@ -145,20 +207,21 @@ def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOu
                 out.write_bytes(f"data/{clouds[p.fragment.key]}",
                                 _npy_bytes(inputs.fragment_points(p.fragment)))
         image_file, depth_file = images[p.image_key]
-        entry = {"scene_name": _safe(p.scene), "image_file": image_file,
+        entry = {"scene_name": scene_name(p), "image_file": image_file,
                  "depth_file": depth_file, "cloud_file": clouds[p.fragment.key],
                  "overlap": float(p.overlap),
                  "cloud_to_image": np.asarray(p.T_camera_fragment(), np.float64)}
         subset = "val" if (p.scene, p.sequence) in val else \
-            "train" if p.split == "train" else "test"
+            p.split if p.split in ("train", "val") else "test"
         subsets[subset].append(entry)
-        if subset in ("train", "val"):
+        if subset in ("train", "val") and not rgbd:
             subsets["trainval"].append(entry)
     for scene, (K, _) in cams.items():
         out.write(f"data/{_safe(scene)}/camera-intrinsics.txt",
                   lambda t, K=K: np.savetxt(t, K, fmt="%.10g"))
     for name, entries in subsets.items():
-        out.write_bytes(f"metadata/{name}-full.pkl", pickle_bytes(entries), replace=True)
+        out.write_bytes(f"metadata/{name}.pkl" if rgbd else f"metadata/{name}-full.pkl",
+                        pickle_bytes(entries), replace=True)
     if converted:
         left.note("depth converted to millimetres (rounded, at most 0.5 mm)",
                   f"{converted} depth maps")
@@ -167,4 +230,4 @@ def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOu
     return {"pairs": len(pairs), "images": len(images), "fragments": len(clouds),
             "subsets": {k: len(v) for k, v in subsets.items()},
             "val_sequences": sorted(f"{sc}/{s}" for sc, s in val),
-            "peer_loader": PEER_LOADER}
+            "peer_loader": LOADER_RGBDSCENES if rgbd else LOADER_7SCENES}

@@ -152,6 +152,29 @@ def quaternion_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
     ], -2)
 
 
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> unit (4,) quaternion (x, y, z, w) with w >= 0 (Shepperd's method:
+    the largest of the four diagonal combinations, so no division by a small number)."""
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    tr = np.trace(R)
+    k = int(np.argmax([R[0, 0], R[1, 1], R[2, 2], tr]))
+    if k == 3:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    else:
+        i, j, m = k, (k + 1) % 3, (k + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[m, m])
+        q = [0.0] * 4
+        q[i] = s / 4
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[m] = (R[m, i] + R[i, m]) / s
+        q[3] = (R[m, j] - R[j, m]) / s
+    q = np.array(q) / np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
 def slerp(q0_xyzw: np.ndarray, q1_xyzw: np.ndarray, t: float) -> np.ndarray:
     """Spherical linear interpolation between two (4,) quaternions, t in [0, 1], along the
     shorter arc; returns a unit (4,) quaternion (x, y, z, w)."""

@@ -124,7 +124,7 @@ ATTRS: tuple[Attr, ...] = (
     Attr("dataset", "str", 'source dataset, e.g. "7scenes"'),
     Attr("scene", "str", "scene name"),
     Attr("sequence", "str", "sequence of the images, e.g. seq-01"),
-    Attr("split", "str", "train or test"),
+    Attr("split", "str", "train, val or test (or all: a source without splits)"),
     Attr("part", "int", "index of this shard within its sequence (0-based)"),
     Attr("frame_range", "int[2]", "first and last+1 frame index covered by this shard"),
     Attr("config", "json", "the resolved build config that made the shard"),

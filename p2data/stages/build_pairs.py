@@ -22,6 +22,7 @@ from pathlib import Path
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
+from p2data.errors import DatasetError
 from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
 from p2data.stages.build.plan import SCENES, Unit, build_scene, frame_counts, plan_units, scene_key
 from p2data.stages.build.report import write_manifest
@@ -47,6 +48,11 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     # for an earlier build may be stale.
     SCENES.pop(scene_key(cfg), None)
     scene = build_scene(cfg)
+    if cfg.across_sequences and not getattr(scene, "shared_world", True):
+        raise DatasetError(scene.describe(), "no_shared_world",
+                           f"{scene.dataset}: every sequence has its own world frame, so "
+                           "pairs across sequences would join unrelated coordinates",
+                           "pass --within-sequence, as the cross preset pairs across sequences")
     chosen = selected_sequences(scene, cfg.split, cfg.sequences)
     counts = frame_counts(scene, chosen)  # warns about incomplete sequences before the work
     units = plan_units(scene, cfg, chosen)

@@ -33,6 +33,9 @@ class SequenceReport:
     Attributes:
         invalid_depth_fraction: mean over readable frames of the fraction of depth pixels
             that are 0 or 65535; None when no frame could be read.
+        geometry: for sources with a reference cloud (RGB-D Scenes v2's pc/NN.ply), how far
+            the back-projected depth lands from it under the source's facts and under the
+            alternatives (``median_m`` per hypothesis); None for the others.
     """
 
     sequence: str
@@ -44,6 +47,7 @@ class SequenceReport:
     problems: list[Problem] = field(default_factory=list)
     problem_counts: dict[str, int] = field(default_factory=dict)
     invalid_depth_fraction: float | None = None
+    geometry: dict | None = None
 
 
 @dataclass
@@ -135,11 +139,36 @@ def check_sequence(scene: Scene, sequence: str, split: str) -> SequenceReport:
             continue
         rep.frames_ok += 1
         invalid.append(float(np.mean(frame.depth_m == 0)))
+    if rep.frames_ok and hasattr(scene, "geometry_check"):
+        _check_geometry(scene, sequence, rep)
     for p in rep.problems:
         rep.problem_counts[p.problem] = rep.problem_counts.get(p.problem, 0) + 1
     if invalid:
         rep.invalid_depth_fraction = float(np.mean(invalid))
     return rep
+
+
+#: Largest median distance (m) from back-projected depth to the source's reference cloud.
+GEOMETRY_TOLERANCE_M = 0.01
+
+
+def _check_geometry(scene: Scene, sequence: str, rep: SequenceReport) -> None:
+    try:
+        rep.geometry = g = scene.geometry_check(sequence)
+    except DatasetError as e:
+        rep.problems.append(Problem(e.path, e.problem, str(e)))
+        return
+    med = g["median_m"]
+    if med["manifest"] is not None and med["manifest"] > GEOMETRY_TOLERANCE_M:
+        others = ", ".join(f"{h} {v * 1000:.1f} mm" for h, v in med.items()
+                           if h != "manifest")
+        rep.problems.append(Problem(
+            g["ply"], "geometry_disagreement",
+            f"{g['ply']}: depth back-projected with the source's facts lands a median "
+            f"{med['manifest'] * 1000:.1f} mm from this cloud in its worst frame "
+            f"(alternatives: {others}); "
+            "the intrinsics, depth unit or pose direction in data_manifests/"
+            f"{scene.dataset}.json may be wrong for these files: please report it"))
 
 
 def check_scene(root: Path, name: str, calibration: str = "registered",
@@ -215,6 +244,12 @@ def format_report(report: DatasetReport) -> str:
             inv = "-" if q.invalid_depth_fraction is None else f"{q.invalid_depth_fraction:.1%}"
             lines.append(f"  {q.sequence:<9} {q.split:<6} {q.frames_found:>6} {exp:>9} "
                          f"{q.frames_ok:>6} {len(q.problems):>5} {inv:>14}")
+        for q in s.sequences:
+            if q.geometry and q.geometry["median_m"]["manifest"] is not None:
+                med = q.geometry["median_m"]
+                lines.append(f"  {q.sequence}: depth to {Path(q.geometry['ply']).name}, "
+                             "median: " + ", ".join(f"{h} {v * 1000:.1f} mm"
+                                                    for h, v in med.items()))
         for q in s.sequences:
             if q.missing_frames:
                 lines.append(f"  ! {q.sequence}: {len(q.missing_frames)} frames missing "

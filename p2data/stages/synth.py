@@ -12,6 +12,11 @@ sequence first) and ``data/frame-XXXXXX.{color.jpg,depth.png,pose.txt}`` numbere
 sequences, 1296x968 colour with its own K beside 640x480 depth.
 ``--layout scannet`` / ``scannet-sens``: one scan per sequence, ``<out>/<scene>_NN/``, with
 the exported ``color/ depth/ pose/ intrinsic/`` folders or one ``<scene>_NN.sens``.
+``--layout rgbdscenes`` (``<out>/<scene>/``): ``imgs/scene_NN/NNNNN-{color,depth}.png``
+(one 570.3 camera, depth in 1/10 mm) and ``pc/NN.pose`` ("qw qx qy qz tx ty tz",
+camera-to-world) with ``pc/NN.ply`` (points of the room), every video in its own frame:
+its first camera's, as the release's poses are said to be. Train videos are numbered from
+scene_01 (9 and 10 being val), test videos from scene_11, as the default split expects.
 
 Every layout adds ``mesh.ply`` (ground-truth mesh, world frame) and ``synth.json`` (config,
 calibration, the true poses of both cameras and the frame numbers) beside the data. As in
@@ -40,9 +45,12 @@ from tqdm import tqdm
 import p2data
 from p2data.config import SynthConfig
 from p2data.datasets.manifest import load_manifest, sequence_name
+from p2data.datasets.rgbdscenes import format_pose_line, load_rgbdscenes_manifest
 from p2data.datasets.scannet import SensHeader, write_sens
 from p2data.datasets.sevenscenes import SYNTH_INFO
-from p2data.geometry.camera import intrinsics_matrix
+from p2data.geometry.camera import backproject_depth, intrinsics_matrix
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.voxel import voxel_downsample
 from p2data.synthetic import build_scene, render_frame, trajectory
 
 log = logging.getLogger(__name__)
@@ -81,6 +89,12 @@ def camera_pair(layout: str) -> CameraPair:
         cal = m.calibration("registered")
         hw = (m.height, m.width)
         return CameraPair(cal.K_depth, hw, cal.K_color, hw, cal.T_color_depth)
+    if layout == "rgbdscenes":
+        m = load_rgbdscenes_manifest()
+        c, size = m["camera"], m["image_size"]
+        K = intrinsics_matrix(c["fx"], c["fy"], c["cx"], c["cy"])
+        hw = (size["height"], size["width"])
+        return CameraPair(K, hw, K.copy(), hw, np.eye(4))
     if layout == "12scenes":
         return CameraPair(intrinsics_matrix(572.0, 572.0, 320.0, 240.0), (480, 640),
                           intrinsics_matrix(1158.3, 1153.53, 649.0, 483.5), (968, 1296),
@@ -122,6 +136,10 @@ class _Writer:
     def end_sequence(self, seq: str) -> None:
         pass
 
+    def truth(self, seq: str) -> tuple[str, dict]:
+        """The sequence's name in the layout and any extra ground truth for synth.json."""
+        return seq, {}
+
     def finish(self, order: list[str], n_train: int) -> list[str]:
         raise NotImplementedError
 
@@ -132,7 +150,7 @@ class _SevenScenes(_Writer):
         d.mkdir(parents=True, exist_ok=True)
         name = d / f"frame-{number:06d}"
         _write_png(name.with_suffix(".color.png"), cv2.cvtColor(f.color_rgb, cv2.COLOR_RGB2BGR))
-        _write_png(name.with_suffix(".depth.png"), f.depth_mm)
+        _write_png(name.with_suffix(".depth.png"), f.depth_raw)
         name.with_suffix(".pose.txt").write_bytes(format_pose(f.T_world_depth).encode())
 
     def finish(self, order, n_train):
@@ -151,7 +169,7 @@ class _TwelveScenes(_Writer):
         d.mkdir(parents=True, exist_ok=True)
         name = d / f"frame-{number:06d}"
         name.with_suffix(".color.jpg").write_bytes(_jpeg(f.color_rgb))
-        _write_png(name.with_suffix(".depth.png"), f.depth_mm)
+        _write_png(name.with_suffix(".depth.png"), f.depth_raw)
         name.with_suffix(".pose.txt").write_text(_matrix_text(f.T_world_depth))
 
     def finish(self, order, n_train):
@@ -193,12 +211,12 @@ class _ScanNet(_Writer):
             t_us = int(1_000_000 * (1000 + number / 30))
             self.frames.setdefault(seq, []).append(
                 (f.T_world_depth, t_us, t_us, _jpeg(f.color_rgb),
-                 zlib.compress(f.depth_mm.astype("<u2").tobytes())))
+                 zlib.compress(f.depth_raw.astype("<u2").tobytes())))
             return
         for sub in ("color", "depth", "pose"):
             (d / sub).mkdir(parents=True, exist_ok=True)
         (d / "color" / f"{number}.jpg").write_bytes(_jpeg(f.color_rgb))
-        _write_png(d / "depth" / f"{number}.png", f.depth_mm)
+        _write_png(d / "depth" / f"{number}.png", f.depth_raw)
         (d / "pose" / f"{number}.txt").write_text(_matrix_text(f.T_world_depth))
 
     def end_sequence(self, seq):
@@ -220,7 +238,67 @@ class _ScanNet(_Writer):
         return [self.scan(s) for s in order]
 
 
+def rgbdscenes_numbers(cfg: SynthConfig) -> list[int]:
+    """Video numbers of the sequences: train (and val) from 1, test from 11."""
+    n_train = cfg.sequences - cfg.test_sequences
+    return list(range(1, n_train + 1)) + list(range(11, 11 + cfg.test_sequences))
+
+
+class _RgbdScenes(_Writer):
+    """imgs/scene_NN/ and pc/NN.{pose,ply}; poses in each video's own frame (its first
+    camera's). pc/NN.ply is, as in the release, the video's own depth fused into that frame
+    (every frame's valid depth back-projected, one point per 1 cm voxel)."""
+
+    PLY_VOXEL_M = 0.01
+
+    def __init__(self, tmp, cfg, cams) -> None:
+        super().__init__(tmp, cfg, cams)
+        self.numbers = rgbdscenes_numbers(cfg)
+        self.units = float(load_rgbdscenes_manifest()["depth"]["scale"])
+        self.T_room_world: dict[str, np.ndarray] = {}
+        self.lines: dict[str, list[str]] = {}
+        self.points: dict[str, list[np.ndarray]] = {}
+
+    def number(self, seq: str) -> int:
+        return self.numbers[int(seq[4:]) - 1]
+
+    def frame(self, seq, i, f, number):
+        n = self.number(seq)
+        d = self.tmp / self.cfg.scene / "imgs" / f"scene_{n:02d}"
+        d.mkdir(parents=True, exist_ok=True)
+        _write_png(d / f"{number:05d}-color.png", cv2.cvtColor(f.color_rgb, cv2.COLOR_RGB2BGR))
+        _write_png(d / f"{number:05d}-depth.png", f.depth_raw)
+        T_room_world = self.T_room_world.setdefault(seq, f.T_world_depth.copy())
+        T = invert_rigid(T_room_world) @ f.T_world_depth
+        self.lines.setdefault(seq, []).append(format_pose_line(T))
+        raw = f.depth_raw
+        depth = np.where((raw > 0) & (raw < 65535), raw / self.units, 0.0)
+        pts, _ = backproject_depth(depth, self.cams.K_depth)
+        self.points.setdefault(seq, []).append(transform_points(T, pts))
+
+    def end_sequence(self, seq):
+        n = self.number(seq)
+        pc = self.tmp / self.cfg.scene / "pc"
+        pc.mkdir(parents=True, exist_ok=True)
+        (pc / f"{n:02d}.pose").write_text("".join(self.lines.pop(seq)))
+        fused, _ = voxel_downsample(np.concatenate(self.points.pop(seq)), self.PLY_VOXEL_M)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fused))
+        if not o3d.io.write_point_cloud(str(pc / f"{n:02d}.ply"), cloud, write_ascii=False):
+            raise OSError(f"{pc / f'{n:02d}.ply'}: open3d could not write the points")
+
+    def truth(self, seq):
+        return f"scene_{self.number(seq):02d}", {
+            "T_mesh_world": self.T_room_world[seq].tolist(),
+            "split": {n: w for w, ns in load_rgbdscenes_manifest()["splits"].items()
+                      for n in ns}[self.number(seq)]}
+
+    def finish(self, order, n_train):
+        return [self.cfg.scene]
+
+
 def _writer(tmp: Path, cfg: SynthConfig, cams: CameraPair) -> _Writer:
+    if cfg.layout == "rgbdscenes":
+        return _RgbdScenes(tmp, cfg, cams)
     if cfg.layout == "7scenes":
         return _SevenScenes(tmp, cfg, cams)
     if cfg.layout == "12scenes":
@@ -265,6 +343,8 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     if all(_existing(out / n, record, cfg) for n in names):
         return sorted(p for n in names for p in (out / n).rglob("*") if p.is_file())
     cams = camera_pair(cfg.layout)
+    units = float(load_rgbdscenes_manifest()["depth"]["scale"]) \
+        if cfg.layout == "rgbdscenes" else 1000.0
     rng = np.random.default_rng(cfg.seed)
     scene = build_scene(rng, n_objects=cfg.n_objects, n_clutter=cfg.n_clutter)
     rc = scene.raycasting_scene()
@@ -290,15 +370,17 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
                 f = render_frame(scene, rc, poses[i], cams.K_depth, cams.K_color,
                                  cams.T_color_depth, np.random.default_rng([cfg.seed, s, i]),
                                  *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw,
-                                 cfg.depth_noise_model)
+                                 cfg.depth_noise_model, units)
                 writer.frame(seq, i, f, base + i)
                 T_world_color.append(f.T_world_color.tolist())
             writer.end_sequence(seq)
-            sequences[seq] = {
+            name, extra = writer.truth(seq)
+            sequences[name] = {
                 "split": "train" if s < n_train else "test",
                 "frame_numbers": list(range(base, base + cfg.frames)),
                 "T_world_depth": poses.tolist(),
                 "T_world_color": T_world_color,
+                **extra,
             }
         folders = writer.finish(order, n_train)
         if cfg.layout == "12scenes":
