@@ -151,7 +151,8 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
 @click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail",
               show_default=True, help="skip: leave bad frames out and record why.")
 @click.option("--fragments", type=click.Choice(["backproject", "tsdf"]), default=None)
-@click.option("--frames-per-fragment", type=int, default=None)
+@click.option("--frames-per-fragment", type=int, default=None,
+              help="Consecutive frames fused into one fragment [preset: 5, tsdf 50].")
 @click.option("--voxel-size", "voxel_size_m", type=float, default=None,
               help="Fragment voxel size in metres [preset: 0.015].")
 @click.option("--pairs", type=click.Choice(["own", "cross"]), default=None)
@@ -168,7 +169,9 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
               help="Labels need the depth camera to have seen the colour camera's line of "
                    "sight free from this distance in metres on: the depth sensor's minimum "
                    "range (0 = no such test) [0.8, the Kinect v1's].")
-@click.option("--frames-per-shard", type=int, default=None)
+@click.option("--frames-per-shard", type=int, default=None,
+              help="Frames per shard, a multiple of --frames-per-fragment [the largest "
+                   "multiple up to 100].")
 @subcommand_verbosity
 @fail_cleanly
 def build_pairs(root: Path | None, dataset: str, preset: str, **flags) -> None:

@@ -143,6 +143,10 @@ BUILD_PAIRS_PRESETS: dict[str, dict] = {
 }
 
 
+#: Frames per shard when frames_per_shard is not set (rounded down to whole fragments).
+SHARD_FRAMES = 100
+
+
 @dataclass(frozen=True)
 class BuildPairsConfig:
     """`p2data build-pairs`: fragments, pairs and labelled correspondences.
@@ -198,8 +202,9 @@ class BuildPairsConfig:
             value below 801 mm): nothing nearer can be checked.
         safe_radius_px: R_I of the P2-Net loss (stored).
         safe_radius_m: R_P of the P2-Net loss (stored).
-        frames_per_shard: frames per shard (a multiple of frames_per_fragment); longer
-            sequences are split into parts, which are also the units of parallel work.
+        frames_per_shard: frames per shard (a multiple of frames_per_fragment; None: the
+            largest multiple up to 100, e.g. 99 for 3-frame fragments); longer sequences
+            are split into parts, which are also the units of parallel work.
     """
 
     root: Path
@@ -235,7 +240,7 @@ class BuildPairsConfig:
     free_space_near_m: float = 0.8
     safe_radius_px: float = 12.0
     safe_radius_m: float = 0.015
-    frames_per_shard: int = 100
+    frames_per_shard: int | None = None
 
     #: Fields that do not change what is written (left out of the stored config).
     RUN_ONLY = ("root", "out_dir", "workers", "overwrite", "sequences", "executor",
@@ -253,12 +258,20 @@ class BuildPairsConfig:
         positive = ("workers", "frames_per_fragment", "voxel_size_m", "tsdf_voxel_size_m",
                     "tsdf_trunc_voxels", "depth_max_m", "max_pairs_per_frame",
                     "depth_tolerance_m", "safe_radius_px", "safe_radius_m", "frames_per_shard")
+        fpf = self.frames_per_fragment
+        if self.frames_per_shard is None and isinstance(fpf, int) and fpf > 0:
+            object.__setattr__(self, "frames_per_shard", max(fpf, SHARD_FRAMES // fpf * fpf))
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.frames_per_shard % self.frames_per_fragment:
-            raise ValueError(f"frames_per_shard ({self.frames_per_shard}) must be a multiple of "
-                             f"frames_per_fragment ({self.frames_per_fragment})")
+        if self.frames_per_shard % fpf:
+            fit = max(fpf, self.frames_per_shard // fpf * fpf)
+            raise ValueError(
+                f"--frames-per-shard {self.frames_per_shard} must be a multiple of "
+                f"--frames-per-fragment {fpf} (config fields frames_per_shard, "
+                f"frames_per_fragment): a shard holds whole fragments. Pass "
+                f"--frames-per-shard {fit}, or leave it unset to get the largest multiple of "
+                f"{fpf} up to {SHARD_FRAMES}")
         if not 0 <= self.min_overlap <= 1:
             raise ValueError(f"min_overlap must be in [0, 1], got {self.min_overlap}")
         if self.min_correspondences < 1 or self.min_fragment_points < 1:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from p2data.datasets.base import Frame
+from p2data.geometry import kernels
 from p2data.geometry.camera import project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 
@@ -117,7 +118,12 @@ def visible_points(
         raise ValueError(f"need border_px >= 0 and depth_tolerance_m > 0, got {border_px}, "
                          f"{depth_tolerance_m}")
     h, w = depth_m.shape
-    pts = transform_points(T_camera_cloud, np.asarray(points_cloud, dtype=np.float64))
+    points_cloud = np.asarray(points_cloud, dtype=np.float64)
+    if kernels.enabled() and h >= 2 and w >= 2 and points_cloud.ndim == 2 \
+            and points_cloud.shape[1] == 3 and np.shape(T_camera_cloud) == (4, 4):
+        return Visible(*kernels.visible(points_cloud, T_camera_cloud, np.asarray(K, np.float64),
+                                        depth_m, border_px, depth_tolerance_m))
+    pts = transform_points(T_camera_cloud, points_cloud)
     uv, z = project_points(pts, K)
     with np.errstate(invalid="ignore"):
         inside = (z > 0) & inside_image(uv, (h, w), border_px)
@@ -188,6 +194,8 @@ def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: 
 
     length = np.linalg.norm(pixel(np.full(m, q_near), A) - pixel(q_far, A), axis=1)
     n = np.where(z - tolerance_m > near_m, np.ceil(length).astype(np.int64) + 1, 0)
+    if kernels.enabled():
+        return kernels.free_rays(A, B, q_far, q_near, n, depth, tolerance_m)
     ok = np.ones(m, bool)
     flat = depth.ravel()
     active = np.nonzero(n > 0)[0]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+
+import h5py
 import pytest
 from click.testing import CliRunner
 
@@ -83,3 +86,24 @@ def test_verbosity_after_the_subcommand(monkeypatch, tmp_path):
     assert logging.getLogger().level == logging.ERROR  # they add up
     assert CliRunner().invoke(main, [*args, "-v"]).exit_code == 0
     assert logging.getLogger().level == logging.DEBUG
+
+
+def test_frames_per_fragment_alone_works_and_a_conflict_names_both_flags(synth_root, tmp_path):
+    # --frames-per-fragment 3 alone: shards of the largest multiple of 3 up to 100 frames.
+    out = tmp_path / "pairs"
+    r = CliRunner().invoke(main, ["-q", "build-pairs", "--root", str(synth_root), "--scene",
+                                  "synth", "--split", "all", "--frames-per-fragment", "3",
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["scenes"]["synth"]["config"]["frames_per_fragment"] == 3
+    assert manifest["scenes"]["synth"]["config"]["frames_per_shard"] == 99
+    with h5py.File(out / "synth" / "seq-01.h5") as f:
+        first_last = f["fragments/source_frames"][()]
+    assert sorted(first_last[:, 1] - first_last[:, 0] + 1) == [2, 3, 3]  # 8 frames
+    r = CliRunner().invoke(main, ["build-pairs", "--root", str(synth_root), "--scene", "synth",
+                                  "--frames-per-fragment", "3", "--frames-per-shard", "10",
+                                  "--out", str(tmp_path / "bad")])
+    assert r.exit_code != 0
+    assert "--frames-per-shard 10" in r.output and "--frames-per-fragment 3" in r.output
+    assert "--frames-per-shard 9" in r.output

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from p2data.geometry import kernels
 from p2data.geometry.transforms import apply_linear
 
 
@@ -44,6 +45,8 @@ def backproject_depth(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, n
     """
     depth_m = _check_depth(depth_m)
     K = _check_K(K)
+    if kernels.enabled():
+        return kernels.backproject(depth_m, K)
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u].astype(np.float64)
     x = (u - K[0, 2]) / K[0, 0] * z

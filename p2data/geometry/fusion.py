@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from p2data.geometry import kernels
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
 
@@ -41,14 +42,19 @@ def backproject_fuse(
     """
     if len(points_depth) != len(T_fragment_depth):
         raise ValueError(f"got {len(points_depth)} clouds but {len(T_fragment_depth)} poses")
-    clouds = []
-    for pts, T in zip(points_depth, T_fragment_depth, strict=True):
+    raw = []
+    for pts in points_depth:
         pts = np.asarray(pts)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points_depth entries must have shape (N, 3), got {pts.shape}")
-        clouds.append(transform_points(T, pts[pts[:, 2] <= depth_max_m]))
-    if not clouds:
+        raw.append(pts)
+    if not raw or sum(len(p) for p in raw) == 0:
         return np.zeros((0, 3))
+    if kernels.enabled() and all(p.dtype == np.float64 for p in raw):
+        # Depth cut, transforms and voxel grouping in one compiled pass (bit-exact).
+        return kernels.fuse_voxels(raw, T_fragment_depth, depth_max_m, voxel_size_m)
+    clouds = [transform_points(T, pts[pts[:, 2] <= depth_max_m])
+              for pts, T in zip(raw, T_fragment_depth, strict=True)]
     points, _ = voxel_downsample(np.concatenate(clouds), voxel_size_m)
     return points
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from p2data.geometry import kernels
 from p2data.geometry.camera import backproject_depth, project_points
 from p2data.geometry.transforms import transform_points
 
@@ -44,10 +45,14 @@ def register_depth(
     if points_depth is None:
         points_depth, _ = backproject_depth(depth_m, K_depth)
     out = np.full(h_t * w_t, np.inf, dtype=np.float64)
-    if len(points_depth):
+    ratio = max(K_target[0, 0] / K_depth[0, 0], K_target[1, 1] / K_depth[1, 1])
+    if len(points_depth) and kernels.enabled():
+        n = 0 if ratio <= 1.0 else int(np.ceil(ratio / 2))
+        kernels.splat_min(points_depth, T_target_depth, np.asarray(K_target, np.float64),
+                          (h_t, w_t), n, None if ratio <= 1.0 else ratio / 2, out)
+    elif len(points_depth):
         points_target = transform_points(T_target_depth, points_depth)
         uv, z = project_points(points_target, K_target)
-        ratio = max(K_target[0, 0] / K_depth[0, 0], K_target[1, 1] / K_depth[1, 1])
         if ratio <= 1.0:
             offsets, half = [(0, 0)], None
         else:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from p2data.geometry import kernels
+
 
 def voxel_downsample(
     points: np.ndarray, voxel_size_m: float, values: np.ndarray | None = None
@@ -36,6 +38,14 @@ def voxel_downsample(
     if len(points) == 0:
         c = 0 if values is None else values.shape[1]
         return np.zeros((0, 3)), None if values is None else np.zeros((0, c))
+    if kernels.enabled():
+        return kernels.voxel_downsample(points, voxel_size_m, values)
+    return voxel_downsample_numpy(points, voxel_size_m, values)
+
+
+def voxel_downsample_numpy(points: np.ndarray, voxel_size_m: float, values: np.ndarray | None
+                           ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The reference of :func:`voxel_downsample` (sort-based), on checked non-empty input."""
     cells = np.floor(points / voxel_size_m).astype(np.int64)
     # One int64 key per cell (21 bits per axis, lexicographic in x, y, z): a 1-D unique is
     # an order of magnitude faster than np.unique(axis=0).

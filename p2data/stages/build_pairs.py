@@ -23,6 +23,7 @@ from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
 from p2data.errors import DatasetError
+from p2data.geometry import kernels
 from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
 from p2data.stages.build.plan import SCENES, Unit, build_scene, frame_counts, plan_units, scene_key
 from p2data.stages.build.report import write_manifest
@@ -77,6 +78,12 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
         else:
             results[u] = r
     log.info("%d shards to build, %d already complete", len(todo), len(results))
+    if todo:
+        # Compiled once per machine (on-disk cache), here before any worker starts: the
+        # workers then load the cache instead of each compiling the same code.
+        took = kernels.warm_up()
+        if took > 2.0:
+            log.info("compiled the geometry kernels in %.1f s (cached for later builds)", took)
 
     foreign_by_split: dict[str, list[Fragment]] = {}
     cross_drops = new_dropped()

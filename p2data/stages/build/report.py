@@ -8,6 +8,7 @@ import os
 import platform
 import time
 from collections import Counter
+from importlib import metadata
 from pathlib import Path
 
 import cv2
@@ -18,15 +19,28 @@ import p2data
 from p2data import build_manifest, schema
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
+from p2data.geometry import kernels
 from p2data.stages.build.write import UnitResult
 
 
-def _versions() -> dict:
-    import open3d as o3d  # only the main process writes the manifest (see tsdf_fuse)
+def _open3d_version() -> str:
+    # From the installed package's metadata: importing open3d only for its version was
+    # 0.8 s of every build's main process (back-projection builds never need it).
+    for dist in ("open3d", "open3d-cpu"):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    import open3d as o3d
 
+    return o3d.__version__
+
+
+def _versions() -> dict:
     return {"p2data": p2data.__version__, "python": platform.python_version(),
-            "numpy": np.__version__, "open3d": o3d.__version__, "opencv": cv2.__version__,
-            "h5py": h5py.__version__}
+            "numpy": np.__version__, "open3d": _open3d_version(), "opencv": cv2.__version__,
+            "h5py": h5py.__version__, "numba": kernels.numba_version(),
+            "kernels": "numba" if kernels.enabled() else "numpy"}
 
 
 def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult],

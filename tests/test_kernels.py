@@ -1,0 +1,149 @@
+"""The compiled kernels equal the numpy reference bit for bit: random input, empty input,
+one point, points on voxel edges, rays leaving the image, depth with holes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from p2data.geometry import kernels
+from p2data.geometry.camera import backproject_depth, intrinsics_matrix
+from p2data.geometry.fusion import backproject_fuse
+from p2data.geometry.registration import register_depth
+from p2data.geometry.transforms import look_at
+from p2data.geometry.voxel import voxel_downsample
+from p2data.labels import observed_free, visible_points
+
+pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="P2DATA_KERNELS=numpy")
+
+
+def both(monkeypatch, fn, *args, **kw):
+    """fn's result with the kernels, then with the numpy reference."""
+    fast = fn(*args, **kw)
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "enabled", lambda: False)
+        ref = fn(*args, **kw)
+    return fast, ref
+
+
+def same(a, b):
+    """Equal bit for bit (NaN where NaN), with the same shape and dtype."""
+    if isinstance(a, tuple):
+        assert isinstance(b, tuple) and len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            same(x, y)
+        return
+    if a is None or b is None:
+        assert a is None and b is None
+        return
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape and a.dtype == b.dtype, (a.shape, b.shape, a.dtype, b.dtype)
+    assert a.tobytes() == b.tobytes()
+
+
+def rigid(rng, scale=1.0):
+    T = look_at(rng.normal(size=3) * scale, rng.normal(size=3) * scale + 5, np.array([0, -1, 0.]))
+    return T
+
+
+def test_voxel_downsample_random_empty_one_and_edges(monkeypatch):
+    rng = np.random.default_rng(0)
+    cases = [
+        rng.normal(scale=0.7, size=(20000, 3)),
+        np.zeros((0, 3)),
+        np.array([[0.1, -0.2, 3.0]]),
+        # exactly on voxel edges (multiples of the voxel, both signs) and next to them
+        np.concatenate([np.arange(-5, 6)[:, None].repeat(3, 1) * 0.015,
+                        np.nextafter(np.arange(-5, 6)[:, None].repeat(3, 1) * 0.015, -1)]),
+        # many points in few voxels (long sums) and a duplicate-heavy cloud
+        rng.integers(0, 3, size=(5000, 3)) * 0.015 + rng.uniform(0, 0.015, size=(5000, 3)),
+    ]
+    for pts in cases:
+        same(*both(monkeypatch, voxel_downsample, pts, 0.015))
+        vals = rng.normal(size=(len(pts), 3))
+        vals[::7, 1] = np.nan  # rows with NaN leave their voxel's mean
+        same(*both(monkeypatch, voxel_downsample, pts, 0.015, vals))
+    # the span limit is kept
+    far = np.array([[0.0, 0, 0], [2.0 ** 21 * 0.015 + 1, 0, 0]])
+    for use in (True, False):
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "enabled", lambda use=use: use)
+            with pytest.raises(ValueError, match="span more than"):
+                voxel_downsample(far, 0.015)
+
+
+def test_hash_grows_past_its_first_size(monkeypatch):
+    # More occupied voxels than the first table holds: the rehash keeps every sum.
+    pts = np.random.default_rng(1).uniform(-3, 3, size=(300000, 3))
+    same(*both(monkeypatch, voxel_downsample, pts, 0.01))
+
+
+def test_backproject_fuse_equals_reference(monkeypatch):
+    rng = np.random.default_rng(2)
+    K = intrinsics_matrix(525.0, 525.0, 319.5, 239.5)
+    depths = [rng.uniform(0.5, 4.0, size=(48, 64)) for _ in range(3)]
+    for d in depths:
+        d[rng.random(d.shape) < 0.2] = 0.0
+    clouds = [backproject_depth(d, K)[0] for d in depths]
+    T = [np.eye(4)] + [rigid(rng) for _ in range(2)]
+    same(*both(monkeypatch, backproject_fuse, clouds, T, 0.015, 3.0))
+    same(*both(monkeypatch, backproject_fuse, [np.zeros((0, 3))], [np.eye(4)], 0.015, 3.0))
+    same(*both(monkeypatch, backproject_fuse, clouds[:1], T[:1], 0.015, 0.1))  # all cut
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_backproject_depth_equals_reference(monkeypatch, dtype):
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0.3, 5, size=(30, 40)).astype(dtype)
+    d[rng.random(d.shape) < 0.3] = 0
+    d[0, 0] = np.nan
+    K = intrinsics_matrix(300.0, 310.0, 19.5, 14.5)
+    same(*both(monkeypatch, backproject_depth, d, K))
+    same(*both(monkeypatch, backproject_depth, np.zeros((5, 5), dtype), K))
+
+
+@pytest.mark.parametrize("K_target", [intrinsics_matrix(520.0, 520.0, 320, 240),  # one pixel
+                                      intrinsics_matrix(1170.0, 1170.0, 648, 484)])  # footprint
+def test_register_depth_equals_reference(monkeypatch, K_target):
+    rng = np.random.default_rng(4)
+    K_d = intrinsics_matrix(585.0, 585.0, 320, 240)
+    d = rng.uniform(0.4, 4, size=(480, 640)).astype(np.float32)
+    d[rng.random(d.shape) < 0.1] = 0
+    T = np.eye(4)
+    T[:3, 3] = [0.025, 0.002, -0.01]
+    shape = (int(2 * K_target[1, 2]), int(2 * K_target[0, 2]))
+    same(*both(monkeypatch, register_depth, d, K_d, K_target, T, shape))
+    same(*both(monkeypatch, register_depth, np.zeros((4, 4), np.float32), K_d, K_target, T,
+               shape))
+
+
+def test_visible_points_and_observed_free_equal_reference(monkeypatch):
+    rng = np.random.default_rng(5)
+    K = intrinsics_matrix(525.0, 525.0, 319.5, 239.5)
+    depth = rng.uniform(1, 3, size=(480, 640)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.15] = 0
+    depth[100:140, 200:260] = 0.8  # an occluder
+    pts_cam = backproject_depth(depth, K)[0][::3]
+    pts_cam += rng.normal(scale=0.01, size=pts_cam.shape)  # some agree, some do not
+    extra = rng.uniform(-3, 3, size=(2000, 3))  # behind, outside, everywhere
+    pts = np.concatenate([pts_cam, extra])
+    for T in (np.eye(4), rigid(rng, 0.02)):
+        for border in (0.0, 10.0):
+            f, r = both(monkeypatch, visible_points, pts, T, K, depth, border, 0.02)
+            same((f.index, f.pixel, f.z, f.depth_residual),
+                 (r.index, r.pixel, r.z, r.depth_residual))
+    one = both(monkeypatch, visible_points, pts[:1], np.eye(4), K, depth, 0.0, 0.02)
+    same((one[0].index, one[0].pixel), (one[1].index, one[1].pixel))
+    T_dc = np.eye(4)
+    T_dc[:3, 3] = [-0.025, 0.0, 0.003]
+    near = pts[pts[:, 2] > 0]
+    same(*both(monkeypatch, observed_free, near, T_dc, K, depth, 0.4, 0.02))
+    same(*both(monkeypatch, observed_free, near[:1], T_dc, K, depth, 0.4, 0.02))
+    same(*both(monkeypatch, observed_free, np.zeros((0, 3)), T_dc, K, depth, 0.4, 0.02))
+
+
+def test_warm_up_compiles_every_kernel():
+    assert kernels.warm_up() >= 0.0
+    for fn in (kernels._voxel_kernel, kernels._backproject_kernel, kernels._splat_kernel,
+               kernels._visible_kernel, kernels._free_kernel):
+        assert fn.signatures, fn  # compiled (or loaded from the cache) for some dtype
