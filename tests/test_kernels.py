@@ -142,8 +142,10 @@ def test_visible_points_and_observed_free_equal_reference(monkeypatch):
     same(*both(monkeypatch, observed_free, np.zeros((0, 3)), T_dc, K, depth, 0.4, 0.02))
 
 
-def test_warm_up_compiles_every_kernel():
+def test_warm_up_compiles_every_kernel_once_per_machine():
     assert kernels.warm_up() >= 0.0
-    for fn in (kernels._voxel_kernel, kernels._backproject_kernel, kernels._splat_kernel,
-               kernels._visible_kernel, kernels._free_kernel):
-        assert fn.signatures, fn  # compiled (or loaded from the cache) for some dtype
+    for fn in kernels._kernels():
+        assert fn.signatures, fn  # compiled (or loaded from the cache)
+    # on disk now: a build's main process finds the cache and loads nothing
+    assert kernels.cached()
+    assert kernels.ensure_compiled() == 0.0

@@ -67,14 +67,28 @@ def _hash3(a, b, c, mask):
 
 
 @_jit
-def _voxel_kernel(points, offsets, R, t, transform, depth_max, voxel, values):
+def _add_values(values, i, vsums, vcounts, k, nc):
+    """Row i's values into voxel k's sums, unless one of them is NaN or infinite."""
+    for j in range(nc):
+        if not math.isfinite(values[i, j]):
+            return
+    for j in range(nc):
+        vsums[k, j] += values[i, j]
+    vcounts[k] += 1
+
+
+@_jit
+def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
     """Group points by voxel (``floor(p / voxel)``), summing in input order.
 
-    Frame f's rows ``offsets[f]:offsets[f + 1]`` are first cut at ``z <= depth_max`` and
-    moved by ``R[f], t[f]`` when ``transform``. Returns the occupied voxels' cells (V, 3),
-    point sums (V, 3), counts (V,), value sums (V, C) over finite rows and their counts.
+    Cloud f (a list of (N_f, 3) arrays, no copy into one) is first cut at ``z <= depth_max``
+    and moved by ``R[f], t[f]`` when ``transform``; ``values`` rows follow the clouds' rows.
+    Returns the occupied voxels' cells (V, 3), point sums (V, 3), counts (V,), value sums
+    (V, C) over finite rows and their counts.
     """
-    n = points.shape[0]
+    n = 0
+    for f in range(len(clouds)):
+        n += clouds[f].shape[0]
     nc = values.shape[1]
     cap = 1024
     while cap < 2 * min(n, 1 << 17):
@@ -88,13 +102,17 @@ def _voxel_kernel(points, offsets, R, t, transform, depth_max, voxel, values):
     vsums = np.zeros((room, nc))
     vcounts = np.zeros(room, np.int64)
     nv = 0
-    for f in range(offsets.shape[0] - 1):
+    last, la, lb, lc = -1, np.int64(0), np.int64(0), np.int64(0)
+    i = -1
+    for f in range(len(clouds)):
+        points = clouds[f]
         r00, r01, r02 = R[f, 0, 0], R[f, 0, 1], R[f, 0, 2]
         r10, r11, r12 = R[f, 1, 0], R[f, 1, 1], R[f, 1, 2]
         r20, r21, r22 = R[f, 2, 0], R[f, 2, 1], R[f, 2, 2]
         t0, t1, t2 = t[f, 0], t[f, 1], t[f, 2]
-        for i in range(offsets[f], offsets[f + 1]):
-            x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        for row in range(points.shape[0]):
+            i += 1
+            x, y, z = points[row, 0], points[row, 1], points[row, 2]
             if not z <= depth_max:
                 continue
             if transform:
@@ -110,6 +128,16 @@ def _voxel_kernel(points, offsets, R, t, transform, depth_max, voxel, values):
             a = np.int64(math.floor(px / voxel))
             b = np.int64(math.floor(py / voxel))
             c = np.int64(math.floor(pz / voxel))
+            # Neighbouring pixels mostly share a voxel: reuse the last one found.
+            if last >= 0 and a == la and b == lb and c == lc:
+                k = last
+                sums[k, 0] += px
+                sums[k, 1] += py
+                sums[k, 2] += pz
+                counts[k] += 1
+                if nc:
+                    _add_values(values, i, vsums, vcounts, k, nc)
+                continue
             s = _hash3(a, b, c, mask)
             while True:
                 k = table[s]
@@ -154,14 +182,8 @@ def _voxel_kernel(points, offsets, R, t, transform, depth_max, voxel, values):
             sums[k, 2] += pz
             counts[k] += 1
             if nc:
-                finite = True
-                for j in range(nc):
-                    if not math.isfinite(values[i, j]):
-                        finite = False
-                if finite:
-                    for j in range(nc):
-                        vsums[k, j] += values[i, j]
-                    vcounts[k] += 1
+                _add_values(values, i, vsums, vcounts, k, nc)
+            last, la, lb, lc = k, a, b, c
     return cells[:nv], sums[:nv], counts[:nv], vsums[:nv], vcounts[:nv]
 
 
@@ -183,6 +205,14 @@ def _finish_voxels(out, voxel_size_m: float, with_values: bool):
     return centroids, means
 
 
+def _cloud_list(clouds):
+    """A numba typed list of C-contiguous float64 (N, 3) arrays (views where possible)."""
+    out = numba.typed.List()
+    for c in clouds:
+        out.append(np.ascontiguousarray(c, np.float64))
+    return out
+
+
 _EYE = np.eye(3)[None]
 _ZERO = np.zeros((1, 3))
 
@@ -191,8 +221,7 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float,
                      values: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`p2data.geometry.voxel.voxel_downsample` on checked float64 input."""
     vals = np.zeros((len(points), 0)) if values is None else values
-    out = _voxel_kernel(np.ascontiguousarray(points), np.array([0, len(points)], np.int64),
-                        _EYE, _ZERO, False, np.inf, float(voxel_size_m),
+    out = _voxel_kernel(_cloud_list([points]), _EYE, _ZERO, False, np.inf, float(voxel_size_m),
                         np.ascontiguousarray(vals))
     return _finish_voxels(out, voxel_size_m, values is not None)
 
@@ -202,13 +231,10 @@ def fuse_voxels(clouds: list[np.ndarray], transforms: list[np.ndarray], depth_ma
     """Cut each cloud at ``z <= depth_max_m``, move it by its 4x4 transform and
     voxel-downsample the union: :func:`p2data.geometry.fusion.backproject_fuse`'s work in
     one pass."""
-    offsets = np.zeros(len(clouds) + 1, np.int64)
-    offsets[1:] = np.cumsum([len(c) for c in clouds])
-    pts = np.ascontiguousarray(np.concatenate(clouds).astype(np.float64, copy=False))
     T = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
-    out = _voxel_kernel(pts, offsets, np.ascontiguousarray(T[:, :3, :3]),
+    out = _voxel_kernel(_cloud_list(clouds), np.ascontiguousarray(T[:, :3, :3]),
                         np.ascontiguousarray(T[:, :3, 3]), True, float(depth_max_m),
-                        float(voxel_size_m), np.zeros((len(pts), 0)))
+                        float(voxel_size_m), np.zeros((0, 0)))
     return _finish_voxels(out, voxel_size_m, False)[0]
 
 
@@ -380,6 +406,31 @@ def free_rays(A: np.ndarray, B: np.ndarray, q_far: np.ndarray, q_near: float, n:
 
 
 # --- compile once --------------------------------------------------------------------------
+
+def _kernels():
+    """The kernels called from Python (their helpers compile into them)."""
+    return (_voxel_kernel, _backproject_kernel, _splat_kernel, _visible_kernel, _free_kernel)
+
+
+def cached() -> bool:
+    """Whether numba's on-disk cache holds every kernel for this source (a quick look at
+    its index files, without loading the compiled code)."""
+    if not enabled():
+        return False
+    try:
+        # numba's cache index; an index of another source stamp reads as empty.
+        return all(len(fn._cache._cache_file._load_index()) for fn in _kernels())
+    except Exception:  # another numba version's layout: say no, warm_up() will tell
+        return False
+
+
+def ensure_compiled() -> float:
+    """:func:`warm_up` unless the cache is complete already (then nothing is loaded here:
+    a process that only writes shards never needs the kernels); returns seconds spent."""
+    if not enabled() or cached():
+        return 0.0
+    return warm_up()
+
 
 def warm_up() -> float:
     """Compile (or load from the on-disk cache) every kernel for the dtypes builds use;

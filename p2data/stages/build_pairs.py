@@ -81,7 +81,7 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
     if todo:
         # Compiled once per machine (on-disk cache), here before any worker starts: the
         # workers then load the cache instead of each compiling the same code.
-        took = kernels.warm_up()
+        took = kernels.ensure_compiled()
         if took > 2.0:
             log.info("compiled the geometry kernels in %.1f s (cached for later builds)", took)
 
