@@ -51,21 +51,25 @@ from p2net.localize import LocalizeConfig, localize
 from p2net.train import TrainConfig, read_metrics, train
 
 VARIANTS: dict[str, dict] = {
+    # the cpu preset: quarter-resolution images, a 2.5 cm pyramid (the best 20-minute
+    # recipe measured on (b) and (c))
     "cpu": {},
+    # the cpu preset for 60 minutes (6600 steps): its decay stretched by the same 3x, so the
+    # learning rate ends where the 20-minute recipe's does (x0.1 per 6000 steps, not 2000)
+    "cpu-60": {"lr_decay_steps": 6000},
+    # the cpu preset before it: half-resolution images on 1.5 cm shards
+    "half": {"data.resize": 0.5, "model.first_voxel_m": 0.015},
     "batch": {"model.norm": "batch"},
     "halving": {"model.decoder": "halving"},
     "group": {"model.norm": "group"},
     "uniform": {"data.spacing": 0.0},
     "crop": {"data.resize": 1.0, "data.crop_px": 128, "data.crop_points": True,
-             "data.spacing": 0.0},
+             "data.spacing": 0.0, "model.first_voxel_m": 0.015},
     "quarter": {"data.resize": 0.25, "model.first_voxel_m": 0.025},
-    "quarter-photo": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
-                      "data.photometric": 0.3},
-    "quarter-fullneg": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
-                        "loss.det_negatives": "full"},
-    "quarter-lr3e-4": {"data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 3e-4},
-    "quarter-wide": {"data.resize": 0.25, "model.first_voxel_m": 0.025,
-                     "model.point_width": 64,
+    "quarter-photo": {"data.photometric": 0.3},
+    "quarter-fullneg": {"loss.det_negatives": "full"},
+    "quarter-lr3e-4": {"lr": 3e-4},
+    "quarter-wide": {"model.point_width": 64,
                      "model.pixel_channels": (32, 32, 64, 64, 128, 128, 128, 128, 128)},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
@@ -102,10 +106,12 @@ SETUPS: dict[str, dict] = {
 }
 
 
-def build_all(data: Path, work: Path, voxel_m: float | None) -> dict[str, list[Path]]:
+def build_all(data: Path, work: Path, voxel_m: float) -> dict[str, list[Path]]:
     """10-frame shards of every source at one voxel size (built once, then reused)."""
-    extra = {} if voxel_m is None else {"voxel_size_m": voxel_m}
-    out = work / ("pairs" if voxel_m is None else f"pairs-{voxel_m * 100:g}cm")
+    default = BuildPairsConfig.from_preset("p2net", root=data, scene="x",
+                                         out_dir=work).voxel_size_m
+    extra = {} if voxel_m == default else {"voxel_size_m": voxel_m}
+    out = work / ("pairs" if voxel_m == default else f"pairs-{voxel_m * 100:g}cm")
     shards = {}
     for name, (dataset, root, scene) in SOURCES.items():
         build_pairs(BuildPairsConfig.from_preset(
@@ -273,7 +279,8 @@ def main() -> None:
             raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
         # The pyramid's first voxel must equal the shards' voxel size: each size has its
         # own shards, built once.
-        voxel = VARIANTS[name].get("model.first_voxel_m")
+        voxel = TrainConfig.from_preset("cpu", shards=("x",), out_dir=work,
+                                        **VARIANTS[name]).model.first_voxel_m
         if voxel not in built:
             built[voxel] = build_all(args.data, work, voxel)
         arch = tuple(sorted((k, str(v)) for k, v in VARIANTS[name].items()

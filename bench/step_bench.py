@@ -1,5 +1,6 @@
-"""Seconds per training step of the ``cpu`` preset, before and after the step's speed-ups,
-in the same run, and how far the losses of the first steps move.
+"""Seconds per training step of the ``cpu-half`` preset (the ``cpu`` preset this was
+measured on, before the quarter-resolution recipe replaced it), before and after the
+step's speed-ups, in the same run, and how far the losses of the first steps move.
 
     python bench/step_bench.py --shards PAIRS/redkitchen/seq-01.h5 [--steps 50]
 
@@ -44,6 +45,8 @@ def _radius_neighbors_before(queries, supports, radius, limit, tree=None):
 
 
 _RADIUS = pyramid.radius_neighbors
+#: The recipe whose step was profiled and sped up (half-resolution images, 1.5 cm shards).
+PRESET = "cpu-half"
 
 
 @contextlib.contextmanager
@@ -65,7 +68,7 @@ def before():
 
 def run(shards: list[str], steps: int, threads: int, work: Path, name: str) -> dict:
     torch.set_num_threads(threads)
-    cfg = TrainConfig.from_preset("cpu", shards=tuple(shards), out_dir=work / name,
+    cfg = TrainConfig.from_preset(PRESET, shards=tuple(shards), out_dir=work / name,
                                   steps=steps, overwrite=True, checkpoint_minutes=None)
     t = time.perf_counter()
     train(cfg)
@@ -82,7 +85,7 @@ def parts(shards: list[str], n: int = 6) -> dict[str, float]:
     from p2net.train import build_model
 
     torch.set_num_threads(2)
-    cfg = TrainConfig.from_preset("cpu", shards=tuple(shards), out_dir="unused")
+    cfg = TrainConfig.from_preset(PRESET, shards=tuple(shards), out_dir="unused")
     ds = ShardPairDataset(list(cfg.shards), cfg.data_config(True), cfg.model.pyramid())
     model = build_model(cfg, 0)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

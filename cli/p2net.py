@@ -36,9 +36,11 @@ TRAIN_FLAGS = {
               help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json.")
 @click.option("--val-shards", cls=MultiValueOption,
               help="Validation shards (never the training ones).")
-@click.option("--preset", type=click.Choice(["cpu", "paper"]), default=None,
-              help="Named recipe (cpu: <= 20 min on 2 cores; paper: the full recipe for a "
-                   "GPU); flags override it; every value goes to config.json.")
+@click.option("--preset", type=click.Choice(["cpu", "cpu-half", "paper"]), default=None,
+              help="Named recipe (cpu: <= 20 min on 2 cores, on shards built with "
+                   "--voxel-size 0.025; cpu-half: the earlier half-resolution one; paper: the "
+                   "full recipe for a GPU); flags override it; every value goes to "
+                   "config.json.")
 @click.option("--epochs", type=int, default=None)
 @click.option("--steps", type=int, default=None, help="Stop after N optimiser steps.")
 @click.option("--batch-size", type=int, default=None)

@@ -10,17 +10,26 @@ from p2net.data import POINT_FEATURES, DataConfig
 from p2net.losses import LossConfig
 from p2net.model.p2net import ModelConfig
 
+CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
+
 #: Named recipes of `p2net-train`: every field they set is printed in config.json and any
 #: flag overrides it. Dotted keys set fields of the composed configs.
 TRAIN_PRESETS: dict[str, dict] = {
     # The paper's network and regime, for a GPU: full widths, full 480x640 images, whole
     # fragments, Adam 1e-4 with the official code's decay, 5 mm jitter, 20 epochs.
     "paper": {},
-    # What a laptop runs in <= 20 minutes on 2 cores: half-resolution images (K scaled),
-    # whole fragments, narrow branches, a larger learning rate for the short run.
-    "cpu": {"model.point_width": 32, "model.pixel_channels": (16, 16, 32, 32, 64, 64, 64, 64,
-                                                               128),
-            "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320},
+    # What a laptop runs in <= 20 minutes on 2 cores, the best of the recipes measured on
+    # views far from the training ones (docs/benchmarks.md, "Test views far from the
+    # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
+    # with --voxel-size 0.025), whole fragments, narrow branches, a larger learning rate,
+    # 2200 steps of ~0.54 s.
+    "cpu": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+            "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
+            "lr_decay_steps": 2000, "steps": 2200},
+    # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
+    # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
+    "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+                 "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320},
 }
 
 

@@ -19,7 +19,7 @@ from p2net.train import TrainConfig, load_checkpoint, read_metrics, train
 # 8 training pairs (one epoch = 8 steps at batch 1, 4 global steps with 2 ranks); a
 # checkpoint every 3 steps lands mid-epoch.
 ARGS = ["--preset", "cpu", "--crop", "64", "--crop-points", "--width", "8", "--pixel-width",
-        "8", "--seed", "5", "--checkpoint-every", "3", "-q"]
+        "8", "--seed", "5", "--first-voxel", "0.015", "--checkpoint-every", "3", "-q"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
@@ -109,7 +109,7 @@ def test_resume_without_a_checkpoint_says_what_is_there(synth_pairs, tmp_path):
     cfg = TrainConfig.from_preset("cpu", shards=(str(synth_pairs / "synth/seq-01.h5"),),
                                   out_dir=tmp_path, steps=2, **{
                                       "data.crop_px": 64, "data.crop_points": True,
-                                      "model.point_width": 8})
+                                      "model.point_width": 8, "model.first_voxel_m": 0.015})
     train(cfg)
     (tmp_path / "last.pt").unlink()  # as a kill before the first checkpoint leaves it
     with pytest.raises(FileNotFoundError, match=r"metrics.jsonl \(2 rows\).*without --resume"):

@@ -14,7 +14,7 @@ from p2net.data import EpochSampler
 from p2net.train import load_checkpoint
 
 ARGS = ["--preset", "cpu", "--steps", "3", "--crop", "64", "--crop-points", "--width", "8",
-        "--pixel-width", "8", "--seed", "5", "-q"]
+        "--pixel-width", "8", "--seed", "5", "--first-voxel", "0.015", "-q"]
 
 
 def test_sampler_gives_each_rank_its_slice_of_the_global_batch():

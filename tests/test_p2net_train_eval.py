@@ -182,12 +182,12 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     r = CliRunner().invoke(train_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-01.h5"), "--out", str(run),
         "--preset", "cpu", "--steps", "2", "--crop", "64", "--crop-points", "--width", "8",
-        "--pixel-width", "8"])
+        "--pixel-width", "8", "--first-voxel", "0.015"])
     assert r.exit_code == 0, r.output
     cfg = json.loads((run / "config.json").read_text())
     # The preset's values, overridden by the flags, all recorded.
     assert cfg["preset"] == "cpu" and cfg["steps"] == 2 and cfg["model"]["point_width"] == 8
-    assert cfg["data"]["resize"] == 0.5 and cfg["data"]["crop_px"] == 64
+    assert cfg["data"]["resize"] == 0.25 and cfg["data"]["crop_px"] == 64
     assert cfg["model"]["first_voxel_m"] == 0.015 and cfg["lr"] == 1e-3
     out = tmp_path / "eval.json"
     r = CliRunner().invoke(eval_main, [
