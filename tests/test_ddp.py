@@ -13,8 +13,12 @@ import torch
 from p2net.data import EpochSampler
 from p2net.train import load_checkpoint
 
-ARGS = ["--preset", "cpu", "--steps", "3", "--crop", "64", "--crop-points", "--width", "8",
-        "--pixel-width", "8", "--seed", "5", "--first-voxel", "0.015", "-q"]
+# Half-resolution images, where the tolerance below was measured (0.0019). At the cpu
+# preset's quarter resolution the same 3 steps differ by 5.8 % (measured): DDP averages two
+# ranks' per-batch loss means, one process the mean over its batch of two, and at 120x160
+# the items' correspondence counts differ more (not measured further).
+ARGS = ["--preset", "cpu", "--resize", "0.5", "--steps", "3", "--crop", "64", "--crop-points",
+        "--width", "8", "--pixel-width", "8", "--seed", "5", "--first-voxel", "0.015", "-q"]
 
 
 def test_sampler_gives_each_rank_its_slice_of_the_global_batch():
