@@ -16,19 +16,8 @@ metric is computed at the shard's own resolution):
   point branch once per fragment (pairs that share them reuse the result).
 - keypoints (a features file): as written, the top K by score (else the first K); image
   keypoints without valid depth are left out and counted.
-- matching: mutual nearest neighbours in Euclidean descriptor distance (for unit
-  descriptors: the largest cosine).
-- metrics (thresholds are arguments and are written with the results):
-  inlier ratio (a match is correct when the pixel, back-projected with the registered depth
-  and the true pose, lies within 4.5 cm of the matched point); feature matching recall
-  (pairs with inlier ratio > 0.5); keypoint repeatability (2 cm: image keypoints in the
-  overlap that have a point keypoint within 2 cm, and point keypoints labelled visible that
-  have an image keypoint within 2 cm, averaged); recall (correct matches over the image
-  keypoints that have a point keypoint within 4.5 cm); registration recall (pose from
-  OpenCV's solvePnPRansac on the matches, refined by Levenberg-Marquardt on its inliers;
-  success when the RMSE of the pair's ground-truth points between estimated and true
-  camera frames is < 5 cm) and localisation accuracy (camera centre within 5 cm and
-  rotation within 5 degrees).
+- matching and metrics: those of :mod:`p2net.metrics` (its docstring lists them and their
+  thresholds, which are arguments and are written with the results).
 """
 from __future__ import annotations
 

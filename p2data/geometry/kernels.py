@@ -272,15 +272,22 @@ def backproject(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 @_jit
+def _rigid(points, i, R, t):
+    """Row i of points moved by R, t in apply_linear's order: ((x*m0 + y*m1) + z*m2) + t."""
+    x, y, z = points[i, 0], points[i, 1], points[i, 2]
+    px = x * R[0, 0] + y * R[0, 1] + z * R[0, 2]
+    px += t[0]
+    py = x * R[1, 0] + y * R[1, 1] + z * R[1, 2]
+    py += t[1]
+    pz = x * R[2, 0] + y * R[2, 1] + z * R[2, 2]
+    pz += t[2]
+    return px, py, pz
+
+
+@_jit
 def _splat_kernel(points, R, t, fx, fy, cx, cy, h, w, n, half, out):
     for i in range(points.shape[0]):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        px = x * R[0, 0] + y * R[0, 1] + z * R[0, 2]
-        px += t[0]
-        py = x * R[1, 0] + y * R[1, 1] + z * R[1, 2]
-        py += t[1]
-        pz = x * R[2, 0] + y * R[2, 1] + z * R[2, 2]
-        pz += t[2]
+        px, py, pz = _rigid(points, i, R, t)
         if not pz > 0:
             continue
         u = fx * px / pz + cx
@@ -326,13 +333,7 @@ def _visible_kernel(points, R, t, fx, fy, cx, cy, depth, border, tol):
     v_hi = h - 1 - border
     k = 0
     for i in range(m):
-        x, y, z0 = points[i, 0], points[i, 1], points[i, 2]
-        px = x * R[0, 0] + y * R[0, 1] + z0 * R[0, 2]
-        px += t[0]
-        py = x * R[1, 0] + y * R[1, 1] + z0 * R[1, 2]
-        py += t[1]
-        z = x * R[2, 0] + y * R[2, 1] + z0 * R[2, 2]
-        z += t[2]
+        px, py, z = _rigid(points, i, R, t)
         if not z > 0:
             continue
         u = fx * px / z + cx
