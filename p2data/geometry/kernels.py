@@ -78,6 +78,28 @@ def _add_values(values, i, vsums, vcounts, k, nc):
 
 
 @_jit
+def _grown(cells, sums, counts, vsums, vcounts, nv, cap):
+    """The voxel arrays with room for cap // 2 voxels, and a table of cap slots holding the
+    first nv voxels."""
+    room = cap // 2
+    out = (np.empty((room, 3), np.int64), np.zeros((room, 3)), np.zeros(room, np.int64),
+           np.zeros((room, vsums.shape[1])), np.zeros(room, np.int64))
+    out[0][:nv] = cells[:nv]
+    out[1][:nv] = sums[:nv]
+    out[2][:nv] = counts[:nv]
+    out[3][:nv] = vsums[:nv]
+    out[4][:nv] = vcounts[:nv]
+    mask = cap - 1
+    table = np.full(cap, -1, np.int64)
+    for j in range(nv):
+        s = _hash3(out[0][j, 0], out[0][j, 1], out[0][j, 2], mask)
+        while table[s] >= 0:
+            s = (s + 1) & mask
+        table[s] = j
+    return out[0], out[1], out[2], out[3], out[4], table
+
+
+@_jit
 def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
     """Group points by voxel (``floor(p / voxel)``), summing in input order.
 
@@ -131,52 +153,27 @@ def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
             # Neighbouring pixels mostly share a voxel: reuse the last one found.
             if last >= 0 and a == la and b == lb and c == lc:
                 k = last
-                sums[k, 0] += px
-                sums[k, 1] += py
-                sums[k, 2] += pz
-                counts[k] += 1
-                if nc:
-                    _add_values(values, i, vsums, vcounts, k, nc)
-                continue
-            s = _hash3(a, b, c, mask)
-            while True:
-                k = table[s]
-                if k < 0 or (cells[k, 0] == a and cells[k, 1] == b and cells[k, 2] == c):
-                    break
-                s = (s + 1) & mask
-            if k < 0:
-                if nv == room:  # grow: twice the slots, rehash
-                    cap *= 2
-                    mask = cap - 1
-                    room = cap // 2
-                    cells2 = np.empty((room, 3), np.int64)
-                    cells2[:nv] = cells[:nv]
-                    cells = cells2
-                    sums2 = np.zeros((room, 3))
-                    sums2[:nv] = sums[:nv]
-                    sums = sums2
-                    counts2 = np.zeros(room, np.int64)
-                    counts2[:nv] = counts[:nv]
-                    counts = counts2
-                    vsums2 = np.zeros((room, nc))
-                    vsums2[:nv] = vsums[:nv]
-                    vsums = vsums2
-                    vcounts2 = np.zeros(room, np.int64)
-                    vcounts2[:nv] = vcounts[:nv]
-                    vcounts = vcounts2
-                    table = np.full(cap, -1, np.int64)
-                    for j in range(nv):
-                        s2 = _hash3(cells[j, 0], cells[j, 1], cells[j, 2], mask)
-                        while table[s2] >= 0:
-                            s2 = (s2 + 1) & mask
-                        table[s2] = j
-                    s = _hash3(a, b, c, mask)
-                    while table[s] >= 0:
-                        s = (s + 1) & mask
-                k = nv
-                table[s] = k
-                cells[k, 0], cells[k, 1], cells[k, 2] = a, b, c
-                nv += 1
+            else:
+                s = _hash3(a, b, c, mask)
+                while True:
+                    k = table[s]
+                    if k < 0 or (cells[k, 0] == a and cells[k, 1] == b and cells[k, 2] == c):
+                        break
+                    s = (s + 1) & mask
+                if k < 0:
+                    if nv == room:  # full: twice the slots, rehashed
+                        cap *= 2
+                        mask = cap - 1
+                        room = cap // 2
+                        cells, sums, counts, vsums, vcounts, table = _grown(
+                            cells, sums, counts, vsums, vcounts, nv, cap)
+                        s = _hash3(a, b, c, mask)
+                        while table[s] >= 0:
+                            s = (s + 1) & mask
+                    k = nv
+                    table[s] = k
+                    cells[k, 0], cells[k, 1], cells[k, 2] = a, b, c
+                    nv += 1
             sums[k, 0] += px
             sums[k, 1] += py
             sums[k, 2] += pz
