@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from p2data.config import SynthConfig
+from p2data.config import BuildPairsConfig, SynthConfig
+from p2data.stages.build_pairs import build_pairs
 from p2data.stages.synth import synth_scene
 
 DATA = Path(__file__).parent / "data"
@@ -68,3 +69,27 @@ def make_7scenes_zip(scene_dir: Path, out_zip: Path, outer_compression: int) -> 
             outer.write(f, f"{scene}/{f.name}")
     shutil.rmtree(tmp)
     return out_zip
+
+
+#: The synthetic RGB-D Scenes v2 release folder of the fixtures below.
+RGBDSCENES = "rgbd-scenes-v2"
+
+
+@pytest.fixture(scope="session")
+def rgbdscenes_root(tmp_path_factory) -> Path:
+    """A synthetic RGB-D Scenes v2 release (read-only): two train videos (scene_01,
+    scene_02) and one test video (scene_11), 8 frames each."""
+    root = tmp_path_factory.mktemp("rgbdscenes")
+    synth_scene(SynthConfig(out_dir=root, scene=RGBDSCENES, sequences=3, frames=8, seed=5,
+                            layout="rgbdscenes"))
+    return root
+
+
+@pytest.fixture(scope="session")
+def rgbdscenes_pairs(rgbdscenes_root, tmp_path_factory) -> Path:
+    """build-pairs (preset p2net, split all) on ``rgbdscenes_root`` (read-only)."""
+    out = tmp_path_factory.mktemp("rgbd-pairs")
+    build_pairs(BuildPairsConfig.from_preset("p2net", dataset="rgbdscenes",
+                                             root=rgbdscenes_root, scene=RGBDSCENES,
+                                             out_dir=out, split="all"))
+    return out

@@ -6,7 +6,6 @@ pc/NN.ply, and the export in the layout of vision3d's RGBDScenes2D3DHardPairData
 from __future__ import annotations
 
 import json
-import pickle
 import shutil
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from cli.main import main
 from p2data import schema
-from p2data.config import BuildPairsConfig, CheckDatasetConfig, ExportConfig, SynthConfig
+from p2data.config import BuildPairsConfig, CheckDatasetConfig
 from p2data.datasets.registry import open_scene, selected_sequences
 from p2data.datasets.rgbdscenes import (
     format_pose_line,
@@ -26,7 +25,6 @@ from p2data.datasets.rgbdscenes import (
     parse_pose_file,
 )
 from p2data.errors import DatasetError
-from p2data.export.base import ExportError
 from p2data.geometry.transforms import (
     invert_rigid,
     quaternion_to_rotation,
@@ -34,28 +32,18 @@ from p2data.geometry.transforms import (
 )
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.check_dataset import check_dataset, format_report
-from p2data.stages.export import export
-from p2data.stages.synth import synth_scene
+from tests.conftest import RGBDSCENES as SCENE
 from tests.label_truth import judge_shard
 
-SCENE = "rgbd-scenes-v2"
+
+@pytest.fixture(scope="module")
+def root(rgbdscenes_root) -> Path:
+    return rgbdscenes_root
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("rgbdscenes")
-    # Two train videos (scene_01, scene_02) and one test video (scene_11).
-    synth_scene(SynthConfig(out_dir=root, scene=SCENE, sequences=3, frames=8, seed=5,
-                            layout="rgbdscenes"))
-    return root
-
-
-@pytest.fixture(scope="module")
-def pairs(root, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("rgbd-pairs")
-    build_pairs(BuildPairsConfig.from_preset("p2net", dataset="rgbdscenes", root=root,
-                                             scene=SCENE, out_dir=out, split="all"))
-    return out
+def pairs(rgbdscenes_pairs) -> Path:
+    return rgbdscenes_pairs
 
 
 def _copy(root: Path, tmp: Path) -> Path:
@@ -224,57 +212,6 @@ def test_check_against_the_scene_cloud(root, tmp_path):
     assert bad.problems[0].problem == "geometry_disagreement"
     assert "pc/11.ply" in bad.problems[0].reason and "data_manifests/rgbdscenes.json" in \
         bad.problems[0].reason
-
-
-def _load(path: Path):
-    with open(path, "rb") as fh:  # a file this test's export wrote
-        return pickle.load(fh)
-
-
-def test_export_for_vision3d_rgbdscenes_class(pairs, root, tmp_path):
-    out = tmp_path / "matr"
-    doc = json.loads(export(ExportConfig("2d3dmatr", (str(pairs / "manifest.json"),),
-                                         out)).read_text())
-    assert "rgbdscenes.py (RGBDScenes2D3DHardPairDataset)" in doc["counts"]["peer_loader"]
-    # The class reads metadata/<subset>.pkl for train, val and test (no -full, no trainval).
-    assert sorted(p.name for p in (out / "metadata").iterdir()) == [
-        "test.pkl", "train.pkl", "val.pkl"]
-    meta = {s: _load(out / "metadata" / f"{s}.pkl") for s in ("train", "val", "test")}
-    assert meta["val"] == [] and len(meta["train"]) == 16 and len(meta["test"]) == 8
-    seen = set()
-    for subset, entries in meta.items():
-        for e in entries:
-            assert set(e) == {"scene_name", "image_file", "depth_file", "cloud_file",
-                              "overlap", "cloud_to_image"}
-            video = e["image_file"].split("/")[0]
-            assert e["scene_name"] == video and video.startswith(f"{SCENE}-scene_")
-            assert (subset == "test") == video.endswith("scene_11")
-            K = np.loadtxt(out / "data" / e["scene_name"] / "camera-intrinsics.txt")
-            np.testing.assert_allclose(K, [[570.3, 0, 320], [0, 570.3, 240], [0, 0, 1]])
-            for key in ("image_file", "depth_file", "cloud_file"):
-                assert (out / "data" / e[key]).is_file()
-            # The class's ids: the base name up to '.', after its first '_'.
-            image_id = Path(e["image_file"]).name.split(".")[0].split("_")[1]
-            cloud_id = Path(e["cloud_file"]).name.split(".")[0].split("_")[1]
-            assert image_id.isdigit() and cloud_id.replace("-", "").isdigit()
-            # Its test script writes <scene_name>/<image_id>_<cloud_id>.npz: never twice.
-            assert (e["scene_name"], image_id, cloud_id) not in seen
-            seen.add((e["scene_name"], image_id, cloud_id))
-            assert e["cloud_to_image"].shape == (4, 4)
-    # Depth in millimetres (the class back-projects value / 1000), from the 1/10 mm shards.
-    r = schema.ShardReader(pairs / SCENE / "scene_11.h5")
-    p = r[2]
-    e = next(x for x in meta["test"] if x["image_file"].endswith(f"color_{p.frame:06d}.png"))
-    mm = cv2.imread(str(out / "data" / e["depth_file"]), cv2.IMREAD_UNCHANGED)
-    assert mm.dtype == np.uint16
-    np.testing.assert_allclose(mm / 1000.0, p.depth, atol=5e-4 + 1e-6)
-    assert doc["conversions"]["depth converted to millimetres (rounded, at most 0.5 mm)"]
-
-
-def test_export_refuses_mixed_sources(pairs, tmp_path, synth_pairs):
-    with pytest.raises(ExportError, match="mix rgbdscenes with 7scenes: .*separate folders"):
-        export(ExportConfig("2d3dmatr", (str(pairs / "manifest.json"),
-                                         str(synth_pairs / "manifest.json")), tmp_path / "m"))
 
 
 def test_cli(root, tmp_path):
