@@ -6,11 +6,12 @@ import functools
 import logging
 import os
 import sys
+import traceback
 
 import click
 
-from p2data.errors import DatasetError
-from p2data.schema import UNCLOSED, FormatVersionError
+from p2data.errors import DatasetError, InputError, WriteError
+from p2data.schema import UNCLOSED
 from p2data.stages.locks import OutputLocked
 
 #: Exit code for bad input or usage (1 is "ran, found problems").
@@ -89,16 +90,25 @@ class MultiValueOption(click.Option):
             opt.process = process
 
 
+#: What a command shows as one line (exit 2): our named input errors, a held output lock,
+#: an output that could not be written, and file-system errors on the user's paths. Any
+#: other exception (a ValueError from a broadcast, a zip(strict=True) mismatch...) is a bug
+#: of ours and keeps its traceback.
+CLEAN_ERRORS = (DatasetError, InputError, OutputLocked, WriteError, FileNotFoundError,
+                FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
 def fail_cleanly(f):
-    """Report bad input (DatasetError, FileExistsError, ValueError, OSError) and a held
-    output lock as one line and exit 2."""
+    """Report bad input (:data:`CLEAN_ERRORS`) as one line and exit 2; with ``-v`` the
+    traceback is printed first. Everything else propagates with its traceback."""
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
         try:
             return f(*args, **kwargs)
-        except (DatasetError, FileExistsError, FormatVersionError, ValueError, OSError,
-                OutputLocked) as e:
+        except CLEAN_ERRORS as e:
+            if logging.getLogger().isEnabledFor(logging.DEBUG):
+                traceback.print_exc(file=sys.stderr)
             click.echo(f"error: {e}", err=True)
             if UNCLOSED:
                 # A shard HDF5 could not close (full disk): finalising it at exit would

@@ -131,13 +131,14 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help=f"Dataset root [7scenes default: ${ROOT_ENV}, else ./data/7scenes].")
 @_dataset_option
-@click.option("--split", type=click.Choice(["train", "val", "test", "all"]), default="train",
-              show_default=True, help="Sources without a train/test split (tum, scannet, "
-              "folder) need --split all; val: rgbdscenes (scenes 9-10).")
+@click.option("--split", type=click.Choice(["train", "val", "test", "all"]), default=None,
+              help="Which sequences: train, val (rgbdscenes scenes 9-10, ScanNet), test or "
+              "all [default: train where the source has a split, else all].")
 @click.option("--sequences", callback=_sequence_list, default=None, metavar="A,B",
               help="Only these sequences of the split (comma separated).")
 @click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)), default="p2net",
-              show_default=True, help="Named defaults; the flags below override them.")
+              show_default=True, help="Named defaults; the flags below override them (cpu: "
+              "the p2net preset at 2.5 cm voxels, what p2net-train --preset cpu trains on).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/pairs"),
               show_default=True, help="Output root: OUT/SCENE/*.h5 and OUT/manifest.json.")
 @click.option("--workers", type=int, default=1, show_default=True,

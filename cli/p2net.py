@@ -35,12 +35,18 @@ TRAIN_FLAGS = {
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json.")
 @click.option("--val-shards", cls=MultiValueOption,
-              help="Validation shards (never the training ones).")
+              help="Validation shards (never the training frames, never the test split).")
+@click.option("--val-every", type=int, default=None, metavar="N",
+              help="Validate every N steps (and at the last step) [preset: cpu 500, "
+                   "cpu-half 80, paper 5000; none: at the end of each epoch].")
+@click.option("--allow-test-shards", is_flag=True, default=None,
+              help="Train or validate on test-split shards anyway (refused without it; "
+                   "recorded in config.json): the scores on them are then no test scores.")
 @click.option("--preset", type=click.Choice(["cpu", "cpu-half", "paper"]), default=None,
-              help="Named recipe (cpu: <= 20 min on 2 cores, on shards built with "
-                   "--voxel-size 0.025; cpu-half: the earlier half-resolution one; paper: the "
-                   "full recipe for a GPU); flags override it; every value goes to "
-                   "config.json.")
+              help="Named recipe (cpu: <= 20 min on 2 cores, on shards of `p2data "
+                   "build-pairs --preset cpu` (2.5 cm); cpu-half: the earlier half-resolution "
+                   "one; paper: the full recipe for a GPU); flags override it; every value "
+                   "goes to config.json.")
 @click.option("--epochs", type=int, default=None)
 @click.option("--steps", type=int, default=None, help="Stop after N optimiser steps.")
 @click.option("--batch-size", type=int, default=None)
@@ -149,10 +155,11 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
               help="With --localize and the oracle retrieval: candidate map fragments per "
                    "query [config: 3].")
 @click.option("--retrieval", default=None, metavar="PAIRS.txt|oracle",
-              help="With --localize: the map candidates of each query: the fragments holding "
-                   "its retrieved database images in an hloc pairs file (`query database` "
-                   "image names per line, relative to the scene), or `oracle`: those the "
-                   "ground-truth pose overlaps most [config: oracle].")
+              help="With --localize (required there): the map candidates of each query: the "
+                   "fragments holding its retrieved database images in an hloc pairs file "
+                   "(`query database` image names per line, relative to the scene), or "
+                   "`oracle`: those the ground-truth pose overlaps most (an upper bound of "
+                   "retrieval).")
 @click.option("--retrieval-top-k", type=int, default=None,
               help="With --retrieval PAIRS.txt: retrieved database images used per query "
                    "[config: 10].")
@@ -178,8 +185,9 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
         queries = kw.pop("shards")
         res = run(LocalizeConfig(queries=queries, map_shards=tuple(
             map_opts.pop("map_shards", ())), **map_opts, **kw))
-        click.echo(json.dumps(res["summary"], indent=1) if as_json
-                   else format_localization_table(res))
+        click.echo(json.dumps({k: res[k] for k in ("summary", "training_overlap",
+                                                    "retrieval", "retrieval_kind")}, indent=1)
+                   if as_json else format_localization_table(res))
         return
     if map_opts:
         raise click.UsageError("--map-shards, --map-fragments and --retrieval need "
@@ -188,4 +196,5 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     from p2net.report import format_table
 
     res = evaluate(EvalConfig(**kw))
-    click.echo(json.dumps(res["summary"], indent=1) if as_json else format_table(res))
+    click.echo(json.dumps({k: res[k] for k in ("summary", "training_overlap")}, indent=1)
+               if as_json else format_table(res))

@@ -8,12 +8,36 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from p2data.errors import InputError
+
 #: The sources ``--dataset`` names (readers in p2data/datasets/; 7scenes is the default).
 DATASETS = ("7scenes", "tum", "12scenes", "scannet", "rgbdscenes", "folder")
 
 
 #: Layouts `p2data synth --layout` writes.
 SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens", "rgbdscenes")
+
+
+def relative_name_problem(name: str, nested: bool = False) -> str | None:
+    """Why ``name`` (read from the user or from data) cannot become part of an output path,
+    or None where it can: a plain relative name, which stays inside the folder it is
+    joined to. ``nested`` allows ``/`` between parts (12-Scenes' ``apt1/kitchen``).
+    """
+    if not isinstance(name, str) or not name:
+        return "is empty"
+    if "\\" in name or "\x00" in name:
+        return "holds a backslash or a NUL character"
+    if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        return "is an absolute path"
+    parts = name.split("/")
+    for part in parts:
+        if part in ("", ".", ".."):
+            return f"has a {part or 'empty'!r} part: it would lead outside its folder"
+        if part.startswith("."):
+            return f"has a part starting with '.' ({part!r}): hidden names are not allowed"
+    if not nested and len(parts) > 1:
+        return "holds a '/' (a name, not a path, is needed)"
+    return None
 
 
 def _to_jsonable(d: dict) -> dict:
@@ -69,32 +93,32 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         if self.sequences < 1:
-            raise ValueError(f"sequences must be >= 1, got {self.sequences}")
+            raise InputError(f"sequences must be >= 1, got {self.sequences}")
         if self.frames < 1:
-            raise ValueError(f"frames must be >= 1, got {self.frames}")
+            raise InputError(f"frames must be >= 1, got {self.frames}")
         if self.test_sequences is None:
             # One held-out sequence when there are several, as every 7-Scenes scene has.
             object.__setattr__(self, "test_sequences", min(1, self.sequences - 1))
         if not 0 <= self.test_sequences < self.sequences:
-            raise ValueError(
+            raise InputError(
                 f"test_sequences must be in [0, {self.sequences - 1}], got {self.test_sequences}"
             )
         if self.depth_noise_sigma_m < 0:
-            raise ValueError(f"depth_noise_sigma_m must be >= 0, got {self.depth_noise_sigma_m}")
+            raise InputError(f"depth_noise_sigma_m must be >= 0, got {self.depth_noise_sigma_m}")
         if self.depth_noise_model not in DEPTH_NOISE_MODELS:
-            raise ValueError(f"depth_noise_model must be one of {', '.join(DEPTH_NOISE_MODELS)}, "
+            raise InputError(f"depth_noise_model must be one of {', '.join(DEPTH_NOISE_MODELS)}, "
                              f"got {self.depth_noise_model!r}")
         if not self.scene or "/" in self.scene or self.scene.startswith("."):
-            raise ValueError(f"scene must be a plain folder name, got {self.scene!r}")
+            raise InputError(f"scene must be a plain folder name, got {self.scene!r}")
         if self.layout not in SYNTH_LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(SYNTH_LAYOUTS)}, got "
+            raise InputError(f"layout must be one of {', '.join(SYNTH_LAYOUTS)}, got "
                              f"{self.layout!r}")
         if self.layout == "rgbdscenes" and (self.sequences - self.test_sequences > 10
                                             or self.test_sequences > 4):
-            raise ValueError("the RGB-D Scenes v2 layout numbers train and val videos 1-10 "
+            raise InputError("the RGB-D Scenes v2 layout numbers train and val videos 1-10 "
                              "and test videos 11-14: at most 10 train and 4 test sequences")
         if self.layout == "12scenes" and self.sequences > 1 and self.test_sequences != 1:
-            raise ValueError("the 12-Scenes layout holds exactly one test sequence (the first "
+            raise InputError("the 12-Scenes layout holds exactly one test sequence (the first "
                              "of split.txt): use test_sequences=1")
 
     def to_dict(self) -> dict:
@@ -119,7 +143,7 @@ class CheckDatasetConfig:
 
     def __post_init__(self) -> None:
         if self.dataset not in DATASETS:
-            raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got "
+            raise InputError(f"dataset must be one of {', '.join(DATASETS)}, got "
                              f"{self.dataset!r}")
 
     def to_dict(self) -> dict:
@@ -140,6 +164,10 @@ BUILD_PAIRS_PRESETS: dict[str, dict] = {
     # scenes 99.93-99.98 % of labels within 1 cm (docs/benchmarks.md, "TSDF labels").
     "tsdf": {"fragments": "tsdf", "frames_per_fragment": 50, "pairs": "own",
              "depth_tolerance_m": 0.01},
+    # The p2net preset at 2.5 cm voxels: what `p2net-train --preset cpu` trains on as it is
+    # (its first pyramid voxel is 2.5 cm; docs/p2net.md).
+    "cpu": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "own",
+            "voxel_size_m": 0.025},
 }
 
 
@@ -158,7 +186,9 @@ class BuildPairsConfig:
         sequences: build only these sequences of the split (empty: all of them); a
             selection, so it is not stored in the shards (a shard does not depend on it).
         out_dir: output root; shards go to ``out_dir/scene/``.
-        split: ``train``, ``val`` (rgbdscenes, ScanNet), ``test`` or ``all``.
+        split: ``train``, ``val`` (rgbdscenes, ScanNet), ``test`` or ``all``; None: what
+            the source has (``train`` where it defines one, else ``all``), resolved when the
+            build opens the scene (:func:`p2data.stages.build_pairs.build_pairs`).
         preset: name of the preset the defaults came from (recorded).
         workers: processes (1 = in this process). Does not change the output.
         executor: ``local`` (a process pool of ``workers``) or ``ray`` (every shard a Ray
@@ -212,7 +242,7 @@ class BuildPairsConfig:
     out_dir: Path
     dataset: str = "7scenes"
     sequences: tuple[str, ...] = ()
-    split: str = "train"
+    split: str | None = None
     preset: str = "p2net"
     workers: int = 1
     executor: str = "local"
@@ -247,13 +277,15 @@ class BuildPairsConfig:
                 "ray_address")
 
     def __post_init__(self) -> None:
-        choices = {"split": ("train", "val", "test", "all"), "on_error": ("fail", "skip"),
+        choices = {"split": (None, "train", "val", "test", "all"),
+                   "on_error": ("fail", "skip"),
                    "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
                    "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS),
                    "dataset": DATASETS, "executor": ("local", "ray")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
+                raise InputError(f"{name} must be one of "
+                                 f"{', '.join(a for a in allowed if a is not None)}, "
                                  f"got {getattr(self, name)!r}")
         positive = ("workers", "frames_per_fragment", "voxel_size_m", "tsdf_voxel_size_m",
                     "tsdf_trunc_voxels", "depth_max_m", "max_pairs_per_frame",
@@ -263,32 +295,36 @@ class BuildPairsConfig:
             object.__setattr__(self, "frames_per_shard", max(fpf, SHARD_FRAMES // fpf * fpf))
         for name in positive:
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise InputError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.frames_per_shard % fpf:
             fit = max(fpf, self.frames_per_shard // fpf * fpf)
-            raise ValueError(
+            raise InputError(
                 f"--frames-per-shard {self.frames_per_shard} must be a multiple of "
                 f"--frames-per-fragment {fpf} (config fields frames_per_shard, "
                 f"frames_per_fragment): a shard holds whole fragments. Pass "
                 f"--frames-per-shard {fit}, or leave it unset to get the largest multiple of "
                 f"{fpf} up to {SHARD_FRAMES}")
         if not 0 <= self.min_overlap <= 1:
-            raise ValueError(f"min_overlap must be in [0, 1], got {self.min_overlap}")
+            raise InputError(f"min_overlap must be in [0, 1], got {self.min_overlap}")
         if self.min_correspondences < 1 or self.min_fragment_points < 1:
-            raise ValueError("min_correspondences and min_fragment_points must be >= 1")
+            raise InputError("min_correspondences and min_fragment_points must be >= 1")
         if self.border_px < 0:
-            raise ValueError(f"border_px must be >= 0, got {self.border_px}")
+            raise InputError(f"border_px must be >= 0, got {self.border_px}")
         for name in ("plane_normal_radius_m", "free_space_near_m"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.across_sequences and self.pairs != "cross":
-            raise ValueError("across_sequences needs pairs='cross'")
+            raise InputError("across_sequences needs pairs='cross'")
+        problem = relative_name_problem(self.scene, nested=True)
+        if problem:
+            raise InputError(f"--scene {self.scene!r}: {problem}; a scene is a folder (or "
+                             "zip) under --root and names the output folder under --out")
 
     @classmethod
     def from_preset(cls, preset: str = "p2net", **overrides) -> BuildPairsConfig:
         """Preset values, then every override that is not None."""
         if preset not in BUILD_PAIRS_PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose one of "
+            raise InputError(f"unknown preset {preset!r}; choose one of "
                              f"{', '.join(BUILD_PAIRS_PRESETS)}")
         values = {**BUILD_PAIRS_PRESETS[preset],
                   **{k: v for k, v in overrides.items() if v is not None}}
@@ -333,14 +369,14 @@ class ExportConfig:
 
     def __post_init__(self) -> None:
         if self.to not in EXPORT_FORMATS:
-            raise ValueError(f"to must be one of {', '.join(EXPORT_FORMATS)}, got {self.to!r}")
+            raise InputError(f"to must be one of {', '.join(EXPORT_FORMATS)}, got {self.to!r}")
         if self.intrinsics_mismatch not in ("error", "skip"):
-            raise ValueError("intrinsics_mismatch must be error or skip, got "
+            raise InputError("intrinsics_mismatch must be error or skip, got "
                              f"{self.intrinsics_mismatch!r}")
         if not self.shards:
-            raise ValueError("give the shards to export (--shards)")
+            raise InputError("give the shards to export (--shards)")
         if not self.val_sequences.strip():
-            raise ValueError("val_sequences must be last, none or sequence names")
+            raise InputError("val_sequences must be last, none or sequence names")
 
     def to_dict(self) -> dict:
         return _to_jsonable(asdict(self))

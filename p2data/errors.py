@@ -1,9 +1,27 @@
-"""Errors raised on bad input, and the record of an item skipped instead of raising."""
+"""Errors raised on bad input, and the record of an item skipped instead of raising.
+
+The commands show these (and file-system errors on the user's paths) as one line with exit
+status 2; any other exception is a bug of ours and keeps its traceback (cli/common.py).
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+
+class InputError(ValueError):
+    """Input a user can fix: a flag or config value, a file given to a command, data that
+    contradicts what a command needs. The message says what is wrong and what to do.
+
+    A ``ValueError`` so that callers that caught the plain type keep working; the command
+    line shows only this type (and its subclasses) as a one-line error.
+    """
+
+
+class WriteError(OSError):
+    """An output could not be written (disk full, quota, a read-only folder). The message
+    names the output file and says what is kept."""
 
 
 class DatasetError(Exception):

@@ -39,12 +39,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from p2data.errors import InputError
+
 FORMAT = "p2data.features"
 FORMAT_VERSION = 1
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
-class FeaturesError(ValueError):
+class FeaturesError(InputError):
     """A features file that cannot be scored (the message names the file, the dataset or
     pair, and what to do)."""
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import torch
 
+from p2data.errors import InputError
 from p2net.model.p2net import ModelConfig, P2Net
 
 
@@ -15,7 +16,7 @@ def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda, but no CUDA device is available")
+        raise InputError("--device cuda, but no CUDA device is available")
     return torch.device(name)
 
 

@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from p2data import schema
+from p2data.errors import InputError
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.schema import resolve_shards
@@ -63,14 +64,14 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         if self.point_features not in POINT_FEATURES:
-            raise ValueError(f"point_features must be one of {', '.join(POINT_FEATURES)}, got "
+            raise InputError(f"point_features must be one of {', '.join(POINT_FEATURES)}, got "
                              f"{self.point_features!r}")
         if self.num_correspondences < 1:
-            raise ValueError(f"num_correspondences must be >= 1, got {self.num_correspondences}")
+            raise InputError(f"num_correspondences must be >= 1, got {self.num_correspondences}")
         if not 0 <= self.photometric < 1:
-            raise ValueError(f"photometric must be in [0, 1), got {self.photometric}")
+            raise InputError(f"photometric must be in [0, 1), got {self.photometric}")
         if self.spacing < 0 or self.jitter_sigma_m < 0 or not self.resize > 0:
-            raise ValueError(f"spacing and jitter_sigma_m must be >= 0 and resize > 0, got "
+            raise InputError(f"spacing and jitter_sigma_m must be >= 0 and resize > 0, got "
                              f"{self.spacing}, {self.jitter_sigma_m}, {self.resize}")
 
 
@@ -159,7 +160,7 @@ class ShardPairDataset(Dataset):
                                                         rng)
             point = point[keep]
         if len(point) == 0:
-            raise ValueError(f"{self.paths[s]}: pair {j} has no correspondence inside the "
+            raise InputError(f"{self.paths[s]}: pair {j} has no correspondence inside the "
                              f"crop of {cfg.crop_px} px; use a larger --crop")
         safe_px = float(attrs["safe_radius_px"]) * cfg.resize
         safe_m = float(attrs["safe_radius_m"])
@@ -218,19 +219,28 @@ def photometric_jitter(img: np.ndarray, s: float, rng: np.random.Generator) -> n
     return np.clip(out, 0, 1).astype(np.float32)
 
 
-def check_voxel_size(path: str | Path, attrs: dict, first_voxel_m: float) -> None:
+def check_voxel_size(path: str | Path, attrs: dict, first_voxel_m: float,
+                     what: str = "the network's first voxel (first_voxel_m)") -> None:
     """Refuse a shard whose fragments were voxelised at another size than the network's
-    first pyramid level (KPConv's radii and kernel extents are in those voxels)."""
+    first pyramid level (KPConv's radii and kernel extents are in those voxels).
+
+    The first remedy keeps the network (rebuild the shards at its size: for the ``cpu``
+    recipe's 2.5 cm, ``p2data build-pairs --preset cpu``); the second changes it.
+    """
     built = (attrs.get("config") or {}).get("voxel_size_m")
     if built is None:
-        raise ValueError(f"{path}: its build config records no voxel_size_m; rebuild it with "
+        raise InputError(f"{path}: its build config records no voxel_size_m; rebuild it with "
                          "p2data build-pairs --overwrite")
     if abs(float(built) - first_voxel_m) > 1e-9:
-        raise ValueError(
-            f"{path}: fragments were built with voxel_size_m = {float(built):g} but the "
-            f"network's first voxel (first_voxel_m) is {first_voxel_m:g}; train with "
-            f"--first-voxel {float(built):g}, or rebuild the shards with --voxel-size "
-            f"{first_voxel_m:g}")
+        rebuild = ("p2data build-pairs --preset cpu (2.5 cm fragments)"
+                   if abs(first_voxel_m - 0.025) < 1e-9 else
+                   f"p2data build-pairs --voxel-size {first_voxel_m:g}")
+        raise InputError(
+            f"{path}: fragments were built with voxel_size_m = {float(built):g} m but "
+            f"{what} is {first_voxel_m:g} m (KPConv would run at the wrong scale); rebuild "
+            f"the shards with `{rebuild}` into another --out, or use a network of their "
+            f"size (p2net-train --first-voxel {float(built):g}, which is another recipe than "
+            "the preset's)")
 
 
 def sample_spaced(pixel: np.ndarray, xyz: np.ndarray, c: int, min_px: float, min_m: float,
@@ -314,7 +324,7 @@ def _resize(image, depth, K, pixel, scale):
 def _random_crop(image, depth, K, pixel, size, rng):
     h, w = image.shape[:2]
     if size > min(h, w):
-        raise ValueError(f"crop of {size} px is larger than the image ({w}x{h})")
+        raise InputError(f"crop of {size} px is larger than the image ({w}x{h})")
     # Centre the crop on a random correspondence, so most crops hold labels.
     if len(pixel):
         cu, cv = pixel[rng.integers(len(pixel))]

@@ -18,7 +18,7 @@ from torch.utils.data import Dataset
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
-from p2net.data import MEAN_RGB, STD_RGB, _resize, resolve_shards
+from p2net.data import MEAN_RGB, STD_RGB, _resize, check_voxel_size, resolve_shards
 from p2net.pyramid import PyramidConfig, build_pyramid
 
 
@@ -31,7 +31,8 @@ class EvalPairs(Dataset):
         pyramid: KPConv geometry; None: no network inputs (scoring a features file).
         point_features: ``ones`` or ``ones+rgb`` (the point branch's input).
         clouds: build the point branch's input (False where only images are used, as for
-            localisation queries).
+            localisation queries). With a pyramid and clouds, every shard's voxel size must
+            be the pyramid's first voxel (else InputError, naming both).
     """
 
     def __init__(self, shards, resize: float = 1.0, pyramid: PyramidConfig | None = None,
@@ -43,6 +44,9 @@ class EvalPairs(Dataset):
         for s, p in enumerate(self.paths):
             r = schema.ShardReader(p)
             try:
+                if pyramid is not None and clouds:
+                    check_voxel_size(p, r.attrs, pyramid.first_voxel_m,
+                                     "the checkpoint's first voxel (first_voxel_m)")
                 frag = r.pair_fragments()
                 self.index += [(s, j, int(f)) for j, f in enumerate(frag)]
             finally:
@@ -59,6 +63,12 @@ class EvalPairs(Dataset):
         if s not in self._readers:
             self._readers[s] = schema.ShardReader(self.paths[s])
         return self._readers[s]
+
+    def frame_id(self, i: int) -> tuple[str, str, str, int]:
+        """(dataset, scene, sequence, frame) of pair i's image, from the shard alone."""
+        s, j, _ = self.index[i]
+        r = self.reader(s)
+        return (str(r.attrs.get("dataset")), *r.image_ref(j))
 
     def new_fragment(self, i: int) -> bool:
         """Whether pair i's fragment differs from pair i-1's."""

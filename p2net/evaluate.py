@@ -31,12 +31,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from p2data import features as ff
+from p2data.errors import InputError
 from p2data.progress import progress
 from p2net.checkpoints import pick_device
 from p2net.eval_data import EvalPairs
 from p2net.extract import _first, load_models
 from p2net.metrics import Thresholds, score_features
 from p2net.model.p2net import ModelConfig
+from p2net.provenance import TrainingFrames, overlap_warning
 from p2net.report import summarize, write_json
 
 log = logging.getLogger(__name__)
@@ -76,11 +78,11 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.checkpoint is None and self.features is None:
-            raise ValueError("give a --checkpoint, a --features file, or both")
+            raise InputError("give a --checkpoint, a --features file, or both")
         if self.checkpoint is None and (self.export_features or self.compare_untrained):
-            raise ValueError("--export-features and --compare-untrained need a --checkpoint")
+            raise InputError("--export-features and --compare-untrained need a --checkpoint")
         if self.keypoints < 1 or self.workers < 0:
-            raise ValueError(f"keypoints must be >= 1 and workers >= 0, got "
+            raise InputError(f"keypoints must be >= 1 and workers >= 0, got "
                              f"{self.keypoints} and {self.workers}")
 
 
@@ -150,6 +152,7 @@ def evaluate(cfg: EvalConfig) -> dict:
             _check_missing(reader, missing, n)
             reader.close()
     results = {
+        "training_overlap": _training_overlap(ck, data.paths, n) if models else None,
         "checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
         "features": None if cfg.features is None else str(cfg.features),
         "step": ck.get("state", {}).get("step"), "resize": resize, "precision": cfg.precision,
@@ -162,6 +165,19 @@ def evaluate(cfg: EvalConfig) -> dict:
     if cfg.out is not None:
         write_json(cfg.out, results)
     return results
+
+
+def _training_overlap(ck: dict, paths: list[Path], n: int) -> dict | None:
+    """``{"pairs": N, "of": M}``: evaluated pairs that show a frame the checkpoint trained
+    on (None: the checkpoint records no training shards); warns when N > 0."""
+    trained_on = ck.get("trained_on")
+    if trained_on is None:
+        log.warning("%s", overlap_warning(None))
+        return None
+    overlap = TrainingFrames(trained_on["shards"]).pairs_seen(paths, n)
+    if overlap["pairs"]:
+        log.warning("%s", overlap_warning(overlap))
+    return overlap
 
 
 def _check_missing(reader: ff.FeaturesReader, missing: list[str], n: int) -> None:

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from p2data import features as ff
+from p2data.errors import InputError
 from p2net.checkpoints import build_model, load_checkpoint
 from p2net.data import POINT_FEATURES
 from p2net.eval_data import cloud_batch, nearest_pixel, to_shard_pixels
@@ -43,7 +44,7 @@ class ModelFeatures:
     def __init__(self, model: P2Net, device: torch.device, th: Thresholds, keypoints: int,
                  precision: str = "fp32") -> None:
         if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+            raise InputError(f"precision must be fp32 or bf16, got {precision!r}")
         self.model = model.eval().to(device)
         # NHWC convolutions are ~1.35x faster with oneDNN on CPU (bench/eval_bench.py).
         self.model.pixel.to(memory_format=torch.channels_last)

@@ -41,16 +41,19 @@ import torch
 
 from p2data import features as ff
 from p2data import schema
+from p2data.errors import InputError
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.progress import progress
 from p2data.schema import resolve_shards
 from p2net import retrieval
 from p2net.checkpoints import pick_device
+from p2net.data import check_voxel_size
 from p2net.eval_data import EvalPairs, nearest_pixel
 from p2net.extract import load_models
 from p2net.matching import mutual_nn
 from p2net.metrics import Thresholds, pnp_pose, pose_errors, top_keypoints
 from p2net.model.p2net import ModelConfig
+from p2net.provenance import TrainingFrames, overlap_warning
 from p2net.pyramid import build_pyramid
 from p2net.report import summarize_localization, write_json
 from p2net.retrieval import ORACLE
@@ -74,7 +77,7 @@ class LocalizeConfig:
         checkpoint / features: the method (our model, a features file, or both).
         map_fragments: candidate map fragments per query with the oracle retrieval.
         retrieval: ``oracle`` (ground-truth overlap) or an hloc pairs file (see the module
-            doc).
+            doc); required: the oracle is an upper bound, never a silent default.
         retrieval_top_k: with a pairs file, the retrieved database images used per query.
         keypoints: per query image and per map fragment.
         compare_untrained, device, resize, precision, seed, out: as in EvalConfig.
@@ -85,7 +88,7 @@ class LocalizeConfig:
     checkpoint: Path | None = None
     features: Path | None = None
     map_fragments: int = 3
-    retrieval: str = ORACLE
+    retrieval: str | None = None
     retrieval_top_k: int = 10
     keypoints: int = 10000
     compare_untrained: bool = False
@@ -97,14 +100,19 @@ class LocalizeConfig:
 
     def __post_init__(self) -> None:
         if not self.map_shards:
-            raise ValueError("localisation needs --map-shards (the training split's shards)")
+            raise InputError("localisation needs --map-shards (the training split's shards)")
         if self.checkpoint is None and self.features is None:
-            raise ValueError("give a --checkpoint, a --features file, or both")
+            raise InputError("give a --checkpoint, a --features file, or both")
         if self.map_fragments < 1 or self.retrieval_top_k < 1:
-            raise ValueError(f"map_fragments and retrieval_top_k must be >= 1, got "
+            raise InputError(f"map_fragments and retrieval_top_k must be >= 1, got "
                              f"{self.map_fragments}, {self.retrieval_top_k}")
+        if self.retrieval is None:
+            raise InputError(f"localisation needs --retrieval: an hloc pairs file (each "
+                             f"query's retrieved database images), or {ORACLE} to choose the "
+                             "map fragments by the ground-truth pose (an upper bound of "
+                             "retrieval, not a localisation result)")
         if self.retrieval != ORACLE and not Path(self.retrieval).is_file():
-            raise ValueError(f"--retrieval {self.retrieval}: no such pairs file (give an "
+            raise InputError(f"--retrieval {self.retrieval}: no such pairs file (give an "
                              f"hloc pairs file, or {ORACLE} for the ground-truth overlap)")
 
 
@@ -119,12 +127,16 @@ class MapFragment:
     feats: dict = field(default_factory=dict)  # method -> (xyz_world, desc)
 
 
-def read_map(shards) -> list[MapFragment]:
-    """Every fragment of the map shards once."""
+def read_map(shards, first_voxel_m: float | None = None) -> list[MapFragment]:
+    """Every fragment of the map shards once; with ``first_voxel_m`` (a network's), shards
+    of another voxel size are refused."""
     out: dict[str, MapFragment] = {}
     for p in resolve_shards(shards):
         r = schema.ShardReader(p)
         try:
+            if first_voxel_m is not None:
+                check_voxel_size(p, r.attrs, first_voxel_m,
+                                 "the checkpoint's first voxel (first_voxel_m)")
             for f in range(r.num_fragments()):
                 ref = r.fragment_ref(f)
                 key = ff.fragment_key(*ref)
@@ -213,7 +225,7 @@ def localize(cfg: LocalizeConfig) -> dict:
             cfg.checkpoint, device, th, cfg.keypoints, cfg.precision, cfg.compare_untrained,
             cfg.resize)
     pyramid = ModelConfig.from_dict(ck["model_config"]).pyramid() if models else None
-    frags = read_map(list(cfg.map_shards))
+    frags = read_map(list(cfg.map_shards), pyramid.first_voxel_m if pyramid else None)
     pick = Retrieval(cfg, frags)  # a bad pairs file fails here, before any features
     reader = ff.FeaturesReader(cfg.features) if cfg.features is not None else None
     fname = f"{reader.method or Path(cfg.features).stem} (features file)" if reader else ""
@@ -235,12 +247,14 @@ def localize(cfg: LocalizeConfig) -> dict:
                                                  cfg.keypoints)
     queries = EvalPairs(list(cfg.queries), resize, pyramid, point_features, clouds=False)
     seen: set[str] = set()
+    query_frames: set[tuple[str, str, str, int]] = set()
     rows: dict[str, list[dict]] = defaultdict(list)
     for i in progress(range(len(queries)), len(queries), "localise", unit="pair"):
         item = queries[i]
         if item["image_key"] in seen:
             continue
         seen.add(item["image_key"])
+        query_frames.add(queries.frame_id(i))
         cand = pick(item)
         methods = [(name, mf.image(item, need_depth=False)[0]) for name, mf in models]
         if reader is not None:
@@ -260,7 +274,18 @@ def localize(cfg: LocalizeConfig) -> dict:
     if pick.unlisted:
         log.warning("%s: lists no database image for %d queries (unlocalised), e.g. %s",
                     cfg.retrieval, len(pick.unlisted), pick.unlisted[0])
-    results = {"checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
+    overlap = None
+    if models:
+        trained_on = ck.get("trained_on")
+        overlap = None if trained_on is None else TrainingFrames(
+            trained_on["shards"]).images_seen(sorted(query_frames))
+        if overlap is None or overlap["pairs"]:
+            log.warning("%s", overlap_warning(overlap).replace("evaluated pairs",
+                                                                "query images"))
+    results = {"training_overlap": overlap,
+               "retrieval_kind": "oracle (ground-truth overlap)" if cfg.retrieval == ORACLE
+               else "image retrieval (pairs file)",
+               "checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
                "features": None if cfg.features is None else str(cfg.features),
                "map_fragments": cfg.map_fragments, "map_size": len(frags),
                "retrieval": cfg.retrieval, "retrieval_top_k": cfg.retrieval_top_k,

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from p2net.metrics import METRICS, Thresholds
+from p2net.provenance import overlap_warning
 from p2net.retrieval import ORACLE
 
 
@@ -54,6 +55,9 @@ def format_table(results: dict) -> str:
         f"RR RMSE < {th['registration_rmse_m'] * 100:.0f} cm (PnP-RANSAC "
         f"{th['pnp_reprojection_px']} px), localisation {th['localization_m'] * 100:.0f} cm / "
         f"{th['localization_deg']:.0f} deg; keypoints per side: {results['keypoints']}")
+    warn = overlap_warning(results.get("training_overlap")) if results.get("checkpoint") else None
+    if warn:
+        lines.append(warn)
     if results.get("missing_pairs"):
         lines.append(f"features file: no features for {len(results['missing_pairs'])} pairs "
                      f"(e.g. {results['missing_pairs'][0]})")
@@ -97,4 +101,10 @@ def format_localization_table(results: dict) -> str:
                  f"{per}{results['candidates']}; recall: within "
                  f"{th['localization_m'] * 100:.0f} cm and {th['localization_deg']:.0f} deg; "
                  f"PnP-RANSAC {th['pnp_reprojection_px']} px, {th['pnp_iterations']} iterations")
+    if results.get("retrieval", ORACLE) == ORACLE:
+        lines.append("retrieval: ORACLE (the ground-truth pose chose each query's map "
+                     "fragments): an upper bound of retrieval, not a localisation result")
+    warn = overlap_warning(results.get("training_overlap")) if results.get("checkpoint") else None
+    if warn:
+        lines.append(warn.replace("evaluated pairs", "query images"))
     return "\n".join(lines)

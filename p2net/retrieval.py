@@ -15,12 +15,13 @@ from pathlib import Path
 
 from p2data import features as ff
 from p2data import schema
+from p2data.errors import InputError
 
 #: ``--retrieval`` value of the ground-truth overlap retrieval (an oracle).
 ORACLE = "oracle"
 
 
-class RetrievalError(ValueError):
+class RetrievalError(InputError):
     """A pairs file that does not fit the shards (the message names the file, the line and
     the image)."""
 

@@ -23,6 +23,8 @@ from tqdm import tqdm
 
 import p2data
 from p2data import schema
+from p2data.errors import InputError
+from p2net import provenance
 from p2net.checkpoints import build_model, load_checkpoint, pick_device, save_checkpoint, to_device
 from p2net.data import EpochSampler, ShardPairDataset, collate
 from p2net.losses import LossConfig, p2_loss
@@ -46,7 +48,7 @@ def _tensorboard(log_dir: Path, purge_step: int | None):
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
-        raise ValueError("--tensorboard needs the tensorboard package: pip install "
+        raise InputError("--tensorboard needs the tensorboard package: pip install "
                          "'p2data[tensorboard]'") from None
     return SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
@@ -130,8 +132,9 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     if val_ds is not None:
         overlap = {p.resolve() for p in train_ds.paths} & {p.resolve() for p in val_ds.paths}
         if overlap:
-            raise ValueError(f"validation shards are also training shards: "
+            raise InputError(f"validation shards are also training shards: "
                              f"{', '.join(map(str, sorted(overlap)))}")
+    trained_on = _trained_on(cfg, train_ds, val_ds, dist)
     loss_cfg = cfg.loss
     core = build_model(cfg, cfg.seed).to(device)  # same seed: the same weights on every rank
     model = core
@@ -153,6 +156,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
              "best_val": math.inf, "metric_rows": 0}
     if cfg.resume:
         ck = _resume_checkpoint(out)
+        _check_same_data(out / "last.pt", ck, trained_on)
         core.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -168,12 +172,12 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         (out / "metrics.jsonl").unlink(missing_ok=True)
         save_checkpoint(out / "init.pt", {"model": core.state_dict(), "config": cfg.to_dict(),
                                           "model_config": cfg.model_config().to_dict(),
-                                          **with_format})
+                                          "trained_on": trained_on, **with_format})
     # After a resume the events from the checkpoint's step on are purged from the view, as
     # the metrics rows written after it are dropped.
     tb = _tensorboard(out / "tensorboard", state["step"] if cfg.resume else None) \
         if cfg.tensorboard and dist.main else None
-    record = {**cfg.to_dict(), "world_size": dist.world}
+    record = {**cfg.to_dict(), "world_size": dist.world, "trained_on": trained_on}
     if dist.main:
         (out / "config.json").write_text(json.dumps(record, indent=1))
     log.info("train config: %s", json.dumps(record, sort_keys=True))
@@ -189,7 +193,25 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
             "model": core.state_dict(), "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(), "state": dict(state), "rng": torch.get_rng_state(),
             "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(),
-            **with_format})
+            "trained_on": trained_on, **with_format})
+
+    def validation() -> None:
+        """Validate now (once per step), write the rows and keep the best checkpoint."""
+        if val_loader is None or state.get("validated_step") == state["step"]:
+            return
+        state["validated_step"] = state["step"]
+        v = validate(core, val_loader, device, loss_cfg)
+        metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"], **v})
+                        + "\n")
+        metrics_f.flush()
+        state["metric_rows"] += 1
+        if tb is not None:
+            for k, x in v.items():
+                tb.add_scalar(f"val/{k.removeprefix('val_')}", x, state["step"])
+        log.info("step %d (epoch %d): %s", state["step"], state["epoch"], v)
+        if v["val_loss"] < state["best_val"]:
+            state["best_val"] = v["val_loss"]
+            checkpoint("best.pt")
 
     def checkpoint_due() -> bool:
         """Every ``checkpoint_every`` steps, or ``checkpoint_minutes`` after the last one.
@@ -260,6 +282,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                             if k not in ("step", "epoch"):
                                 tb.add_scalar(f"train/{k}", v, state["step"])
                 last_step = cfg.steps is not None and state["step"] >= cfg.steps
+                if last_step or (cfg.val_every and state["step"] % cfg.val_every == 0):
+                    validation()
                 if not last_step and checkpoint_due():
                     checkpoint("last.pt")
                 bar.update(1)
@@ -273,19 +297,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
             else:
                 state["epoch"] += 1
                 state["batch_in_epoch"] = 0
-                if val_loader is not None and state["epoch"] % cfg.val_every_epochs == 0:
-                    v = validate(core, val_loader, device, loss_cfg)
-                    metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"],
-                                                **v}) + "\n")
-                    metrics_f.flush()
-                    state["metric_rows"] += 1
-                    if tb is not None:
-                        for k, x in v.items():
-                            tb.add_scalar(f"val/{k.removeprefix('val_')}", x, state["step"])
-                    log.info("epoch %d: %s", state["epoch"], v)
-                    if v["val_loss"] < state["best_val"]:
-                        state["best_val"] = v["val_loss"]
-                        checkpoint("best.pt")
+                if state["epoch"] % cfg.val_every_epochs == 0 or state["epoch"] == cfg.epochs:
+                    validation()
             checkpoint("last.pt")
     finally:
         metrics_f.close()
@@ -295,6 +308,38 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     if state["skipped_steps"]:
         log.warning("%d steps skipped for non-finite gradients", state["skipped_steps"])
     return out / "last.pt"
+
+
+def _trained_on(cfg: TrainConfig, train_ds: ShardPairDataset,
+                val_ds: ShardPairDataset | None, dist: Dist) -> dict:
+    """The record of the training shards a checkpoint carries (content hashes, sources,
+    splits, frames), after the split guards (:func:`p2net.provenance.check_splits`)."""
+    t = time.perf_counter()
+    train_rec = [provenance.shard_record(p, content_hash=False) for p in train_ds.paths]
+    val_rec = [provenance.shard_record(p, content_hash=False) for p in val_ds.paths] \
+        if val_ds is not None else []
+    provenance.check_splits(train_rec, val_rec, cfg.allow_test_shards)
+    if dist.main:  # only rank 0 writes checkpoints
+        for r in train_rec:
+            r["content_hash"] = schema.content_hash(r["path"])
+    log.info("recorded %d training shards (content hashes) in %.1f s", len(train_rec),
+             time.perf_counter() - t)
+    return {"shards": train_rec, "validation_shards": [r["path"] for r in val_rec]}
+
+
+def _check_same_data(path: Path, ck: dict, trained_on: dict) -> None:
+    """Refuse to resume a run on other training shards than its checkpoint's."""
+    before = ck.get("trained_on")
+    if before is None or any(r["content_hash"] is None for r in trained_on["shards"]):
+        return  # a checkpoint from before the record, or a rank that does not hash
+    old = [r["content_hash"] for r in before["shards"]]
+    new = [r["content_hash"] for r in trained_on["shards"]]
+    if old != new:
+        changed = [r["path"] for r in trained_on["shards"] if r["content_hash"] not in old]
+        raise InputError(
+            f"{path}: was trained on {len(old)} other shards than the {len(new)} given now"
+            f"{' (new or changed: ' + ', '.join(changed[:5]) + ')' if changed else ''}; "
+            "resume with the same --shards, or train again with --overwrite")
 
 
 def _resume_checkpoint(out: Path) -> dict:
@@ -323,7 +368,7 @@ def _truncate_metrics(path: Path, rows: int) -> None:
         return
     lines = [line for line in path.read_text().splitlines() if line]
     if len(lines) < rows:
-        raise ValueError(f"{path}: holds {len(lines)} rows, its checkpoint counted {rows}; "
+        raise InputError(f"{path}: holds {len(lines)} rows, its checkpoint counted {rows}; "
                          "the metrics were edited or lost: train again with --overwrite")
     if len(lines) > rows:
         log.info("%s: dropping %d rows written after the checkpoint", path, len(lines) - rows)

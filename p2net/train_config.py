@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from p2data.errors import InputError
 from p2net.data import POINT_FEATURES, DataConfig
 from p2net.losses import LossConfig
 from p2net.model.p2net import ModelConfig
@@ -17,7 +18,7 @@ CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
 TRAIN_PRESETS: dict[str, dict] = {
     # The paper's network and regime, for a GPU: full widths, full 480x640 images, whole
     # fragments, Adam 1e-4 with the official code's decay, 5 mm jitter, 20 epochs.
-    "paper": {},
+    "paper": {"val_every": 5000},
     # What a laptop runs in <= 20 minutes on 2 cores, the best of the recipes measured on
     # views far from the training ones (docs/benchmarks.md, "Test views far from the
     # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
@@ -25,11 +26,12 @@ TRAIN_PRESETS: dict[str, dict] = {
     # 2200 steps of ~0.54 s.
     "cpu": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
             "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-            "lr_decay_steps": 2000, "steps": 2200},
+            "lr_decay_steps": 2000, "steps": 2200, "val_every": 500},
     # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
-                 "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320},
+                 "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320,
+                 "val_every": 80},
 }
 
 
@@ -62,7 +64,13 @@ class TrainConfig:
             minutes of training on either preset, not an epoch. A resume from any
             checkpoint continues the same seeded order from the next batch.
         workers: DataLoader processes.
-        log_every: steps between metrics lines; val_every_epochs: validation interval.
+        log_every: steps between metrics lines.
+        val_every: validate (``val_shards``) every this many steps (None: not on a step
+            schedule); val_every_epochs: also at the end of every this many epochs. A run
+            with validation shards also validates at its last step, so it always writes
+            ``val_*`` rows and ``best.pt``.
+        allow_test_shards: train (or validate) on shards of the test split; refused
+            without it (recorded in config.json).
         tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
             norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
             (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
@@ -92,27 +100,29 @@ class TrainConfig:
     checkpoint_minutes: float | None = 5.0
     workers: int = 0
     log_every: int = 1
+    val_every: int | None = None
     val_every_epochs: int = 1
+    allow_test_shards: bool = False
     tensorboard: bool = False
     fixed_samples: bool = False
 
     def __post_init__(self) -> None:
         if not self.shards:
-            raise ValueError("give at least one training shard (--shards)")
+            raise InputError("give at least one training shard (--shards)")
         for name in ("epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_minutes is not None and not self.checkpoint_minutes > 0:
-            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
-        for name in ("steps", "lr_decay_steps", "checkpoint_every"):
+            raise InputError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+        for name in ("steps", "lr_decay_steps", "checkpoint_every", "val_every"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.resume and self.overwrite:
-            raise ValueError("--resume and --overwrite exclude each other")
+            raise InputError("--resume and --overwrite exclude each other")
         if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+            raise InputError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if POINT_FEATURES[self.data.point_features] != self.model.point_in_channels:
-            raise ValueError(f"point_features {self.data.point_features!r} gives "
+            raise InputError(f"point_features {self.data.point_features!r} gives "
                              f"{POINT_FEATURES[self.data.point_features]} input channels, the "
                              f"model takes {self.model.point_in_channels}")
 
@@ -123,7 +133,7 @@ class TrainConfig:
         ``data.point_features`` also sets the model's input channels.
         """
         if name is not None and name not in TRAIN_PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose one of "
+            raise InputError(f"unknown preset {name!r}; choose one of "
                              f"{', '.join(TRAIN_PRESETS)}")
         values = {**(TRAIN_PRESETS[name] if name else {}), **overrides}
         nested: dict[str, dict] = {"model": {}, "data": {}, "loss": {}}
@@ -132,7 +142,7 @@ class TrainConfig:
             head, _, tail = k.partition(".")
             if tail:
                 if head not in nested:
-                    raise ValueError(f"unknown config group {head!r} in {k!r}")
+                    raise InputError(f"unknown config group {head!r} in {k!r}")
                 nested[head][tail] = v
             else:
                 flat[k] = v

@@ -30,6 +30,11 @@ OnError = Literal["fail", "skip"]
 NO_SPLIT = "all"
 
 
+def frame_id(scene: str, sequence: str, index: int) -> str:
+    """A frame's id in digests and messages: ``scene/sequence/frame-000123``."""
+    return f"{scene}/{sequence}/frame-{index:06d}"
+
+
 @dataclass(frozen=True)
 class Frame:
     """One RGB-D frame with both cameras.
@@ -77,7 +82,7 @@ class Frame:
 
     @property
     def id(self) -> str:
-        return f"{self.scene}/{self.sequence}/frame-{self.frame_index:06d}"
+        return frame_id(self.scene, self.sequence, self.frame_index)
 
     @cached_property
     def points_depth(self) -> np.ndarray:
@@ -160,6 +165,27 @@ class Scene(Protocol):
 
     def expected_split(self, which: str) -> list[str] | None:
         """The split as the source publishes it for this scene (None: not known)."""
+
+    # Optional: ``source_digest(sequence, index) -> str``, a frame's ``source_sha256``
+    # without decoding it (see :func:`frame_digest`).
+
+
+def frame_digest(scene: Scene, sequence: str, index: int) -> str:
+    """A frame's ``source_sha256`` as the source holds it now: from its files' bytes where
+    the reader can (``source_digest``), else by reading the frame.
+
+    Raises:
+        DatasetError: a file is missing or, reading the frame, unreadable.
+    """
+    fast = getattr(scene, "source_digest", None)
+    if fast is not None:
+        return fast(sequence, index)
+    return scene.read_frame(sequence, index).source_sha256
+
+
+def digest_line(frame_id: str, source_sha256: str) -> bytes:
+    """One frame's line of a shard's ``input_digest`` (``Frame.id:source_sha256``)."""
+    return f"{frame_id}:{source_sha256}\n".encode()
 
 
 def missing_files(indices: Iterable[int], paths_of: Callable[[int], Iterable[Path]]

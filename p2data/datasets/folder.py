@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from p2data.config import relative_name_problem
 from p2data.datasets.base import NO_SPLIT, Frame, missing_files
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.sevenscenes import parse_pose
@@ -165,6 +166,12 @@ class FolderScene:
         seqs = spec.get("sequences", [], required=False)
         if not isinstance(seqs, list) or not all(isinstance(s, str) and s for s in seqs):
             spec.fail("sequences", f"must be a list of folder names, got {seqs!r}")
+        for name in seqs:
+            # A sequence names its shard (<out>/<scene>/<sequence>.h5): never a path.
+            problem = relative_name_problem(name)
+            if problem:
+                spec.fail("sequences", f"{name!r} {problem}: give folder names inside the "
+                          "scene folder")
         self.sequences = seqs or [scene]
         splits = spec.get("splits", None, required=False)
         if splits is None:
@@ -258,6 +265,11 @@ class FolderScene:
         except FileNotFoundError:
             raise DatasetError(path, "missing_file", "file is missing",
                                "check the files patterns in the scene file") from None
+
+    def source_digest(self, sequence: str, index: int) -> str:
+        """The frame's ``source_sha256`` from its files' bytes, without decoding them."""
+        return hashlib.sha256(b"".join(self._bytes(self._path(sequence, k, index))
+                                       for k in ("pose", "depth", "color"))).hexdigest()
 
     def read_frame(self, sequence: str, index: int) -> Frame:
         """Read one frame as the scene file describes it.

@@ -9,6 +9,7 @@ from importlib import resources
 
 import numpy as np
 
+from p2data.errors import InputError
 from p2data.geometry.camera import intrinsics_matrix
 
 
@@ -76,7 +77,7 @@ class DatasetManifest:
             return self.calibrations[name]
         except KeyError:
             known = ", ".join(sorted(self.calibrations))
-            raise ValueError(f"unknown calibration {name!r}; choose one of: {known}") from None
+            raise InputError(f"unknown calibration {name!r}; choose one of: {known}") from None
 
 
 def sequence_name(number: int) -> str:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from p2data.config import DATASETS
 from p2data.datasets.base import Scene
-from p2data.errors import DatasetError
+from p2data.errors import DatasetError, InputError
 
 __all__ = ["DATASETS", "find_scenes", "open_scene", "selected_sequences"]
 
@@ -30,7 +30,7 @@ def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[st
 
 def _opener(dataset: str):
     if dataset not in DATASETS:
-        raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {dataset!r}")
+        raise InputError(f"dataset must be one of {', '.join(DATASETS)}, got {dataset!r}")
     return _openers()[dataset]
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from p2data.datasets.base import Frame, missing_files
 from p2data.datasets.images import decode_png
-from p2data.errors import DatasetError
+from p2data.errors import DatasetError, InputError
 from p2data.geometry.camera import intrinsics_matrix
 from p2data.geometry.transforms import quaternion_to_rotation, rotation_to_quaternion
 
@@ -129,8 +129,8 @@ class RgbdScenesScene:
 
     def __init__(self, folder: Path, scene: str, calibration: str = "registered") -> None:
         if calibration != "registered":
-            raise ValueError("RGB-D Scenes v2 colour and depth are one camera: only "
-                             "calibration 'registered' applies")
+            raise InputError("RGB-D Scenes v2 colour and depth are one camera: only "
+                             "calibration 'registered' applies (pass --calibration registered)")
         self.folder = folder
         self.scene = scene
         self.manifest = m = load_rgbdscenes_manifest()

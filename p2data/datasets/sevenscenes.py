@@ -282,6 +282,12 @@ class SevenScenesScene:
     def frame_path(self, sequence: str, index: int, kind: str) -> str:
         return self.source.path_of(sequence, f"frame-{index:06d}.{kind}")
 
+    def source_digest(self, sequence: str, index: int) -> str:
+        """The frame's ``source_sha256`` from its files' bytes, without decoding them."""
+        name = f"frame-{index:06d}"
+        return hashlib.sha256(b"".join(self.source.read(sequence, f"{name}.{kind}") for kind
+                                       in ("pose.txt", "depth.png", "color.png"))).hexdigest()
+
     def read_frame(self, sequence: str, index: int) -> Frame:
         """Read, check and calibrate one frame.
 

@@ -32,7 +32,7 @@ from p2data.datasets.base import Frame
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.manifest import sequence_name
 from p2data.datasets.sevenscenes import parse_pose
-from p2data.errors import DatasetError, UnusableFrame
+from p2data.errors import DatasetError, InputError, UnusableFrame
 from p2data.geometry.transforms import invert_rigid
 
 log = logging.getLogger(__name__)
@@ -151,8 +151,8 @@ class TwelveScenesScene:
 
     def __init__(self, folder: Path, scene: str, calibration: str = "registered") -> None:
         if calibration != "registered":
-            raise ValueError("12-Scenes colour and depth differ in size and intrinsics: only "
-                             "calibration 'registered' applies")
+            raise InputError("12-Scenes colour and depth differ in size and intrinsics: only "
+                             "calibration 'registered' applies (pass --calibration registered)")
         self.folder = folder
         self.scene = scene
         self.manifest = load_12scenes_manifest()
@@ -257,6 +257,11 @@ class TwelveScenesScene:
         except FileNotFoundError:
             raise DatasetError(path, "missing_file", "file is missing",
                                "restore it from the download") from None
+
+    def source_digest(self, sequence: str, index: int) -> str:
+        """The frame's ``source_sha256`` from its files' bytes, without decoding them."""
+        return hashlib.sha256(b"".join(self._read(index, kind) for kind in (
+            "pose.txt", "depth.png", "color.jpg"))).hexdigest()
 
     def read_frame(self, sequence: str, index: int) -> Frame:
         """Read, check and calibrate one frame.

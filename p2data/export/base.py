@@ -23,6 +23,7 @@ import numpy as np
 
 import p2data
 from p2data import schema
+from p2data.errors import InputError
 from p2data.features import fragment_key, image_key
 from p2data.geometry.transforms import invert_rigid
 
@@ -37,7 +38,7 @@ _PARTIAL = ".p2data-partial"
 LOCK = ".export.lock"
 
 
-class ExportError(ValueError):
+class ExportError(InputError):
     """Input an exporter cannot write (the message names the shard or pair and says what
     to do)."""
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from p2data.errors import InputError
+
 
 def encode_png(image: np.ndarray) -> bytes:
     """(H, W, 3) uint8 RGB -> lossless PNG bytes (fast compression level)."""
@@ -21,7 +23,7 @@ def decode_image(data: np.ndarray, label: str) -> np.ndarray:
     """Encoded PNG/JPEG bytes of a shard -> (H, W, 3) uint8 RGB."""
     bgr = cv2.imdecode(np.asarray(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ValueError(f"{label}: the stored image cannot be decoded")
+        raise InputError(f"{label}: the stored image cannot be decoded")
     return np.ascontiguousarray(bgr[..., ::-1])
 
 

@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 
 from p2data import build_manifest
+from p2data.errors import InputError
 from p2data.shards.codecs import decode_image, depth_to_units, encode_png
 from p2data.shards.layout import _JSON_ATTRS, FORMAT, READS
 
@@ -34,7 +35,7 @@ def read_attrs(f: h5py.File) -> dict:
     return out
 
 
-class FormatVersionError(ValueError):
+class FormatVersionError(InputError):
     """The shard was written in a layout version this code does not read."""
 
 

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from p2data.config import BuildPairsConfig
@@ -24,11 +26,18 @@ from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
 from p2data.errors import DatasetError
 from p2data.geometry import kernels
+from p2data.stages.build import inputs
 from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
 from p2data.stages.build.plan import SCENES, Unit, build_scene, frame_counts, plan_units, scene_key
 from p2data.stages.build.report import write_manifest
 from p2data.stages.build.run import build_by_chunks, report_unit, run_jobs
-from p2data.stages.build.write import UnitResult, existing_result, run_unit
+from p2data.stages.build.write import (
+    UnitResult,
+    existing_result,
+    inputs_changed,
+    run_unit,
+    skipped_frames,
+)
 from p2data.stages.locks import output_lock
 
 log = logging.getLogger(__name__)
@@ -37,6 +46,9 @@ log = logging.getLogger(__name__)
 def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     """Build the shards and manifest described by ``cfg``.
 
+    ``cfg.split`` None is what the source has: ``train`` where it defines a split, else
+    ``all``.
+
     Returns:
         Paths of all shards of the build (new and kept), then the manifest.
 
@@ -44,11 +56,13 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
         DatasetError: bad input with ``on_error="fail"``, or no data where ``root`` points.
     """
     t0 = time.time()
-    log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     # A build reads the scene afresh (split files, frames): a reader this process cached
     # for an earlier build may be stale.
     SCENES.pop(scene_key(cfg), None)
     scene = build_scene(cfg)
+    if cfg.split is None:
+        cfg = replace(cfg, split=default_split(scene))
+    log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     if cfg.across_sequences and not getattr(scene, "shared_world", True):
         raise DatasetError(scene.describe(), "no_shared_world",
                            f"{scene.dataset}: every sequence has its own world frame, so "
@@ -65,37 +79,84 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
         return _build_locked(cfg, scene, counts, units, out_scene, t0)
 
 
+def default_split(scene: Scene) -> str:
+    """The split a build takes when none is given: ``train`` where the source has one."""
+    return "train" if "train" in scene.split_names else "all"
+
+
+def _kept_shards(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path
+                 ) -> tuple[dict[Unit, UnitResult], dict[Unit, list[bytes]]]:
+    """The complete shards a re-run keeps (same config, split, source root and inputs;
+    ``cross`` shards are checked against their pool later) and the current digest lines of
+    their units. Says which it rebuilds and why."""
+    if cfg.overwrite:
+        return {}, {}
+    roots = inputs.recorded_roots(cfg)
+    kept: dict[Unit, UnitResult] = {}
+    lines: dict[Unit, list[bytes]] = {}
+    t = time.perf_counter()
+    for u in units:
+        path = out_scene / u.filename
+        r, why = existing_result(path, cfg, u,
+                                 roots.get(os.path.relpath(path, cfg.out_dir)))
+        if r is None:
+            if why != "missing":
+                log.info("rebuilding %s: %s", path, why)
+            continue
+        now = inputs.current_lines(cfg, u, skipped_frames(r))
+        why = inputs_changed(r, now, None) if cfg.pairs == "own" else \
+            (now if isinstance(now, str) else None)
+        if why is not None:
+            log.info("rebuilding %s: %s", path, why)
+            continue
+        kept[u], lines[u] = r, now
+    if kept:
+        log.info("checked the inputs of %d complete shards in %.1f s", len(kept),
+                 time.perf_counter() - t)
+    return kept, lines
+
+
 def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units: list[Unit],
                   out_scene: Path, t0: float) -> list[Path]:
     for stale in out_scene.glob(".*.tmp"):
         stale.unlink()  # left by a killed run
-    results: dict[Unit, UnitResult] = {}
-    todo = []
-    for u in units:
-        r = None if cfg.overwrite else existing_result(out_scene / u.filename, cfg, u)
-        if r is None:
-            todo.append(u)
-        else:
-            results[u] = r
-    log.info("%d shards to build, %d already complete", len(todo), len(results))
-    if todo:
-        # Compiled once per machine (on-disk cache), here before any worker starts: the
-        # workers then load the cache instead of each compiling the same code.
-        took = kernels.ensure_compiled()
-        if took > 2.0:
-            log.info("compiled the geometry kernels in %.1f s (cached for later builds)", took)
-
+    results, lines = _kept_shards(cfg, units, out_scene)
+    fused: dict[Unit, tuple[list[Fragment], dict]] = {}
+    pools: dict[Unit, str] = {}
+    while cfg.pairs == "cross":
+        # Cross shards also depend on their pool's fragments: fuse what the shards to
+        # build need, then keep only the shards whose pool is what they were made from.
+        todo = [u for u in units if u not in results]
+        splits = {u.split for u in todo}
+        need = [u for u in units if u not in fused and (
+            u.split in splits if cfg.across_sequences else
+            u.sequence in {t.sequence for t in todo})]
+        if need:
+            _compile_kernels()
+            out = run_jobs(cfg, fragments_of_sequence_part,
+                           [(cfg, u.sequence, u.start, u.stop) for u in need], "fragments")
+            for u, (frags, drops, read) in zip(need, out, strict=True):
+                fused[u], lines[u] = (frags, drops), read
+        pools = {u: inputs.pool_digest([lines[v] for v in inputs.pool_of(cfg, u, units)])
+                 for u in units if all(v in lines for v in inputs.pool_of(cfg, u, units))}
+        changed = {u: why for u in results
+                   if (why := inputs_changed(results[u], lines[u], pools[u])) is not None}
+        for u, why in changed.items():
+            log.info("rebuilding %s: %s", out_scene / u.filename, why)
+            del results[u]
+        if not changed:
+            break
+    todo = [u for u in units if u not in results]
+    # Fragments in unit order, however many passes fused them: the output does not depend
+    # on what was kept.
     foreign_by_split: dict[str, list[Fragment]] = {}
     cross_drops = new_dropped()
-    if cfg.pairs == "cross" and todo:
-        needed = sorted({u.sequence for u in todo} if not cfg.across_sequences else
-                        {u.sequence for u in units if u.split in {t.split for t in todo}})
-        jobs = [(cfg, u.sequence, u.start, u.stop) for u in units if u.sequence in needed]
-        fused = run_jobs(cfg, fragments_of_sequence_part, jobs, "fragments")
-        for (_, seq, _, _), (frags, drops) in zip(jobs, fused, strict=True):
-            split = scene.split_of(seq)
-            foreign_by_split.setdefault(split, []).extend(frags)
-            cross_drops["fragments"].extend(drops["fragments"])
+    for u in (u for u in units if u in fused):
+        foreign_by_split.setdefault(u.split, []).extend(fused[u][0])
+        cross_drops["fragments"].extend(fused[u][1]["fragments"])
+    log.info("%d shards to build, %d already complete", len(todo), len(results))
+    if todo:
+        _compile_kernels()
 
     def candidates(u: Unit) -> list[Fragment] | None:
         if cfg.pairs != "cross":
@@ -106,8 +167,8 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
     if cfg.executor == "local" and cfg.workers > 1 and cfg.pairs == "own":
         built = build_by_chunks(cfg, todo, out_scene)
     else:
-        built = run_jobs(cfg, run_unit, [(cfg, u, out_scene, candidates(u)) for u in todo],
-                     "shards", report=report_unit)
+        built = run_jobs(cfg, run_unit, [(cfg, u, out_scene, candidates(u), pools.get(u))
+                                         for u in todo], "shards", report=report_unit)
     results.update(zip(todo, built, strict=True))
     ordered = [results[u] for u in units]
     # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
@@ -117,3 +178,11 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
     return [Path(r.path) for r in ordered] + [manifest]
+
+
+def _compile_kernels() -> None:
+    # Compiled once per machine (on-disk cache), here before any worker starts: the
+    # workers then load the cache instead of each compiling the same code.
+    took = kernels.ensure_compiled()
+    if took > 2.0:
+        log.info("compiled the geometry kernels in %.1f s (cached for later builds)", took)

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from p2data import build_manifest, schema
+from p2data.errors import InputError, WriteError
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 
@@ -103,10 +104,10 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
     right, all fragment points projected into the camera (z-buffered, own colours), with
     the image's outline, so the fragment's reach and alignment can be judged at a glance."""
     if color_by not in ("depth", "residual"):
-        raise ValueError(f"color_by must be depth or residual, got {color_by!r}")
+        raise InputError(f"color_by must be depth or residual, got {color_by!r}")
     r = schema.ShardReader(path)
     if not 0 <= pair < len(r):
-        raise ValueError(f"{path}: pair {pair} out of range (shard has {len(r)} pairs)")
+        raise InputError(f"{path}: pair {pair} out of range (shard has {len(r)} pairs)")
     p = r[pair]
     h, w = p.image.shape[:2]
     left = (p.image.astype(np.float32) * 0.5).astype(np.uint8)
@@ -143,7 +144,7 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp.png")
     if not cv2.imwrite(str(tmp), bgr):
-        raise OSError(f"{out}: could not write the PNG")
+        raise WriteError(f"{out}: could not write the PNG (disk full or read-only?)")
     os.replace(tmp, out)
     r.close()
     return out

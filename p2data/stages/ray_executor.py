@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterator
 
+from p2data.errors import InputError
 from p2data.stages.workers import THREAD_VARIABLES
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ def ray_results(cfg, fn: Callable, jobs: list[tuple]) -> Iterator:
     try:
         import ray
     except ImportError:
-        raise ValueError(RAY_MISSING) from None
+        raise InputError(RAY_MISSING) from None
     started = not ray.is_initialized()
     if started:
         # One thread per task, as in the local pool's workers.

@@ -19,6 +19,7 @@ import numpy as np
 
 import p2data
 from p2data import build_manifest, schema
+from p2data.errors import InputError
 from p2data.progress import progress
 from p2data.stages.inspect import render_pair
 
@@ -57,7 +58,7 @@ def _manifest(build: Path) -> tuple[Path, dict]:
     if Path(build).is_file():
         path = Path(build)
     if not path.exists():
-        raise ValueError(
+        raise InputError(
             f"{build}: is not a build (no {build_manifest.MANIFEST}): give the --out folder "
             "of p2data build-pairs, which holds manifest.json and one folder of shards per "
             "scene")
@@ -68,12 +69,12 @@ def collect(build: Path) -> tuple[Path, dict, list[SceneStats]]:
     """Count everything the card shows, scene by scene (one pass over the shards)."""
     path, doc = _manifest(build)
     scenes = []
-    for name, entry in doc.get("scenes", {}).items():
-        st = SceneStats(name, entry)
+    for name in doc.get("scenes", {}):
+        st = SceneStats(name, build_manifest.scene_summary(doc, name))
         shards = build_manifest.shard_paths_of(path, name)
         st.shards = shards
         by_seq: dict[str, dict] = {}
-        for c in entry.get("frame_counts", []):
+        for c in st.entry.get("frame_counts", []):
             by_seq[c["sequence"]] = {"sequence": c["sequence"], "split": c["split"],
                                      "frames_found": c["frames_found"],
                                      "frames_expected": c["frames_expected"],
@@ -138,7 +139,7 @@ def _figures(st: SceneStats, out: Path) -> dict[str, str]:
     try:
         import matplotlib
     except ImportError:
-        raise ValueError("p2data report draws its figures with matplotlib: pip install "
+        raise InputError("p2data report draws its figures with matplotlib: pip install "
                          "'p2data[report]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -268,7 +269,8 @@ def _scene_section(st: SceneStats, out: Path) -> list[str]:
     e, a = st.entry, st.attrs
     cfg = e.get("config", {})
     dataset = a.get("dataset") or e.get("dataset", "?")  # shards say "-layout" for synth
-    lines = [f"## Scene `{st.scene}`", "", f"Source: {e.get('source', '?')}", "",
+    lines = [f"## Scene `{st.scene}`", "", f"Source: {e.get('source', '?')}; builds "
+             f"(--split): {', '.join(e.get('splits', [])) or '?'}", "",
              "| sequence | split | frames found | frames expected | pairs | fragments | "
              "correspondences |", "|---|---|---|---|---|---|---|"]
     for r in st.rows:

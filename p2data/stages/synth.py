@@ -48,6 +48,7 @@ from p2data.datasets.manifest import load_manifest, sequence_name
 from p2data.datasets.rgbdscenes import format_pose_line, load_rgbdscenes_manifest
 from p2data.datasets.scannet import SensHeader, write_sens
 from p2data.datasets.sevenscenes import SYNTH_INFO
+from p2data.errors import WriteError
 from p2data.geometry.camera import backproject_depth, intrinsics_matrix
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
@@ -63,7 +64,7 @@ def format_pose(T: np.ndarray) -> str:
 
 def _write_png(path: Path, img: np.ndarray) -> None:
     if not cv2.imwrite(str(path), img):
-        raise OSError(f"{path}: OpenCV could not write the image (disk full or read-only?)")
+        raise WriteError(f"{path}: OpenCV could not write the image (disk full or read-only?)")
 
 
 @dataclass(frozen=True)
@@ -284,7 +285,7 @@ class _RgbdScenes(_Writer):
         fused, _ = voxel_downsample(np.concatenate(self.points.pop(seq)), self.PLY_VOXEL_M)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fused))
         if not o3d.io.write_point_cloud(str(pc / f"{n:02d}.ply"), cloud, write_ascii=False):
-            raise OSError(f"{pc / f'{n:02d}.ply'}: open3d could not write the points")
+            raise WriteError(f"{pc / f'{n:02d}.ply'}: open3d could not write the points")
 
     def truth(self, seq):
         return f"scene_{self.number(seq):02d}", {
@@ -412,7 +413,7 @@ def _write_truth(tmp: Path, folders: list[str], cfg: SynthConfig, record: dict,
         mesh_ok = o3d.io.write_triangle_mesh(str(d / "mesh.ply"), scene.to_legacy_mesh(),
                                              write_ascii=False)
         if not mesh_ok:
-            raise OSError(f"{d / 'mesh.ply'}: open3d could not write the mesh")
+            raise WriteError(f"{d / 'mesh.ply'}: open3d could not write the mesh")
         if cfg.layout in ("scannet", "scannet-sens"):
             seq = sequence_name(int(n.rsplit("_", 1)[1]) + 1)
             seqs = {n: sequences[seq]}  # the reader names a scan's sequence after the scan

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from p2data.errors import InputError
 from p2net.model.detection import score_2d, score_2d_at, score_3d
 from p2net.model.kpconv import DECODERS, NORMS, PointBranch, cloud_segments
 from p2net.model.pixel import CHANNELS, PixelBranch, sample_bilinear
@@ -49,17 +50,17 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.norm not in NORMS:
-            raise ValueError(f"norm must be one of {', '.join(NORMS)}, got {self.norm!r}")
+            raise InputError(f"norm must be one of {', '.join(NORMS)}, got {self.norm!r}")
         if self.decoder not in DECODERS:
-            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got "
+            raise InputError(f"decoder must be one of {', '.join(DECODERS)}, got "
                              f"{self.decoder!r}")
         if len(self.neighbor_limits) != self.num_levels:
-            raise ValueError(f"neighbor_limits needs {self.num_levels} entries (num_levels), "
+            raise InputError(f"neighbor_limits needs {self.num_levels} entries (num_levels), "
                              f"got {len(self.neighbor_limits)}")
         if self.descriptor_dim is None:
             object.__setattr__(self, "descriptor_dim", self.pixel_channels[-1])
         if self.pixel_channels[-1] != self.descriptor_dim:
-            raise ValueError(f"pixel branch ends with {self.pixel_channels[-1]} channels, "
+            raise InputError(f"pixel branch ends with {self.pixel_channels[-1]} channels, "
                              f"descriptor_dim is {self.descriptor_dim}")
 
     def to_dict(self) -> dict:

@@ -4,7 +4,6 @@ travel to the process that writes the shard."""
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import resource
 import time
@@ -15,7 +14,7 @@ import numpy as np
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.datasets.base import Frame, read_frames
+from p2data.datasets.base import Frame, digest_line, read_frames
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
 from p2data.labels import LabelRules, Visible, label_own, label_pair, visible_in
@@ -87,12 +86,13 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
                     tuple(f.frame_index for f in frames), normals, tuple(seen))
 
 
-def read_chunk(scene, seq, idx, cfg, dropped, digest):
+def read_chunk(scene, seq, idx, cfg, dropped, lines: list[bytes]) -> list[Frame]:
+    """The chunk's frames (bad ones recorded in ``dropped``); their digest lines are
+    appended to ``lines``."""
     frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
     for s in skipped:
         dropped["frames"].append(s.to_dict())
-    for f in frames:
-        digest.update(f"{f.id}:{f.source_sha256}\n".encode())
+    lines += [digest_line(f.id, f.source_sha256) for f in frames]
     return frames
 
 
@@ -101,18 +101,20 @@ def new_dropped() -> dict:
 
 
 def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop: int
-                               ) -> tuple[list[Fragment], dict]:
-    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass)."""
+                               ) -> tuple[list[Fragment], dict, list[bytes]]:
+    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass):
+    (fragments, what was dropped, the digest lines of the frames read)."""
     scene = build_scene(cfg)
     dropped = new_dropped()
-    out = []
+    out: list[Fragment] = []
+    lines: list[bytes] = []
     for a, idx in chunks_in(scene, seq, start, stop, cfg.frames_per_fragment):
-        frames = read_chunk(scene, seq, idx, cfg, dropped, hashlib.sha256())
+        frames = read_chunk(scene, seq, idx, cfg, dropped, lines)
         frag = fragment_or_drop(frames, seq, a, cfg, dropped)
         if frag is not None:
             frag.seen = None  # sent to other processes; their frames are others
             out.append(frag)
-    return out, dropped
+    return out, dropped, lines
 
 
 def fragment_or_drop(frames, seq, a, cfg, dropped) -> Fragment | None:
@@ -195,7 +197,7 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
     out = ChunkResult()
     frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
     out.dropped["frames"] = [s.to_dict() for s in skipped]
-    out.digest_lines = [f"{f.id}:{f.source_sha256}\n".encode() for f in frames]
+    out.digest_lines = [digest_line(f.id, f.source_sha256) for f in frames]
     if cfg.pairs == "own":
         frag = fragment_or_drop(frames, seq, a, cfg, out.dropped)
         if frag is None:

@@ -7,9 +7,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from p2data.config import BuildPairsConfig
+from p2data.config import BuildPairsConfig, relative_name_problem
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import open_scene
+from p2data.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,13 @@ def plan_units(scene: Scene, cfg: BuildPairsConfig, chosen: list[tuple[str, str]
     """Split every chosen (sequence, split) into shard-sized units."""
     units = []
     for seq, split in chosen:
+        problem = relative_name_problem(seq)
+        if problem:
+            # A sequence names its shard file: refused before anything is written.
+            raise DatasetError(scene.describe(), "bad_sequence_name",
+                               f"sequence name {seq!r} {problem}, so it cannot name a shard "
+                               f"under {cfg.out_dir}/{cfg.scene}",
+                               "rename the sequence (a plain folder name) in the source")
         indices = scene.frame_indices(seq)
         # Parts are aligned to multiples of frames_per_shard, so a sequence whose frame
         # numbers start late (12-Scenes numbers frames across its sequences) has no empty

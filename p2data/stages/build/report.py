@@ -45,8 +45,8 @@ def _versions() -> dict:
 
 def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult],
                    cross_drops: dict, counts: list[dict], seconds: float) -> Path:
-    """Write the scene's entry of ``<out>/manifest.json`` (shards of other scenes are
-    kept; :mod:`p2data.build_manifest` owns the file)."""
+    """Write the entry of this build (scene and split) in ``<out>/manifest.json`` (other
+    scenes and splits are kept; :mod:`p2data.build_manifest` owns the file)."""
     out = Path(cfg.out_dir)
     digest = hashlib.sha256(scene.split_digest())
     for r in results:
@@ -73,7 +73,9 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
         "build": r.build if not r.skipped_existing else "kept from an earlier build",
     } for r in results]
     entry = {
-        "config": cfg.data_dict(), "run": {k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
+        "config": cfg.data_dict(),
+        "run": {**{k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
+                "root_resolved": str(Path(cfg.root).resolve())},
         "dataset": scene.dataset, "source": scene.describe(), "input_digest": digest.hexdigest(),
         "frame_counts": counts,
         "shards": shards,
@@ -88,4 +90,4 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
               "created_with": f"p2data {p2data.__version__}",
               "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "versions": _versions()}
-    return build_manifest.write(out, cfg.scene, entry, header)
+    return build_manifest.write(out, cfg.scene, cfg.split, entry, header)

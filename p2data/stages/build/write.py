@@ -4,7 +4,6 @@ keeps."""
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import resource
@@ -20,7 +19,9 @@ import numpy as np
 import p2data
 from p2data import schema
 from p2data.config import BuildPairsConfig
+from p2data.errors import WriteError
 from p2data.stages.build.chunks import ChunkResult, Fragment, label_chunk, new_dropped
+from p2data.stages.build.inputs import shard_digest
 from p2data.stages.build.plan import Unit, build_scene, unit_chunks
 
 log = logging.getLogger(__name__)
@@ -45,21 +46,22 @@ class UnitResult:
 
 
 def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
-             foreign: list[Fragment] | None = None) -> UnitResult:
-    """Build one shard in this process. ``foreign``: candidate fragments for ``cross``."""
+             foreign: list[Fragment] | None = None, pool: str | None = None) -> UnitResult:
+    """Build one shard in this process. ``foreign``: candidate fragments for ``cross``;
+    ``pool``: the digest of their frames (:func:`~p2data.stages.build.inputs.pool_digest`)."""
     chunks = (label_chunk(cfg, unit.sequence, a, idx, foreign)
               for a, idx in unit_chunks(cfg, unit))
-    return write_shard(cfg, unit, out_scene, chunks)
+    return write_shard(cfg, unit, out_scene, chunks, pool)
 
 
 def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
-                chunks: Iterable[ChunkResult]) -> UnitResult:
+                chunks: Iterable[ChunkResult], pool: str | None = None) -> UnitResult:
     """Write a unit's shard from its chunks' results (in chunk order), atomically."""
     scene = build_scene(cfg)
     final = out_scene / unit.filename
     tmp = out_scene / f".{unit.filename}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
     dropped = new_dropped()
-    digest = hashlib.sha256()
+    lines: list[bytes] = []
     pair_drops: Counter = Counter()
     work = {"seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0}
     attrs = {
@@ -79,8 +81,7 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
         for c in chunks:
             # Only the writing is timed here: the chunk's own work is in its result.
             t0, c0 = time.perf_counter(), time.process_time()
-            for line in c.digest_lines:
-                digest.update(line)
+            lines += c.digest_lines
             for k in ("frames", "fragments"):
                 dropped[k].extend(c.dropped[k])
             pair_drops.update(c.pair_drops)
@@ -99,15 +100,16 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
         dropped["pairs"] = [{"reason": r, "count": c} for r, c in sorted(pair_drops.items())
                             if c]
         writer.set_attr("dropped", dropped)
-        writer.set_attr("input_digest", digest.hexdigest())
+        input_digest = shard_digest(lines, pool)
+        writer.set_attr("input_digest", input_digest)
         n = (writer.n_fragments, writer.n_pairs, writer.n_corr)
         writer.close()
         os.replace(tmp, final)
     except OSError as e:
         # h5py's errors (disk full, quota, read-only) do not say which file: name it.
         _discard(writer, tmp)
-        raise OSError(e.errno, f"{final}: the shard could not be written ({e}); the "
-                      "complete shards are kept and a re-run resumes from them") from e
+        raise WriteError(e.errno, f"{final}: the shard could not be written ({e}); the "
+                         "complete shards are kept and a re-run resumes from them") from e
     except BaseException:
         _discard(writer, tmp)
         raise
@@ -115,7 +117,7 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     build = {"seconds": round(work["seconds"], 3), "cpu_seconds": round(work["cpu_seconds"], 3),
              "peak_rss_mb": round(max(work["peak_rss_mb"], rss), 1)}
     return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
-                      *n, digest.hexdigest(), dropped, build=build)
+                      *n, input_digest, dropped, build=build)
 
 
 def _discard(writer, tmp: Path) -> None:
@@ -128,23 +130,57 @@ def _discard(writer, tmp: Path) -> None:
     tmp.unlink(missing_ok=True)
 
 
-def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit) -> UnitResult | None:
-    """The summary of a complete shard made with this config, else None (rebuild it)."""
+def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,
+                    root: str | None = None) -> tuple[UnitResult | None, str]:
+    """The summary of a complete shard made with this config and split from a source root
+    that is this build's (``root``: the one the manifest records for it, if any), else
+    None; and what was found (the reason to rebuild, or why it is kept).
+
+    Its inputs are not compared here: :func:`inputs_changed` does that.
+    """
     if not path.exists():
-        return None
+        return None, "missing"
     problems = schema.validate(path, full=False)
     if problems:
-        log.warning("%s is incomplete or invalid (%s); rebuilding it", path, problems[0])
-        return None
+        return None, f"incomplete or invalid ({problems[0]})"
     r = schema.ShardReader(path)
     try:
         a, n = r.attrs, r.sizes()
     finally:
         r.close()
-    if a.get("config") != cfg.data_dict() or list(a.get("frame_range", [])) != [
-            unit.start, unit.stop] or a.get("split") != unit.split:
-        log.info("%s was made with another config or split; rebuilding it", path)
-        return None
+    if a.get("config") != cfg.data_dict():
+        changed = sorted(k for k in set(cfg.data_dict()) | set(a.get("config") or {})
+                         if (a.get("config") or {}).get(k) != cfg.data_dict().get(k))
+        return None, f"made with another config ({', '.join(changed)})"
+    if list(a.get("frame_range", [])) != [unit.start, unit.stop]:
+        return None, "made for other frames"
+    if a.get("split") != unit.split:
+        return None, f"made as split {a.get('split')}, the source now says {unit.split}"
+    here = str(Path(cfg.root).resolve())
+    if root is not None and root != here:
+        return None, f"made from another source root ({root}, this build reads {here})"
     return UnitResult(str(path), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
                       n["fragments"], n["pairs"], n["correspondences"], a["input_digest"],
-                      a["dropped"], skipped_existing=True)
+                      a["dropped"], skipped_existing=True), "complete"
+
+
+def skipped_frames(result: UnitResult) -> set[int]:
+    """Frames a shard records as left out."""
+    return {int(f["frame_index"]) for f in result.dropped.get("frames", [])}
+
+
+def inputs_changed(result: UnitResult, lines: list[bytes] | str, pool: str | None
+                   ) -> str | None:
+    """Why a kept shard's inputs differ from what it records (None: they do not).
+
+    Args:
+        lines: :func:`~p2data.stages.build.inputs.current_lines` of its unit.
+        pool: the digest of its candidate fragments' frames now (``cross`` pairs).
+    """
+    if isinstance(lines, str):
+        return lines
+    if shard_digest(lines, pool) != result.input_digest:
+        what = "its frames' files or its candidate fragments' frames" if pool is not None \
+            else "its frames' files"
+        return f"{what} changed since it was built (input digest differs)"
+    return None
