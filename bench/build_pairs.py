@@ -49,7 +49,7 @@ paths = build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene
                                                  workers=workers, overwrite=True,
                                                  executor=executor))
 dt = time.perf_counter() - t
-m = json.load(open(paths[-1]))["scenes"][scene]["totals"]
+m = json.load(open(paths[-1]))["scenes"][scene]["train"]["totals"]
 hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
 print(json.dumps({"seconds": dt, "pairs": m["pairs"], "rss_main_mb": int(hwm) / 1024,
                   "rss_workers_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))

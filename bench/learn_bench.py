@@ -146,7 +146,7 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int, untrained: bool,
     queries = select(shards, view.get("queries", view["pairs"]))
     loc = localize(LocalizeConfig(queries=tuple(map(str, queries)),
                                   map_shards=tuple(map(str, select(shards, view["map"]))),
-                                  checkpoint=ckpt, keypoints=keypoints,
+                                  checkpoint=ckpt, keypoints=keypoints, retrieval="oracle",
                                   compare_untrained=untrained, out=out / "localize.json"))
     rows = {k: v["all"] for k, v in res["summary"].items()}
     for k, v in loc["summary"].items():

@@ -51,6 +51,7 @@ def main() -> None:
         queries=tuple(args.queries), map_shards=tuple(args.map_shards),
         checkpoint=args.checkpoint, features=oracle, keypoints=args.keypoints,
         map_fragments=args.map_fragments, compare_untrained=args.checkpoint is not None,
+        retrieval="oracle",
         device="cpu", out=work / "localize.json"))
     print(f"map: {res['map_size']} fragments, {args.map_fragments} candidates per query by "
           f"{res['candidates']}; {args.keypoints} keypoints; {time.perf_counter() - t:.0f} s\n")

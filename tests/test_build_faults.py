@@ -83,7 +83,7 @@ def test_disk_full_mid_build_keeps_complete_shards_and_resumes(synth_root, tmp_p
     assert [p.name for p in paths[:-1]] == ["seq-01-part000.h5", "seq-01-part001.h5",
                                             "seq-02-part000.h5", "seq-02-part001.h5"]
     assert (out / "synth/seq-01-part000.h5").stat().st_mtime_ns == first  # kept, not rebuilt
-    m = json.loads(paths[-1].read_text())["scenes"]["synth"]["shards"]
+    m = json.loads(paths[-1].read_text())["scenes"]["synth"]["all"]["shards"]
     assert m[0]["build"] == "kept from an earlier build"
     assert m[1]["build"]["seconds"] > 0 and m[1]["build"]["cpu_seconds"] > 0
     assert m[1]["build"]["peak_rss_mb"] > 50

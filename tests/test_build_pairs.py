@@ -30,7 +30,7 @@ def cfg(root, out, **kw) -> BuildPairsConfig:
 
 def test_layout_and_manifest(synth_pairs):
     m = json.loads((synth_pairs / "manifest.json").read_text())
-    s = m["scenes"]["synth"]
+    s = m["scenes"]["synth"]["all"]
     assert [x["path"] for x in s["shards"]] == ["synth/seq-01.h5", "synth/seq-02.h5"]
     assert [x["split"] for x in s["shards"]] == ["train", "test"]
     for x in s["shards"]:
@@ -224,7 +224,7 @@ def test_real_sample_own_pairs_build_and_verify(real_root, tmp_path):
         with h5py.File(p) as f:
             assert f["pairs/frame"].shape[0] == 3
     # The sample is 3 of stairs' 500 frames per sequence: the manifest says so.
-    counts = json.loads(paths[-1].read_text())["scenes"]["stairs"]["frame_counts"]
+    counts = json.loads(paths[-1].read_text())["scenes"]["stairs"]["all"]["frame_counts"]
     assert [(c["sequence"], c["frames_found"], c["frames_expected"], c["complete"])
             for c in counts] == [("seq-02", 3, 500, False), ("seq-03", 3, 500, False),
                                  ("seq-01", 3, 500, False)]
@@ -301,8 +301,8 @@ def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
     assert not list((out / "synth").glob(".*.tmp"))
     for pa, pb in zip(clean[:-1], resumed[:-1], strict=True):
         assert schema.content_hash(pa) == schema.content_hash(pb)
-    sa = json.loads(clean[-1].read_text())["scenes"]["synth"]["shards"]
-    sb = json.loads(resumed[-1].read_text())["scenes"]["synth"]["shards"]
+    sa = json.loads(clean[-1].read_text())["scenes"]["synth"]["all"]["shards"]
+    sb = json.loads(resumed[-1].read_text())["scenes"]["synth"]["all"]["shards"]
     assert [s["input_digest"] for s in sa] == [s["input_digest"] for s in sb]
 
 
@@ -314,7 +314,7 @@ def test_bad_frames_are_reported_in_the_manifest(synth_root, tmp_path):
     with pytest.raises(Exception, match="frame-000001.pose.txt"):
         build_pairs(cfg(root, tmp_path / "fail"))
     build_pairs(cfg(root, tmp_path / "skip", on_error="skip"))
-    s = json.loads((tmp_path / "skip/manifest.json").read_text())["scenes"]["synth"]
+    s = json.loads((tmp_path / "skip/manifest.json").read_text())["scenes"]["synth"]["train"]
     assert s["dropped_counts"] == {"frame:corrupt_png": 1, "frame:invalid_pose": 1}
     paths = sorted(d["path"] for d in s["dropped"])
     assert paths[0].endswith("frame-000001.pose.txt") and paths[1].endswith(

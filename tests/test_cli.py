@@ -96,8 +96,8 @@ def test_frames_per_fragment_alone_works_and_a_conflict_names_both_flags(synth_r
                                   "--out", str(out)])
     assert r.exit_code == 0, r.output
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["scenes"]["synth"]["config"]["frames_per_fragment"] == 3
-    assert manifest["scenes"]["synth"]["config"]["frames_per_shard"] == 99
+    assert manifest["scenes"]["synth"]["all"]["config"]["frames_per_fragment"] == 3
+    assert manifest["scenes"]["synth"]["all"]["config"]["frames_per_shard"] == 99
     with h5py.File(out / "synth" / "seq-01.h5") as f:
         first_last = f["fragments/source_frames"][()]
     assert sorted(first_last[:, 1] - first_last[:, 0] + 1) == [2, 3, 3]  # 8 frames

@@ -200,7 +200,8 @@ def test_a_shard_is_not_a_features_file(synth_pairs):
 def test_oracle_localisation_is_within_a_centimetre(synth_pairs, tmp_path):
     train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
     f = write_oracle_features([test], [train], tmp_path / "oracle.h5")
-    res = localize(LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f))
+    res = localize(LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f,
+                                  retrieval="oracle"))
     rows = res["queries"]["oracle (features file)"]
     assert len(rows) == len({EvalPairs([test])[i]["image_key"]
                              for i in range(len(EvalPairs([test])))})
@@ -225,7 +226,8 @@ def _oracle_as_pairs_file(res: dict, method: str, test: Path, train: Path, out: 
 def test_retrieval_list_of_the_oracles_fragments_gives_its_result(synth_pairs, tmp_path):
     train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
     f = write_oracle_features([test], [train], tmp_path / "oracle.h5")
-    cfg = LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f)
+    cfg = LocalizeConfig(queries=(str(test),), map_shards=(str(train),), features=f,
+                         retrieval="oracle")
     oracle = localize(cfg)
     method = "oracle (features file)"
     assert all(r["candidates"] for r in oracle["queries"][method])
@@ -276,8 +278,14 @@ def test_cli_localize_and_features(synth_pairs, checkpoint, tmp_path):
     r = CliRunner().invoke(eval_main, [
         "-q", "--localize", "--shards", str(test), "--map-shards", str(train),
         "--checkpoint", str(checkpoint), "--keypoints", "200", "--compare-untrained"])
+    assert r.exit_code == 2 and "needs --retrieval" in r.output  # never a silent oracle
+    r = CliRunner().invoke(eval_main, [
+        "-q", "--localize", "--shards", str(test), "--map-shards", str(train),
+        "--checkpoint", str(checkpoint), "--keypoints", "200", "--compare-untrained",
+        "--retrieval", "oracle"])
     assert r.exit_code == 0, r.output
     assert "median cm" in r.output and "untrained" in r.output and "oracle retrieval" in r.output
+    assert "retrieval: ORACLE" in r.output
     f = oracle_pairs(test, tmp_path / "o.h5", n=50)
     r = CliRunner().invoke(eval_main, ["-q", "--shards", str(test), "--features", str(f)])
     assert r.exit_code == 0, r.output

@@ -148,7 +148,6 @@ def test_observed_free_needs_the_depth_camera_to_see_the_line_of_sight():
 def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, preset):
     # Own pairs start from the visibility the colouring computed (no border); the labels
     # must be exactly those label_pair computes from scratch.
-    import hashlib
 
     from p2data.stages.build import chunks, plan
 
@@ -157,7 +156,7 @@ def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, p
                                      frames_per_fragment=4, frames_per_shard=8)
     scene = plan.build_scene(c)
     idx = scene.frame_indices("seq-01")[:4]
-    frames = chunks.read_chunk(scene, "seq-01", idx, c, chunks.new_dropped(), hashlib.sha256())
+    frames = chunks.read_chunk(scene, "seq-01", idx, c, chunks.new_dropped(), [])
     frag = chunks.fuse_fragment(frames, c)
     rules = LabelRules.from_config(c)
     for k, fr in enumerate(frames):

@@ -222,7 +222,7 @@ def test_voxel_size_mismatch_is_refused(synth_pairs, tmp_path):
         cfg["voxel_size_m"] = 0.01
         f.attrs["config"] = json.dumps(cfg)
     with pytest.raises(ValueError, match=r"fine\.h5: fragments were built with voxel_size_m "
-                                         r"= 0\.01 but .*first_voxel_m\) is 0\.015"):
+                                         r"= 0\.01 m but .*first_voxel_m\) is 0\.015 m"):
         ShardPairDataset([p])
     # A network whose pyramid starts at 1 cm takes it.
     assert len(ShardPairDataset([p], pyramid=ModelConfig(first_voxel_m=0.01).pyramid())) == 8

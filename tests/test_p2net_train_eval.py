@@ -84,9 +84,11 @@ def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
 
 
 def test_validation_and_best_checkpoint(synth_pairs, tmp_path):
+    # seq-02 is the fixture's test sequence: validating on it needs the flag.
     train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
                  val_shards=(str(synth_pairs / "synth/seq-02.h5"),), out_dir=tmp_path,
-                 epochs=1, **{"data.crop_px": 64, "data.crop_points": True}, **NARROW))
+                 epochs=1, allow_test_shards=True,
+                 **{"data.crop_px": 64, "data.crop_points": True}, **NARROW))
     val = [r for r in read_metrics(tmp_path) if "val_loss" in r]
     assert len(val) == 1 and np.isfinite(val[0]["val_loss"])
     assert (tmp_path / "best.pt").exists()
@@ -231,9 +233,11 @@ def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
     a, b = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
     r = CliRunner().invoke(train_main, [
         "--shards", str(a), str(b), "--out", str(tmp_path / "run"), "--steps", "1",
-        "--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8", "-q"])
+        "--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8", "-q",
+        "--allow-test-shards"])  # b is the fixture's test sequence
     assert r.exit_code == 0, r.output
-    assert json.loads((tmp_path / "run/config.json").read_text())["shards"] == [str(a), str(b)]
+    cfg = json.loads((tmp_path / "run/config.json").read_text())
+    assert cfg["shards"] == [str(a), str(b)] and cfg["allow_test_shards"] is True
     r = CliRunner().invoke(eval_main, [
         "--shards", str(a), str(b), "--checkpoint", str(tmp_path / "run/last.pt"),
         "--keypoints", "100", "--max-pairs", "1", "--json"])
@@ -243,7 +247,7 @@ def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
 def test_eval_progress_is_logged_when_not_on_a_terminal(caplog):
     from p2data.progress import progress
 
-    caplog.set_level("INFO", logger="p2net.evaluate")
+    caplog.set_level("INFO", logger="p2data.progress")
     assert list(progress(range(25), 25, "eval x", every=10)) == list(range(25))
     lines = [r.getMessage() for r in caplog.records]
     assert [ln.split(",")[0] for ln in lines] == ["eval x: 10/25 pairs", "eval x: 20/25 pairs",
@@ -258,7 +262,7 @@ def test_tensorboard_writes_the_metrics_as_scalars(synth_pairs, tmp_path):
 
     train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
                  val_shards=(str(synth_pairs / "synth/seq-02.h5"),), out_dir=tmp_path,
-                 epochs=1, steps=None, tensorboard=True,
+                 epochs=1, steps=None, tensorboard=True, allow_test_shards=True,
                  **{"data.crop_px": 64, "data.crop_points": True}, **NARROW))
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     acc = EventAccumulator(str(tmp_path / "tensorboard"))
