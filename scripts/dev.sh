@@ -61,9 +61,10 @@ demo() {
   "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 5 --frames 60 --seed 0 \
     --clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
-  # 2.5 cm fragments (the p2net preset's 1.5 cm would triple the point branch's work).
+  # The cpu preset: 2.5 cm fragments, what `p2net-train --preset cpu` trains on as it is
+  # (the p2net preset's 1.5 cm would triple the point branch's work).
   "$bin/p2data" build-pairs --root "$out/7scenes" --scene synth --split all \
-    --out "$out/pairs" --workers 2 --voxel-size 0.025
+    --out "$out/pairs" --workers 2 --preset cpu
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
     --out "$out/seq-01-pair0.png"
   # A short run of the cpu recipe on the train sequences (seq-01..04), at quarter-resolution
@@ -71,7 +72,7 @@ demo() {
   # and point sees more of the room, so the network learns within the demo's minutes
   # (docs/benchmarks.md, "The demo") ...
   "$bin/p2net-train" --preset cpu --shards "$out"/pairs/synth/seq-0[1-4].h5 --out "$out/run" \
-    --resize 0.25 --first-voxel 0.025 --steps "${P2_DEMO_STEPS:-300}" --overwrite
+    --steps "${P2_DEMO_STEPS:-300}" --overwrite
   # ... evaluated on the held-out test sequence (seq-05, all 60 pairs: 10 pairs left the
   # comparison to noise), beside the untrained network.
   "$bin/p2net-eval" --shards "$out/pairs/synth/seq-05.h5" --checkpoint "$out/run/last.pt" \
