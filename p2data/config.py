@@ -15,7 +15,11 @@ DATASETS = ("7scenes", "tum", "12scenes", "scannet", "rgbdscenes", "folder")
 
 
 #: Layouts `p2data synth --layout` writes.
-SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens", "rgbdscenes")
+SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens", "rgbdscenes", "folder")
+
+#: Layouts that hold a varied scene's own sensor (intrinsics and extrinsics per scene) or,
+#: for 7scenes, the dataset's one calibration.
+VARIETY_LAYOUTS = ("folder", "7scenes")
 
 
 def relative_name_problem(name: str, nested: bool = False) -> str | None:
@@ -73,8 +77,20 @@ class SynthConfig:
             ``scannet`` (exported scans ``<scene>_NN/``: color/, depth/, pose/, intrinsic/)
             or ``scannet-sens`` (scans ``<scene>_NN/<scene>_NN.sens``), one scan per
             sequence, or ``rgbdscenes`` (``imgs/scene_NN/``, ``pc/NN.pose``; train videos
-            from scene_01, test videos from scene_11).
+            from scene_01, test videos from scene_11), or ``folder`` (a capture described
+            by ``scene.toml``, which holds the scene's own cameras).
         overwrite: replace an existing scene.
+        scenes: how many scenes: 1 writes ``scene``; N > 1 writes ``scene-SEED`` for the N
+            seeds ``seed``, ``seed + 1``, ... (each scene its own seed).
+        variety: draw every choice of each scene from its seed (p2data.variety: room shape
+            and size, furniture, clutter, textures, lights, exposure, a Kinect-v1-like
+            sensor with its own cameras in the folder layout), recorded in synth.json;
+            ``n_objects`` / ``n_clutter`` / ``depth_noise_*`` / ``step_m`` are then drawn.
+        workers: processes writing scenes at once (scenes > 1); does not change the output.
+        exact_depth: with ``variety``, no depth noise and no disparity quantisation (the
+            holes, cameras, lights, exposure and blur stay): depth as exact as the labels'
+            checks against the true mesh need. Kinect-like noise puts back-projected
+            fragment points about sigma(z) off the true surface (6 mm at 2 m).
     """
 
     out_dir: Path
@@ -90,8 +106,18 @@ class SynthConfig:
     step_m: float = 0.015
     layout: str = "7scenes"
     overwrite: bool = False
+    scenes: int = 1
+    variety: bool = False
+    workers: int = 1
+    exact_depth: bool = False
 
     def __post_init__(self) -> None:
+        if self.scenes < 1 or self.workers < 1:
+            raise InputError(f"scenes and workers must be >= 1, got {self.scenes}, "
+                             f"{self.workers}")
+        if self.variety and self.layout not in VARIETY_LAYOUTS:
+            raise InputError(f"--variety writes the layouts {', '.join(VARIETY_LAYOUTS)} "
+                             f"(folder: each scene with its own cameras), not {self.layout}")
         if self.sequences < 1:
             raise InputError(f"sequences must be >= 1, got {self.sequences}")
         if self.frames < 1:

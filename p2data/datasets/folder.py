@@ -194,7 +194,9 @@ class FolderScene:
         return str(self.spec_path)
 
     def known_scene(self) -> bool:
-        return True
+        # A scene p2data synth wrote (its truth beside it) is a look-alike of a capture:
+        # its shards say "folder-layout".
+        return not (self.folder / "synth.json").is_file()
 
     def expected_split(self, which: str) -> list[str] | None:
         return None

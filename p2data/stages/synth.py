@@ -34,7 +34,9 @@ import logging
 import shutil
 import tempfile
 import zlib
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -52,7 +54,15 @@ from p2data.errors import WriteError
 from p2data.geometry.camera import backproject_depth, intrinsics_matrix
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
+from p2data.stages.workers import pin_threads
 from p2data.synthetic import build_scene, render_frame, trajectory
+from p2data.variety import (
+    build_room,
+    draw_params,
+    exposure_walk,
+    render_varied_frame,
+    varied_trajectory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -297,7 +307,36 @@ class _RgbdScenes(_Writer):
         return [self.cfg.scene]
 
 
+class _Folder(_SevenScenes):
+    """The 7-Scenes file names in sequence folders, described by a scene.toml that holds
+    the scene's own cameras (the folder source, p2data.datasets.folder)."""
+
+    def finish(self, order, n_train):
+        c = self.cams
+
+        def cam(K, hw):
+            return (f"width = {hw[1]}\nheight = {hw[0]}\n" + "".join(
+                f"{n} = {float(K[i, j])!r}\n" for n, i, j in (("fx", 0, 0), ("fy", 1, 1),
+                                                             ("cx", 0, 2), ("cy", 1, 2))))
+
+        rows = ", ".join("[" + ", ".join(repr(float(x)) for x in r) + "]"
+                         for r in c.T_color_depth)
+        text = (f"# p2data synth: a synthetic capture (synth.json holds its truth)\n"
+                f"sequences = {list(order)!r}\nT_color_depth = [{rows}]\n\n"
+                f"[splits]\ntrain = {list(order[:n_train])!r}\ntest = {list(order[n_train:])!r}"
+                "\n\n[files]\ncolor = \"frame-{index:06d}.color.png\"\n"
+                "depth = \"frame-{index:06d}.depth.png\"\npose = \"frame-{index:06d}.pose.txt\"\n"
+                "\n[depth]\nscale = 1000.0\ninvalid = [0, 65535]\n\n"
+                f"[color_camera]\n{cam(c.K_color, c.color_hw)}\n"
+                f"[depth_camera]\n{cam(c.K_depth, c.depth_hw)}\n"
+                '[pose]\nconvention = "camera_to_world"\ncamera = "depth"\n')
+        (self.tmp / self.cfg.scene / "scene.toml").write_text(text.replace("'", '"'))
+        return [self.cfg.scene]
+
+
 def _writer(tmp: Path, cfg: SynthConfig, cams: CameraPair) -> _Writer:
+    if cfg.layout == "folder":
+        return _Folder(tmp, cfg, cams)
     if cfg.layout == "rgbdscenes":
         return _RgbdScenes(tmp, cfg, cams)
     if cfg.layout == "7scenes":
@@ -338,16 +377,22 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     Raises:
         FileExistsError: the scene exists with another config and ``overwrite`` is False.
     """
+    if cfg.scenes > 1:
+        return synth_scenes(cfg)
     out = Path(cfg.out_dir)
-    record = {k: v for k, v in cfg.to_dict().items() if k not in ("out_dir", "overwrite")}
+    record = _record(cfg)
     names = _folder_names(cfg)
     if all(_existing(out / n, record, cfg) for n in names):
         return sorted(p for n in names for p in (out / n).rglob("*") if p.is_file())
-    cams = camera_pair(cfg.layout)
     units = float(load_rgbdscenes_manifest()["depth"]["scale"]) \
         if cfg.layout == "rgbdscenes" else 1000.0
     rng = np.random.default_rng(cfg.seed)
-    scene = build_scene(rng, n_objects=cfg.n_objects, n_clutter=cfg.n_clutter)
+    if cfg.variety:
+        scene, cams, frames_of = _varied(cfg, units)
+    else:
+        cams = camera_pair(cfg.layout)
+        scene = build_scene(rng, n_objects=cfg.n_objects, n_clutter=cfg.n_clutter)
+        frames_of = None
     rc = scene.raycasting_scene()
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{cfg.scene}.tmp-", dir=out))
@@ -362,16 +407,21 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
         sequences = {}
         for s, seq in enumerate(seq_names):
             # Neighbouring start angles so sequences see overlapping parts of the room.
-            poses = trajectory(scene, np.random.default_rng([cfg.seed, s]), cfg.frames,
-                               start + 0.5 * s, step_m=cfg.step_m)
+            if frames_of is None:
+                poses = trajectory(scene, np.random.default_rng([cfg.seed, s]), cfg.frames,
+                                   start + 0.5 * s, step_m=cfg.step_m)
+                frames = (render_frame(scene, rc, poses[i], cams.K_depth, cams.K_color,
+                                       cams.T_color_depth,
+                                       np.random.default_rng([cfg.seed, s, i]),
+                                       *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw,
+                                       cfg.depth_noise_model, units)
+                          for i in range(cfg.frames))
+            else:
+                poses, frames = frames_of(rc, s, start + 0.5 * s)
             base = order.index(seq) * cfg.frames if cfg.layout == "12scenes" else 0
             T_world_color = []
-            for i in tqdm(range(cfg.frames), desc=f"synth {cfg.scene}/{seq}", leave=False,
-                          disable=None):
-                f = render_frame(scene, rc, poses[i], cams.K_depth, cams.K_color,
-                                 cams.T_color_depth, np.random.default_rng([cfg.seed, s, i]),
-                                 *cams.depth_hw, cfg.depth_noise_sigma_m, cams.color_hw,
-                                 cfg.depth_noise_model, units)
+            for i, f in enumerate(tqdm(frames, total=cfg.frames, leave=False, disable=None,
+                                       desc=f"synth {cfg.scene}/{seq}")):
                 writer.frame(seq, i, f, base + i)
                 T_world_color.append(f.T_world_color.tolist())
             writer.end_sequence(seq)
@@ -397,6 +447,72 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
     log.info("wrote synthetic scene %s in the %s layout (%d sequences x %d frames)",
              ", ".join(folders), cfg.layout, cfg.sequences, cfg.frames)
     return sorted(p for n in folders for p in (out / n).rglob("*") if p.is_file())
+
+
+def _record(cfg: SynthConfig) -> dict:
+    """What a scene's synth.json records of its config (what its files depend on)."""
+    record = {k: v for k, v in cfg.to_dict().items()
+              if k not in ("out_dir", "overwrite", "workers", "scenes")}
+    if not cfg.variety:  # scenes written before variety existed keep their record
+        del record["variety"], record["exact_depth"]
+    return record
+
+
+def _varied(cfg: SynthConfig, units: float):
+    """A varied scene (p2data.variety) of ``cfg.seed``: the room, its cameras, and a
+    function giving a sequence's poses and frames."""
+    params = draw_params(cfg.seed)
+    if cfg.exact_depth:
+        params = replace(params, sensor=replace(params.sensor, noise_sigma_at_1m_m=0.0,
+                                                disparity_k=0.0))
+    if cfg.layout != "folder":  # the layout's one calibration is the sensor's
+        cams = camera_pair(cfg.layout)
+        params = replace(params, sensor=replace(
+            params.sensor, K_depth=cams.K_depth.tolist(), K_color=cams.K_color.tolist(),
+            T_color_depth=cams.T_color_depth.tolist(), depth_hw=cams.depth_hw,
+            color_hw=cams.color_hw))
+    room = build_room(params)
+    sn = room.params.sensor
+    cams = CameraPair(np.asarray(sn.K_depth), tuple(sn.depth_hw), np.asarray(sn.K_color),
+                      tuple(sn.color_hw), np.asarray(sn.T_color_depth))
+
+    def frames_of(rc, s: int, start: float):
+        poses = varied_trajectory(room, np.random.default_rng([cfg.seed, s]), cfg.frames,
+                                  start)
+        gains = exposure_walk(room.params, np.random.default_rng([cfg.seed, s, 99]),
+                              cfg.frames)
+        n = len(poses)
+        return poses, (render_varied_frame(room, rc, poses[i], poses[min(i + 1, n - 1)],
+                                           gains[i], np.random.default_rng([cfg.seed, s, i]),
+                                           units) for i in range(n))
+
+    return room, cams, frames_of
+
+
+def scene_names(cfg: SynthConfig) -> list[tuple[str, int]]:
+    """(scene name, seed) of every scene of ``cfg`` (``scene-SEED`` when several)."""
+    if cfg.scenes == 1:
+        return [(cfg.scene, cfg.seed)]
+    return [(f"{cfg.scene}-{cfg.seed + k:04d}", cfg.seed + k) for k in range(cfg.scenes)]
+
+
+def _one(cfg: SynthConfig) -> list[Path]:
+    pin_threads()
+    return synth_scene(cfg)
+
+
+def synth_scenes(cfg: SynthConfig) -> list[Path]:
+    """Write the ``cfg.scenes`` scenes of ``cfg`` (one seed each), ``cfg.workers`` at a
+    time; returns every file written, sorted. The same as writing each alone."""
+    cfgs = [replace(cfg, scene=name, seed=seed, scenes=1, workers=1)
+            for name, seed in scene_names(cfg)]
+    if cfg.workers == 1:
+        files = [f for c in cfgs for f in synth_scene(c)]
+    else:
+        with ProcessPoolExecutor(max_workers=min(cfg.workers, len(cfgs)),
+                                 mp_context=get_context("spawn")) as pool:
+            files = [f for fs in pool.map(_one, cfgs) for f in fs]
+    return sorted(files)
 
 
 def _folder_names(cfg: SynthConfig) -> list[str]:
@@ -432,4 +548,6 @@ def _write_truth(tmp: Path, folders: list[str], cfg: SynthConfig, record: dict,
             "mesh": "mesh.ply",
             "sequences": seqs,
         }
+        if cfg.variety:
+            info["params"] = scene.params.to_dict()
         (d / SYNTH_INFO).write_text(json.dumps(info, indent=1))
