@@ -62,7 +62,18 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="7scenes",
               show_default=True, help="Source layout to write (12scenes: one room; scannet, "
               "scannet-sens: one scan SCENE_NN per sequence; rgbdscenes: imgs/scene_NN/ and "
-              "pc/NN.pose).")
+              "pc/NN.pose; folder: sequence folders described by scene.toml).")
+@click.option("--scenes", default=1, show_default=True,
+              help="Number of scenes: N > 1 writes SCENE-SEED for the seeds SEED ... SEED+N-1.")
+@click.option("--variety", is_flag=True,
+              help="Draw every choice of each scene from its seed: room shape and size, "
+                   "furniture, clutter, textures, lights, exposure, a Kinect-v1-like sensor "
+                   "(own cameras with --layout folder); recorded in synth.json.")
+@click.option("--workers", default=1, show_default=True,
+              help="Scenes written at once (processes).")
+@click.option("--exact-depth", is_flag=True,
+              help="With --variety: no depth noise or quantisation (labels then meet the "
+                   "checks against the true mesh).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")
 @subcommand_verbosity
 @fail_cleanly
@@ -73,8 +84,10 @@ def synth(**kwargs) -> None:
     cfg = SynthConfig(**kwargs)
     files = synth_scene(cfg)
     folders = sorted({p.relative_to(cfg.out_dir).parts[0] for p in files})
-    click.echo(f"{', '.join(str(Path(cfg.out_dir) / n) for n in folders)}: {len(files)} files "
-               f"({cfg.sequences} sequences x {cfg.frames} frames, {cfg.layout} layout)")
+    shown = folders if len(folders) <= 4 else [*folders[:2], "...", folders[-1]]
+    click.echo(f"{', '.join(str(Path(cfg.out_dir) / n) for n in shown)}: {len(files)} files "
+               f"({len(folders)} scene folders, {cfg.sequences} sequences x {cfg.frames} "
+               f"frames each, {cfg.layout} layout)")
 
 
 def _dataset_option(f):
@@ -126,8 +139,9 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
 
 
 @main.command("build-pairs")
-@click.option("--scene", required=True, help="Scene name (a 7-Scenes scene or any folder in "
-              "its layout, e.g. from `p2data synth`).")
+@click.option("--scene", "scenes", required=True, multiple=True,
+              help="Scene name (a 7-Scenes scene or any folder in its layout, e.g. from "
+              "`p2data synth`); repeatable: the scenes are built one after the other.")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help=f"Dataset root [7scenes default: ${ROOT_ENV}, else ./data/7scenes].")
 @_dataset_option
@@ -175,15 +189,18 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
                    "multiple up to 100].")
 @subcommand_verbosity
 @fail_cleanly
-def build_pairs(root: Path | None, dataset: str, preset: str, **flags) -> None:
+def build_pairs(root: Path | None, dataset: str, preset: str, scenes: tuple[str, ...],
+                **flags) -> None:
     """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
     from p2data.stages.build_pairs import build_pairs as run
 
-    cfg = BuildPairsConfig.from_preset(preset, root=resolve_root(root, dataset),
-                                       dataset=dataset, **flags)
-    paths = run(cfg)
-    click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
-               f"{paths[-1]}")
+    cfgs = [BuildPairsConfig.from_preset(preset, root=resolve_root(root, dataset),
+                                         dataset=dataset, scene=scene, **flags)
+            for scene in scenes]  # every config checked before the first build
+    for cfg in cfgs:
+        paths = run(cfg)
+        click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
+                   f"{paths[-1]}")
 
 
 @main.command()

@@ -107,3 +107,15 @@ def test_frames_per_fragment_alone_works_and_a_conflict_names_both_flags(synth_r
     assert r.exit_code != 0
     assert "--frames-per-shard 10" in r.output and "--frames-per-fragment 3" in r.output
     assert "--frames-per-shard 9" in r.output
+
+
+def test_build_pairs_builds_every_scene_given(monkeypatch, tmp_path):
+    import p2data.stages.build_pairs as bp
+
+    calls = []
+    monkeypatch.setattr(bp, "build_pairs",
+                        lambda cfg: calls.append(cfg.scene) or [tmp_path / "manifest.json"])
+    r = CliRunner().invoke(main, ["build-pairs", "--root", str(tmp_path), "--scene", "a",
+                                  "--scene", "b"])
+    assert r.exit_code == 0, r.output
+    assert calls == ["a", "b"] and r.output.count(" shards in ") == 2
