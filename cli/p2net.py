@@ -27,6 +27,19 @@ TRAIN_FLAGS = {
 }
 
 
+def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
+    out = []
+    for v in values:
+        name, sep, w = v.partition("=")
+        try:
+            out.append((name.strip(), float(w)))
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise click.BadParameter(f"{v!r}: give SOURCE=WEIGHT, e.g. synthetic=2")
+    return tuple(out)
+
+
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-train")
 @click.option("--shards", cls=MultiValueOption, required=True,
@@ -39,6 +52,11 @@ TRAIN_FLAGS = {
 @click.option("--val-every", type=int, default=None, metavar="N",
               help="Validate every N steps (and at the last step) [preset: cpu 500, "
                    "cpu-half 80, paper 5000; none: at the end of each epoch].")
+@click.option("--source-weight", "source_weights", multiple=True, callback=_weights,
+              metavar="SOURCE=W",
+              help="Sampling weight of a source (repeatable): each step draws its item from "
+                   "SOURCE with probability W / sum (synthetic, tum, 7scenes, folder, ...; "
+                   "absent sources weigh 1) [default: every item once per epoch].")
 @click.option("--allow-test-shards", is_flag=True, default=None,
               help="Train or validate on test-split shards anyway (refused without it; "
                    "recorded in config.json): the scores on them are then no test scores.")

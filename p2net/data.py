@@ -97,11 +97,14 @@ class ShardPairDataset(Dataset):
         self.pyramid = pyramid if pyramid is not None else ModelConfig().pyramid()
         self.epoch = 0
         counts = []
+        #: the source of every shard (:func:`shard_source`)
+        self.sources: list[str] = []
         for p in self.paths:
             r = schema.ShardReader(p)
             try:  # closed again before any DataLoader forks
                 counts.append(len(r))
                 check_voxel_size(p, r.attrs, self.pyramid.first_voxel_m)
+                self.sources.append(shard_source(r.attrs))
             finally:
                 r.close()
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -109,6 +112,10 @@ class ShardPairDataset(Dataset):
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
+
+    def item_sources(self) -> np.ndarray:
+        """(len,) the source of every item, in index order."""
+        return np.repeat(np.asarray(self.sources, dtype=object), np.diff(self.offsets))
 
     def set_epoch(self, epoch: int) -> None:
         """Items of another epoch draw other samples (same seed: same draws)."""
@@ -217,6 +224,42 @@ def photometric_jitter(img: np.ndarray, s: float, rng: np.random.Generator) -> n
     if sigma > 0.05:  # below that a 3x3 kernel is the identity to float precision
         out = cv2.GaussianBlur(out, (0, 0), sigmaX=float(sigma))
     return np.clip(out, 0, 1).astype(np.float32)
+
+
+def shard_source(attrs: dict) -> str:
+    """The source a shard's pairs come from, as sampling weights and per-source losses name
+    it: ``synthetic`` for a scene of p2data synth (its dataset ends in ``-layout``), else
+    the dataset (``tum``, ``7scenes``, ``folder``, ...)."""
+    dataset = str(attrs.get("dataset", "unknown"))
+    return "synthetic" if dataset.endswith("-layout") else dataset
+
+
+def weighted_order(sources: np.ndarray, weights: dict[str, float], rng: np.random.Generator
+                   ) -> np.ndarray:
+    """A permutation-like order of ``len(sources)`` item indices where each position holds
+    an item of source s with probability weights[s] / sum (over the sources present; a
+    source missing from ``weights`` has weight 1). Each source's items come in a random
+    order and repeat only once all of them came, so a small source is cycled, a large one
+    subsampled.
+
+    Args:
+        sources: (N,) source of every item.
+    """
+    names = sorted(set(sources.tolist()))
+    w = np.array([float(weights.get(n, 1.0)) for n in names])
+    if (w < 0).any() or not w.sum() > 0:
+        raise InputError(f"source weights must be >= 0 with a positive sum, got "
+                         f"{dict(zip(names, w.tolist(), strict=True))}")
+    pick = rng.choice(len(names), size=len(sources), p=w / w.sum())
+    out = np.empty(len(sources), np.int64)
+    for k, n in enumerate(names):
+        slots = np.flatnonzero(pick == k)
+        items = np.flatnonzero(sources == n)
+        reps = -(-len(slots) // len(items)) if len(slots) else 0
+        cycle = np.concatenate([rng.permutation(items) for _ in range(reps)]) if reps else \
+            np.zeros(0, np.int64)
+        out[slots] = cycle[:len(slots)]
+    return out
 
 
 def check_voxel_size(path: str | Path, attrs: dict, first_voxel_m: float,
@@ -394,7 +437,9 @@ def collate(items: list[dict]) -> dict:
 
 
 class EpochSampler(Sampler[int]):
-    """A seeded permutation per epoch, optionally starting part-way (for exact resume).
+    """A seeded permutation per epoch, optionally starting part-way (for exact resume);
+    with ``sources`` and ``weights``, an epoch of as many items drawn by source weight
+    (:func:`weighted_order`).
 
     With ``world`` > 1 (distributed training) the permutation is cut into global batches of
     ``batch_size * world`` items and process ``rank`` takes its ``batch_size`` slice of
@@ -405,16 +450,21 @@ class EpochSampler(Sampler[int]):
 
     def __init__(self, n: int, seed: int, epoch: int = 0, start: int = 0,
                  shuffle: bool = True, rank: int = 0, world: int = 1,
-                 batch_size: int = 1) -> None:
+                 batch_size: int = 1, sources: np.ndarray | None = None,
+                 weights: dict[str, float] | None = None) -> None:
         if not 0 <= rank < world:
             raise ValueError(f"rank must be in [0, {world}), got {rank}")
         self.n, self.seed, self.epoch, self.start, self.shuffle = n, seed, epoch, start, shuffle
         self.rank, self.world, self.batch_size = rank, world, batch_size
+        self.sources, self.weights = sources, weights
 
     def order(self) -> np.ndarray:
         if not self.shuffle:
             return np.arange(self.n)
-        return np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
+        rng = np.random.default_rng([self.seed, self.epoch, 7])
+        if self.weights:  # per-source sampling weights (:func:`weighted_order`)
+            return weighted_order(self.sources, self.weights, rng)
+        return rng.permutation(self.n)
 
     def _indices(self) -> np.ndarray:
         rest = self.order()[self.start:]

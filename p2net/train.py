@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
@@ -54,20 +55,34 @@ def _tensorboard(log_dir: Path, purge_step: int | None):
 
 
 @torch.no_grad()
-def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: LossConfig
-             ) -> dict:
-    """Mean loss, d_pos, d_neg and accuracy over a loader."""
+def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: LossConfig,
+             sources: np.ndarray | None = None) -> dict:
+    """Mean loss, d_pos, d_neg and accuracy over a loader; with ``sources`` (the source of
+    every item) and several sources, also the mean loss of each (``val_loss_<source>``)."""
     model.eval()
     sums: dict[str, float] = {}
+    per: dict[str, list[float]] = {}
     n = 0
     for batch in loader:
+        src = _batch_source(batch, sources)
         batch = to_device(batch, device)
         out = p2_loss(model(batch, scores="sampled"), batch, loss_cfg)
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + float(v)
+        per.setdefault(src, []).append(float(out["loss"]))
         n += 1
     model.train()
-    return {f"val_{k}": v / max(n, 1) for k, v in sums.items()}
+    res = {f"val_{k}": v / max(n, 1) for k, v in sums.items()}
+    if len(per) > 1:
+        res |= {f"val_loss_{k}": float(np.mean(v)) for k, v in sorted(per.items())}
+    return res
+
+
+def _batch_source(batch: dict, sources: np.ndarray | None) -> str:
+    """The source of a batch's items ('+'-joined when they differ)."""
+    if sources is None:
+        return "all"
+    return "+".join(sorted({str(sources[int(i)]) for i in batch["index"]}))
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -200,7 +215,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         if val_loader is None or state.get("validated_step") == state["step"]:
             return
         state["validated_step"] = state["step"]
-        v = validate(core, val_loader, device, loss_cfg)
+        v = validate(core, val_loader, device, loss_cfg, val_sources)
         metrics_f.write(json.dumps({"step": state["step"], "epoch": state["epoch"], **v})
                         + "\n")
         metrics_f.flush()
@@ -226,6 +241,10 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
     val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
                             num_workers=cfg.workers, collate_fn=collate,
                             pin_memory=pin) if val_ds else None
+    train_sources = train_ds.item_sources()
+    val_sources = val_ds.item_sources() if val_ds is not None else None
+    weights = dict(cfg.source_weights) or None
+    recent: dict[str, list[float]] = {}  # the last losses of each source, for the log
     per_step = cfg.batch_size * dist.world
     total = cfg.steps if cfg.steps is not None else cfg.epochs * (
         math.ceil(len(train_ds) / per_step) if dist.world == 1 else len(train_ds) // per_step)
@@ -239,7 +258,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
             train_ds.set_epoch(0 if cfg.fixed_samples else state["epoch"])
             start = state["batch_in_epoch"] * per_step
             sampler = EpochSampler(len(train_ds), cfg.seed, state["epoch"], start,
-                                   rank=dist.rank, world=dist.world, batch_size=cfg.batch_size)
+                                   rank=dist.rank, world=dist.world, batch_size=cfg.batch_size,
+                                   sources=train_sources, weights=weights)
             loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler,
                                 num_workers=cfg.workers, collate_fn=collate,
                                 persistent_workers=False, pin_memory=pin)
@@ -248,6 +268,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 # data_s: waiting for the batch (loader); step_s: the step on the device
                 # (the metrics' float() conversions synchronise a GPU every step).
                 t_batch = time.perf_counter()
+                source = _batch_source(batch, train_sources)
                 batch = to_device(batch, device)
                 opt.zero_grad(set_to_none=True)
                 with torch.autocast(device.type, enabled=use_amp):
@@ -268,7 +289,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 scaler.update()
                 state["step"] += 1
                 state["batch_in_epoch"] += 1
-                row = {"step": state["step"], "epoch": state["epoch"],
+                row = {"step": state["step"], "epoch": state["epoch"], "source": source,
                        "lr": opt.param_groups[0]["lr"], "skipped_steps": state["skipped_steps"],
                        **_mean_over_ranks({k: v.detach() for k, v in res.items()}, dist),
                        "grad_norm": grad_norm, "data_s": t_batch - t_ready,
@@ -279,7 +300,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                     state["metric_rows"] += 1
                     if tb is not None:
                         for k, v in row.items():
-                            if k not in ("step", "epoch"):
+                            if k not in ("step", "epoch", "source"):
                                 tb.add_scalar(f"train/{k}", v, state["step"])
                 last_step = cfg.steps is not None and state["step"] >= cfg.steps
                 if last_step or (cfg.val_every and state["step"] % cfg.val_every == 0):
@@ -287,8 +308,10 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                 if not last_step and checkpoint_due():
                     checkpoint("last.pt")
                 bar.update(1)
+                recent.setdefault(source, []).append(row["loss"])
+                recent[source] = recent[source][-100:]
                 if bar.disable and dist.main:
-                    _log_progress(state["step"], total, t_start, row)
+                    _log_progress(state["step"], total, t_start, row, recent)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", d_pos=f"{row['d_pos']:.3f}",
                                 d_neg=f"{row['d_neg']:.3f}", acc=f"{row['accuracy']:.2f}")
                 if cfg.steps is not None and state["step"] >= cfg.steps:
@@ -378,16 +401,20 @@ def _truncate_metrics(path: Path, rows: int) -> None:
 
 
 def _log_progress(step: int, total: int, t_start: tuple[float, int], row: dict,
-                  every: int = 10) -> None:
+                  recent: dict[str, list[float]] | None = None, every: int = 10) -> None:
     """Without a terminal (no bar): a log line every ``every`` steps with rate, time left
-    and loss."""
+    and loss; with several sources, the mean loss of each over its last 100 steps."""
     if step % every and step != total:
         return
     dt, done = time.perf_counter() - t_start[0], step - t_start[1]
     rate = done / dt if dt > 0 else 0.0
-    log.info("train: step %d/%d, %.1f steps/min, %.0f s left, loss %.3f, accuracy %.2f",
+    per = ""
+    if recent and len(recent) > 1:
+        per = ", per source " + ", ".join(f"{k} {np.mean(v):.3f}"
+                                          for k, v in sorted(recent.items()))
+    log.info("train: step %d/%d, %.1f steps/min, %.0f s left, loss %.3f, accuracy %.2f%s",
              step, total, 60 * rate, (total - step) / rate if rate else float("nan"),
-             row["loss"], row["accuracy"])
+             row["loss"], row["accuracy"], per)
 
 
 def _mean_over_ranks(values: dict[str, torch.Tensor], dist: Dist) -> dict[str, float]:

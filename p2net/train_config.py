@@ -71,6 +71,11 @@ class TrainConfig:
             ``val_*`` rows and ``best.pt``.
         allow_test_shards: train (or validate) on shards of the test split; refused
             without it (recorded in config.json).
+        source_weights: ((source, weight), ...): each step draws its item from a source
+            with probability weight / sum of the weights of the sources present (a source
+            left out weighs 1; see p2net.data.shard_source for the names: ``synthetic``,
+            ``tum``, ``7scenes``, ...); empty: every item once per epoch, as usual. The
+            metrics name each step's source; validation reports a loss per source.
         tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
             norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
             (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
@@ -103,6 +108,7 @@ class TrainConfig:
     val_every: int | None = None
     val_every_epochs: int = 1
     allow_test_shards: bool = False
+    source_weights: tuple[tuple[str, float], ...] = ()
     tensorboard: bool = False
     fixed_samples: bool = False
 
@@ -119,6 +125,14 @@ class TrainConfig:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.resume and self.overwrite:
             raise InputError("--resume and --overwrite exclude each other")
+        object.__setattr__(self, "source_weights", tuple(
+            (str(k), float(v)) for k, v in (self.source_weights.items()
+                                            if isinstance(self.source_weights, dict)
+                                            else self.source_weights)))
+        if any(w < 0 for _, w in self.source_weights) or (
+                self.source_weights and not sum(w for _, w in self.source_weights) > 0):
+            raise InputError(f"source weights must be >= 0 with a positive sum, got "
+                             f"{dict(self.source_weights)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise InputError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if POINT_FEATURES[self.data.point_features] != self.model.point_in_channels:

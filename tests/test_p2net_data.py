@@ -241,3 +241,64 @@ def test_rgb_point_features(synth_pairs):
     assert out["desc_3d"].shape == (len(it["points"]), 32)
     with pytest.raises(ValueError, match="point_features"):
         DataConfig(point_features="xyz")
+
+
+def test_weighted_order_draws_sources_by_weight_and_cycles_each_source():
+    from p2net.data import weighted_order
+
+    sources = np.array(["tum"] * 90 + ["synthetic"] * 10, dtype=object)
+    rng = np.random.default_rng(0)
+    counts = {"tum": 0, "synthetic": 0}
+    for _ in range(50):
+        order = weighted_order(sources, {"tum": 1.0, "synthetic": 1.0}, rng)
+        assert len(order) == 100
+        for s in counts:
+            counts[s] += int((sources[order] == s).sum())
+        syn = order[sources[order] == "synthetic"]
+        # A small source is cycled: every item before any repeats.
+        first = syn[:10]
+        assert len(set(first.tolist())) == min(10, len(syn))
+        tum = order[sources[order] == "tum"]
+        assert len(set(tum.tolist())) == len(tum)  # a large one is subsampled, no repeats
+    assert abs(counts["synthetic"] / 5000 - 0.5) < 0.03
+    np.testing.assert_array_equal(weighted_order(sources, {"tum": 3}, np.random.default_rng(1)),
+                                  weighted_order(sources, {"tum": 3}, np.random.default_rng(1)))
+    only = weighted_order(sources, {"tum": 0.0, "synthetic": 1.0}, np.random.default_rng(2))
+    assert set(sources[only]) == {"synthetic"}
+    with pytest.raises(ValueError, match="positive sum"):
+        weighted_order(sources, {"tum": 0.0, "synthetic": 0.0}, np.random.default_rng(2))
+
+
+def test_training_on_two_sources_reports_each(synth_pairs, tmp_path):
+    """Shards of two sources (the synthetic scene and the real TUM sample): each step names
+    its source; the weights set how often each comes; validation reports a loss per
+    source."""
+    from pathlib import Path
+
+    from p2data.config import BuildPairsConfig
+    from p2data.stages.build_pairs import build_pairs
+    from p2net.train import TrainConfig, read_metrics, train
+
+    tum = build_pairs(BuildPairsConfig.from_preset(
+        "p2net", dataset="tum", root=Path(__file__).parent / "data/real_tum",
+        scene="rgbd_dataset_freiburg1_xyz", out_dir=tmp_path / "tum",
+        frames_per_fragment=2, frames_per_shard=2))[:-1]
+    syn = synth_pairs / "synth/seq-01.h5"
+    cfg = TrainConfig.from_preset(
+        None, shards=(str(syn), str(tum[0])),
+        val_shards=(str(tum[-1]), str(synth_pairs / "synth/seq-02.h5")),
+        allow_test_shards=True,  # the fixture's seq-02 is its test sequence
+        out_dir=tmp_path / "run", steps=12, epochs=100, source_weights={"tum": 3.0,
+                                                                        "synthetic": 1.0},
+        **{"data.crop_px": 64, "data.crop_points": True, "model.point_width": 8,
+           "model.pixel_channels": (8, 8, 8, 8, 16, 16, 16, 16, 32)})
+    assert cfg.source_weights == (("tum", 3.0), ("synthetic", 1.0))
+    train(cfg)
+    rows = [r for r in read_metrics(tmp_path / "run") if "loss" in r]
+    seen = [r["source"] for r in rows]
+    assert set(seen) == {"tum", "synthetic"} and seen.count("tum") > seen.count("synthetic")
+    val = [r for r in read_metrics(tmp_path / "run") if "val_loss" in r]
+    assert val and {"val_loss_tum", "val_loss_synthetic"} <= set(val[-1])
+    with pytest.raises(ValueError, match="source weights"):
+        TrainConfig.from_preset(None, shards=("x",), out_dir=tmp_path,
+                                source_weights={"tum": -1.0})
