@@ -44,8 +44,9 @@ from pathlib import Path
 import torch
 
 from p2data import schema
-from p2data.config import BuildPairsConfig
+from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.build_pairs import build_pairs
+from p2data.stages.synth import scene_names, synth_scene
 from p2net.evaluate import EvalConfig, evaluate
 from p2net.localize import LocalizeConfig, localize
 from p2net.train import TrainConfig, read_metrics, train
@@ -94,6 +95,42 @@ SETUPS: dict[str, dict] = {
                   "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
         },
     },
+    # Synthetic rooms (p2data synth --variety, folder layout: every scene its own room,
+    # textures, lights and sensor), alone and with real sources. (c) is a source the run
+    # never saw a frame of; with 7-Scenes in training there is none left here, so that mix
+    # reports (d), another scene of a source it saw, instead.
+    "syn": {
+        "train": [("synthetic", 0, 10**9)],
+        "weights": {"synthetic": 1.0},
+        "views": {
+            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
+                  "map": [("tum", 0, 500)]},
+            "c": {"name": "other source (7-Scenes)",
+                  "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
+                  "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
+        },
+    },
+    "syn+tum": {
+        "train": [("synthetic", 0, 10**9), ("tum", 0, 500)],
+        "weights": {"synthetic": 1.0, "tum": 1.0},
+        "views": {
+            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
+                  "map": [("tum", 0, 500)]},
+            "c": {"name": "other source (7-Scenes)",
+                  "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
+                  "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
+        },
+    },
+    "syn+tum+7s": {
+        "train": [("synthetic", 0, 10**9), ("tum", 0, 500), ("redkitchen", 0, 40)],
+        "weights": {"synthetic": 1.0, "tum": 1.0, "7scenes": 1.0},
+        "views": {
+            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
+                  "map": [("tum", 0, 500)]},
+            "d": {"name": "another scene of a seen source (7-Scenes stairs)",
+                  "pairs": [("stairs", 0, 100)], "map": [("stairs", 0, 100)]},
+        },
+    },
     "7scenes": {
         "train": [("redkitchen", 0, 40)],
         "views": {
@@ -119,6 +156,24 @@ def build_all(data: Path, work: Path, voxel_m: float) -> dict[str, list[Path]]:
             split="all", frames_per_shard=10, workers=2, **extra))
         shards[name] = schema.resolve_shards([out / name / scene])
     return shards
+
+
+def build_synthetic(work: Path, voxel_m: float, scenes: int, frames: int, seed: int
+                    ) -> list[Path]:
+    """Shards of ``scenes`` varied synthetic rooms (one sequence of ``frames`` frames each,
+    seeds ``seed`` on), built once per voxel size and reused."""
+    root = work / f"synth-{scenes}x{frames}-{seed}"
+    synth_scene(SynthConfig(out_dir=root, scene="room", scenes=scenes, variety=True,
+                            layout="folder", sequences=1, frames=frames, seed=seed,
+                            workers=2))
+    out = work / f"pairs-synth-{scenes}x{frames}-{seed}-{voxel_m * 100:g}cm"
+    paths = []
+    for name, _ in scene_names(SynthConfig(out_dir=root, scene="room", scenes=scenes,
+                                           seed=seed)):
+        paths += build_pairs(BuildPairsConfig.from_preset(
+            "p2net", dataset="folder", root=root, scene=name, out_dir=out, split="all",
+            voxel_size_m=voxel_m, workers=2))[:-1]
+    return paths
 
 
 def select(shards: dict[str, list[Path]], ranges: list[Range]) -> list[Path]:
@@ -157,9 +212,11 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int, untrained: bool,
 
 
 def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | None,
-                keypoints: int, untrained: bool, curve: bool) -> dict:
-    run = work / f"run-{name}"
+                keypoints: int, untrained: bool, curve: bool, tag: str = "") -> dict:
+    run = work / f"run-{name}{tag}"
     over = dict(VARIANTS[name])
+    if "weights" in setup:
+        over.setdefault("source_weights", tuple(setup["weights"].items()))
     train_s = select(shards, setup["train"])
     base = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
                                    **over)
@@ -261,6 +318,10 @@ def main() -> None:
                     help="Evaluate at 1/8, 1/4, 1/2 and 1 of the steps.")
     ap.add_argument("--keypoints", type=int, default=2000)
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the curve (--curve).")
+    ap.add_argument("--synth-scenes", type=int, default=40,
+                    help="Synthetic training rooms (--train syn...).")
+    ap.add_argument("--synth-frames", type=int, default=40, help="Frames per synthetic room.")
+    ap.add_argument("--synth-seed", type=int, default=1000, help="Seed of the first room.")
     args = ap.parse_args()
     torch.set_num_threads(2)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
@@ -283,12 +344,16 @@ def main() -> None:
                                         **VARIANTS[name]).model.first_voxel_m
         if voxel not in built:
             built[voxel] = build_all(args.data, work, voxel)
+            if any(src == "synthetic" for src, _, _ in setup["train"]):
+                built[voxel]["synthetic"] = build_synthetic(
+                    work, voxel, args.synth_scenes, args.synth_frames, args.synth_seed)
         arch = tuple(sorted((k, str(v)) for k, v in VARIANTS[name].items()
                             if k.startswith("model.")))
         untrained = arch not in architectures  # once per architecture
         architectures.add(arch)
         results.append(run_variant(name, setup, built[voxel], work, steps.get(name),
-                                   args.keypoints, untrained, args.curve))
+                                   args.keypoints, untrained, args.curve,
+                                   "" if args.train == "tum" else f"-{args.train}"))
         (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
     print()
     for r in results:
