@@ -41,11 +41,30 @@ def image_names(shards: list[Path]) -> dict[tuple[str, str], tuple[str, str, int
     return out
 
 
-def _resolve(name: str, names: dict, scene: str | None, where: str) -> tuple[str, str, int]:
-    """An image of ``names`` by its name relative to the scene (within ``scene`` when
-    given) or with the scene in front."""
-    hits = [(sc, v) for (sc, n), v in names.items()
-            if (n == name or f"{sc}/{n}" == name) and (scene is None or sc == scene)]
+class _Names:
+    """The images of some shards, found by name in one dictionary look-up: a name relative
+    to the scene (``seq-03/frame-000000.color.png``) or with the scene in front."""
+
+    def __init__(self, names: dict[tuple[str, str], tuple[str, str, int]]) -> None:
+        self.by_name: dict[str, list[tuple[str, tuple[str, str, int]]]] = defaultdict(list)
+        for (sc, n), v in names.items():
+            self.by_name[n].append((sc, v))
+            full = f"{sc}/{n}"
+            if full != n:
+                self.by_name[full].append((sc, v))
+
+    def hits(self, name: str, scene: str | None) -> list[tuple[str, tuple[str, str, int]]]:
+        out = []
+        for sc, v in self.by_name.get(name, ()):
+            if (scene is None or sc == scene) and (sc, v) not in out:
+                out.append((sc, v))
+        return out
+
+
+def _resolve(name: str, names: _Names, scene: str | None, where: str) -> tuple[str, str, int]:
+    """An image by its name relative to the scene (within ``scene`` when given) or with the
+    scene in front."""
+    hits = names.hits(name, scene)
     if len(hits) == 1:
         return hits[0][1]
     if not hits:
@@ -60,7 +79,9 @@ def _resolve(name: str, names: dict, scene: str | None, where: str) -> tuple[str
 
 
 def read_pairs(path: Path, queries: dict, database: dict) -> dict[str, list[str]]:
-    """Query image key -> database image keys, best first, from an hloc pairs file.
+    """Query image key -> database image keys, best first, from an hloc pairs file (each
+    name found with one dictionary look-up: a 7-Scenes test split's 17,000 queries x 10 read
+    in seconds).
 
     Args:
         queries / database: :func:`image_names` of the query and map shards.
@@ -70,7 +91,9 @@ def read_pairs(path: Path, queries: dict, database: dict) -> dict[str, list[str]
             message names the line and the image).
     """
     scene_of = {v[0]: sc for (sc, _), v in queries.items()}
+    qnames, dbnames = _Names(queries), _Names(database)
     ranked: dict[str, list[str]] = defaultdict(list)
+    seen: dict[str, set[str]] = defaultdict(set)
     text = Path(path).read_text(encoding="utf-8")
     for k, line in enumerate(text.splitlines(), 1):
         line = line.strip()
@@ -81,9 +104,10 @@ def read_pairs(path: Path, queries: dict, database: dict) -> dict[str, list[str]
         if len(parts) != 2:
             raise RetrievalError(f"{where}: expected 'query database' (two image names), "
                                  f"got {line!r}")
-        q = _resolve(parts[0], queries, None, where)[0]
-        db = _resolve(parts[1], database, scene_of[q], where)[0]
-        if db not in ranked[q]:
+        q = _resolve(parts[0], qnames, None, where)[0]
+        db = _resolve(parts[1], dbnames, scene_of[q], where)[0]
+        if db not in seen[q]:
+            seen[q].add(db)
             ranked[q].append(db)
     return dict(ranked)
 

@@ -334,3 +334,35 @@ def test_format_doc_features_example_writes_a_scorable_file(synth_pairs, tmp_pat
     res = evaluate(EvalConfig(shards=(str(shard),), features=out))
     assert res["missing_pairs"] == []
     assert res["summary"]["my method (features file)"]["all"]["pairs"] == len(EvalPairs([shard]))
+
+
+def test_a_pairs_file_of_100000_lines_resolves_by_dictionary(tmp_path):
+    """17,000 queries x 10 is a 7-Scenes test split's pairs file; 100,000 lines here (10,000
+    query and 20,000 database images, two scenes). With a scan of every name per line this
+    took minutes; the result is the same."""
+    def names(scene_seq: list[tuple[str, str]], n: int) -> dict:
+        return {(sc, f"{seq}/frame-{i:06d}.color.png"):
+                (ff.image_key(sc, seq, i), seq, i) for sc, seq in scene_seq for i in range(n)}
+
+    queries = names([("chess", "seq-03"), ("fire", "seq-03")], 5000)
+    database = names([("chess", "seq-01"), ("fire", "seq-01")], 10000)
+    rng = np.random.default_rng(0)
+    lines, want = [], {}
+    for k in range(10000):
+        sc, i = ("chess", "fire")[k % 2], k // 2
+        q = f"seq-03/frame-{i:06d}.color.png" if k % 4 else f"{sc}/seq-03/frame-{i:06d}.color.png"
+        dbs = rng.choice(10000, size=10, replace=False)
+        lines += [f"{q} seq-01/frame-{j:06d}.color.png" for j in dbs]
+        want[ff.image_key(sc, "seq-03", i)] = [ff.image_key(sc, "seq-01", int(j)) for j in dbs]
+    path = tmp_path / "pairs.txt"
+    path.write_text("\n".join(lines) + "\n")
+    # "seq-03/..." names are in both scenes' queries: only with the scene in front are they
+    # one image.
+    with pytest.raises(RetrievalError, match=r"pairs.txt:11: seq-03/frame-000000.color.png "
+                                             r"is in several scenes \(chess, fire\)"):
+        retrieval.read_pairs(path, queries, database)
+    lines = [f"{('chess', 'fire')[k // 10 % 2]}/{ln}" if not ln.startswith(("chess", "fire"))
+             else ln for k, ln in enumerate(lines)]
+    path.write_text("\n".join(lines) + "\n")
+    got = retrieval.read_pairs(path, queries, database)
+    assert len(lines) == 100_000 and got == want
