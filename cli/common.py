@@ -10,7 +10,7 @@ import traceback
 
 import click
 
-from p2data.errors import DatasetError, InputError, WriteError
+from p2data.errors import DatasetError, InputError, WorkerLost, WriteError
 from p2data.schema import UNCLOSED
 from p2data.stages.locks import OutputLocked
 
@@ -94,8 +94,9 @@ class MultiValueOption(click.Option):
 #: an output that could not be written, and file-system errors on the user's paths. Any
 #: other exception (a ValueError from a broadcast, a zip(strict=True) mismatch...) is a bug
 #: of ours and keeps its traceback.
-CLEAN_ERRORS = (DatasetError, InputError, OutputLocked, WriteError, FileNotFoundError,
-                FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+CLEAN_ERRORS = (DatasetError, InputError, OutputLocked, WriteError, WorkerLost,
+                FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
+                NotADirectoryError)
 
 
 def fail_cleanly(f):

@@ -24,6 +24,11 @@ class WriteError(OSError):
     names the output file and says what is kept."""
 
 
+class WorkerLost(RuntimeError):
+    """A worker process of a build died (killed, out of memory); the message names the
+    output and says that a re-run resumes."""
+
+
 class DatasetError(Exception):
     """A problem with an input file or folder.
 

@@ -231,6 +231,7 @@ def test_real_sample_own_pairs_build_and_verify(real_root, tmp_path):
 
 
 def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
+    # 4 shards for 2 workers: each worker builds and writes whole shards.
     a = build_pairs(cfg(synth_root, tmp_path / "w1", split="all", frames_per_shard=5))
     b = build_pairs(cfg(synth_root, tmp_path / "w2", split="all", frames_per_shard=5,
                         workers=2))
@@ -238,13 +239,58 @@ def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
     assert len(a) == 5  # two parts per sequence + manifest
     for pa, pb in zip(a[:-1], b[:-1], strict=True):
         assert schema.content_hash(pa) == schema.content_hash(pb)
+    # 1 shard for 2 workers: they label its chunks, this process writes it.
+    one = build_pairs(cfg(synth_root, tmp_path / "c1", split="all", sequences=("seq-01",)))
+    two = build_pairs(cfg(synth_root, tmp_path / "c2", split="all", sequences=("seq-01",),
+                          workers=2))
+    assert schema.content_hash(one[0]) == schema.content_hash(two[0])
+
+
+def test_a_worker_killed_mid_shard_leaves_no_partial_shard(synth_root, tmp_path):
+    """SIGKILL to the worker that is writing a shard: the build stops with a clear error, no
+    file under a final name is incomplete, and a re-run resumes to the clean build."""
+    out = tmp_path / "killed"
+    args = [sys.executable, "-m", "cli.main", "build-pairs", "--root", str(synth_root),
+            "--scene", "synth", "--split", "all", "--frames-per-shard", "5", "--workers", "2",
+            "--out", str(out), "-q"]
+    proc = subprocess.Popen(args, cwd=Path(__file__).parents[1], stderr=subprocess.PIPE,
+                            text=True)
+    victim, deadline = None, time.time() + 120
+    while victim is None and time.time() < deadline and proc.poll() is None:
+        victim = _writer_of_a_temporary_shard(out / "synth")
+        time.sleep(0.005)
+    assert victim is not None, "no worker was seen writing a shard"
+    os.kill(victim, signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "a build worker died" in err, err[-2000:]
+    for p in (out / "synth").glob("*.h5"):
+        assert schema.validate(p) == [], p  # whatever has a final name is complete
+    resumed = build_pairs(cfg(synth_root, out, split="all", frames_per_shard=5, workers=2))
+    clean = build_pairs(cfg(synth_root, tmp_path / "clean", split="all", frames_per_shard=5))
+    assert not list((out / "synth").glob(".*.tmp"))
+    for pa, pb in zip(clean[:-1], resumed[:-1], strict=True):
+        assert schema.content_hash(pa) == schema.content_hash(pb)
+
+
+def _writer_of_a_temporary_shard(folder: Path) -> int | None:
+    """The pid of a process holding a ``.*.tmp`` shard of ``folder`` open."""
+    for fd_dir in Path("/proc").glob("[0-9]*/fd"):
+        try:
+            for fd in fd_dir.iterdir():
+                target = os.readlink(fd)
+                if target.startswith(str(folder)) and target.endswith(".tmp"):
+                    return int(fd_dir.parent.name)
+        except OSError:
+            continue
+    return None
 
 
 def test_workers_of_a_backprojection_build_do_not_import_open3d():
-    # A spawned worker imports build_pairs; open3d (0.6 s of its start) is only needed for
-    # TSDF fusion and by the main process's manifest.
-    code = ("import sys, p2data.stages.build_pairs, p2data.geometry.fusion; "
-            "sys.exit('open3d' in sys.modules)")
+    # A worker imports build_pairs (forked from a forkserver that preloaded the build's
+    # modules); open3d (0.6 s of a start) is only needed for TSDF fusion and by the main
+    # process's manifest.
+    code = ("import sys, p2data.stages.build_pairs, p2data.geometry.fusion, "
+            "p2data.stages.build.preload; sys.exit('open3d' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 

@@ -30,7 +30,13 @@ from p2data.stages.build import inputs
 from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
 from p2data.stages.build.plan import SCENES, Unit, build_scene, frame_counts, plan_units, scene_key
 from p2data.stages.build.report import write_manifest
-from p2data.stages.build.run import build_by_chunks, report_unit, run_jobs
+from p2data.stages.build.run import (
+    build_by_chunks,
+    by_chunks,
+    report_unit,
+    run_jobs,
+    worker_pool,
+)
 from p2data.stages.build.write import (
     UnitResult,
     existing_result,
@@ -121,6 +127,31 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
     for stale in out_scene.glob(".*.tmp"):
         stale.unlink()  # left by a killed run
     results, lines = _kept_shards(cfg, units, out_scene)
+    if len(results) < len(units):
+        # Compiled once per machine (on-disk cache), here before any worker starts: the
+        # workers then load the cache instead of each compiling the same code.
+        took = kernels.ensure_compiled()
+        if took > 2.0:
+            log.info("compiled the geometry kernels in %.1f s (cached for later builds)",
+                     took)
+    with worker_pool(cfg) as pool:
+        built, cross_drops = _build_units(cfg, units, out_scene, results, lines, pool)
+    ordered = [built[u] for u in units]
+    # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
+    with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
+        manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
+    log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
+             len(ordered), sum(r.n_pairs for r in ordered),
+             sum(r.n_correspondences for r in ordered), manifest)
+    return [Path(r.path) for r in ordered] + [manifest]
+
+
+def _build_units(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
+                 results: dict[Unit, UnitResult], lines: dict[Unit, list[bytes]],
+                 pool) -> tuple[dict[Unit, UnitResult], dict]:
+    """Build every unit not in ``results`` (the kept shards) on one pool: the cross pairs'
+    fragments first, then the shards. Returns every unit's result and the fragments the
+    cross pass dropped."""
     fused: dict[Unit, tuple[list[Fragment], dict]] = {}
     pools: dict[Unit, str] = {}
     while cfg.pairs == "cross":
@@ -132,9 +163,9 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
             u.split in splits if cfg.across_sequences else
             u.sequence in {t.sequence for t in todo})]
         if need:
-            _compile_kernels()
             out = run_jobs(cfg, fragments_of_sequence_part,
-                           [(cfg, u.sequence, u.start, u.stop) for u in need], "fragments")
+                           [(cfg, u.sequence, u.start, u.stop) for u in need], "fragments",
+                           pool=pool)
             for u, (frags, drops, read) in zip(need, out, strict=True):
                 fused[u], lines[u] = (frags, drops), read
         pools = {u: inputs.pool_digest([lines[v] for v in inputs.pool_of(cfg, u, units)])
@@ -155,8 +186,6 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
         foreign_by_split.setdefault(u.split, []).extend(fused[u][0])
         cross_drops["fragments"].extend(fused[u][1]["fragments"])
     log.info("%d shards to build, %d already complete", len(todo), len(results))
-    if todo:
-        _compile_kernels()
 
     def candidates(u: Unit) -> list[Fragment] | None:
         if cfg.pairs != "cross":
@@ -164,25 +193,11 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
         frags = foreign_by_split.get(u.split, [])
         return frags if cfg.across_sequences else [f for f in frags if f.sequence == u.sequence]
 
-    if cfg.executor == "local" and cfg.workers > 1 and cfg.pairs == "own":
-        built = build_by_chunks(cfg, todo, out_scene)
-    else:
+    if pool is not None and cfg.pairs == "own" and by_chunks(len(todo), cfg.workers):
+        # Fewer shards than workers: chunks are the units of work, this process writes.
+        built = build_by_chunks(cfg, todo, out_scene, pool)
+    else:  # each worker builds and writes whole shards
         built = run_jobs(cfg, run_unit, [(cfg, u, out_scene, candidates(u), pools.get(u))
-                                         for u in todo], "shards", report=report_unit)
-    results.update(zip(todo, built, strict=True))
-    ordered = [results[u] for u in units]
-    # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
-    with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
-        manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
-    log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
-             len(ordered), sum(r.n_pairs for r in ordered),
-             sum(r.n_correspondences for r in ordered), manifest)
-    return [Path(r.path) for r in ordered] + [manifest]
-
-
-def _compile_kernels() -> None:
-    # Compiled once per machine (on-disk cache), here before any worker starts: the
-    # workers then load the cache instead of each compiling the same code.
-    took = kernels.ensure_compiled()
-    if took > 2.0:
-        log.info("compiled the geometry kernels in %.1f s (cached for later builds)", took)
+                                         for u in todo], "shards", report=report_unit,
+                         pool=pool)
+    return {**results, **dict(zip(todo, built, strict=True))}, cross_drops

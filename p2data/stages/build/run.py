@@ -1,13 +1,25 @@
-"""Running a build's units: in this process, on a local process pool (chunks as the units
-of work, shards written here in order), or as Ray tasks (:mod:`p2data.stages.ray_executor`).
-The output does not depend on which, nor on the number of workers."""
+"""Running a build's units: in this process, on a local pool of worker processes, or as
+Ray tasks (:mod:`p2data.stages.ray_executor`). The output does not depend on which, nor on
+the number of workers.
+
+The local pool starts once per build (:func:`worker_pool`): its workers are forked from a
+forkserver that imported the build's modules and loaded the compiled kernels once
+(:mod:`p2data.stages.build.preload`), so a worker starts in milliseconds, not seconds. With
+at least as many shards to build as workers, every worker builds and writes whole shards
+itself (temporary name, renamed when complete) and this process only collects their
+summaries; with fewer, chunks are the units of work and this process writes the shards
+(:func:`build_by_chunks`), so two workers stay busy on one shard.
+"""
 
 from __future__ import annotations
 
 import logging
+import os
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from itertools import islice
 from multiprocessing import get_context
 from pathlib import Path
@@ -15,6 +27,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from p2data.config import BuildPairsConfig
+from p2data.errors import WorkerLost
 from p2data.stages.build.chunks import label_chunk
 from p2data.stages.build.plan import Unit, unit_chunks
 from p2data.stages.build.write import UnitResult, write_shard
@@ -23,15 +36,61 @@ from p2data.stages.workers import pin_threads
 
 log = logging.getLogger(__name__)
 
-def process_pool(workers: int):
-    # spawn, not fork: open3d and OpenMP do not survive fork reliably. Each worker runs
-    # single-threaded (pin_threads): N workers on N cores, not N x (BLAS + OpenMP) threads.
-    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                               initializer=pin_threads)
+#: What the forkserver imports before it forks the workers.
+PRELOAD = "p2data.stages.build.preload"
+
+#: How the workers start (bench/build_pairs.py measures both): ``forkserver`` (default) or
+#: ``spawn`` (each worker imports the modules and loads the kernels itself). Neither
+#: changes the output.
+START = os.environ.get("P2DATA_WORKER_START", "forkserver")
+#: What the workers of an ``own`` build get: ``auto`` (whole shards when there are at least
+#: as many as workers, else chunks), ``shards`` or ``chunks``. Does not change the output.
+UNITS = os.environ.get("P2DATA_BUILD_UNITS", "auto")
+if START not in ("forkserver", "spawn") or UNITS not in ("auto", "shards", "chunks"):
+    raise ValueError(f"P2DATA_WORKER_START must be forkserver or spawn and "
+                     f"P2DATA_BUILD_UNITS auto, shards or chunks; got {START!r}, {UNITS!r}")
 
 
-def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None) -> list:
-    """Run ``fn(*job)`` for every job, in order of jobs, with a pool when workers > 1.
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of single-threaded workers (N workers on N cores, not N x (BLAS + OpenMP)
+    threads) forked from a forkserver with the build's modules and kernels loaded. Not
+    plain fork: this process may hold open3d's and OpenMP's threads, which do not survive
+    fork; the forkserver is a fresh process that never imports open3d."""
+    ctx = get_context(START)
+    if START == "forkserver":
+        ctx.set_forkserver_preload([PRELOAD])
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=pin_threads)
+
+
+def by_chunks(n_shards: int, workers: int) -> bool:
+    """Whether a local ``own`` build's workers label chunks (and this process writes the
+    shards) rather than build whole shards: when there are fewer shards than workers."""
+    return UNITS == "chunks" or (UNITS == "auto" and n_shards < workers)
+
+
+@contextmanager
+def worker_pool(cfg: BuildPairsConfig) -> Iterator[Executor | None]:
+    """The local pool of a build (None: one worker, or the Ray executor), shut down at the
+    end; a worker that dies (killed, out of memory) ends the build with :class:`WorkerLost`
+    (complete shards are kept)."""
+    if cfg.executor != "local" or cfg.workers == 1:
+        yield None
+        return
+    pool = process_pool(cfg.workers)
+    try:
+        yield pool
+    except BrokenProcessPool as e:
+        raise WorkerLost(
+            f"{cfg.out_dir}/{cfg.scene}: a build worker died ({e}: killed, or out of "
+            "memory?); the complete shards are kept and a re-run resumes from them") from e
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None,
+             pool: Executor | None = None) -> list:
+    """Run ``fn(*job)`` for every job, in order of jobs: on ``pool`` when given, as Ray
+    tasks with the Ray executor, else in this process.
 
     ``report(result)``, if given, is a line logged as each job finishes (the progress of a
     build that is not on a terminal, where tqdm draws no bar).
@@ -40,33 +99,26 @@ def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=Non
         return []
     out = []
     if cfg.executor == "ray":
-        results, pool = ray_results(cfg, fn, jobs), None
-    elif cfg.workers == 1 or len(jobs) == 1:
+        results = ray_results(cfg, fn, jobs)
+    elif pool is None or len(jobs) == 1:
         results = (fn(*j) for j in jobs)
-        pool = None
     else:
-        pool = process_pool(min(cfg.workers, len(jobs)))
         results = (f.result() for f in [pool.submit(fn, *j) for j in jobs])
-    try:
-        for r in tqdm(results, total=len(jobs), desc=desc, disable=None, leave=False):
-            out.append(r)
-            if report is not None:
-                log.info("%s (%d/%d)", report(r), len(out), len(jobs))
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    for r in tqdm(results, total=len(jobs), desc=desc, disable=None, leave=False):
+        out.append(r)
+        if report is not None:
+            log.info("%s (%d/%d)", report(r), len(out), len(jobs))
     return out
 
 
-def build_by_chunks(cfg: BuildPairsConfig, todo: list[Unit], out_scene: Path
-                     ) -> list[UnitResult]:
+def build_by_chunks(cfg: BuildPairsConfig, todo: list[Unit], out_scene: Path,
+                    pool: Executor) -> list[UnitResult]:
     """``own`` units on a local pool, with chunks (``frames_per_fragment`` frames) as the
     units of work: the workers label chunks, this process writes each shard as its chunks
-    arrive, in order. A shard is a file layout, not the unit of work, so 2 workers stay
-    busy on a single 100-frame shard. Same shards as :func:`run_unit`."""
+    arrive, in order. For builds with fewer shards than workers: 2 workers stay busy on a
+    single 100-frame shard. Same shards as :func:`run_unit`."""
     chunks_of = [unit_chunks(cfg, u) for u in todo]
     jobs = [(todo[k].sequence, a, idx) for k, cs in enumerate(chunks_of) for a, idx in cs]
-    pool = process_pool(min(cfg.workers, max(1, len(jobs))))
     bar = tqdm(total=len(jobs), desc="chunks", disable=None, leave=False)
     try:
         stream = ordered_chunks(pool, cfg, jobs, window=4 * cfg.workers, bar=bar)
@@ -78,7 +130,6 @@ def build_by_chunks(cfg: BuildPairsConfig, todo: list[Unit], out_scene: Path
         return out
     finally:
         bar.close()
-        pool.shutdown(cancel_futures=True)
 
 
 def ordered_chunks(pool, cfg: BuildPairsConfig, jobs: list[tuple], window: int, bar) -> Iterator:
