@@ -43,7 +43,7 @@ def _items(npz) -> dict[str, list]:
 def vision3d(inputs: ExportInputs, loader: dict) -> None:
     by_name = {}
     for p in inputs.pairs:
-        ext = "png" if inputs.reader(p.shard).image_bytes(p.index)[:4] == b"\x89PNG" else "jpg"
+        ext = "png" if inputs.readers[p.shard].image_bytes(p.index)[:4] == b"\x89PNG" else "jpg"
         by_name[(_names(p, ext)[0], _cloud_name(p))] = p
     ours_in, theirs_in, res_ours, res_theirs, stored = [], [], [], [], []
     same_point, px_gap, to_surface = [], [], []
@@ -53,7 +53,7 @@ def vision3d(inputs: ExportInputs, loader: dict) -> None:
     for i, (img, cloud) in enumerate(zip(loader["image_file"], loader["cloud_file"],
                                          strict=True)):
         p = by_name[(str(img), str(cloud))]
-        pixel, point, residual = inputs.reader(p.shard).labels(p.index)
+        pixel, point, residual = inputs.readers[p.shard].labels(p.index)
         stored.append(np.abs(residual))
         rc = np.rint(pixel[:, ::-1]).astype(np.int64)
         w = int(loader["image_hw"][i][1])
@@ -118,7 +118,7 @@ def p2net(inputs: ExportInputs, loader: dict) -> None:
     checked = matched = 0
     for i, pid in enumerate(loader["pair_id"]):
         p = by_key[str(pid)]
-        pixel, point, _ = inputs.reader(p.shard).labels(p.index)
+        pixel, point, _ = inputs.readers[p.shard].labels(p.index)
         rows, _, _ = round_labels(pixel, point)
         ours = {(int(a), int(b), int(c)) for a, b, c in rows}
         idx, pix = loader["indices"][i], np.rint(loader["pixels"][i]).astype(np.int64)

@@ -42,33 +42,23 @@ class EvalPairs(Dataset):
         self.clouds = clouds
         self.index: list[tuple[int, int, int]] = []  # (shard, pair, fragment)
         for s, p in enumerate(self.paths):
-            r = schema.ShardReader(p)
-            try:
+            with schema.ShardReader(p) as r:
                 if pyramid is not None and clouds:
                     check_voxel_size(p, r.attrs, pyramid.first_voxel_m,
                                      "the checkpoint's first voxel (first_voxel_m)")
-                frag = r.pair_fragments()
+                frag = r.pair_table()["fragment"]
                 self.index += [(s, j, int(f)) for j, f in enumerate(frag)]
-            finally:
-                r.close()
-        self._readers: dict[int, schema.ShardReader] = {}
+        self.readers = schema.ReaderCache(self.paths)
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def __getstate__(self) -> dict:
-        return dict(self.__dict__, _readers={})
-
-    def reader(self, s: int) -> schema.ShardReader:
-        if s not in self._readers:
-            self._readers[s] = schema.ShardReader(self.paths[s])
-        return self._readers[s]
-
     def frame_id(self, i: int) -> tuple[str, str, str, int]:
         """(dataset, scene, sequence, frame) of pair i's image, from the shard alone."""
         s, j, _ = self.index[i]
-        r = self.reader(s)
-        return (str(r.attrs.get("dataset")), *r.image_ref(j))
+        r = self.readers[s]
+        t = r.pair_table()
+        return str(r.attrs.get("dataset")), t["scene"], t["sequence"], int(t["frame"][j])
 
     def new_fragment(self, i: int) -> bool:
         """Whether pair i's fragment differs from pair i-1's."""
@@ -87,12 +77,14 @@ class EvalPairs(Dataset):
             new fragment ``cloud`` (pyramid and features), else None.
         """
         s, j, frag = self.index[i]
-        r = self.reader(s)
-        scene, seq, frame = r.image_ref(j)
-        fkey = ff.fragment_key(*r.fragment_ref(frag))
-        ikey = ff.image_key(scene, seq, frame)
-        K, T_world_camera = r.pair_camera(j)
-        T_world_fragment = r.fragment_pose(frag)
+        r = self.readers[s]
+        t, ft = r.pair_table(), r.fragment_table()
+        scene = t["scene"]
+        first, last = (int(x) for x in ft["source_frames"][frag])
+        fkey = ff.fragment_key(scene, ft["sequence"][frag], first, last)
+        ikey = ff.image_key(scene, t["sequence"], int(t["frame"][j]))
+        K, T_world_camera = t["K"][j], t["T_world_camera"][j]
+        T_world_fragment = ft["T_world_fragment"][frag]
         points, colors = r.fragment_points(frag)
         depth = r.depth(j)
         item = {
@@ -102,7 +94,7 @@ class EvalPairs(Dataset):
             "T_camera_fragment": invert_rigid(T_world_camera) @ T_world_fragment,
             "T_world_fragment": T_world_fragment, "T_world_camera": T_world_camera,
             "points": points.astype(np.float64),
-            "gt_points": np.unique(r.correspondences(j)[1].astype(np.int64)),
+            "gt_points": np.unique(r.labels(j)[1].astype(np.int64)),
         }
         if self.pyramid is None:  # scoring a features file: no image is decoded
             return item

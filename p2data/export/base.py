@@ -22,7 +22,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 import p2data
-from p2data import schema
+from p2data import atomic, schema
 from p2data.errors import InputError
 from p2data.features import fragment_key, image_key
 from p2data.geometry.transforms import invert_rigid
@@ -33,7 +33,6 @@ log = logging.getLogger(__name__)
 EXPORT_JSON = "export.json"
 #: Written first: an export that has not finished (what a re-run resumes).
 IN_PROGRESS = ".p2data-export.json"
-_PARTIAL = ".p2data-partial"
 #: The lock the export stage holds while it writes (not part of the export).
 LOCK = ".export.lock"
 
@@ -113,7 +112,11 @@ class ExportInputs:
     sha256: list[str]
     pairs: list[PairRow]
     fragments: dict[str, FragmentRow]
-    _readers: dict[int, schema.ShardReader] = field(default_factory=dict, repr=False)
+    readers: schema.ReaderCache | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.readers is None:
+            self.readers = schema.ReaderCache(self.paths)
 
     @classmethod
     def read(cls, shards: list[str | Path]) -> ExportInputs:
@@ -128,12 +131,9 @@ class ExportInputs:
         fragments: dict[str, FragmentRow] = {}
         seen: dict[tuple[str, str], Path] = {}
         for s, path in enumerate(paths):
-            r = schema.ShardReader(path)
-            try:
+            with schema.ShardReader(path) as r:
                 a = r.attrs
                 pt, ft = r.pair_table(), r.fragment_table()
-            finally:
-                r.close()
             scene = str(a["scene"])
             rows = []
             for f in range(len(ft["sequence"])):
@@ -161,20 +161,12 @@ class ExportInputs:
                 pairs.append(p)
         return cls(paths, [schema.file_sha256(p) for p in paths], pairs, fragments)
 
-    def reader(self, shard: int) -> schema.ShardReader:
-        """The (cached, open) reader of input shard ``shard``."""
-        if shard not in self._readers:
-            self._readers[shard] = schema.ShardReader(self.paths[shard])
-        return self._readers[shard]
-
     def fragment_points(self, fr: FragmentRow) -> np.ndarray:
         """(P, 3) float32 points of a fragment in its own frame."""
-        return self.reader(fr.shard).fragment_points(fr.row)[0]
+        return self.readers[fr.shard].fragment_points(fr.row)[0]
 
     def close(self) -> None:
-        for r in self._readers.values():
-            r.close()
-        self._readers.clear()
+        self.readers.close()
 
     def describe(self) -> list[dict]:
         """The source shards as export.json lists them."""
@@ -298,7 +290,7 @@ class ExportDir:
                 return self.mode
             else:
                 self.mode = "resume"
-                for p in root.rglob(f"*{_PARTIAL}"):
+                for p in root.rglob(f".*{atomic.SUFFIX}"):
                     p.unlink()
                 log.info("%s: resuming an interrupted export (files already written are "
                          "kept)", root)
@@ -324,13 +316,8 @@ class ExportDir:
 
     @staticmethod
     def _atomic(path: Path, write: Callable[[Path], None]) -> None:
-        tmp = path.with_name(f".{path.name}{_PARTIAL}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
+        with atomic.atomic_path(path) as tmp:
             write(tmp)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
 
     def has(self, rel: str) -> bool:
         return self.path(rel).exists()

@@ -138,7 +138,7 @@ def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOu
         T_cw = invert_rigid(p.T_world_camera)
         g["trajectories"][ts, rig] = kapture.PoseTransform(
             r=quaternion.from_rotation_matrix(T_cw[:3, :3]), t=T_cw[:3, 3].copy())
-        r = inputs.reader(p.shard)
+        r = inputs.readers[p.shard]
         data = r.image_bytes(p.index)
         image_rec, depth_rec = record_names(p.image_name, data,
                                             f"{inputs.paths[p.shard]} pair {p.index}")

@@ -187,7 +187,7 @@ def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOu
     renamed = {n: _safe(n) for p in pairs for n in (p.scene, p.sequence) if _safe(n) != n}
     converted = 0
     for p in progress(pairs, len(pairs), "export 2d3dmatr", every=50):
-        r = inputs.reader(p.shard)
+        r = inputs.readers[p.shard]
         if p.image_key not in images:
             data = r.image_bytes(p.index)
             label = f"{inputs.paths[p.shard]} pair {p.index}"

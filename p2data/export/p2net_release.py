@@ -123,7 +123,7 @@ def export(inputs: ExportInputs, out: ExportDir, cfg: ExportConfig, left: LeftOu
     written: dict[str, str] = {}  # fragment key -> its first ptcld file
     errors, reencoded, converted, n_labels = [], 0, 0, 0
     for p in progress(pairs, len(pairs), "export p2net", every=50):
-        r = inputs.reader(p.shard)
+        r = inputs.readers[p.shard]
         seq = f"{scene_folder(p)}/{safe_component(p.sequence, 'A-Za-z0-9_+-')}"
         stem = f"img/{seq}/frame-{p.frame:06d}"
         label = f"{inputs.paths[p.shard]} pair {p.index}"

@@ -9,9 +9,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.shards.codecs import decode_image
-from p2data.shards.layout import ATTRS, FIELDS, _dtype
-from p2data.shards.read import FormatVersionError, open_shard, read_attrs
+from p2data.schema.codecs import decode_image
+from p2data.schema.layout import ATTRS, FIELDS, _dtype
+from p2data.schema.read import FormatVersionError, open_shard, read_attrs
 
 
 def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:

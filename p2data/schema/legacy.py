@@ -1,6 +1,6 @@
 """Earlier layout versions: writing a shard in the 1.x layout (raw images, float depth)
 for tools that read only 1.x (and as bench/build_pairs.py's 1.x baseline). Reading every
-version is :class:`p2data.shards.read.ShardReader`'s job."""
+version is :class:`p2data.schema.read.ShardReader`'s job."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.shards.read import ShardReader
+from p2data.schema.read import ShardReader
 
 
 def write_version_1(src: str | Path, dst: str | Path) -> Path:
     """Copy a shard into the 1.1 layout (raw uint8 images, float32 metre depth), for tools
     that read only 1.x shards (and as the 1.x baseline of bench/build_pairs.py)."""
     r = ShardReader(src)
-    if r.version == 1:
+    if r._version == 1:
         r.close()
         shutil.copy(src, dst)
         return Path(dst)

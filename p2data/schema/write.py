@@ -1,5 +1,5 @@
 """Writing a shard: :class:`ShardWriter` appends fragments and pairs, chunked, compressed
-and checksummed as :mod:`p2data.shards.layout` says."""
+and checksummed as :mod:`p2data.schema.layout` says."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.shards.codecs import depth_to_units, encode_png
-from p2data.shards.layout import (
+from p2data.schema.codecs import depth_to_units, encode_png
+from p2data.schema.layout import (
     _JSON_ATTRS,
     FORMAT,
     FORMAT_MINOR,

@@ -15,8 +15,8 @@ import numpy as np
 
 from p2data import build_manifest
 from p2data.errors import InputError
-from p2data.shards.codecs import decode_image, depth_to_units, encode_png
-from p2data.shards.layout import _JSON_ATTRS, FORMAT, READS
+from p2data.schema.codecs import decode_image, depth_to_units, encode_png
+from p2data.schema.layout import _JSON_ATTRS, FORMAT, READS
 
 
 def read_attrs(f: h5py.File) -> dict:
@@ -61,16 +61,32 @@ class PairData:
 
 
 class ShardReader:
-    """Read a shard lazily: ``len(reader)`` pairs, ``reader[i]`` -> :class:`PairData`.
+    """Read a shard: ``len(reader)`` pairs, ``reader[i]`` -> :class:`PairData`; a context
+    manager (``with ShardReader(path) as r:``), closed at the end.
 
     The file is opened on first access (so a reader made before a DataLoader forks opens
-    its own handle in each worker) and refused when its format or version differ.
+    its own handle in each worker) and refused when its format or version differ. What a
+    reader gives:
+
+    - ``attrs``: the root attributes (JSON decoded); ``sizes()``: row counts;
+    - ``pair_table()`` / ``fragment_table()``: every pair's / fragment's small fields at
+      once (read once per open file);
+    - per pair: ``reader[i]`` (everything), ``labels(i)``, ``image(i)``, ``image_bytes(i)``,
+      ``depth(i)``, ``depth_units(i)``; per fragment: ``fragment_points(f)``; for the whole
+      shard: ``depth_residuals()``.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._f: h5py.File | None = None
         self._attrs: dict | None = None
+        self._tables: dict[str, dict] = {}
+
+    def __enter__(self) -> ShardReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def __getstate__(self) -> dict:
         return {"path": self.path}
@@ -91,92 +107,12 @@ class ShardReader:
             self._attrs = read_attrs(self.file)
         return self._attrs
 
-    def __len__(self) -> int:
-        return int(self.file["pairs/frame"].shape[0])
-
-    def fragment_points(self, fragment: int) -> tuple[np.ndarray, np.ndarray]:
-        """(points (P, 3) float32 in the fragment frame, colours (P, 3) uint8)."""
-        off = self.file["fragments/offsets"]
-        a, b = int(off[fragment]), int(off[fragment + 1])
-        return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
-
-    def correspondences(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(pixel (M, 2) float32, point (M,) int32) of pair i, without reading its image."""
-        co = self.file["pairs/corr_offsets"]
-        a, b = int(co[i]), int(co[i + 1])
-        return self.file["corr/pixel"][a:b], self.file["corr/point"][a:b]
-
-    def __getitem__(self, i: int) -> PairData:
-        f = self.file
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"pair {i} out of range for {self.path} ({n} pairs)")
-        i %= n
-        co = f["pairs/corr_offsets"]
-        a, b = int(co[i]), int(co[i + 1])
-        frag = int(f["pairs/fragment"][i])
-        points, colors = self.fragment_points(frag)
-        return PairData(
-            frame=int(f["pairs/frame"][i]),
-            fragment=frag,
-            K=f["pairs/K"][i],
-            T_world_camera=f["pairs/T_world_camera"][i],
-            image=self.image(i),
-            depth=self.depth(i),
-            overlap=float(f["pairs/overlap"][i]),
-            pixel=f["corr/pixel"][a:b],
-            point=f["corr/point"][a:b],
-            depth_residual=f["corr/depth_residual"][a:b],
-            points=points,
-            colors=colors,
-            T_world_fragment=f["fragments/T_world_fragment"][frag],
-            image_name=self.image_name(i),
-            timestamp_s=float(f["pairs/timestamp"][i]) if "pairs/timestamp" in f else
-            float("nan"),
-        )
-
     @property
-    def version(self) -> int:
+    def _version(self) -> int:
         return int(self.attrs["format_version"])
 
-    def image(self, i: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB of pair i (decoded from its stored file in version 2)."""
-        f = self.file
-        if self.version == 1:
-            return f["pairs/image"][i]
-        off = f["pairs/image_offsets"]
-        return decode_image(f["pairs/image_bytes"][int(off[i]):int(off[i + 1])],
-                            f"{self.path} pair {i}")
-
-    def image_bytes(self, i: int) -> bytes:
-        """The stored encoded file of pair i's image (version 2; PNG of it in version 1)."""
-        f = self.file
-        if self.version == 1:
-            return encode_png(f["pairs/image"][i])
-        off = f["pairs/image_offsets"]
-        return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
-
-    def depth_units(self, i: int) -> tuple[np.ndarray, float]:
-        """(depth (H, W) uint16, units per metre) of pair i as stored: the source's units
-        in version 2 (0 = invalid); version 1's float metres rounded to millimetres."""
-        if self.version == 1:
-            return depth_to_units(self.file["pairs/depth"][i], 1000.0), 1000.0
-        return self.file["pairs/depth_units"][i], float(self.attrs["depth_units_per_m"])
-
-    def depth(self, i: int) -> np.ndarray:
-        """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
-        f = self.file
-        if self.version == 1:
-            return f["pairs/depth"][i]
-        units = np.float32(self.attrs["depth_units_per_m"])
-        return f["pairs/depth_units"][i].astype(np.float32) / units
-
-    def image_name(self, i: int) -> str:
-        """The colour image's name inside the scene ("" in shards older than minor 1)."""
-        if "pairs/image_name" not in self.file:
-            return ""
-        v = self.file["pairs/image_name"][i]
-        return v.decode() if isinstance(v, bytes) else str(v)
+    def __len__(self) -> int:
+        return int(self.file["pairs/frame"].shape[0])
 
     def sizes(self) -> dict[str, int]:
         """Row counts without reading data: fragments, points, pairs, correspondences."""
@@ -186,84 +122,154 @@ class ShardReader:
                 "pairs": int(f["pairs/frame"].shape[0]),
                 "correspondences": int(f["corr/point"].shape[0])}
 
-    def pair_fragments(self) -> np.ndarray:
-        """(N,) int64 row in ``fragments/`` of every pair's fragment."""
-        return self.file["pairs/fragment"][()].astype(np.int64)
-
-    def depth_residuals(self) -> np.ndarray:
-        """(M,) float32 depth residual of every correspondence of the shard (m)."""
-        return self.file["corr/depth_residual"][()]
-
-    def pair_table(self) -> dict[str, np.ndarray]:
-        """Every pair's small fields at once, without images, depth or labels: ``frame``,
-        ``fragment`` (N,) int; ``K`` (N, 3, 3); ``T_world_camera`` (N, 4, 4); ``overlap``
-        (N,); ``correspondences`` (N,) int (labels per pair); ``image_name`` list of str;
-        ``image_hw`` (H, W) of every image of the shard."""
-        f = self.file
-        n = len(self)
-        names = [self.image_name(i) for i in range(n)] if "pairs/image_name" in f else \
-            [""] * n
-        hw = f["pairs/image"].shape[1:3] if self.version == 1 else \
-            f["pairs/depth_units"].shape[1:3]
-        return {"frame": f["pairs/frame"][()].astype(np.int64),
+    def pair_table(self) -> dict:
+        """Every pair's small fields, without images, depth or labels: ``frame``,
+        ``fragment`` (N,) int64 (row in the fragment table); ``K`` (N, 3, 3);
+        ``T_world_camera`` (N, 4, 4); ``overlap`` (N,); ``correspondences`` (N,) int
+        (labels per pair); ``timestamp`` (N,) s (NaN: none); ``image_name`` list of str
+        ("" in shards older than minor 1); ``image_hw`` (H, W) of every image; ``scene``,
+        ``sequence``: the shard's. Read once per open file: do not modify."""
+        if "pairs" not in self._tables:
+            f = self.file
+            n = len(self)
+            if "pairs/image_name" in f:
+                names = [v.decode() if isinstance(v, bytes) else str(v)
+                         for v in f["pairs/image_name"][()]]
+            else:
+                names = [""] * n
+            hw = f["pairs/image"].shape[1:3] if self._version == 1 else \
+                f["pairs/depth_units"].shape[1:3]
+            self._tables["pairs"] = {
+                "frame": f["pairs/frame"][()].astype(np.int64),
                 "fragment": f["pairs/fragment"][()].astype(np.int64),
                 "K": f["pairs/K"][()], "T_world_camera": f["pairs/T_world_camera"][()],
                 "overlap": f["pairs/overlap"][()],
                 "correspondences": np.diff(f["pairs/corr_offsets"][()]),
-                "image_name": names, "image_hw": (int(hw[0]), int(hw[1]))}
+                "timestamp": f["pairs/timestamp"][()] if "pairs/timestamp" in f else
+                np.full(n, np.nan),
+                "image_name": names, "image_hw": (int(hw[0]), int(hw[1])),
+                "scene": str(self.attrs["scene"]), "sequence": str(self.attrs["sequence"])}
+        return self._tables["pairs"]
 
-    def fragment_table(self) -> dict[str, np.ndarray]:
+    def fragment_table(self) -> dict:
         """Every fragment's small fields: ``sequence`` list of str, ``source_frames``
-        (F, 2) int (first, last), ``points`` (F,) int (point counts), ``T_world_fragment``
-        (F, 4, 4)."""
-        f = self.file
-        seqs = [s.decode() if isinstance(s, bytes) else str(s)
-                for s in f["fragments/sequence"][()]]
-        return {"sequence": seqs,
+        (F, 2) int64 (first, last frame fused), ``points`` (F,) int (point counts),
+        ``offsets`` (F + 1,) rows of its points, ``T_world_fragment`` (F, 4, 4). Read once
+        per open file: do not modify."""
+        if "fragments" not in self._tables:
+            f = self.file
+            off = f["fragments/offsets"][()]
+            self._tables["fragments"] = {
+                "sequence": [s.decode() if isinstance(s, bytes) else str(s)
+                             for s in f["fragments/sequence"][()]],
                 "source_frames": f["fragments/source_frames"][()].astype(np.int64),
-                "points": np.diff(f["fragments/offsets"][()]),
+                "points": np.diff(off), "offsets": off,
                 "T_world_fragment": f["fragments/T_world_fragment"][()]}
+        return self._tables["fragments"]
+
+    def fragment_points(self, fragment: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (P, 3) float32 in the fragment frame, colours (P, 3) uint8)."""
+        off = self.fragment_table()["offsets"]
+        a, b = int(off[fragment]), int(off[fragment + 1])
+        return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
 
     def labels(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixel (M, 2) float32 (u, v), point (M,) int32, depth_residual (M,) float32) of
         pair i, without reading its image."""
-        co = self.file["pairs/corr_offsets"]
-        a, b = int(co[i]), int(co[i + 1])
         f = self.file
+        co = f["pairs/corr_offsets"]
+        a, b = int(co[i]), int(co[i + 1])
         return f["corr/pixel"][a:b], f["corr/point"][a:b], f["corr/depth_residual"][a:b]
 
-    def pair_camera(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(K (3, 3), T_world_camera (4, 4)) of pair i, without reading its image."""
-        return self.file["pairs/K"][i], self.file["pairs/T_world_camera"][i]
+    def depth_residuals(self) -> np.ndarray:
+        """(M,) float32 depth residual (m) of every correspondence of the shard: what a
+        summary of its labels needs, without the pixels and points."""
+        return self.file["corr/depth_residual"][()]
 
-    def pair_fragment(self, i: int) -> int:
-        """Index of pair i's fragment in this shard."""
-        return int(self.file["pairs/fragment"][i])
+    def __getitem__(self, i: int) -> PairData:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"pair {i} out of range for {self.path} ({n} pairs)")
+        i %= n
+        t, ft = self.pair_table(), self.fragment_table()
+        frag = int(t["fragment"][i])
+        points, colors = self.fragment_points(frag)
+        pixel, point, residual = self.labels(i)
+        return PairData(
+            frame=int(t["frame"][i]), fragment=frag, K=t["K"][i],
+            T_world_camera=t["T_world_camera"][i], image=self.image(i), depth=self.depth(i),
+            overlap=float(t["overlap"][i]), pixel=pixel, point=point, depth_residual=residual,
+            points=points, colors=colors, T_world_fragment=ft["T_world_fragment"][frag],
+            image_name=t["image_name"][i], timestamp_s=float(t["timestamp"][i]))
 
-    def image_ref(self, i: int) -> tuple[str, str, int]:
-        """(scene, sequence, frame index) of pair i's colour image."""
-        a = self.attrs
-        return str(a["scene"]), str(a["sequence"]), int(self.file["pairs/frame"][i])
-
-    def fragment_ref(self, fragment: int) -> tuple[str, str, int, int]:
-        """(scene, sequence, first frame, last frame) of a fragment of this shard."""
+    def image(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of pair i (decoded from its stored file in version 2)."""
         f = self.file
-        seq = f["fragments/sequence"][fragment]
-        first, last = (int(x) for x in f["fragments/source_frames"][fragment])
-        return (str(self.attrs["scene"]), seq.decode() if isinstance(seq, bytes) else str(seq),
-                first, last)
+        if self._version == 1:
+            return f["pairs/image"][i]
+        off = f["pairs/image_offsets"]
+        return decode_image(f["pairs/image_bytes"][int(off[i]):int(off[i + 1])],
+                            f"{self.path} pair {i}")
 
-    def fragment_pose(self, fragment: int) -> np.ndarray:
-        """T_world_fragment (4, 4) of a fragment."""
-        return self.file["fragments/T_world_fragment"][fragment]
+    def image_bytes(self, i: int) -> bytes:
+        """The stored encoded file of pair i's image (version 2; PNG of it in version 1)."""
+        f = self.file
+        if self._version == 1:
+            return encode_png(f["pairs/image"][i])
+        off = f["pairs/image_offsets"]
+        return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
 
-    def num_fragments(self) -> int:
-        return int(self.file["fragments/offsets"].shape[0]) - 1
+    def depth_units(self, i: int) -> tuple[np.ndarray, float]:
+        """(depth (H, W) uint16, units per metre) of pair i as stored: the source's units
+        in version 2 (0 = invalid); version 1's float metres rounded to millimetres."""
+        if self._version == 1:
+            return depth_to_units(self.file["pairs/depth"][i], 1000.0), 1000.0
+        return self.file["pairs/depth_units"][i], float(self.attrs["depth_units_per_m"])
+
+    def depth(self, i: int) -> np.ndarray:
+        """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
+        f = self.file
+        if self._version == 1:
+            return f["pairs/depth"][i]
+        units = np.float32(self.attrs["depth_units_per_m"])
+        return f["pairs/depth_units"][i].astype(np.float32) / units
 
     def close(self) -> None:
         if self._f is not None:
             self._f.close()
-            self._f, self._attrs = None, None
+            self._f, self._attrs, self._tables = None, None, {}
+
+
+class ReaderCache:
+    """One lazily opened :class:`ShardReader` per shard of a list, for datasets that read
+    many pairs: ``cache[s]`` is shard ``s``'s reader, opened on first use. Pickles without
+    its open files, so every DataLoader worker opens its own; a context manager."""
+
+    def __init__(self, paths: list[Path]) -> None:
+        self.paths = list(paths)
+        self._open: dict[int, ShardReader] = {}
+
+    def __getitem__(self, s: int) -> ShardReader:
+        if s not in self._open:
+            self._open[s] = ShardReader(self.paths[s])
+        return self._open[s]
+
+    def __getstate__(self) -> dict:
+        return {"paths": self.paths}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["paths"])
+
+    def __enter__(self) -> ReaderCache:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for r in self._open.values():
+            r.close()
+        self._open = {}
 
 
 class NotAShard(FormatVersionError):

@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.shards.read import open_shard
+from p2data.schema.read import open_shard
 
 
 def iter_content(path: str | Path) -> Iterator[tuple[str, bytes]]:

@@ -1,0 +1,52 @@
+"""The shard format (docs/format.md for someone with h5py only), and the one way to read,
+write and check shards: ``from p2data import schema``.
+
+Submodules: ``layout`` (fields, attributes, versions: the ONLY place that names HDF5 keys,
+dtypes, shapes, units), ``codecs``, ``write`` (ShardWriter), ``read`` (the one gateway that
+opens shards: open_shard, ShardReader, ReaderCache, resolve_shards), ``validate``,
+``legacy`` (1.x) and ``content`` (hashing). Their public names are these; import them from
+here.
+
+Conventions: pixel (u, v) = (column, row) with the centre of pixel (col, row) at (col, row);
+poses are 4x4 float64 camera-to-world; points in metres; depth float32 metres, 0 = invalid.
+"""
+
+from __future__ import annotations
+
+from p2data.schema.codecs import decode_image, depth_to_units, encode_png
+from p2data.schema.content import content_hash, file_sha256, iter_content
+from p2data.schema.layout import (
+    ATTRS,
+    FIELD_BY_NAME,
+    FIELDS,
+    FORMAT,
+    FORMAT_MINOR,
+    FORMAT_VERSION,
+    READS,
+    WRITTEN,
+    Attr,
+    Field,
+)
+from p2data.schema.legacy import write_version_1
+from p2data.schema.read import (
+    REBUILD,
+    FormatVersionError,
+    NotAShard,
+    PairData,
+    ReaderCache,
+    ShardReader,
+    check_format,
+    open_shard,
+    read_attrs,
+    resolve_shards,
+)
+from p2data.schema.validate import validate
+from p2data.schema.write import UNCLOSED, ShardWriter
+
+__all__ = [
+    "ATTRS", "FIELD_BY_NAME", "FIELDS", "FORMAT", "FORMAT_MINOR", "FORMAT_VERSION", "READS",
+    "REBUILD", "WRITTEN", "Attr", "Field", "FormatVersionError", "NotAShard", "PairData",
+    "ReaderCache", "ShardReader", "ShardWriter", "UNCLOSED", "check_format", "content_hash",
+    "decode_image", "depth_to_units", "encode_png", "file_sha256", "iter_content",
+    "open_shard", "read_attrs", "resolve_shards", "validate", "write_version_1",
+]
