@@ -5,13 +5,15 @@ The CLI builds these from flags; library steps take them; outputs store ``to_dic
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
+from p2data.datasets import SOURCES
 from p2data.errors import InputError
+from p2data.export import MODULES as EXPORTERS
 
-#: The sources ``--dataset`` names (readers in p2data/datasets/; 7scenes is the default).
-DATASETS = ("7scenes", "tum", "12scenes", "scannet", "rgbdscenes", "folder")
+#: The sources ``--dataset`` names (p2data.datasets.SOURCES; 7scenes is the default).
+DATASETS = tuple(SOURCES)
 
 
 #: Layouts `p2data synth --layout` writes.
@@ -20,6 +22,39 @@ SYNTH_LAYOUTS = ("7scenes", "12scenes", "scannet", "scannet-sens", "rgbdscenes",
 #: Layouts that hold a varied scene's own sensor (intrinsics and extrinsics per scene) or,
 #: for 7scenes, the dataset's one calibration.
 VARIETY_LAYOUTS = ("folder", "7scenes")
+
+
+#: The role of every field of a command's config (its dataclass field's metadata "role"):
+#: ``content``: what the command's outputs are made from: stored with them and compared
+#: when a re-run decides which outputs to keep; ``record``: stored with the outputs but not
+#: compared (a preset's name, whose values are fields too; the seed of a step that draws no
+#: random numbers); ``run``: how the command runs (paths, workers, overwrite): neither.
+ROLES = ("content", "record", "run")
+
+
+def content_field(default=MISSING, **kw):
+    """A config field that makes the outputs (see :data:`ROLES`)."""
+    return field(default=default, metadata={"role": "content"}, **kw)
+
+
+def record_field(default=MISSING, **kw):
+    """A config field stored with the outputs but not compared (see :data:`ROLES`)."""
+    return field(default=default, metadata={"role": "record"}, **kw)
+
+
+def run_field(default=MISSING, **kw):
+    """A config field of how the command runs (see :data:`ROLES`)."""
+    return field(default=default, metadata={"role": "run"}, **kw)
+
+
+def role_of(cls, name: str) -> str:
+    """The declared role of field ``name`` of config class ``cls``."""
+    return next(f for f in fields(cls) if f.name == name).metadata["role"]
+
+
+def names_with(cls, *roles: str) -> tuple[str, ...]:
+    """The fields of ``cls`` with one of ``roles``, in declaration order."""
+    return tuple(f.name for f in fields(cls) if f.metadata.get("role") in roles)
 
 
 def relative_name_problem(name: str, nested: bool = False) -> str | None:
@@ -93,23 +128,23 @@ class SynthConfig:
             fragment points about sigma(z) off the true surface (6 mm at 2 m).
     """
 
-    out_dir: Path
-    scene: str = "synth"
-    sequences: int = 2
-    frames: int = 60
-    seed: int = 0
-    test_sequences: int | None = None
-    depth_noise_sigma_m: float = 0.0
-    depth_noise_model: str = "quadratic"
-    n_objects: int = 10
-    n_clutter: int = 0
-    step_m: float = 0.015
-    layout: str = "7scenes"
-    overwrite: bool = False
-    scenes: int = 1
-    variety: bool = False
-    workers: int = 1
-    exact_depth: bool = False
+    out_dir: Path = run_field()
+    scene: str = content_field("synth")
+    sequences: int = content_field(2)
+    frames: int = content_field(60)
+    seed: int = content_field(0)
+    test_sequences: int | None = content_field(None)
+    depth_noise_sigma_m: float = content_field(0.0)
+    depth_noise_model: str = content_field("quadratic")
+    n_objects: int = content_field(10)
+    n_clutter: int = content_field(0)
+    step_m: float = content_field(0.015)
+    layout: str = content_field("7scenes")
+    overwrite: bool = run_field(False)
+    scenes: int = run_field(1)
+    variety: bool = content_field(False)
+    workers: int = run_field(1)
+    exact_depth: bool = content_field(False)
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.workers < 1:
@@ -162,10 +197,10 @@ class CheckDatasetConfig:
         dataset: the source (see :data:`DATASETS`).
     """
 
-    root: Path
-    scenes: tuple[str, ...] = ()
-    calibration: str = "registered"
-    dataset: str = "7scenes"
+    root: Path = content_field()
+    scenes: tuple[str, ...] = content_field(())
+    calibration: str = content_field("registered")
+    dataset: str = content_field("7scenes")
 
     def __post_init__(self) -> None:
         if self.dataset not in DATASETS:
@@ -263,44 +298,40 @@ class BuildPairsConfig:
             are split into parts, which are also the units of parallel work.
     """
 
-    root: Path
-    scene: str
-    out_dir: Path
-    dataset: str = "7scenes"
-    sequences: tuple[str, ...] = ()
-    split: str | None = None
-    preset: str = "p2net"
-    workers: int = 1
-    executor: str = "local"
-    ray_address: str | None = None
-    seed: int = 0
-    overwrite: bool = False
-    on_error: str = "fail"
-    fragments: str = "backproject"
-    frames_per_fragment: int = 5
-    voxel_size_m: float = 0.015
-    tsdf_voxel_size_m: float = 0.01
-    tsdf_trunc_voxels: float = 4.0
-    depth_max_m: float = 4.0
-    pairs: str = "own"
-    across_sequences: bool = False
-    min_overlap: float = 0.3
-    max_pairs_per_frame: int = 3
-    calibration: str = "registered"
-    min_correspondences: int = 128
-    min_fragment_points: int = 128
-    border_px: float = 5.0
-    depth_tolerance_m: float = 0.03
-    min_view_cos: float = 0.3
-    plane_normal_radius_m: float = 0.03
-    free_space_near_m: float = 0.8
-    safe_radius_px: float = 12.0
-    safe_radius_m: float = 0.015
-    frames_per_shard: int | None = None
-
-    #: Fields that do not change what is written (left out of the stored config).
-    RUN_ONLY = ("root", "out_dir", "workers", "overwrite", "sequences", "executor",
-                "ray_address")
+    root: Path = run_field()
+    scene: str = content_field()
+    out_dir: Path = run_field()
+    dataset: str = content_field("7scenes")
+    sequences: tuple[str, ...] = run_field(())
+    split: str | None = content_field(None)
+    preset: str = record_field("p2net")
+    workers: int = run_field(1)
+    executor: str = run_field("local")
+    ray_address: str | None = run_field(None)
+    seed: int = record_field(0)
+    overwrite: bool = run_field(False)
+    on_error: str = content_field("fail")
+    fragments: str = content_field("backproject")
+    frames_per_fragment: int = content_field(5)
+    voxel_size_m: float = content_field(0.015)
+    tsdf_voxel_size_m: float = content_field(0.01)
+    tsdf_trunc_voxels: float = content_field(4.0)
+    depth_max_m: float = content_field(4.0)
+    pairs: str = content_field("own")
+    across_sequences: bool = content_field(False)
+    min_overlap: float = content_field(0.3)
+    max_pairs_per_frame: int = content_field(3)
+    calibration: str = content_field("registered")
+    min_correspondences: int = content_field(128)
+    min_fragment_points: int = content_field(128)
+    border_px: float = content_field(5.0)
+    depth_tolerance_m: float = content_field(0.03)
+    min_view_cos: float = content_field(0.3)
+    plane_normal_radius_m: float = content_field(0.03)
+    free_space_near_m: float = content_field(0.8)
+    safe_radius_px: float = content_field(12.0)
+    safe_radius_m: float = content_field(0.015)
+    frames_per_shard: int | None = content_field(None)
 
     def __post_init__(self) -> None:
         choices = {"split": (None, "train", "val", "test", "all"),
@@ -360,12 +391,25 @@ class BuildPairsConfig:
         return _to_jsonable(asdict(self))
 
     def data_dict(self) -> dict:
-        """The fields that determine the shards' contents (stored in every shard)."""
-        return {k: v for k, v in self.to_dict().items() if k not in self.RUN_ONLY}
+        """The ``content`` and ``record`` fields: the config every shard stores."""
+        keep = names_with(type(self), "content", "record")
+        return {k: v for k, v in self.to_dict().items() if k in keep}
+
+    def content_dict(self) -> dict:
+        """The ``content`` fields: what a re-run compares with a shard's stored config
+        (``seed`` and ``preset`` are only recorded: another seed or preset name with the
+        same values keeps the shards)."""
+        keep = names_with(type(self), "content")
+        return {k: v for k, v in self.to_dict().items() if k in keep}
+
+    def run_dict(self) -> dict:
+        """The ``run`` fields (the manifest's ``run``)."""
+        keep = names_with(type(self), "run")
+        return {k: v for k, v in self.to_dict().items() if k in keep}
 
 
-#: Target layouts of `p2data export` (one module each in p2data/export/).
-EXPORT_FORMATS = ("2d3dmatr", "p2net", "kapture")
+#: Target layouts of `p2data export` (p2data.export.MODULES: one module each).
+EXPORT_FORMATS = tuple(EXPORTERS)
 
 
 @dataclass(frozen=True)
@@ -386,12 +430,12 @@ class ExportConfig:
             (counted in export.json).
     """
 
-    to: str
-    shards: tuple[str, ...]
-    out_dir: Path
-    overwrite: bool = False
-    val_sequences: str = "last"
-    intrinsics_mismatch: str = "error"
+    to: str = content_field()
+    shards: tuple[str, ...] = content_field()
+    out_dir: Path = run_field()
+    overwrite: bool = run_field(False)
+    val_sequences: str = content_field("last")
+    intrinsics_mismatch: str = content_field("error")
 
     def __post_init__(self) -> None:
         if self.to not in EXPORT_FORMATS:

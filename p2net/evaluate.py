@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from p2data import features as ff
+from p2data.config import content_field, run_field
 from p2data.errors import InputError
 from p2data.progress import progress
 from p2net.checkpoints import pick_device
@@ -61,20 +62,20 @@ class EvalConfig:
         precision: ``fp32`` or ``bf16`` network inference.
     """
 
-    shards: tuple[str, ...]
-    checkpoint: Path | None = None
-    features: Path | None = None
-    export_features: Path | None = None
-    keypoints: int = 10000
-    out: Path | None = None
-    device: str = "auto"
-    compare_untrained: bool = False
-    max_pairs: int | None = None
-    seed: int = 0
-    resize: float | None = None
-    workers: int = 0
-    precision: str = "fp32"
-    thresholds: Thresholds = field(default_factory=Thresholds)
+    shards: tuple[str, ...] = content_field()
+    checkpoint: Path | None = content_field(None)
+    features: Path | None = content_field(None)
+    export_features: Path | None = run_field(None)
+    keypoints: int = content_field(10000)
+    out: Path | None = run_field(None)
+    device: str = run_field("auto")
+    compare_untrained: bool = content_field(False)
+    max_pairs: int | None = content_field(None)
+    seed: int = content_field(0)
+    resize: float | None = content_field(None)
+    workers: int = run_field(0)
+    precision: str = content_field("fp32")
+    thresholds: Thresholds = content_field(default_factory=Thresholds)
 
     def __post_init__(self) -> None:
         if self.checkpoint is None and self.features is None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from p2data.config import content_field
 from p2net.model.pixel import sample_bilinear
 
 
@@ -37,10 +38,10 @@ class LossConfig:
             fragment, outside the safe radii).
     """
 
-    zeta: float = 10.0
-    margin: float = 0.2
-    det_weight: float = 1.0
-    det_negatives: str = "sampled"
+    zeta: float = content_field(10.0)
+    margin: float = content_field(0.2)
+    det_weight: float = content_field(1.0)
+    det_negatives: str = content_field("sampled")
 
     def __post_init__(self) -> None:
         if self.det_negatives not in ("sampled", "full"):

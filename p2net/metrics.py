@@ -25,6 +25,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from p2data import features as ff
+from p2data.config import content_field
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2net.eval_data import nearest_pixel
 from p2net.matching import mutual_nn
@@ -37,20 +38,20 @@ METRICS = ("feature_matching_recall", "inlier_ratio", "keypoint_repeatability", 
 class Thresholds:
     """All thresholds of the evaluation (stored with every result)."""
 
-    inlier_m: float = 0.045
-    fmr_inlier_ratio: float = 0.5
-    repeatability_m: float = 0.02
-    registration_rmse_m: float = 0.05
-    localization_m: float = 0.05
-    localization_deg: float = 5.0
-    pnp_reprojection_px: float = 8.0
-    pnp_iterations: int = 2000
-    edge_ratio: float = 10.0
+    inlier_m: float = content_field(0.045)
+    fmr_inlier_ratio: float = content_field(0.5)
+    repeatability_m: float = content_field(0.02)
+    registration_rmse_m: float = content_field(0.05)
+    localization_m: float = content_field(0.05)
+    localization_deg: float = content_field(5.0)
+    pnp_reprojection_px: float = content_field(8.0)
+    pnp_iterations: int = content_field(2000)
+    edge_ratio: float = content_field(10.0)
     #: 3D candidates need >= this fraction of the cloud's median radius-neighbour count
     #: (points on the fragment's cut are left out). 0.9 was chosen on TRAINING pairs
     #: (demo seq-01, redkitchen frames 10-19): repeatability 0.107 / 0.208 against 0.086 /
     #: 0.130 with every point a candidate (docs/benchmarks.md).
-    min_neighbor_fraction: float = 0.9
+    min_neighbor_fraction: float = content_field(0.9)
 
 
 def backproject_pixels(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from p2data.config import content_field
 from p2data.geometry.voxel import voxel_downsample
 
 #: Neighbour caps per level when not calibrated from data (KPConv-like values at 2.5 voxels).
@@ -39,10 +40,10 @@ class PyramidConfig:
         neighbor_limits: cap on neighbours per level (nearest kept).
     """
 
-    num_levels: int
-    first_voxel_m: float
-    conv_radius_voxels: float
-    neighbor_limits: tuple[int, ...]
+    num_levels: int = content_field()
+    first_voxel_m: float = content_field()
+    conv_radius_voxels: float = content_field()
+    neighbor_limits: tuple[int, ...] = content_field()
 
     def __post_init__(self) -> None:
         if len(self.neighbor_limits) != self.num_levels:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from p2data.config import content_field, record_field, run_field
 from p2data.errors import InputError
 from p2net.data import POINT_FEATURES, DataConfig
 from p2net.losses import LossConfig
@@ -83,34 +84,34 @@ class TrainConfig:
             them: a debugging / overfitting mode.
     """
 
-    shards: tuple[str, ...]
-    out_dir: Path
-    val_shards: tuple[str, ...] = ()
-    model: ModelConfig = ModelConfig()
-    data: DataConfig = DataConfig()
-    loss: LossConfig = LossConfig()
-    preset: str | None = None
-    epochs: int = 20
-    steps: int | None = None
-    batch_size: int = 1
-    lr: float = 1e-4
-    lr_decay_steps: int | None = 240000
-    weight_decay: float = 0.0
-    grad_clip_value: float = 100.0
-    device: str = "auto"
-    seed: int = 0
-    resume: bool = False
-    overwrite: bool = False
-    checkpoint_every: int | None = None
-    checkpoint_minutes: float | None = 5.0
-    workers: int = 0
-    log_every: int = 1
-    val_every: int | None = None
-    val_every_epochs: int = 1
-    allow_test_shards: bool = False
-    source_weights: tuple[tuple[str, float], ...] = ()
-    tensorboard: bool = False
-    fixed_samples: bool = False
+    shards: tuple[str, ...] = content_field()
+    out_dir: Path = run_field()
+    val_shards: tuple[str, ...] = content_field(())
+    model: ModelConfig = content_field(ModelConfig())
+    data: DataConfig = content_field(DataConfig())
+    loss: LossConfig = content_field(LossConfig())
+    preset: str | None = record_field(None)
+    epochs: int = content_field(20)
+    steps: int | None = content_field(None)
+    batch_size: int = content_field(1)
+    lr: float = content_field(1e-4)
+    lr_decay_steps: int | None = content_field(240000)
+    weight_decay: float = content_field(0.0)
+    grad_clip_value: float = content_field(100.0)
+    device: str = run_field("auto")
+    seed: int = content_field(0)
+    resume: bool = run_field(False)
+    overwrite: bool = run_field(False)
+    checkpoint_every: int | None = run_field(None)
+    checkpoint_minutes: float | None = run_field(5.0)
+    workers: int = run_field(0)
+    log_every: int = run_field(1)
+    val_every: int | None = run_field(None)
+    val_every_epochs: int = run_field(1)
+    allow_test_shards: bool = record_field(False)
+    source_weights: tuple[tuple[str, float], ...] = content_field(())
+    tensorboard: bool = run_field(False)
+    fixed_samples: bool = content_field(False)
 
     def __post_init__(self) -> None:
         if not self.shards:

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from p2data.config import content_field
 from p2data.errors import InputError
 from p2net.model.detection import score_2d, score_2d_at, score_3d
 from p2net.model.kpconv import DECODERS, NORMS, PointBranch, cloud_segments
@@ -36,17 +37,17 @@ class ModelConfig:
         decoder: ``kpfcnn`` (the paper's) or ``halving`` (the earlier layout, ablation only).
     """
 
-    point_width: int = 128
-    pixel_channels: tuple[int, ...] = CHANNELS
-    descriptor_dim: int | None = None
-    num_levels: int = 5
-    first_voxel_m: float = 0.015
-    conv_radius_voxels: float = 2.5
-    kp_extent_voxels: float = 2.0
-    neighbor_limits: tuple[int, ...] = DEFAULT_NEIGHBOR_LIMITS
-    point_in_channels: int = 1
-    norm: str = "instance"
-    decoder: str = "kpfcnn"
+    point_width: int = content_field(128)
+    pixel_channels: tuple[int, ...] = content_field(CHANNELS)
+    descriptor_dim: int | None = content_field(None)
+    num_levels: int = content_field(5)
+    first_voxel_m: float = content_field(0.015)
+    conv_radius_voxels: float = content_field(2.5)
+    kp_extent_voxels: float = content_field(2.0)
+    neighbor_limits: tuple[int, ...] = content_field(DEFAULT_NEIGHBOR_LIMITS)
+    point_in_channels: int = content_field(1)
+    norm: str = content_field("instance")
+    decoder: str = content_field("kpfcnn")
 
     def __post_init__(self) -> None:
         if self.norm not in NORMS:
