@@ -1,1 +1,27 @@
-"""Readers of raw RGB-D sources, one module per source (7-Scenes first)."""
+"""Readers of raw RGB-D sources, one module per source (7-Scenes first).
+
+:data:`SOURCES` is the one list of them: ``--dataset`` name -> the reader's module, which
+gives ``open_scene(root, scene, calibration)`` and ``find_scenes(root)`` (imported when
+used: :mod:`p2data.datasets.registry`).
+"""
+
+#: --dataset name -> module of its reader.
+SOURCES = {
+    "7scenes": "p2data.datasets.sevenscenes",
+    "tum": "p2data.datasets.tum",
+    "12scenes": "p2data.datasets.twelvescenes",
+    "scannet": "p2data.datasets.scannet",
+    "rgbdscenes": "p2data.datasets.rgbdscenes",
+    "folder": "p2data.datasets.folder",
+}
+
+
+def one_calibration(source: str, calibration: str) -> None:
+    """Refuse a calibration other than ``registered`` for a source with one (its depth is
+    registered to colour by the data, or by its own description)."""
+    if calibration != "registered":
+        from p2data.errors import InputError
+
+        raise InputError(f"{source}: its colour and depth are related by the data itself; "
+                         f"calibration {calibration!r} does not apply (pass --calibration "
+                         "registered)")

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from p2data.config import relative_name_problem
+from p2data.datasets import one_calibration
 from p2data.datasets.base import NO_SPLIT, Frame, missing_files
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.sevenscenes import parse_pose
@@ -55,7 +56,8 @@ def find_scenes(root: Path) -> list[str]:
                   if p.is_dir() and any((p / n).is_file() for n in FILES))
 
 
-def open_scene(root: str | Path, scene: str) -> FolderScene:
+def open_scene(root: str | Path, scene: str, calibration: str = "registered") -> FolderScene:
+    one_calibration("folder", calibration)  # the scene file relates the cameras
     folder = Path(root) / scene
     for name in FILES:
         if (folder / name).is_file():

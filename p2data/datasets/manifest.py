@@ -88,7 +88,7 @@ def sequence_name(number: int) -> str:
 @cache
 def load_manifest(dataset: str = "7scenes") -> DatasetManifest:
     """Read and parse data_manifests/<dataset>.json (cached)."""
-    text = resources.files("data_manifests").joinpath(f"{dataset}.json").read_text("utf-8")
+    text = resources.files("p2data_manifests").joinpath(f"{dataset}.json").read_text("utf-8")
     raw = json.loads(text)
     intr = {
         k: intrinsics_matrix(v["fx"], v["fy"], v["cx"], v["cy"])

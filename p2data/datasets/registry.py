@@ -1,37 +1,22 @@
-"""The sources ``--dataset`` names, each opened the same way (root, scene) -> Scene."""
+"""The sources ``--dataset`` names (:data:`p2data.datasets.SOURCES`), each opened the same
+way: (root, scene, calibration) -> Scene."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
 from pathlib import Path
 
-from p2data.config import DATASETS
+from p2data.datasets import SOURCES
 from p2data.datasets.base import Scene
 from p2data.errors import DatasetError, InputError
 
-__all__ = ["DATASETS", "find_scenes", "open_scene", "selected_sequences"]
+__all__ = ["find_scenes", "open_scene", "selected_sequences"]
 
 
-def _openers() -> dict[str, tuple[Callable[..., Scene], Callable[[Path], list[str]]]]:
-    # Imported here so that a source's module is loaded only when it is used.
-    from p2data.datasets import folder, rgbdscenes, scannet, sevenscenes, tum, twelvescenes
-
-    return {
-        "7scenes": (sevenscenes.open_scene, sevenscenes.find_scenes),
-        "tum": (lambda root, scene, calibration: tum.TumScene(root, scene), tum.find_scenes),
-        "12scenes": (twelvescenes.open_scene, twelvescenes.find_scenes),
-        "scannet": (lambda root, scene, calibration: scannet.open_scene(root, scene),
-                    scannet.find_scenes),
-        "rgbdscenes": (rgbdscenes.open_scene, rgbdscenes.find_scenes),
-        "folder": (lambda root, scene, calibration: folder.open_scene(root, scene),
-                   folder.find_scenes),
-    }
-
-
-def _opener(dataset: str):
-    if dataset not in DATASETS:
-        raise InputError(f"dataset must be one of {', '.join(DATASETS)}, got {dataset!r}")
-    return _openers()[dataset]
+def _reader(dataset: str):
+    if dataset not in SOURCES:
+        raise InputError(f"dataset must be one of {', '.join(SOURCES)}, got {dataset!r}")
+    return importlib.import_module(SOURCES[dataset])
 
 
 def open_scene(dataset: str, root: str | Path, scene: str,
@@ -42,7 +27,7 @@ def open_scene(dataset: str, root: str | Path, scene: str,
         DatasetError: the scene is not there or not in the source's layout (the message
             says which files were expected).
     """
-    return _opener(dataset)[0](Path(root), scene, calibration)
+    return _reader(dataset).open_scene(Path(root), scene, calibration)
 
 
 def find_scenes(dataset: str, root: str | Path) -> list[str]:
@@ -51,7 +36,7 @@ def find_scenes(dataset: str, root: str | Path) -> list[str]:
     if not root.is_dir():
         raise DatasetError(root, "missing_root", "dataset root does not exist",
                            "pass --root (or set P2DATA_7SCENES_ROOT for 7-Scenes)")
-    return _opener(dataset)[1](root)
+    return _reader(dataset).find_scenes(root)
 
 
 def selected_sequences(scene: Scene, split: str, sequences: tuple[str, ...] = ()

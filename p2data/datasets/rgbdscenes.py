@@ -44,7 +44,7 @@ SPLITS = ("train", "val", "test")
 
 
 def load_rgbdscenes_manifest() -> dict:
-    return json.loads(resources.files("data_manifests").joinpath("rgbdscenes.json")
+    return json.loads(resources.files("p2data_manifests").joinpath("rgbdscenes.json")
                       .read_text("utf-8"))
 
 

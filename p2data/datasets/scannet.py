@@ -43,6 +43,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from p2data.datasets import one_calibration
 from p2data.datasets.base import Frame, missing_files
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.errors import DatasetError, UnusableFrame
@@ -242,7 +243,9 @@ def find_scenes(root: Path) -> list[str]:
         (p / f"{p.name}.sens").is_file() or (p / "color").is_dir()))
 
 
-def open_scene(root: str | Path, scene: str) -> ScanNetScene:
+def open_scene(root: str | Path, scene: str, calibration: str = "registered"
+               ) -> ScanNetScene:
+    one_calibration("scannet", calibration)
     folder = Path(root) / scene
     sens = folder / f"{scene}.sens"
     if sens.is_file():
@@ -314,7 +317,7 @@ class ScanNetScene:
     def official_split(self) -> str | None:
         """``train``, ``val`` or ``test`` when the scan is in ScanNet v2's official lists
         (data_manifests/scannet.json), else None."""
-        lists = json.loads(resources.files("data_manifests").joinpath("scannet.json")
+        lists = json.loads(resources.files("p2data_manifests").joinpath("scannet.json")
                            .read_text("utf-8"))["splits"]
         return next((k for k, names in lists.items() if self.scene in names), None)
 

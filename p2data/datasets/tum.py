@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from p2data.datasets import one_calibration
 from p2data.datasets.base import Frame, missing_files
 from p2data.datasets.images import decode_png
 from p2data.errors import DatasetError, UnusableFrame
@@ -187,7 +188,7 @@ def undistortion_maps(K: np.ndarray, dist: np.ndarray, width: int, height: int
 
 def load_tum_manifest() -> dict:
     """data_manifests/tum.json (cameras, depth scale, association limit, with sources)."""
-    return json.loads(resources.files("data_manifests").joinpath("tum.json").read_text("utf-8"))
+    return json.loads(resources.files("p2data_manifests").joinpath("tum.json").read_text("utf-8"))
 
 
 class TumSequence:
@@ -308,6 +309,13 @@ def find_scenes(root: str | Path) -> list[str]:
     root = Path(root)
     return sorted(p.name for p in root.iterdir() if (p / "rgb.txt").is_file()) \
         if root.is_dir() else []
+
+
+def open_scene(root: str | Path, scene: str, calibration: str = "registered") -> TumScene:
+    """The sequence folder ``root/scene`` (one calibration: depth is registered to colour
+    by the benchmark)."""
+    one_calibration("tum", calibration)
+    return TumScene(root, scene)
 
 
 class TumScene:

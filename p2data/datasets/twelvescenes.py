@@ -44,7 +44,7 @@ SYNTH_INFO = "synth.json"
 
 
 def load_12scenes_manifest() -> dict:
-    return json.loads(resources.files("data_manifests").joinpath("12scenes.json")
+    return json.loads(resources.files("p2data_manifests").joinpath("12scenes.json")
                       .read_text("utf-8"))
 
 
