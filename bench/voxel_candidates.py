@@ -25,7 +25,7 @@ from p2data.datasets.base import read_frames
 from p2data.geometry import kernels
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample_numpy
-from p2data.stages.build.plan import build_scene
+from p2data.stages.build.readers import scene_of
 from p2data.stages.synth import synth_scene
 
 
@@ -52,7 +52,7 @@ def main() -> None:
         synth_scene(SynthConfig(out_dir=root, scene=args.scene, sequences=1,
                                 frames=args.frames, seed=3))
     cfg = BuildPairsConfig.from_preset("p2net", root=root, scene=args.scene, out_dir=tmp.name)
-    frames, _ = read_frames(build_scene(cfg), args.sequence, list(range(args.frames)), "fail",
+    frames, _ = read_frames(scene_of(cfg), args.sequence, list(range(args.frames)), "fail",
                             logging.getLogger())
     T0 = invert_rigid(frames[0].T_world_depth)
     clouds = [f.points_depth for f in frames]

@@ -18,7 +18,8 @@ from p2data.datasets.base import Frame, digest_line, read_frames
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
 from p2data.labels import LabelRules, Visible, label_own, label_pair, visible_in
-from p2data.stages.build.plan import build_scene, chunks_in
+from p2data.stages.build.plan import chunks_in
+from p2data.stages.build.readers import scene_of
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +105,7 @@ def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop
                                ) -> tuple[list[Fragment], dict, list[bytes]]:
     """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass):
     (fragments, what was dropped, the digest lines of the frames read)."""
-    scene = build_scene(cfg)
+    scene = scene_of(cfg)
     dropped = new_dropped()
     out: list[Fragment] = []
     lines: list[bytes] = []
@@ -171,7 +172,8 @@ class ChunkResult:
     cpu_seconds: float = 0.0
     peak_rss_mb: float = 0.0
 
-    def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig) -> None:
+    def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig,
+            units_per_m: float) -> None:
         if len(vis) < cfg.min_correspondences:
             self.pair_drops["too_few_correspondences"] += 1
             return
@@ -182,7 +184,7 @@ class ChunkResult:
             # the decoded image only where there are no source bytes to store
             frame.color if frame.color_encoded is None else None,
             # in the shard's units already: half the bytes a worker sends the writer
-            schema.depth_to_units(frame.depth_color_m, float(build_scene(cfg).depth_units_per_m)),
+            schema.depth_to_units(frame.depth_color_m, units_per_m),
             len(vis) / len(frag.points), vis.pixel.astype(np.float32),
             vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
             frame.image_name, frame.timestamp_s, frame.color_encoded))
@@ -193,7 +195,8 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
     """Read, fuse and label one chunk of frames: ``own`` pairs with the chunk's fragment,
     or ``cross`` pairs with the candidate fragments ``foreign``."""
     t_wall, t_cpu = time.perf_counter(), time.process_time()
-    scene = build_scene(cfg)
+    scene = scene_of(cfg)
+    units = float(scene.depth_units_per_m)
     out = ChunkResult()
     frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
     out.dropped["frames"] = [s.to_dict() for s in skipped]
@@ -205,11 +208,11 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
         else:
             for k, fr in enumerate(frames):
                 out.add(fr, frag, label_own(frag.seen[k], frag.points, frag.T_world_fragment,
-                                            fr, LabelRules.from_config(cfg)), cfg)
+                                            fr, LabelRules.from_config(cfg)), cfg, units)
             frag.seen = None
     else:
         for fr in frames:
-            cross_pairs(fr, foreign or [], cfg, out)
+            cross_pairs(fr, foreign or [], cfg, out, units)
     out.seconds = time.perf_counter() - t_wall
     out.cpu_seconds = time.process_time() - t_cpu
     out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -217,7 +220,7 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
 
 
 def cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
-                 out: ChunkResult) -> None:
+                out: ChunkResult, units_per_m: float) -> None:
     scored = []
     for k, frag in enumerate(foreign):
         if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
@@ -237,4 +240,4 @@ def cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
     if not scored:
         out.pair_drops["no_fragment_overlaps"] += 1
     for _, k, vis in scored[: cfg.max_pairs_per_frame]:
-        out.add(fr, foreign[k], vis, cfg)
+        out.add(fr, foreign[k], vis, cfg, units_per_m)

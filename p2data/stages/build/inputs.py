@@ -18,7 +18,8 @@ from p2data import build_manifest
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import digest_line, frame_digest, frame_id
 from p2data.errors import DatasetError
-from p2data.stages.build.plan import Unit, build_scene, unit_chunks
+from p2data.stages.build.plan import Unit, unit_chunks
+from p2data.stages.build.readers import scene_of
 
 #: Separates a cross shard's own lines from its pool's digest.
 POOL = b"candidate fragments:"
@@ -60,7 +61,7 @@ def current_lines(cfg: BuildPairsConfig, unit: Unit, skipped: set[int]) -> list[
     Args:
         skipped: frames the shard records as left out (its ``dropped`` frames).
     """
-    scene = build_scene(cfg)
+    scene = scene_of(cfg)
     lines = []
     for _, idx in unit_chunks(cfg, unit):
         for i in idx:

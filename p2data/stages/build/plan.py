@@ -1,6 +1,6 @@
-"""Planning a build: the scene reader of each process, frames found vs expected, and the
-units of work (one per shard: a sequence, or a part of ``frames_per_shard`` frames of a
-long one), each cut into chunks of ``frames_per_fragment`` frames."""
+"""Planning a build: frames found vs expected, and the units of work (one per
+shard: a sequence, or a part of ``frames_per_shard`` frames of a long one), each cut into
+chunks of ``frames_per_fragment`` frames."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 from p2data.config import BuildPairsConfig, relative_name_problem
 from p2data.datasets.base import Scene
-from p2data.datasets.registry import open_scene
 from p2data.errors import DatasetError
+from p2data.stages.build.readers import scene_of
 
 log = logging.getLogger(__name__)
 
@@ -29,21 +29,6 @@ class Unit:
     def filename(self) -> str:
         return f"{self.sequence}.h5" if self.n_parts == 1 else \
             f"{self.sequence}-part{self.part:03d}.h5"
-
-
-SCENES: dict[tuple, Scene] = {}
-
-
-def scene_key(cfg: BuildPairsConfig) -> tuple:
-    return (cfg.dataset, str(cfg.root), cfg.scene, cfg.calibration)
-
-
-def build_scene(cfg: BuildPairsConfig) -> Scene:
-    """The scene reader of this process (opened once per worker)."""
-    key = scene_key(cfg)
-    if key not in SCENES:
-        SCENES[key] = open_scene(cfg.dataset, cfg.root, cfg.scene, cfg.calibration)
-    return SCENES[key]
 
 
 def frame_counts(scene: Scene, chosen: list[tuple[str, str]]) -> list[dict]:
@@ -96,5 +81,5 @@ def chunks_in(scene: Scene, seq: str, start: int, stop: int, step: int):
 
 def unit_chunks(cfg: BuildPairsConfig, unit: Unit) -> list[tuple[int, list[int]]]:
     """(first frame, frame indices) of every chunk of a unit."""
-    return list(chunks_in(build_scene(cfg), unit.sequence, unit.start, unit.stop,
+    return list(chunks_in(scene_of(cfg), unit.sequence, unit.start, unit.stop,
                         cfg.frames_per_fragment))

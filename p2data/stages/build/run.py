@@ -30,6 +30,7 @@ from p2data.config import BuildPairsConfig
 from p2data.errors import WorkerLost
 from p2data.stages.build.chunks import label_chunk
 from p2data.stages.build.plan import Unit, unit_chunks
+from p2data.stages.build.readers import init_worker
 from p2data.stages.build.write import UnitResult, write_shard
 from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
@@ -51,7 +52,7 @@ if START not in ("forkserver", "spawn") or UNITS not in ("auto", "shards", "chun
                      f"P2DATA_BUILD_UNITS auto, shards or chunks; got {START!r}, {UNITS!r}")
 
 
-def process_pool(workers: int) -> ProcessPoolExecutor:
+def process_pool(workers: int, cfg: BuildPairsConfig | None = None) -> ProcessPoolExecutor:
     """A pool of single-threaded workers (N workers on N cores, not N x (BLAS + OpenMP)
     threads) forked from a forkserver with the build's modules and kernels loaded. Not
     plain fork: this process may hold open3d's and OpenMP's threads, which do not survive
@@ -59,7 +60,11 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     ctx = get_context(START)
     if START == "forkserver":
         ctx.set_forkserver_preload([PRELOAD])
-    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=pin_threads)
+    if cfg is None:
+        return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=pin_threads)
+    # Each worker opens the build's scene reader once, as it starts.
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker,
+                               initargs=(cfg,))
 
 
 def by_chunks(n_shards: int, workers: int) -> bool:
@@ -76,7 +81,7 @@ def worker_pool(cfg: BuildPairsConfig) -> Iterator[Executor | None]:
     if cfg.executor != "local" or cfg.workers == 1:
         yield None
         return
-    pool = process_pool(cfg.workers)
+    pool = process_pool(cfg.workers, cfg)
     try:
         yield pool
     except BrokenProcessPool as e:
