@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
+from p2data import atomic
 from p2data.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -164,10 +164,7 @@ def write(out_dir: str | Path, scene: str, split: str, entry: dict, header: dict
             by_split[other] = {**by_split[other], "shards": kept}
     by_split[split] = entry
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, **header, "scenes": scenes}
-    tmp = path.with_name(f".{MANIFEST}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-    return path
+    return atomic.write_json(path, doc)
 
 
 def _carry_over(path: Path, old: dict, entry: dict, written: set[str]) -> dict:

@@ -32,13 +32,13 @@ keypoints are kept when there are more than ``--keypoints``.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from p2data import atomic
 from p2data.errors import InputError
 
 FORMAT = "p2data.features"
@@ -99,7 +99,8 @@ class FeaturesWriter:
     def __init__(self, path: str | Path, method: str) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.tmp")
+        # A name of this writer's own: two runs exporting to one file never share it.
+        self._tmp = atomic.temporary_path(self.path)
         self._f = h5py.File(self._tmp, "w")
         self._f.attrs["format"] = FORMAT
         self._f.attrs["format_version"] = FORMAT_VERSION
@@ -143,7 +144,7 @@ class FeaturesWriter:
     def close(self) -> Path:
         if self._f.id.valid:
             self._f.close()
-            os.replace(self._tmp, self.path)
+            atomic.commit(self._tmp, self.path)
         return self.path
 
 

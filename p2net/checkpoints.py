@@ -3,11 +3,11 @@ share about a network (no training loop, no metrics here)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
+from p2data import atomic
 from p2data.errors import InputError
 from p2net.model.p2net import ModelConfig, P2Net
 
@@ -37,9 +37,8 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """torch.save to a temporary name, then rename: a checkpoint is whole or absent."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic.atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 def load_checkpoint(path: Path, map_location="cpu") -> dict:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages import build_pairs as bp
@@ -26,36 +26,52 @@ def _cfg(root: Path, out: Path, **kw) -> BuildPairsConfig:
                                         split="all", frames_per_shard=5, **kw)
 
 
+HOLD = ("import sys, time\n"
+        "from pathlib import Path\n"
+        "from p2data.stages.locks import output_lock\n"
+        "with output_lock(Path(sys.argv[1])):\n"
+        "    print('held', flush=True)\n"
+        "    time.sleep(600)\n")
+
+
+def _hold(folder: Path) -> subprocess.Popen:
+    """Another process holding ``folder``'s build lock until it is killed."""
+    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(folder)], stdout=subprocess.PIPE,
+                            text=True, cwd=Path(__file__).parents[1])
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
 def test_a_second_build_into_the_same_scene_says_who_holds_it(synth_root, tmp_path):
     out = tmp_path / "out"
     (out / "synth").mkdir(parents=True)
-    # A live holder: this test's parent process, so the lock is not stale.
-    holder = {"pid": os.getppid(), "host": socket.gethostname(), "since": "2026-12-13T10:00:00Z"}
-    (out / "synth/.build.lock").write_text(json.dumps(holder))
-    with pytest.raises(OutputLocked, match=rf"pid {os.getppid()} on {socket.gethostname()}"):
-        bp.build_pairs(_cfg(synth_root, out))
-    r = CliRunner().invoke(main, ["build-pairs", "--root", str(synth_root), "--scene", "synth",
-                                  "--out", str(out), "-q"])
-    assert r.exit_code == 2 and "another build is writing here" in r.output
-    # The holder is gone (a pid that does not run): the lock is stale and taken over.
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()
-    holder["pid"] = int(dead)
-    (out / "synth/.build.lock").write_text(json.dumps(holder))
+    holder = _hold(out / "synth")
+    try:
+        with pytest.raises(OutputLocked, match=rf"pid {holder.pid} on {socket.gethostname()}"):
+            bp.build_pairs(_cfg(synth_root, out))
+        r = CliRunner().invoke(main, ["build-pairs", "--root", str(synth_root), "--scene",
+                                      "synth", "--out", str(out), "-q"])
+        assert r.exit_code == 2 and "another build is writing here" in r.output
+    finally:
+        holder.kill()  # SIGKILL: the kernel releases its lock, no stale file to guess about
+        holder.wait()
     paths = bp.build_pairs(_cfg(synth_root, out))
     assert len(paths) == 5 and not (out / "synth/.build.lock").exists()
 
 
-def test_lock_of_another_host_is_not_guessed_stale(tmp_path):
+def test_a_lock_file_without_a_holder_is_no_lock(tmp_path):
+    # What a lock file says is only who held it; the kernel's lock is what counts.
     (tmp_path / ".build.lock").write_text(json.dumps({"pid": 1, "host": "elsewhere",
                                                       "since": "x"}))
-    with pytest.raises(OutputLocked, match="on elsewhere.*delete the lock file"):
-        with output_lock(tmp_path):
-            pass
-    (tmp_path / "free").mkdir()
-    with output_lock(tmp_path / "free"):
-        assert (tmp_path / "free/.build.lock").exists()
-    assert not (tmp_path / "free/.build.lock").exists()
+    with output_lock(tmp_path):
+        holder = json.loads((tmp_path / ".build.lock").read_text())
+        assert holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()
+        with pytest.raises(OutputLocked, match=rf"pid {os.getpid()}"):
+            with output_lock(tmp_path):  # not re-entrant either: one build per folder
+                pass
+    assert not (tmp_path / ".build.lock").exists()
+    with output_lock(tmp_path, wait_s=0.5):
+        pass
 
 
 def test_disk_full_mid_build_keeps_complete_shards_and_resumes(synth_root, tmp_path,
@@ -105,7 +121,7 @@ def test_a_real_write_failure_exits_with_the_error_not_a_crash(synth_root, tmp_p
     script = ("import resource, signal, sys\n"
               "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
               "resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))\n"
-              "from cli.main import main\n"
+              "from p2data_cli.main import main\n"
               "main()\n")
     out = tmp_path / "out"
     args = ["build-pairs", "--root", str(synth_root), "--scene", "synth", "--split", "all",
@@ -116,7 +132,7 @@ def test_a_real_write_failure_exits_with_the_error_not_a_crash(synth_root, tmp_p
     assert "the shard could not be written" in r.stderr and "re-run resumes" in r.stderr
     assert not [p for p in (out / "synth").iterdir() if p.name.startswith(".")]
     # Without the limit the same command builds the shards.
-    r = subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", *args], capture_output=True,
                        text=True, timeout=600, cwd=Path(__file__).parents[1])
     assert r.returncode == 0, r.stderr[-2000:]
     assert all(schema.validate(p) == [] for p in (out / "synth").glob("*.h5"))

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main as p2data_cli
+from p2data_cli.main import main as p2data_cli
 from p2data import schema
 from p2data.config import BuildPairsConfig, ExportConfig, SynthConfig
 from p2data.export import base
@@ -364,7 +364,7 @@ def test_rerun_is_complete_and_interrupted_run_resumes(shards, tmp_path, monkeyp
     monkeypatch.setattr(ExportDir, "_atomic", staticmethod(real))
     assert (cfg.out_dir / base.IN_PROGRESS).exists()
     assert not (cfg.out_dir / base.EXPORT_JSON).exists()
-    assert not list(cfg.out_dir.rglob("*.p2data-partial"))
+    assert not list(cfg.out_dir.rglob(".*.tmp"))
     doc = json.loads(export(cfg).read_text())
     # 19 files were in place (the in-progress record among them): kept, not rewritten.
     assert doc["mode"] == "resume" and doc["files"]["kept_from_interrupted_run"] >= 15
@@ -414,7 +414,8 @@ def test_pickles_load_without_numpy_2_modules():
 
 def test_cli_export(shards, tmp_path):
     res = CliRunner().invoke(p2data_cli, ["export", "--to", "2d3dmatr", "--shards",
-                                          *map(str, shards), "--out", str(tmp_path / "c")])
+                                          ",".join(map(str, shards)), "--out",
+                                          str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
     assert "2d3dmatr export in" in res.output and "left out: nothing" in res.output
     res = CliRunner().invoke(p2data_cli, ["export", "--to", "p2net", "--shards",

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
@@ -117,13 +117,13 @@ def test_other_format_version_is_refused(built, tmp_path):
 
 def test_render_draws_labels_and_fragment(built, tmp_path):
     out = tmp_path / "pair.png"
-    r = run(built / "synth/seq-01.h5", "--render", 2, "--out", out)
+    r = run(built / "synth/seq-01.h5", "--render", 2, "--png", out)
     assert r.exit_code == 0, r.output
     img = cv2.imread(str(out))
     assert img.shape == (480, 640 * 2 + 8, 3)
     right = img[40:, 648:]
     assert (np.abs(right.astype(int) - 40).sum(axis=2) > 0).mean() > 0.3  # points drawn
-    r = run(built / "synth/seq-01.h5", "--render", 99, "--out", out)
+    r = run(built / "synth/seq-01.h5", "--render", 99, "--png", out)
     assert r.exit_code == 2 and "out of range" in r.output
 
 

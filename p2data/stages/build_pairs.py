@@ -21,6 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from p2data import atomic
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
@@ -28,7 +29,8 @@ from p2data.errors import DatasetError
 from p2data.geometry import kernels
 from p2data.stages.build import inputs
 from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
-from p2data.stages.build.plan import SCENES, Unit, build_scene, frame_counts, plan_units, scene_key
+from p2data.stages.build.plan import Unit, frame_counts, plan_units
+from p2data.stages.build.readers import open_for_build
 from p2data.stages.build.report import write_manifest
 from p2data.stages.build.run import (
     build_by_chunks,
@@ -62,10 +64,9 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
         DatasetError: bad input with ``on_error="fail"``, or no data where ``root`` points.
     """
     t0 = time.time()
-    # A build reads the scene afresh (split files, frames): a reader this process cached
-    # for an earlier build may be stale.
-    SCENES.pop(scene_key(cfg), None)
-    scene = build_scene(cfg)
+    # A build reads the scene afresh (split files, frames): a reader of an earlier build
+    # may be stale.
+    scene = open_for_build(cfg)
     if cfg.split is None:
         cfg = replace(cfg, split=default_split(scene))
     log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
@@ -124,7 +125,7 @@ def _kept_shards(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path
 
 def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units: list[Unit],
                   out_scene: Path, t0: float) -> list[Path]:
-    for stale in out_scene.glob(".*.tmp"):
+    for stale in out_scene.glob(f".*{atomic.SUFFIX}"):
         stale.unlink()  # left by a killed run
     results, lines = _kept_shards(cfg, units, out_scene)
     if len(results) < len(units):

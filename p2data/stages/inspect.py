@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from p2data import build_manifest, schema
+from p2data import atomic, build_manifest, schema
 from p2data.errors import InputError, WriteError
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
@@ -22,13 +21,10 @@ def _stats(x: np.ndarray) -> dict:
 
 def summarize(path: Path) -> dict:
     """Counts, attributes and per-pair statistics of a shard."""
-    r = schema.ShardReader(path)
-    try:
+    with schema.ShardReader(path) as r:
         a, n = r.attrs, r.sizes()
         t = r.pair_table()
         counts, overlap, residual = t["correspondences"], t["overlap"], r.depth_residuals()
-    finally:
-        r.close()
     cfg = a.get("config", {})
     keys = ("preset", "fragments", "frames_per_fragment", "voxel_size_m", "pairs",
             "across_sequences", "calibration", "depth_tolerance_m", "border_px",
@@ -105,10 +101,10 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
     the image's outline, so the fragment's reach and alignment can be judged at a glance."""
     if color_by not in ("depth", "residual"):
         raise InputError(f"color_by must be depth or residual, got {color_by!r}")
-    r = schema.ShardReader(path)
-    if not 0 <= pair < len(r):
-        raise InputError(f"{path}: pair {pair} out of range (shard has {len(r)} pairs)")
-    p = r[pair]
+    with schema.ShardReader(path) as r:
+        if not 0 <= pair < len(r):
+            raise InputError(f"{path}: pair {pair} out of range (shard has {len(r)} pairs)")
+        p = r[pair]
     h, w = p.image.shape[:2]
     left = (p.image.astype(np.float32) * 0.5).astype(np.uint8)
     pts_cam = transform_points(invert_rigid(p.T_world_camera) @ p.T_world_fragment,
@@ -142,9 +138,8 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
                 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), bgr):
-        raise WriteError(f"{out}: could not write the PNG (disk full or read-only?)")
-    os.replace(tmp, out)
-    r.close()
+    ok, png = cv2.imencode(".png", bgr)
+    if not ok:
+        raise WriteError(f"{out}: OpenCV could not encode the PNG")
+    atomic.write_bytes(out, png.tobytes())
     return out

@@ -1,12 +1,14 @@
-"""A lock file per output folder, so two builds never write into one scene folder at once.
+"""A lock per output folder, so two builds never write into one scene folder at once.
 
-The lock holds who took it (pid, host, time). A lock whose process is gone (same host, pid
-not running) is stale and taken over with a warning; a lock of another host is never
-guessed to be stale: the error says whose it is and how to remove it.
+The lock is the kernel's (``fcntl.flock`` on ``folder/name``): it is released when its
+holder ends, however it ends, so there are no stale locks to guess about. The file also
+says who holds it (pid, host, time), for the error a second build gets; it is removed
+when the holder is done.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -23,31 +25,29 @@ class OutputLocked(RuntimeError):
     """Another build holds the output folder."""
 
 
-def _holder(path: Path) -> dict | None:
+def _holder(fd: int) -> dict | None:
     try:
-        return json.loads(path.read_text())
+        os.lseek(fd, 0, os.SEEK_SET)
+        return json.loads(os.read(fd, 4096).decode())
     except (OSError, ValueError):
         return None
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _stale(path: Path, holder: dict | None) -> bool:
-    if holder is None:
-        # Being written this instant, or left half-written by a crash: stale once old.
+def _open_locked(path: Path) -> int | None:
+    """A descriptor of ``path`` holding its lock, or None when another holds it."""
+    while True:
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
         try:
-            return time.time() - path.stat().st_mtime > 30
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        try:  # the file may have been removed (and recreated) by a holder just done
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                return fd
         except FileNotFoundError:
-            return True
-    return holder.get("host") == socket.gethostname() and not _alive(int(holder.get("pid", -1)))
+            pass
+        os.close(fd)
 
 
 @contextmanager
@@ -59,33 +59,28 @@ def output_lock(folder: Path, name: str = ".build.lock", wait_s: float = 0.0) ->
             once).
 
     Raises:
-        OutputLocked: another live build holds the lock (the message says which).
+        OutputLocked: another build holds the lock (the message says which).
     """
     path = Path(folder) / name
-    me = {"pid": os.getpid(), "host": socket.gethostname(),
-          "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _holder(path)
-            if _stale(path, holder):
-                log.warning("%s: taking over a stale lock (%s)", path, holder)
-                path.unlink(missing_ok=True)
-                continue
-            if time.monotonic() < deadline:
-                time.sleep(0.2)
-                continue
+    while (fd := _open_locked(path)) is None:
+        if time.monotonic() >= deadline:
+            probe = os.open(path, os.O_RDONLY) if path.exists() else None
+            holder = _holder(probe) if probe is not None else None
+            if probe is not None:
+                os.close(probe)
             who = (f"pid {holder.get('pid')} on {holder.get('host')} since {holder.get('since')}"
                    if holder else "a build that is starting")
             raise OutputLocked(
                 f"{folder}: another build is writing here ({who}, lock {path}); wait for it "
-                "to finish, or delete the lock file if that build no longer runs") from None
-        with os.fdopen(fd, "w") as fh:
-            json.dump(me, fh)
-        break
+                "to finish (the lock goes with its process, however that ends)")
+        time.sleep(0.2)
+    me = {"pid": os.getpid(), "host": socket.gethostname(),
+          "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    os.ftruncate(fd, 0)
+    os.write(fd, json.dumps(me).encode())
     try:
         yield path
     finally:
-        path.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)  # while holding it: a waiter then locks a new file
+        os.close(fd)

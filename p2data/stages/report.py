@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 import p2data
-from p2data import build_manifest, schema
+from p2data import atomic, build_manifest, schema
 from p2data.errors import InputError
 from p2data.progress import progress
 from p2data.stages.inspect import render_pair
@@ -87,8 +86,7 @@ def collect(build: Path) -> tuple[Path, dict, list[SceneStats]]:
 
 
 def _count_shard(path: Path, st: SceneStats, by_seq: dict[str, dict]) -> None:
-    r = schema.ShardReader(path)
-    try:
+    with schema.ShardReader(path) as r:
         a, n, t = r.attrs, r.sizes(), r.pair_table()
         st.attrs = st.attrs or a
         row = by_seq.setdefault(a["sequence"], {
@@ -123,8 +121,6 @@ def _count_shard(path: Path, st: SceneStats, by_seq: dict[str, dict]) -> None:
             has_depth[vr // CELL_PX, vc // CELL_PX] = True
             st.labelled += lab
             st.missing += has_depth & ~lab
-    finally:
-        r.close()
 
 
 def _pct(x: np.ndarray) -> str:
@@ -197,7 +193,7 @@ def source_terms(dataset: str) -> dict:
     """The licence block of the source's data manifest ({} for sources without one)."""
     base = dataset.removesuffix("-layout")
     try:
-        text = resources.files("data_manifests").joinpath(f"{base}.json").read_text("utf-8")
+        text = resources.files("p2data_manifests").joinpath(f"{base}.json").read_text("utf-8")
     except (FileNotFoundError, OSError):
         return {}
     return json.loads(text).get("licence", {})
@@ -257,10 +253,7 @@ def write_card(build: str | Path, report_dir: str | Path | None = None) -> Path:
     for st in scenes:
         lines += _scene_section(st, out)
     text = "\n".join(lines) + "\n"
-    card = out / "README.md"
-    tmp = out / ".README.md.tmp"
-    tmp.write_text(text)
-    os.replace(tmp, card)
+    card = atomic.write_text(out / "README.md", text)
     log.info("%s: dataset card of %d scenes", card, len(scenes))
     return card
 
@@ -333,9 +326,8 @@ def _rendered(st: SceneStats, out: Path) -> list[str]:
     chosen = []
     counts = []
     for p in st.shards:
-        r = schema.ShardReader(p)
-        counts.append(len(r))
-        r.close()
+        with schema.ShardReader(p) as r:
+            counts.append(len(r))
     total = sum(counts)
     if not total:
         return []

@@ -74,7 +74,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
     } for r in results]
     entry = {
         "config": cfg.data_dict(),
-        "run": {**{k: cfg.to_dict()[k] for k in cfg.RUN_ONLY},
+        "run": {**cfg.run_dict(),
                 "root_resolved": str(Path(cfg.root).resolve())},
         "dataset": scene.dataset, "source": scene.describe(), "input_digest": digest.hexdigest(),
         "frame_counts": counts,

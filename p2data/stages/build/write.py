@@ -5,10 +5,8 @@ keeps."""
 from __future__ import annotations
 
 import logging
-import os
 import resource
 import time
-import uuid
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -17,12 +15,13 @@ from pathlib import Path
 import numpy as np
 
 import p2data
-from p2data import schema
+from p2data import atomic, schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import WriteError
 from p2data.stages.build.chunks import ChunkResult, Fragment, label_chunk, new_dropped
 from p2data.stages.build.inputs import shard_digest
-from p2data.stages.build.plan import Unit, build_scene, unit_chunks
+from p2data.stages.build.plan import Unit, unit_chunks
+from p2data.stages.build.readers import scene_of
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +56,9 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
 def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                 chunks: Iterable[ChunkResult], pool: str | None = None) -> UnitResult:
     """Write a unit's shard from its chunks' results (in chunk order), atomically."""
-    scene = build_scene(cfg)
+    scene = scene_of(cfg)
     final = out_scene / unit.filename
-    tmp = out_scene / f".{unit.filename}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
+    tmp = atomic.temporary_path(final)
     dropped = new_dropped()
     lines: list[bytes] = []
     pair_drops: Counter = Counter()
@@ -104,7 +103,7 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
         writer.set_attr("input_digest", input_digest)
         n = (writer.n_fragments, writer.n_pairs, writer.n_corr)
         writer.close()
-        os.replace(tmp, final)
+        atomic.commit(tmp, final)
     except OSError as e:
         # h5py's errors (disk full, quota, read-only) do not say which file: name it.
         _discard(writer, tmp)
@@ -143,14 +142,11 @@ def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,
     problems = schema.validate(path, full=False)
     if problems:
         return None, f"incomplete or invalid ({problems[0]})"
-    r = schema.ShardReader(path)
-    try:
+    with schema.ShardReader(path) as r:
         a, n = r.attrs, r.sizes()
-    finally:
-        r.close()
-    if a.get("config") != cfg.data_dict():
-        changed = sorted(k for k in set(cfg.data_dict()) | set(a.get("config") or {})
-                         if (a.get("config") or {}).get(k) != cfg.data_dict().get(k))
+    stored, want = a.get("config") or {}, cfg.content_dict()
+    changed = sorted(k for k in want if stored.get(k) != want[k])
+    if changed:
         return None, f"made with another config ({', '.join(changed)})"
     if list(a.get("frame_range", [])) != [unit.start, unit.stop]:
         return None, "made for other frames"
