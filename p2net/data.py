@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from p2data import schema
+from p2data.config import content_field
 from p2data.errors import InputError
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
@@ -52,15 +53,15 @@ class DataConfig:
         seed: base seed; item randomness is seeded from (seed, epoch, index).
     """
 
-    num_correspondences: int = 128
-    spacing: float = 1.0
-    crop_px: int | None = None
-    crop_points: bool = False
-    resize: float = 1.0
-    jitter_sigma_m: float = 0.005
-    point_features: str = "ones"
-    photometric: float = 0.0
-    seed: int = 0
+    num_correspondences: int = content_field(128)
+    spacing: float = content_field(1.0)
+    crop_px: int | None = content_field(None)
+    crop_points: bool = content_field(False)
+    resize: float = content_field(1.0)
+    jitter_sigma_m: float = content_field(0.005)
+    point_features: str = content_field("ones")
+    photometric: float = content_field(0.0)
+    seed: int = content_field(0)
 
     def __post_init__(self) -> None:
         if self.point_features not in POINT_FEATURES:
@@ -100,15 +101,13 @@ class ShardPairDataset(Dataset):
         #: the source of every shard (:func:`shard_source`)
         self.sources: list[str] = []
         for p in self.paths:
-            r = schema.ShardReader(p)
-            try:  # closed again before any DataLoader forks
+            with schema.ShardReader(p) as r:  # closed again before any DataLoader forks
                 counts.append(len(r))
                 check_voxel_size(p, r.attrs, self.pyramid.first_voxel_m)
                 self.sources.append(shard_source(r.attrs))
-            finally:
-                r.close()
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        self._readers: dict[int, schema.ShardReader] = {}
+        #: one lazily opened reader per shard (each DataLoader worker its own)
+        self.readers = schema.ReaderCache(self.paths)
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -128,16 +127,6 @@ class ShardPairDataset(Dataset):
         s = int(np.searchsorted(self.offsets, index, side="right") - 1)
         return s, int(index - self.offsets[s])
 
-    def reader(self, s: int) -> schema.ShardReader:
-        if s not in self._readers:
-            self._readers[s] = schema.ShardReader(self.paths[s])
-        return self._readers[s]
-
-    def __getstate__(self) -> dict:
-        d = dict(self.__dict__)
-        d["_readers"] = {}  # each worker opens its own handles
-        return d
-
     def __getitem__(self, index: int) -> dict:
         """One item.
 
@@ -152,7 +141,7 @@ class ShardPairDataset(Dataset):
             index: int.
         """
         s, j = self.locate(index)
-        r = self.reader(s)
+        r = self.readers[s]
         pair = r[j]
         attrs = r.attrs
         cfg = self.cfg

@@ -41,6 +41,7 @@ import torch
 
 from p2data import features as ff
 from p2data import schema
+from p2data.config import content_field, run_field
 from p2data.errors import InputError
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.progress import progress
@@ -83,20 +84,20 @@ class LocalizeConfig:
         compare_untrained, device, resize, precision, seed, out: as in EvalConfig.
     """
 
-    queries: tuple[str, ...]
-    map_shards: tuple[str, ...]
-    checkpoint: Path | None = None
-    features: Path | None = None
-    map_fragments: int = 3
-    retrieval: str | None = None
-    retrieval_top_k: int = 10
-    keypoints: int = 10000
-    compare_untrained: bool = False
-    device: str = "auto"
-    resize: float | None = None
-    precision: str = "fp32"
-    out: Path | None = None
-    thresholds: Thresholds = field(default_factory=Thresholds)
+    queries: tuple[str, ...] = content_field()
+    map_shards: tuple[str, ...] = content_field()
+    checkpoint: Path | None = content_field(None)
+    features: Path | None = content_field(None)
+    map_fragments: int = content_field(3)
+    retrieval: str | None = content_field(None)
+    retrieval_top_k: int = content_field(10)
+    keypoints: int = content_field(10000)
+    compare_untrained: bool = content_field(False)
+    device: str = run_field("auto")
+    resize: float | None = content_field(None)
+    precision: str = content_field("fp32")
+    out: Path | None = run_field(None)
+    thresholds: Thresholds = content_field(default_factory=Thresholds)
 
     def __post_init__(self) -> None:
         if not self.map_shards:
@@ -132,20 +133,19 @@ def read_map(shards, first_voxel_m: float | None = None) -> list[MapFragment]:
     of another voxel size are refused."""
     out: dict[str, MapFragment] = {}
     for p in resolve_shards(shards):
-        r = schema.ShardReader(p)
-        try:
+        with schema.ShardReader(p) as r:
             if first_voxel_m is not None:
                 check_voxel_size(p, r.attrs, first_voxel_m,
                                  "the checkpoint's first voxel (first_voxel_m)")
-            for f in range(r.num_fragments()):
-                ref = r.fragment_ref(f)
+            ft = r.fragment_table()
+            for f in range(r.sizes()["fragments"]):
+                first, last = (int(x) for x in ft["source_frames"][f])
+                ref = (str(r.attrs["scene"]), ft["sequence"][f], first, last)
                 key = ff.fragment_key(*ref)
                 if key not in out:
                     pts, colors = r.fragment_points(f)
                     out[key] = MapFragment(key, ref, pts.astype(np.float64), colors,
-                                           r.fragment_pose(f), str(p))
-        finally:
-            r.close()
+                                           ft["T_world_fragment"][f], str(p))
     return list(out.values())
 
 

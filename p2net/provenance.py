@@ -41,12 +41,9 @@ def shard_record(path: str | Path, content_hash: bool = True) -> dict:
     """What a shard holds, for a checkpoint's record: path, content hash, dataset, scene,
     sequence, split, and ``frames``: [first, last + 1) runs of the frames of its images and
     of its fragments, per sequence (cross pairs may use other sequences' fragments)."""
-    r = schema.ShardReader(path)
-    try:
+    with schema.ShardReader(path) as r:
         a = r.attrs
         t, f = r.pair_table(), r.fragment_table()
-    finally:
-        r.close()
     seq = str(a["sequence"])
     by_seq: dict[str, list[np.ndarray]] = defaultdict(list)
     by_seq[seq].append(t["frame"])
@@ -114,11 +111,8 @@ class TrainingFrames:
         those whose image or fragment shows a training frame."""
         seen = total = 0
         for p in paths:
-            r = schema.ShardReader(p)
-            try:
+            with schema.ShardReader(p) as r:
                 a, t, f = r.attrs, r.pair_table(), r.fragment_table()
-            finally:
-                r.close()
             key = (str(a.get("dataset")), str(a["scene"]))
             for frame, frag in zip(t["frame"], t["fragment"], strict=True):
                 if n is not None and total == n:

@@ -30,12 +30,9 @@ def image_names(shards: list[Path]) -> dict[tuple[str, str], tuple[str, str, int
     """(scene, image name) -> (image key, sequence, frame) of every image of the shards."""
     out = {}
     for p in shards:
-        r = schema.ShardReader(p)
-        try:
+        with schema.ShardReader(p) as r:
             scene, seq = str(r.attrs["scene"]), str(r.attrs["sequence"])
             t = r.pair_table()
-        finally:
-            r.close()
         for name, frame in zip(t["image_name"], t["frame"], strict=True):
             out[(scene, name)] = (ff.image_key(scene, seq, int(frame)), seq, int(frame))
     return out

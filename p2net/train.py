@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 import p2data
-from p2data import schema
+from p2data import atomic, schema
 from p2data.errors import InputError
 from p2net import provenance
 from p2net.checkpoints import build_model, load_checkpoint, pick_device, save_checkpoint, to_device
@@ -194,7 +194,7 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
         if cfg.tensorboard and dist.main else None
     record = {**cfg.to_dict(), "world_size": dist.world, "trained_on": trained_on}
     if dist.main:
-        (out / "config.json").write_text(json.dumps(record, indent=1))
+        atomic.write_json(out / "config.json", record)
     log.info("train config: %s", json.dumps(record, sort_keys=True))
 
     last_saved = [time.monotonic(), state["step"]]
@@ -395,9 +395,7 @@ def _truncate_metrics(path: Path, rows: int) -> None:
                          "the metrics were edited or lost: train again with --overwrite")
     if len(lines) > rows:
         log.info("%s: dropping %d rows written after the checkpoint", path, len(lines) - rows)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text("".join(line + "\n" for line in lines[:rows]))
-        os.replace(tmp, path)
+        atomic.write_text(path, "".join(line + "\n" for line in lines[:rows]))
 
 
 def _log_progress(step: int, total: int, t_start: tuple[float, int], row: dict,

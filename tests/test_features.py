@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
 
-from cli.p2net import eval_main
+from p2data_cli.p2net import eval_main
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
@@ -56,7 +56,7 @@ def oracle_pairs(shard: Path, out: Path, n: int = 400, seed: int = 0) -> Path:
     with ff.FeaturesWriter(out, "oracle") as w:
         for i in range(len(data)):
             it = data[i]
-            pixel, point = reader.correspondences(it["pair"])
+            pixel, point, _ = reader.labels(it["pair"])
             pick = rng.choice(len(pixel), min(n, len(pixel)), replace=False)
             uv = pixel[pick].astype(np.float64)
             X = backproject_pixels(uv, it["depth"], it["K"], invert_rigid(it["T_camera_fragment"]))

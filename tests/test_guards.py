@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
-from cli.p2net import eval_main, train_main
+from p2data_cli.main import main
+from p2data_cli.p2net import eval_main, train_main
 from p2data import build_manifest
 from p2data.config import BuildPairsConfig
 from p2data.datasets.registry import open_scene
@@ -123,7 +123,7 @@ def test_evaluation_counts_pairs_seen_in_training(run, stairs, tmp_path, caplog)
     caplog.set_level(logging.WARNING, logger="p2net.evaluate")
     r = CliRunner().invoke(eval_main, ["--shards", str(stairs / "stairs/seq-02.h5"),
                                        "--checkpoint", str(run / "last.pt"), "--keypoints",
-                                       "200", "--out", str(out), "-q"])
+                                       "200", "--results", str(out), "-q"])
     assert r.exit_code == 0, r.output
     assert json.loads(out.read_text())["training_overlap"] == {"pairs": 3, "of": 3}
     assert "WARNING: 3 of 3 evaluated pairs show frames the network trained on" in r.output

@@ -74,7 +74,7 @@ def test_crop_keeps_inside_labels_and_view_points(synth_pairs):
         assert reprojection_error(it) < 1e-3 and reprojection_error(ic) < 1e-3
         # By default KPConv sees the whole fragment, as in evaluation; crop_points cuts it
         # to the crop's view frustum.
-        frag = whole.reader(0)[i].points
+        frag = whole.readers[0][i].points
         assert len(it["points"]) == len(frag) and len(ic["points"]) < len(frag) / 2
 
 

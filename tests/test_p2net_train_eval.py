@@ -13,7 +13,7 @@ import torch
 from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
-from cli.p2net import eval_main, train_main
+from p2data_cli.p2net import eval_main, train_main
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.geometry.camera import intrinsics_matrix
 from p2data.stages.build_pairs import build_pairs
@@ -194,7 +194,7 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     out = tmp_path / "eval.json"
     r = CliRunner().invoke(eval_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-02.h5"), "--checkpoint",
-        str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "1", "--out", str(out),
+        str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "1", "--results", str(out),
         "--compare-untrained"])
     assert r.exit_code == 0, r.output
     assert "FMR" in r.output and "untrained (random keypoints)" in r.output
@@ -212,35 +212,38 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     assert r.exit_code == 2 and "no shards there" in r.output
 
 
-def test_shards_take_several_paths_after_one_flag(synth_pairs, tmp_path):
-    """``--shards out/pairs/synth/*.h5`` as a shell expands it: several values, one flag."""
-    from cli.common import MultiValueOption
+def test_one_grammar_for_lists(synth_pairs, tmp_path):
+    """A list option takes the flag repeated and comma-separated values alike; paths may
+    be folders or (quoted) globs: one grammar for every command."""
+    from p2data_cli.common import list_option
 
     seen = {}
 
     @click.command()
-    @click.option("--shards", cls=MultiValueOption, required=True)
-    @click.option("--val-shards", cls=MultiValueOption)
+    @list_option("--shards", required=True)
+    @list_option("--val-shards")
     @click.option("--steps", type=int)
     def cmd(**kw):
         seen.update(kw)
 
-    r = CliRunner().invoke(cmd, ["--shards", "a.h5", "b.h5", "c.h5", "--steps", "3",
-                                 "--val-shards", "d.h5", "e.h5", "--shards", "f.h5"])
+    r = CliRunner().invoke(cmd, ["--shards", "a.h5,b.h5", "--steps", "3", "--val-shards",
+                                 "d.h5", "--shards", "c.h5", "--val-shards", "e.h5"])
     assert r.exit_code == 0, r.output
-    assert seen == {"shards": ("a.h5", "b.h5", "c.h5", "f.h5"), "val_shards": ("d.h5", "e.h5"),
+    assert seen == {"shards": ("a.h5", "b.h5", "c.h5"), "val_shards": ("d.h5", "e.h5"),
                     "steps": 3}
+    r = CliRunner().invoke(cmd, ["--shards", "a.h5", "b.h5"])  # no values after the one
+    assert r.exit_code == 2 and "unexpected extra argument" in r.output
     a, b = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
     r = CliRunner().invoke(train_main, [
-        "--shards", str(a), str(b), "--out", str(tmp_path / "run"), "--steps", "1",
+        "--shards", f"{a},{b}", "--out", str(tmp_path / "run"), "--steps", "1",
         "--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8", "-q",
         "--allow-test-shards"])  # b is the fixture's test sequence
     assert r.exit_code == 0, r.output
     cfg = json.loads((tmp_path / "run/config.json").read_text())
     assert cfg["shards"] == [str(a), str(b)] and cfg["allow_test_shards"] is True
     r = CliRunner().invoke(eval_main, [
-        "--shards", str(a), str(b), "--checkpoint", str(tmp_path / "run/last.pt"),
-        "--keypoints", "100", "--max-pairs", "1", "--json"])
+        "--shards", str(synth_pairs / "synth" / "seq-0[12].h5"), "--checkpoint",
+        str(tmp_path / "run/last.pt"), "--keypoints", "100", "--max-pairs", "1", "--json"])
     assert r.exit_code == 0, r.output
 
 
