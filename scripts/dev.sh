@@ -44,7 +44,7 @@ bootstrap() {
   fi
   local stamp="$VENV/.p2data-installed" want
   want=$(sha256sum pyproject.toml | cut -c1-16)
-  if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! "$PY" -c "import p2data, cli, pytest" 2>/dev/null; then
+  if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! "$PY" -c "import p2data, p2data_cli, p2data_manifests, torch, pytest" 2>/dev/null; then
     say "installing p2data (editable) with its test extra"
     "$PY" -m pip install -q -e ".[test]"
     echo "$want" >"$stamp"
@@ -58,26 +58,26 @@ demo() {
   # Five trajectories through one room: seq-01..04 train (TrainSplit), seq-05 is held out.
   # More trajectories, not more steps, are what lifted held-out matching (docs/benchmarks.md,
   # "The demo's comparison on validation sequences").
-  "$bin/p2data" synth --out "$out/7scenes" --scene synth --sequences 5 --frames 60 --seed 0 \
-    --clutter 150 --overwrite
+  "$bin/p2data" synth --out "$out/7scenes" --scene synth --num-sequences 5 \
+    --frames-per-sequence 60 --seed 0 --num-clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
   # The cpu preset: 2.5 cm fragments, what `p2net-train --preset cpu` trains on as it is
   # (the p2net preset's 1.5 cm would triple the point branch's work).
   "$bin/p2data" build-pairs --root "$out/7scenes" --scene synth --split all \
     --out "$out/pairs" --workers 2 --preset cpu
   "$bin/p2data" inspect "$out/pairs/synth/seq-01.h5" --verify --render 0 \
-    --out "$out/seq-01-pair0.png"
+    --png "$out/seq-01-pair0.png"
   # A short run of the cpu recipe on the train sequences (seq-01..04), at quarter-resolution
   # images and the shards' 2.5 cm pyramid: a step takes a third of the time and each pixel
   # and point sees more of the room, so the network learns within the demo's minutes
   # (docs/benchmarks.md, "The demo") ...
-  "$bin/p2net-train" --preset cpu --shards "$out"/pairs/synth/seq-0[1-4].h5 --out "$out/run" \
+  "$bin/p2net-train" --preset cpu --shards "$out/pairs/synth/seq-0[1-4].h5" --out "$out/run" \
     --steps "${P2_DEMO_STEPS:-300}" --overwrite
   # ... evaluated on the held-out test sequence (seq-05, all 60 pairs: 10 pairs left the
   # comparison to noise), beside the untrained network.
   "$bin/p2net-eval" --shards "$out/pairs/synth/seq-05.h5" --checkpoint "$out/run/last.pt" \
     --keypoints 1000 ${P2_DEMO_EVAL_PAIRS:+--max-pairs "$P2_DEMO_EVAL_PAIRS"} \
-    --compare-untrained --out "$out/eval.json"
+    --compare-untrained --results "$out/eval.json"
   echo
   echo "demo outputs:"
   echo "  synthetic 7-Scenes-layout scene:  $out/7scenes/synth (mesh.ply, synth.json, seq-01..05)"

@@ -13,6 +13,8 @@ PACKAGES = ("p2data", "p2net")
 #: The graph checked for circles also holds the CLI (p2net.train -> cli.p2net -> p2net.train
 #: was one).
 GRAPH = (*PACKAGES, "cli")
+#: Folders installed under another name (pyproject.toml's package-dir).
+INSTALLED = {"cli": "p2data_cli"}
 
 
 def _modules(packages: tuple[str, ...] | None = None) -> dict[str, Path]:
@@ -21,12 +23,12 @@ def _modules(packages: tuple[str, ...] | None = None) -> dict[str, Path]:
         for p in (ROOT / pkg).rglob("*.py"):
             parts = p.relative_to(ROOT).with_suffix("").parts
             name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-            out[name] = p
+            out[INSTALLED.get(pkg, pkg) + name[len(pkg):]] = p
     return out
 
 
 def _imports(path: Path, name: str, known: set[str]) -> set[str]:
-    """Modules of ``known`` (or cli.*) that the file imports."""
+    """Modules of ``known`` (or p2data_cli.*) that the file imports."""
     tree = ast.parse(path.read_text())
     is_pkg = path.name == "__init__.py"
     here = name if is_pkg else name.rpartition(".")[0]
@@ -45,7 +47,7 @@ def _imports(path: Path, name: str, known: set[str]) -> set[str]:
         else:
             continue
         for t in targets:
-            if t == "cli" or t.startswith("cli."):
+            if t == "p2data_cli" or t.startswith("p2data_cli."):
                 out.add(t)
             while t and t not in known:
                 t = t.rpartition(".")[0]
@@ -57,7 +59,7 @@ def _imports(path: Path, name: str, known: set[str]) -> set[str]:
 
 def test_no_library_module_imports_the_cli():
     mods = _modules()
-    bad = {n: sorted(i for i in _imports(p, n, set(mods)) if i.split(".")[0] == "cli")
+    bad = {n: sorted(i for i in _imports(p, n, set(mods)) if i.split(".")[0] == "p2data_cli")
            for n, p in mods.items()}
     assert not {n: v for n, v in bad.items() if v}
 
@@ -92,17 +94,33 @@ def test_the_checker_sees_a_circle_and_a_cli_import(tmp_path, monkeypatch):
     pkg = tmp_path / "p2net"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "a.py").write_text("from p2net import b\nimport cli.main\n")
+    (pkg / "a.py").write_text("from p2net import b\nimport p2data_cli.main\n")
     (pkg / "b.py").write_text("def f():\n    from p2net.a import x\n")
     me = sys.modules[__name__]
     monkeypatch.setattr(me, "ROOT", tmp_path)
     monkeypatch.setattr(me, "PACKAGES", ("p2net",))
     monkeypatch.setattr(me, "GRAPH", ("p2net",))
     mods = _modules()
-    assert _imports(mods["p2net.a"], "p2net.a", set(mods)) == {"p2net.b", "cli.main"}
+    assert _imports(mods["p2net.a"], "p2net.a", set(mods)) == {"p2net.b", "p2data_cli.main"}
     try:
         test_the_import_graph_has_no_circle()
     except AssertionError as e:
         assert "p2net.a -> p2net.b -> p2net.a" in str(e)
     else:
         raise AssertionError("the circle was not found")
+
+
+def test_every_package_folder_is_installed():
+    """pyproject.toml lists its packages by hand (two are installed under other names):
+    every folder with an __init__.py must be among them."""
+    import tomllib
+
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(cfg["packages"])
+    dirs = {v: k for k, v in cfg["package-dir"].items()}
+    found = set()
+    for top in (*PACKAGES, *dirs):
+        for init in (ROOT / top).rglob("__init__.py"):
+            parts = init.parent.relative_to(ROOT).parts
+            found.add(".".join((dirs.get(parts[0], parts[0]), *parts[1:])))
+    assert found == listed, (sorted(found - listed), sorted(listed - found))
