@@ -36,20 +36,21 @@ fi
 mkdir -p "$OUT"
 start=$(date +%s)
 cd "$ROOT"
-"$PY" -m cli.main synth --out "$OUT/7scenes" --scene gpucheck --sequences 1 --frames 30 \
-  --seed 2 --test-sequences 0 --overwrite -q
-"$PY" -m cli.main build-pairs --root "$OUT/7scenes" --scene gpucheck --split all \
+"$PY" -m p2data_cli.main synth --out "$OUT/7scenes" --scene gpucheck --num-sequences 1 \
+  --frames-per-sequence 30 \
+  --seed 2 --num-test-sequences 0 --overwrite -q
+"$PY" -m p2data_cli.main build-pairs --root "$OUT/7scenes" --scene gpucheck --split all \
   --out "$OUT/pairs" --workers 4 -q
 build_s=$(( $(date +%s) - start ))
 
 t0=$(date +%s.%N)
-"$PY" -c "from cli.p2net import train_main; train_main()" --preset paper \
+"$PY" -c "from p2data_cli.p2net import train_main; train_main()" --preset paper \
   --shards "$OUT/pairs/gpucheck" --out "$OUT/run" --steps "$STEPS" --workers "$WORKERS" \
   --device cuda --checkpoint-minutes 0 --overwrite -q
 t1=$(date +%s.%N)
-"$PY" -c "from cli.p2net import eval_main; eval_main()" --shards "$OUT/pairs/gpucheck" \
+"$PY" -c "from p2data_cli.p2net import eval_main; eval_main()" --shards "$OUT/pairs/gpucheck" \
   --checkpoint "$OUT/run/last.pt" --max-pairs 5 --device cuda --keypoints 10000 \
-  --out "$OUT/eval.json" -q > "$OUT/eval.txt"
+  --results "$OUT/eval.json" -q > "$OUT/eval.txt"
 t2=$(date +%s.%N)
 
 "$PY" - "$OUT" "$t0" "$t1" "$t2" "$build_s" <<'EOF'

@@ -62,32 +62,19 @@ def subcommand_verbosity(f):
     return verbosity_options(wrapper)
 
 
-class MultiValueOption(click.Option):
-    """A repeatable option that also takes every following value up to the next option.
+def split_list(ctx, param, values) -> tuple[str, ...]:
+    """The values of a list option: the flag repeated and comma-separated values alike
+    (``--scene chess --scene fire`` = ``--scene chess,fire``)."""
+    out: list[str] = []
+    for v in values or ():
+        out += [x.strip() for x in str(v).split(",") if x.strip()]
+    return tuple(out)
 
-    ``--shards a.h5 b.h5 c.h5`` (what a shell glob such as ``--shards out/*.h5`` expands
-    to) gives the same tuple as ``--shards a.h5 --shards b.h5 --shards c.h5``. Only for
-    commands without positional arguments.
-    """
 
-    def __init__(self, *args, **kwargs) -> None:
-        kwargs["multiple"] = True
-        super().__init__(*args, **kwargs)
-
-    def add_to_parser(self, parser, ctx) -> None:
-        super().add_to_parser(parser, ctx)
-        for name in self.opts:
-            opt = parser._long_opt.get(name) or parser._short_opt.get(name)
-            if opt is None:
-                continue
-            single = opt.process
-
-            def process(value, state, single=single):
-                single(value, state)
-                while state.rargs and not state.rargs[0].startswith("-"):
-                    single(state.rargs.pop(0), state)
-
-            opt.process = process
+def list_option(*decls, **kw):
+    """An option that takes a list (the CLI's one grammar: repeat the flag, or give several
+    values separated by commas)."""
+    return click.option(*decls, multiple=True, callback=split_list, **kw)
 
 
 #: What a command shows as one line (exit 2): our named input errors, a held output lock,

@@ -10,9 +10,9 @@ from pathlib import Path
 import click
 
 import p2data
-from cli.common import (
-    MultiValueOption,
+from p2data_cli.common import (
     fail_cleanly,
+    list_option,
     setup_logging,
     subcommand_verbosity,
     verbosity_options,
@@ -43,42 +43,48 @@ def main(verbose: int, quiet: int) -> None:
 
 @main.command()
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
-              help="Dataset root to write into; the scene goes to OUT/SCENE.")
-@click.option("--scene", default="synth", show_default=True, help="Scene (folder) name.")
-@click.option("--sequences", default=2, show_default=True, help="Number of sequences.")
-@click.option("--frames", default=60, show_default=True, help="Frames per sequence.")
-@click.option("--seed", default=0, show_default=True, help="Seed of everything generated.")
-@click.option("--test-sequences", type=int, default=None,
-              help="Sequences held out in TestSplit.txt [default: 1 if several].")
-@click.option("--depth-noise", "depth_noise_sigma_m", default=0.0, show_default=True,
+              help="Dataset root to write into (a folder); a scene goes to OUT/SCENE.")
+@click.option("--scene", default=SynthConfig.scene, show_default=True,
+              help="Scene (folder) name; with --num-scenes N > 1, the prefix of SCENE-SEED.")
+@click.option("--num-scenes", "scenes", default=SynthConfig.scenes, show_default=True,
+              help="Scenes to write: N > 1 writes SCENE-SEED for the seeds SEED ... SEED+N-1.")
+@click.option("--num-sequences", "sequences", default=SynthConfig.sequences,
+              show_default=True, help="Sequences (trajectories) per scene.")
+@click.option("--frames-per-sequence", "frames", default=SynthConfig.frames,
+              show_default=True, help="Frames of each sequence.")
+@click.option("--num-test-sequences", "test_sequences", type=int, default=None,
+              help="Sequences held out in the test split [default: 1 if several, else 0].")
+@click.option("--seed", default=SynthConfig.seed, show_default=True,
+              help="Seed of everything generated (of the first scene).")
+@click.option("--depth-noise", "depth_noise_sigma_m", default=SynthConfig.depth_noise_sigma_m,
+              show_default=True,
               help="Depth noise sigma in metres (at 1 m for the quadratic model).")
 @click.option("--depth-noise-model", type=click.Choice(DEPTH_NOISE_MODELS),
               default=SynthConfig.depth_noise_model, show_default=True,
               help="quadratic: sigma grows with z^2 (a Kinect); constant: the same at any z.")
-@click.option("--clutter", "n_clutter", default=SynthConfig.n_clutter, show_default=True,
+@click.option("--num-clutter", "n_clutter", default=SynthConfig.n_clutter, show_default=True,
               help="Small objects on the floor and reliefs on the walls.")
-@click.option("--objects", "n_objects", default=10, show_default=True,
+@click.option("--num-objects", "n_objects", default=SynthConfig.n_objects, show_default=True,
               help="Objects in the middle of the room.")
-@click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="7scenes",
+@click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default=SynthConfig.layout,
               show_default=True, help="Source layout to write (12scenes: one room; scannet, "
               "scannet-sens: one scan SCENE_NN per sequence; rgbdscenes: imgs/scene_NN/ and "
               "pc/NN.pose; folder: sequence folders described by scene.toml).")
-@click.option("--scenes", default=1, show_default=True,
-              help="Number of scenes: N > 1 writes SCENE-SEED for the seeds SEED ... SEED+N-1.")
 @click.option("--variety", is_flag=True,
               help="Draw every choice of each scene from its seed: room shape and size, "
                    "furniture, clutter, textures, lights, exposure, a Kinect-v1-like sensor "
-                   "(own cameras with --layout folder); recorded in synth.json.")
-@click.option("--workers", default=1, show_default=True,
-              help="Scenes written at once (processes).")
+                   "(own cameras with --layout folder); recorded in synth.json. The room's "
+                   "counts, depth noise and camera speed are then drawn too.")
 @click.option("--exact-depth", is_flag=True,
               help="With --variety: no depth noise or quantisation (labels then meet the "
                    "checks against the true mesh).")
+@click.option("--workers", default=SynthConfig.workers, show_default=True,
+              help="Scenes written at once (processes); the output does not depend on it.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing scene.")
 @subcommand_verbosity
 @fail_cleanly
 def synth(**kwargs) -> None:
-    """Write a synthetic scene in the exact layout of a source (plus its true mesh)."""
+    """Write synthetic scenes in the exact layout of a source (plus their true meshes)."""
     from p2data.stages.synth import synth_scene
 
     cfg = SynthConfig(**kwargs)
@@ -91,26 +97,16 @@ def synth(**kwargs) -> None:
 
 
 def _dataset_option(f):
-    return click.option("--dataset", type=click.Choice(DATASETS), default="7scenes",
-                        show_default=True,
+    return click.option("--dataset", type=click.Choice(DATASETS),
+                        default=BuildPairsConfig.dataset, show_default=True,
                         help="The source's layout (docs/sources.md).")(f)
-
-
-def _sequence_list(ctx, param, value: str | None) -> tuple[str, ...]:
-    if not value:
-        return ()
-    names = tuple(v.strip() for v in value.split(",") if v.strip())
-    if not names:
-        raise click.BadParameter("give sequence names separated by commas, e.g. seq-01,seq-02")
-    return names
 
 
 @main.command("check-dataset")
 @click.option("--root", type=click.Path(path_type=Path), required=True,
               help="Folder holding the scenes (7-Scenes: <scene>/ folders or <scene>.zip).")
 @_dataset_option
-@click.option("--scene", "scenes", multiple=True,
-              help="Scene to check (repeatable) [default: all].")
+@list_option("--scene", "scenes", help="Scenes to check [default: every scene under --root].")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @subcommand_verbosity
 @fail_cleanly
@@ -138,55 +134,99 @@ def resolve_root(root: Path | None, dataset: str = "7scenes") -> Path:
     return Path(env) if env else DEFAULT_ROOT
 
 
+def _preset_default(name: str) -> str:
+    """``[p2net: 5; tsdf: 50]``: a build-pairs field's value in every preset (the config's
+    default where a preset does not set it), for the help of its flag."""
+    base = BuildPairsConfig.__dataclass_fields__[name].default
+    values = {p: v.get(name, base) for p, v in BUILD_PAIRS_PRESETS.items()}
+    if len(set(map(str, values.values()))) == 1:
+        return f"[default: {base}]"
+    return "[" + "; ".join(f"{p}: {v}" for p, v in values.items()) + "]"
+
+
+def _field_option(flag: str, name: str, help: str, **kw):
+    """A build-pairs flag for a config field: no default of its own (None: the preset's),
+    its help ending with the values the presets give it."""
+    return click.option(flag, name, default=None, help=f"{help} {_preset_default(name)}",
+                        **kw)
+
+
 @main.command("build-pairs")
-@click.option("--scene", "scenes", required=True, multiple=True,
-              help="Scene name (a 7-Scenes scene or any folder in its layout, e.g. from "
-              "`p2data synth`); repeatable: the scenes are built one after the other.")
+@list_option("--scene", "scenes", required=True,
+             help="Scenes (a 7-Scenes scene or any folder in its layout, e.g. from `p2data "
+                  "synth`); several are built one after the other.")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
               help=f"Dataset root [7scenes default: ${ROOT_ENV}, else ./data/7scenes].")
 @_dataset_option
 @click.option("--split", type=click.Choice(["train", "val", "test", "all"]), default=None,
               help="Which sequences: train, val (rgbdscenes scenes 9-10, ScanNet), test or "
               "all [default: train where the source has a split, else all].")
-@click.option("--sequences", callback=_sequence_list, default=None, metavar="A,B",
-              help="Only these sequences of the split (comma separated).")
-@click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)), default="p2net",
-              show_default=True, help="Named defaults; the flags below override them (cpu: "
-              "the p2net preset at 2.5 cm voxels, what p2net-train --preset cpu trains on).")
+@list_option("--sequences", "sequences",
+             help="Only these sequences of the split [default: all of them].")
+@click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)),
+              default=BuildPairsConfig.preset, show_default=True,
+              help="Named defaults; the flags below override them (cpu: the p2net preset at "
+                   "2.5 cm voxels, what p2net-train --preset cpu trains on).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("out/pairs"),
-              show_default=True, help="Output root: OUT/SCENE/*.h5 and OUT/manifest.json.")
-@click.option("--workers", type=int, default=1, show_default=True,
+              show_default=True, help="Output root (a folder): OUT/SCENE/*.h5 and "
+                                      "OUT/manifest.json.")
+@click.option("--workers", type=int, default=BuildPairsConfig.workers, show_default=True,
               help="Processes (local), or CPUs of a local Ray instance.")
-@click.option("--executor", type=click.Choice(["local", "ray"]), default="local",
-              show_default=True, help="ray: every shard a Ray task (pip install p2data[ray]).")
+@click.option("--executor", type=click.Choice(["local", "ray"]),
+              default=BuildPairsConfig.executor, show_default=True,
+              help="ray: every shard a Ray task (pip install p2data[ray]).")
 @click.option("--ray-address", default=None,
               help="Ray cluster to join (auto, ray://HOST:10001) [default: a local Ray].")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=BuildPairsConfig.seed, show_default=True,
+              help="Recorded in every shard (the build draws no random numbers).")
 @click.option("--overwrite", is_flag=True, help="Rebuild shards that already exist.")
-@click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail",
-              show_default=True, help="skip: leave bad frames out and record why.")
-@click.option("--fragments", type=click.Choice(["backproject", "tsdf"]), default=None)
-@click.option("--frames-per-fragment", type=int, default=None,
-              help="Consecutive frames fused into one fragment [preset: 5, tsdf 50].")
-@click.option("--voxel-size", "voxel_size_m", type=float, default=None,
-              help="Fragment voxel size in metres [preset: 0.015].")
-@click.option("--pairs", type=click.Choice(["own", "cross"]), default=None)
+@click.option("--on-error", type=click.Choice(["fail", "skip"]),
+              default=BuildPairsConfig.on_error, show_default=True,
+              help="skip: leave bad frames out and record why.")
+@_field_option("--fragments", "fragments", "backproject: voxel centroids of the fused depth; "
+               "tsdf: the surface of a TSDF.", type=click.Choice(["backproject", "tsdf"]))
+@_field_option("--frames-per-fragment", "frames_per_fragment",
+               "Consecutive frames fused into one fragment.", type=int)
+@_field_option("--frames-per-shard", "frames_per_shard", "Frames per shard, a multiple of "
+               "--frames-per-fragment (None: the largest multiple up to 100).", type=int)
+@_field_option("--voxel-size", "voxel_size_m", "Fragment voxel size, metres.", type=float)
+@_field_option("--tsdf-voxel-size", "tsdf_voxel_size_m", "TSDF voxel size (tsdf), metres.",
+               type=float)
+@_field_option("--tsdf-trunc", "tsdf_trunc_voxels", "TSDF truncation (tsdf), in voxels.",
+               type=float)
+@_field_option("--depth-max", "depth_max_m", "Depth beyond this is not fused, metres.",
+               type=float)
+@_field_option("--pairs", "pairs", "own: each image with its own chunk's fragment; cross: "
+               "with fragments that do not hold it.", type=click.Choice(["own", "cross"]))
 @click.option("--across-sequences/--within-sequence", default=None,
-              help="cross: also pair with fragments of the split's other sequences "
-                   "[preset cross: across].")
-@click.option("--min-overlap", type=float, default=None)
-@click.option("--calibration", type=click.Choice(["registered", "raw"]), default=None)
-@click.option("--min-correspondences", type=int, default=None)
-@click.option("--depth-tolerance", "depth_tolerance_m", type=float, default=None,
-              help="Visibility: largest |z - registered depth| in metres [0.03].")
-@click.option("--border", "border_px", type=float, default=None, help="Border in pixels [5].")
-@click.option("--free-space-near", "free_space_near_m", type=float, default=None,
-              help="Labels need the depth camera to have seen the colour camera's line of "
-                   "sight free from this distance in metres on: the depth sensor's minimum "
-                   "range (0 = no such test) [0.8, the Kinect v1's].")
-@click.option("--frames-per-shard", type=int, default=None,
-              help="Frames per shard, a multiple of --frames-per-fragment [the largest "
-                   "multiple up to 100].")
+              help=f"cross: also pair with fragments of the split's other sequences "
+                   f"{_preset_default('across_sequences')}.")
+@_field_option("--min-overlap", "min_overlap", "cross: least labelled points / fragment "
+               "points of a pair.", type=float)
+@_field_option("--max-pairs-per-frame", "max_pairs_per_frame",
+               "cross: fragments kept per image, highest overlap first.", type=int)
+@_field_option("--calibration", "calibration", "registered: colour camera by the published "
+               "extrinsics, depth registered into it; raw: as P2-Net did (docs/conventions.md).",
+               type=click.Choice(["registered", "raw"]))
+@_field_option("--min-correspondences", "min_correspondences",
+               "Pairs with fewer labelled points are dropped (counted).", type=int)
+@_field_option("--min-fragment-points", "min_fragment_points",
+               "Fragments with fewer points are dropped (counted).", type=int)
+@_field_option("--depth-tolerance", "depth_tolerance_m",
+               "Visibility: largest |z - registered depth|, metres.", type=float)
+@_field_option("--border", "border_px", "Projections closer to the image edge are not "
+               "labelled, pixels.", type=float)
+@_field_option("--min-view-cos", "min_view_cos", "tsdf: a point is labelled when its normal "
+               "faces the camera by at least this cosine.", type=float)
+@_field_option("--plane-normal-radius", "plane_normal_radius_m", "tsdf: radius of the local "
+               "plane whose normal must face the camera too (0: off), metres.", type=float)
+@_field_option("--free-space-near", "free_space_near_m", "Labels need the depth camera to "
+               "have seen the colour camera's line of sight free from this distance on (the "
+               "sensor's minimum range; 0: no such test), metres.", type=float)
+@_field_option("--safe-radius-px", "safe_radius_px",
+               "R_I of the P2-Net loss, stored in the shards, pixels.", type=float)
+@_field_option("--safe-radius-m", "safe_radius_m",
+               "R_P of the P2-Net loss, stored in the shards, metres.", type=float)
 @subcommand_verbosity
 @fail_cleanly
 def build_pairs(root: Path | None, dataset: str, preset: str, scenes: tuple[str, ...],
@@ -210,9 +250,9 @@ def build_pairs(root: Path | None, dataset: str, preset: str, scenes: tuple[str,
               "problems.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--render", "render_pair", type=int, default=None, metavar="PAIR",
-              help="Draw pair PAIR to --out.")
-@click.option("--out", "out_png", type=click.Path(path_type=Path), default=None,
-              help="PNG file for --render.")
+              help="Draw pair PAIR (its index in the shard) to --png.")
+@click.option("--png", "out_png", type=click.Path(path_type=Path), default=None,
+              help="The PNG file --render writes.")
 @click.option("--color-by", type=click.Choice(["depth", "residual"]), default="depth",
               show_default=True, help="What the labelled pixels' colour shows in --render.")
 @subcommand_verbosity
@@ -223,7 +263,7 @@ def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None
     from p2data.stages import inspect as ins
 
     if render_pair is not None and out_png is None:
-        raise click.UsageError("--render needs --out FILE.png")
+        raise click.UsageError("--render needs --png FILE.png")
     summary = ins.summarize(shard)
     problems = ins.verify(shard) if do_verify else None
     if as_json:
@@ -244,26 +284,27 @@ def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None
 @click.option("--to", "to", type=click.Choice(EXPORT_FORMATS), required=True,
               help="Target layout: 2d3dmatr (vision3d's SevenScenes2D3DHardPairDataset), "
                    "p2net (the official P2-Net code), kapture (docs/export.md).")
-@click.option("--shards", cls=MultiValueOption, required=True,
-              help="Shards: .h5 files, folders, globs or a build manifest.json (several "
-                   "after one --shards, or repeated).")
+@list_option("--shards", required=True,
+             help="Shards: .h5 files, folders, globs (quoted) or a build manifest.json.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Output folder: empty or new (a re-run resumes an interrupted export).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier export in --out.")
-@click.option("--val-sequences", default=ExportConfig.val_sequences, show_default=True,
-              help="2d3dmatr: train sequences written as val: last (each scene's last, if it "
-                   "has two or more), none, or names (seq-02 or chess/seq-02, comma "
-                   "separated).")
+@list_option("--val-sequences",
+             help="2d3dmatr: train sequences written as val: last (each scene's last, if it "
+                  "has two or more), none, or names (seq-02 or chess/seq-02) "
+                  f"[default: {ExportConfig.val_sequences}].")
 @click.option("--intrinsics-mismatch", type=click.Choice(["error", "skip"]),
               default=ExportConfig.intrinsics_mismatch, show_default=True,
               help="2d3dmatr, p2net (one camera per scene): refuse a scene whose pairs "
                    "differ in K, or leave out the pairs that differ from its first.")
 @subcommand_verbosity
 @fail_cleanly
-def export_cmd(shards: tuple[str, ...], **kwargs) -> None:
+def export_cmd(shards: tuple[str, ...], val_sequences: tuple[str, ...], **kwargs) -> None:
     """Write shards in the layout another project's own loader reads."""
     from p2data.stages.export import export
 
+    if val_sequences:
+        kwargs["val_sequences"] = ",".join(val_sequences)
     path = export(ExportConfig(shards=tuple(shards), **kwargs))
     doc = json.loads(path.read_text())
     counts = doc.get("counts", {})

@@ -9,7 +9,20 @@ from pathlib import Path
 import click
 
 import p2data
-from cli.common import MultiValueOption, fail_cleanly, setup_logging, verbosity_options
+from p2data_cli.common import fail_cleanly, list_option, setup_logging, split_list, verbosity_options
+
+try:  # the trainer's configs hold the defaults the help shows; they need torch
+    from p2net.evaluate import EvalConfig
+    from p2net.localize import LocalizeConfig
+    from p2net.train_config import TRAIN_PRESETS, TrainConfig
+
+    _NO_TORCH: ImportError | None = None
+except ImportError as e:  # p2data installed without the train extra
+    TRAIN_PRESETS, TrainConfig, EvalConfig, LocalizeConfig = {}, None, None, None
+    _NO_TORCH = e
+
+TORCH_MISSING = ("p2net-train and p2net-eval need PyTorch, an optional extra of p2data: "
+                 "pip install 'p2data[train]' (with torch==2.13.0 first for a CPU build)")
 
 CTX = {"help_option_names": ["-h", "--help"]}
 
@@ -27,9 +40,35 @@ TRAIN_FLAGS = {
 }
 
 
+def _need_torch() -> None:
+    if _NO_TORCH is not None:
+        raise click.ClickException(f"{TORCH_MISSING} ({_NO_TORCH})")
+
+
+def _default(key: str) -> str:
+    """``[paper: 0.0001; cpu: 0.001; cpu-half: 0.001]``: a TrainConfig field's value in each
+    preset (``model.x`` for the composed configs), for the help of its flag."""
+    if TrainConfig is None:
+        return ""
+    values = {}
+    for name in TRAIN_PRESETS:
+        v = TrainConfig.from_preset(name, shards=("x",), out_dir=Path("."))
+        for part in key.split("."):
+            v = getattr(v, part)
+        values[name] = v
+    if len(set(map(str, values.values()))) == 1:
+        return f"[default: {next(iter(values.values()))}]"
+    return "[" + "; ".join(f"{k}: {v}" for k, v in values.items()) + "]"
+
+
+def _eval_default(cls_name: str, field: str) -> str:
+    cls = {"eval": EvalConfig, "localize": LocalizeConfig}[cls_name]
+    return "" if cls is None else f"[default: {cls.__dataclass_fields__[field].default}]"
+
+
 def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
     out = []
-    for v in values:
+    for v in split_list(ctx, param, values):
         name, sep, w = v.partition("=")
         try:
             out.append((name.strip(), float(w)))
@@ -42,16 +81,14 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
 
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-train")
-@click.option("--shards", cls=MultiValueOption, required=True,
-              help="Training shards: .h5 files, folders, globs or a manifest.json (several "
-                   "after one --shards, or repeated).")
+@list_option("--shards", required=True,
+             help="Training shards: .h5 files, folders, globs (quoted) or a manifest.json.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json.")
-@click.option("--val-shards", cls=MultiValueOption,
-              help="Validation shards (never the training frames, never the test split).")
+@list_option("--val-shards",
+             help="Validation shards (never the training frames, never the test split).")
 @click.option("--val-every", type=int, default=None, metavar="N",
-              help="Validate every N steps (and at the last step) [preset: cpu 500, "
-                   "cpu-half 80, paper 5000; none: at the end of each epoch].")
+              help=f"Validate every N steps (and at the last step) {_default('val_every')}.")
 @click.option("--source-weight", "source_weights", multiple=True, callback=_weights,
               metavar="SOURCE=W",
               help="Sampling weight of a source (repeatable): each step draws its item from "
@@ -65,15 +102,22 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
                    "build-pairs --preset cpu` (2.5 cm); cpu-half: the earlier half-resolution "
                    "one; paper: the full recipe for a GPU); flags override it; every value "
                    "goes to config.json.")
-@click.option("--epochs", type=int, default=None)
-@click.option("--steps", type=int, default=None, help="Stop after N optimiser steps.")
-@click.option("--batch-size", type=int, default=None)
-@click.option("--lr", type=float, default=None)
+@click.option("--epochs", type=int, default=None,
+              help=f"Passes over the training shards {_default('epochs')}.")
+@click.option("--steps", type=int, default=None,
+              help=f"Stop after N optimiser steps {_default('steps')}.")
+@click.option("--batch-size", type=int, default=None,
+              help=f"Items per step and process {_default('batch_size')}.")
+@click.option("--lr", type=float, default=None,
+              help=f"Adam's learning rate {_default('lr')}.")
 @click.option("--lr-decay-steps", type=int, default=None,
-              help="lr x 0.1 over this many steps (exponential, per step).")
+              help=f"lr x 0.1 over this many steps (exponential, per step) "
+                   f"{_default('lr_decay_steps')}.")
 @click.option("--constant-lr", is_flag=True, help="No learning-rate decay.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
-@click.option("--seed", type=int, default=None)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
+              help=f"auto: CUDA when there is one {_default('device')}.")
+@click.option("--seed", type=int, default=None,
+              help=f"Seeds the weights, the data order and every sample {_default('seed')}.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt (written at the end "
               "of every epoch and by --checkpoint-every / --checkpoint-minutes).")
 @click.option("--tensorboard", is_flag=True, default=None,
@@ -83,44 +127,61 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
 @click.option("--checkpoint-every", type=int, default=None, metavar="N",
               help="Also write OUT/last.pt every N steps.")
 @click.option("--checkpoint-minutes", type=float, default=None, metavar="M",
-              help="Also write OUT/last.pt M minutes after the last one (0: off) [config: 5].")
+              help=f"Also write OUT/last.pt M minutes after the last one (0: off) "
+                   f"{_default('checkpoint_minutes')}.")
 @click.option("--overwrite", is_flag=True, help="Start again in a folder that holds a run.")
-@click.option("--workers", type=int, default=None, help="DataLoader processes.")
+@click.option("--workers", type=int, default=None,
+              help=f"DataLoader processes {_default('workers')}.")
 @click.option("--crop", "crop_px", type=int, default=None,
-              help="Random square image crops of SIZE px (the fragment stays whole).")
+              help=f"Random square image crops of SIZE px (the fragment stays whole) "
+                   f"{_default('data.crop_px')}.")
 @click.option("--crop-points/--whole-fragment", default=None,
-              help="With --crop, also cut the fragment to the crop's view.")
+              help=f"With --crop, also cut the fragment to the crop's view "
+                   f"{_default('data.crop_points')}.")
 @click.option("--resize", type=float, default=None,
-              help="Image scale before cropping (0.5 = half resolution, K scaled).")
+              help=f"Image scale before cropping (0.5 = half resolution, K scaled) "
+                   f"{_default('data.resize')}.")
 @click.option("--width", type=int, default=None,
-              help="First feature width of the point branch (doubling per level).")
+              help=f"First feature width of the point branch (doubling per level) "
+                   f"{_default('model.point_width')}.")
 @click.option("--pixel-width", type=int, default=None,
               help="Scale the pixel branch: channels 32,32,64,64,128... times W/32 "
                    "(the descriptor stays 128).")
 @click.option("--first-voxel", type=float, default=None,
-              help="First pyramid voxel in metres (must equal the shards' voxel size).")
+              help=f"First pyramid voxel in metres (must equal the shards' voxel size) "
+                   f"{_default('model.first_voxel_m')}.")
 @click.option("--norm", type=click.Choice(["batch", "instance", "group"]), default=None,
-              help="Point-branch normalisation.")
+              help=f"Point-branch normalisation {_default('model.norm')}.")
 @click.option("--decoder", type=click.Choice(["kpfcnn", "halving"]), default=None,
-              help="Point-branch decoder (halving: the earlier layout, for ablations).")
-@click.option("--correspondences", "num_correspondences", type=int, default=None)
+              help=f"Point-branch decoder (halving: the earlier layout, for ablations) "
+                   f"{_default('model.decoder')}.")
+@click.option("--correspondences", "num_correspondences", type=int, default=None,
+              help=f"Correspondences sampled per item {_default('data.num_correspondences')}.")
 @click.option("--spacing", type=float, default=None,
-              help="Sampled correspondences at least this many safe radii apart (0: "
-                   "uniform).")
-@click.option("--jitter", type=float, default=None, help="Point jitter sigma in metres.")
+              help=f"Sampled correspondences at least this many safe radii apart (0: "
+                   f"uniform) {_default('data.spacing')}.")
+@click.option("--jitter", type=float, default=None,
+              help=f"Point jitter sigma in metres {_default('data.jitter_sigma_m')}.")
 @click.option("--point-features", type=click.Choice(["ones", "ones+rgb"]), default=None,
-              help="Point-branch input: the paper's constant, or with colour.")
+              help=f"Point-branch input: the paper's constant, or with colour "
+                   f"{_default('data.point_features')}.")
 @click.option("--photometric", type=float, default=None,
-              help="Training-image augmentation strength s in [0, 1): brightness, contrast, "
-                   "saturation x [1-s, 1+s], Gaussian blur sigma in [0, 2s] px (0: none).")
+              help=f"Training-image augmentation strength s in [0, 1): brightness, contrast, "
+                   f"saturation x [1-s, 1+s], Gaussian blur sigma in [0, 2s] px (0: none) "
+                   f"{_default('data.photometric')}.")
 @click.option("--det-weight", type=float, default=None,
-              help="lambda of the detector loss; 0 = descriptor-only.")
-@click.option("--det-negatives", type=click.Choice(["sampled", "full"]), default=None)
+              help=f"lambda of the detector loss; 0 = descriptor-only "
+                   f"{_default('loss.det_weight')}.")
+@click.option("--det-negatives", type=click.Choice(["sampled", "full"]), default=None,
+              help=f"Hardest negatives of the detector loss among the sampled "
+                   f"correspondences or over the whole image and fragment "
+                   f"{_default('loss.det_negatives')}.")
 @verbosity_options
 @fail_cleanly
 def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | None,
                constant_lr: bool, **kw) -> None:
     """Train P2-Net from p2data shards."""
+    _need_torch()
     setup_logging(verbose, quiet)
     from p2net.model.pixel import CHANNELS
     from p2net.train import TrainConfig, train
@@ -135,16 +196,16 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
     if constant_lr:
         overrides["lr_decay_steps"] = None
     overrides["shards"] = tuple(kw["shards"])
-    overrides["val_shards"] = tuple(kw["val_shards"] or ())
+    overrides["val_shards"] = tuple(kw["val_shards"])
     last = train(TrainConfig.from_preset(preset, **overrides))
     click.echo(f"checkpoint: {last}")
 
 
 @click.command(context_settings=CTX)
 @click.version_option(p2data.__version__, prog_name="p2net-eval")
-@click.option("--shards", cls=MultiValueOption, required=True,
-              help="Evaluation shards (several after one --shards, or repeated); with "
-                   "--localize: the query shards (test split).")
+@list_option("--shards", required=True,
+             help="Evaluation shards (files, folders, globs, a manifest); with --localize: "
+                  "the query shards (test split).")
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False),
               default=None, help="A *.pt written by p2net-train.")
 @click.option("--features", type=click.Path(path_type=Path, dir_okay=False), default=None,
@@ -153,25 +214,28 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 @click.option("--export-features", type=click.Path(path_type=Path, dir_okay=False),
               default=None, help="Write the trained model's features to this file.")
 @click.option("--keypoints", type=int, default=None,
-              help="K per image/fragment [config: 10000].")
-@click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON results.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
+              help=f"K per image/fragment {_eval_default('eval', 'keypoints')}.")
+@click.option("--results", "out", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Write every result to this JSON file.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
+              help=f"auto: CUDA when there is one {_eval_default('eval', 'device')}.")
 @click.option("--compare-untrained", is_flag=True,
               help="Also evaluate the same network with its initial weights.")
-@click.option("--max-pairs", type=int, default=None, help="Evaluate at most N pairs.")
+@click.option("--max-pairs", type=int, default=None,
+              help="Evaluate at most N pairs [default: all].")
 @click.option("--resize", type=float, default=None,
               help="Image scale [default: the one the checkpoint was trained at].")
-@click.option("--workers", type=int, default=None, help="DataLoader processes [config: 0].")
+@click.option("--workers", type=int, default=None,
+              help=f"DataLoader processes {_eval_default('eval', 'workers')}.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), default=None,
-              help="Network inference precision [config: fp32].")
+              help=f"Network inference precision {_eval_default('eval', 'precision')}.")
 @click.option("--localize", is_flag=True,
               help="Visual localisation: each image of --shards against the fragments of "
                    "--map-shards, PnP-RANSAC; median errors and 5 cm / 5 deg recall.")
-@click.option("--map-shards", cls=MultiValueOption, default=None,
-              help="With --localize: the map's shards (training split).")
+@list_option("--map-shards", help="With --localize: the map's shards (training split).")
 @click.option("--map-fragments", type=int, default=None,
-              help="With --localize and the oracle retrieval: candidate map fragments per "
-                   "query [config: 3].")
+              help=f"With --localize and the oracle retrieval: candidate map fragments per "
+                   f"query {_eval_default('localize', 'map_fragments')}.")
 @click.option("--retrieval", default=None, metavar="PAIRS.txt|oracle",
               help="With --localize (required there): the map candidates of each query: the "
                    "fragments holding its retrieved database images in an hloc pairs file "
@@ -179,14 +243,15 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
                    "`oracle`: those the ground-truth pose overlaps most (an upper bound of "
                    "retrieval).")
 @click.option("--retrieval-top-k", type=int, default=None,
-              help="With --retrieval PAIRS.txt: retrieved database images used per query "
-                   "[config: 10].")
+              help=f"With --retrieval PAIRS.txt: retrieved database images used per query "
+                   f"{_eval_default('localize', 'retrieval_top_k')}.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @verbosity_options
 @fail_cleanly
 def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> None:
     """Evaluate a P2-Net checkpoint or any method's features file: FMR, inlier ratio,
     repeatability, recall, RR, loc; or localise test images against training fragments."""
+    _need_torch()
     setup_logging(verbose, quiet)
     kw = {k: v for k, v in kw.items() if v is not None and v != ()}  # defaults: configs
     kw["shards"] = tuple(kw["shards"])

@@ -64,7 +64,7 @@ def test_shards_store_the_source_files_and_depth_within_half_a_millimetre(synth_
     scene = open_scene(synth_root, "synth")
     for i in (0, 5):
         frame = scene.read_frame("seq-01", r[i].frame)
-        assert r.image_bytes(i) == (synth_root / "synth" / r.image_name(i)).read_bytes()
+        assert r.image_bytes(i) == (synth_root / "synth" / r[i].image_name).read_bytes()
         np.testing.assert_array_equal(r[i].image, frame.color)
         d, want = r[i].depth, frame.depth_color_m
         assert np.array_equal(d > 0, want > 0)
@@ -250,7 +250,7 @@ def test_a_worker_killed_mid_shard_leaves_no_partial_shard(synth_root, tmp_path)
     """SIGKILL to the worker that is writing a shard: the build stops with a clear error, no
     file under a final name is incomplete, and a re-run resumes to the clean build."""
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "cli.main", "build-pairs", "--root", str(synth_root),
+    args = [sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root", str(synth_root),
             "--scene", "synth", "--split", "all", "--frames-per-shard", "5", "--workers", "2",
             "--out", str(out), "-q"]
     proc = subprocess.Popen(args, cwd=Path(__file__).parents[1], stderr=subprocess.PIPE,

@@ -8,7 +8,7 @@ import zipfile
 
 from click.testing import CliRunner
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data.config import CheckDatasetConfig
 from p2data.stages.check_dataset import check_dataset, format_report
 from tests.conftest import make_7scenes_zip

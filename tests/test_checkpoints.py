@@ -64,7 +64,7 @@ def _steps_once(run: Path, total: int) -> list[dict]:
 def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
     shard = str(synth_pairs / "synth/seq-01.h5")
     total = 20
-    base = [sys.executable, "-m", "cli.p2net_train", "--shards", shard, "--steps", str(total),
+    base = [sys.executable, "-m", "p2data_cli.p2net_train", "--shards", shard, "--steps", str(total),
             *ARGS]
     ref = subprocess.run([*base, "--out", str(tmp_path / "ref")], env=ENV,
                          capture_output=True, text=True, timeout=600)
@@ -89,7 +89,7 @@ def test_killed_gloo_run_resumes_on_every_rank(synth_pairs, tmp_path):
 
     def torchrun(port: int, out: Path, *extra: str) -> list[str]:
         return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                "--master_port", str(port), "-m", "cli.p2net_train", "--shards", shard,
+                "--master_port", str(port), "-m", "p2data_cli.p2net_train", "--shards", shard,
                 "--out", str(out), "--batch-size", "1", "--steps", str(total), *ARGS, *extra]
 
     ref = subprocess.run(torchrun(29541, tmp_path / "ref"), env=ENV, capture_output=True,

@@ -9,8 +9,8 @@ import pytest
 from click.testing import CliRunner
 
 import p2data
-from cli.main import main
-from cli.p2net import eval_main, train_main
+from p2data_cli.main import main
+from p2data_cli.p2net import eval_main, train_main
 
 
 def test_version():
@@ -36,10 +36,10 @@ def test_trainer_commands_help_version_and_usage(entry):
 
 def test_synth_cli_writes_a_scene_and_rejects_bad_config(tmp_path):
     r = CliRunner().invoke(main, ["-q", "synth", "--out", str(tmp_path), "--scene", "tiny",
-                                  "--sequences", "1", "--frames", "2"])
+                                  "--num-sequences", "1", "--frames-per-sequence", "2"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "tiny/seq-01/frame-000001.depth.png").exists()
-    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--frames", "0"])
+    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--frames-per-sequence", "0"])
     assert r.exit_code == 2 and "frames must be >= 1" in r.output
 
 

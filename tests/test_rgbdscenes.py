@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig
 from p2data.datasets.registry import open_scene, selected_sequences

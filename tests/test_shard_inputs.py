@@ -8,8 +8,8 @@ import shutil
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
-from cli.p2net import eval_main, train_main
+from p2data_cli.main import main
+from p2data_cli.p2net import eval_main, train_main
 from p2data import schema
 
 

@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation, Slerp
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig, SynthConfig
 from p2data.datasets.manifest import load_manifest
@@ -166,7 +166,7 @@ def test_12scenes_layout_and_labels(twelve_root, tmp_path):
     for s in shards:
         _meets_the_bar(s, room)
     r = schema.ShardReader(shards[0])
-    assert r.image_name(0) == "data/frame-000005.color.jpg" and np.isnan(r[0].timestamp_s)
+    assert r[0].image_name == "data/frame-000005.color.jpg" and np.isnan(r[0].timestamp_s)
     assert r[0].image.shape == (968, 1296, 3)
 
 
@@ -231,10 +231,10 @@ def test_scannet_layouts_and_labels(scannet_roots, layout, tmp_path):
     _meets_the_bar(shard, scan)
     r = schema.ShardReader(shard)
     if layout == "scannet-sens":
-        assert r.image_name(0) == "scene0000_00.sens#0"
+        assert r[0].image_name == "scene0000_00.sens#0"
         assert r[1].timestamp_s - r[0].timestamp_s == pytest.approx(1 / 30, abs=1e-6)
     else:
-        assert r.image_name(0) == "color/0.jpg" and np.isnan(r[0].timestamp_s)
+        assert r[0].image_name == "color/0.jpg" and np.isnan(r[0].timestamp_s)
 
 
 def test_sens_and_exported_give_the_same_frames(scannet_roots):
@@ -341,7 +341,7 @@ def test_folder_scene_labels_like_7scenes(synth_root, tmp_path):
         a, b = schema.ShardReader(s), schema.ShardReader(r)
         assert len(a) == len(b)
         np.testing.assert_array_equal(a[0].point, b[0].point)  # same labels as 7-Scenes
-        assert a.image_name(0) == f"{s.stem}/frame-000000.color.png" == b.image_name(0)
+        assert a[0].image_name == f"{s.stem}/frame-000000.color.png" == b[0].image_name
 
 
 def test_folder_scene_errors_name_the_key(synth_root, tmp_path):
@@ -410,7 +410,7 @@ def test_version_1_shards_still_read_and_validate(synth_pairs, tmp_path, minor):
     np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.point, b.point)
-    assert r.image_name(0) == ("" if minor == 0 else "seq-01/frame-000000.color.png")
+    assert r[0].image_name == ("" if minor == 0 else "seq-01/frame-000000.color.png")
     assert np.isnan(a.timestamp_s)
     r.close()
     new.close()

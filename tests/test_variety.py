@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
+from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.errors import InputError
@@ -36,8 +36,8 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_two_seeds_differ_and_one_seed_gives_the_same_bytes(tmp_path):
-    args = ["-q", "synth", "--scene", "room", "--scenes", "2", "--variety", "--layout",
-            "folder", "--sequences", "1", "--frames", "3", "--seed", "7"]
+    args = ["-q", "synth", "--scene", "room", "--num-scenes", "2", "--variety", "--layout",
+            "folder", "--num-sequences", "1", "--frames-per-sequence", "3", "--seed", "7"]
     for d in ("a", "b"):
         r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / d),
                                       "--workers", "2" if d == "a" else "1"])
