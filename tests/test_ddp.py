@@ -1,5 +1,5 @@
-"""torchrun -m cli.p2net_train: 2 gloo processes with batch 1 take the steps of 1 process with
-batch 2 (same seed), and rank 0 alone writes the run."""
+"""torchrun -m p2data_cli.p2net_train: 2 gloo processes with batch 1 take the steps of 1
+process with batch 2 (same seed), and rank 0 alone writes the run."""
 
 from __future__ import annotations
 
@@ -13,12 +13,19 @@ import torch
 from p2net.data import EpochSampler
 from p2net.train import load_checkpoint
 
-# Half-resolution images, where the tolerance below was measured (0.0019). At the cpu
-# preset's quarter resolution the same 3 steps differ by 5.8 % (measured): DDP averages two
-# ranks' per-batch loss means, one process the mean over its batch of two, and at 120x160
-# the items' correspondence counts differ more (not measured further).
-ARGS = ["--preset", "cpu", "--resize", "0.5", "--steps", "3", "--crop", "64", "--crop-points",
-        "--width", "8", "--pixel-width", "8", "--seed", "5", "--first-voxel", "0.015", "-q"]
+# The cpu preset as users run it: quarter-resolution images, 2.5 cm shards, its widths.
+ARGS = ["--preset", "cpu", "--seed", "5", "-q"]
+#: Tolerances, measured at this preset. After one step the two runs' gradients (Adam's
+#: first moment holds them exactly) differ by 7e-4 of their norm: gloo's all-reduce of two
+#: per-rank means against one process's mean over two items, a different summation order.
+#: After that the runs drift apart as any two runs that differ in rounding do: Adam divides
+#: every gradient entry by its own running size, so entries near zero move by +-lr on
+#: rounding alone, and by step 3 the gradients differ by 7 % (one process on 1 thread
+#: against 2 threads, nothing else changed: 5e-6 after one step, 3 % by step 3). The losses
+#: of the 3 steps agree to 2.3e-4. A real divergence (the ranks' items, their samples,
+#: the averaging) differs by O(1) from the first step on.
+STEP1_GRADIENT_TOLERANCE = 5e-3
+LOSS_TOLERANCE = 2e-3
 
 
 def test_sampler_gives_each_rank_its_slice_of_the_global_batch():
@@ -30,35 +37,50 @@ def test_sampler_gives_each_rank_its_slice_of_the_global_batch():
     assert len(EpochSampler(10, 1, world=2, rank=1, batch_size=2, start=4)) == 2
 
 
-def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_pairs, tmp_path):
-    shard = str(synth_pairs / "synth/seq-01.h5")
+def _train(shard: str, out, nproc: int, steps: int, resume: bool) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    ddp = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-         "--master_port", "29533", "-m", "cli.p2net_train", "--shards", shard,
-         "--out", str(tmp_path / "ddp"), "--batch-size", "1", *ARGS],
-        capture_output=True, text=True, env=env, timeout=600)
-    assert ddp.returncode == 0, ddp.stderr[-3000:]
-    one = subprocess.run(
-        [sys.executable, "-m", "cli.p2net_train", "--shards", shard, "--out", str(tmp_path / "one"),
-         "--batch-size", "2", *ARGS], capture_output=True, text=True, env=env, timeout=600)
-    assert one.returncode == 0, one.stderr[-3000:]
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                "--nproc_per_node", str(nproc)] if nproc > 1 else [sys.executable]
+    r = subprocess.run([*launcher, "-m", "p2data_cli.p2net_train", "--shards", shard, "--out",
+                        str(out), "--batch-size", str(2 // nproc), "--steps", str(steps),
+                        *(["--resume"] if resume else []), *ARGS],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
+def _moment(ck: dict) -> torch.Tensor:
+    from p2net.model.p2net import ModelConfig, P2Net
+
+    n = len(list(P2Net(ModelConfig.from_dict(ck["model_config"])).parameters()))
+    return torch.cat([ck["optimizer"]["state"][k]["exp_avg"].flatten() for k in range(n)])
+
+
+def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_root, tmp_path):
+    from p2data.config import BuildPairsConfig
+    from p2data.stages.build_pairs import build_pairs
+
+    shard = str(build_pairs(BuildPairsConfig.from_preset(
+        "cpu", root=synth_root, scene="synth", out_dir=tmp_path / "pairs",
+        sequences=("seq-01",)))[0])
+    for name, nproc in (("ddp", 2), ("one", 1)):
+        _train(shard, tmp_path / name, nproc, 1, False)
     a = load_checkpoint(tmp_path / "ddp/last.pt")
     b = load_checkpoint(tmp_path / "one/last.pt")
-    assert a["state"]["step"] == b["state"]["step"] == 3
+    ga, gb = _moment(a), _moment(b)
+    rel = float((ga - gb).norm() / gb.norm())
+    assert float(gb.norm()) > 0 and rel < STEP1_GRADIENT_TOLERANCE, rel
     assert json.loads((tmp_path / "ddp/config.json").read_text())["world_size"] == 2
-    # Same items per step and averaged gradients: the per-step gradients agree to float
-    # rounding (0.3 % on the worst parameter, measured), but Adam divides by the gradients'
-    # running size, so near-zero gradients turn rounding into updates of up to +-lr: compare
-    # the whole update, not single weights.
-    init = load_checkpoint(tmp_path / "one/init.pt")["model"]
-    da = torch.cat([(a["model"][k].float() - init[k].float()).flatten() for k in init])
-    db = torch.cat([(b["model"][k].float() - init[k].float()).flatten() for k in init])
-    rel = float((da - db).norm() / db.norm())
-    cos = float(torch.nn.functional.cosine_similarity(da, db, dim=0))
-    print(f"update norm {float(db.norm()):.4f}, relative difference {rel:.4f}, cosine {cos:.5f}")
-    assert float(db.norm()) > 1e-2  # the weights did change
-    assert rel < 0.02 and cos > 0.9995  # measured: 0.0019 and 1.00000 after 3 steps
+    for name, nproc in (("ddp", 2), ("one", 1)):  # resumed: the same run as 3 steps at once
+        _train(shard, tmp_path / name, nproc, 3, True)
+    la = [r["loss"] for r in _rows(tmp_path / "ddp")]
+    lb = [r["loss"] for r in _rows(tmp_path / "one")]
+    assert len(la) == len(lb) == 3 and abs(la[0] - lb[0]) <= 1e-5 * abs(lb[0])
+    assert max(abs(x - y) / abs(y) for x, y in zip(la, lb, strict=True)) < LOSS_TOLERANCE
+    print(f"step-1 gradients: relative difference {rel:.1e}; losses {la} and {lb}")
     # Only rank 0 wrote: one metrics line per step, not two.
     assert len((tmp_path / "ddp/metrics.jsonl").read_text().splitlines()) == 3
     assert (tmp_path / "ddp/init.pt").exists()
+
+
+def _rows(run) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
