@@ -29,7 +29,7 @@ evaluates the checkpoints at 1/8, 1/4, 1/2 and 1 of ``--steps`` (the run is resu
 between them, which is exact), prints one table and, with matplotlib (the ``bench``
 extra), writes a PNG of the curve.
 
-Prints markdown tables and writes WORK/learn_bench.json.
+Prints markdown tables and writes WORK/learn_bench-TRAIN-VARIANTS.json.
 """
 
 from __future__ import annotations
@@ -70,6 +70,11 @@ VARIANTS: dict[str, dict] = {
     "quarter-photo": {"data.photometric": 0.3},
     "quarter-fullneg": {"loss.det_negatives": "full"},
     "quarter-lr3e-4": {"lr": 3e-4},
+    # the cpu preset with the points' colours as input of the point branch (the paper feeds
+    # geometry alone): pixel and point then share what they look like
+    "cpu-rgb": {"data.point_features": "ones+rgb"},
+    "cpu-rgb-photo": {"data.point_features": "ones+rgb", "data.photometric": 0.3},
+    "cpu-fullneg": {"loss.det_negatives": "full"},
     "quarter-wide": {"model.point_width": 64,
                      "model.pixel_channels": (32, 32, 64, 64, 128, 128, 128, 128, 128)},
 }
@@ -354,7 +359,8 @@ def main() -> None:
         results.append(run_variant(name, setup, built[voxel], work, steps.get(name),
                                    args.keypoints, untrained, args.curve,
                                    "" if args.train == "tum" else f"-{args.train}"))
-        (work / "learn_bench.json").write_text(json.dumps(results, indent=1))
+        (work / f"learn_bench-{args.train}-{args.variants}.json").write_text(
+            json.dumps(results, indent=1))
     print()
     for r in results:
         print(table(r["variant"], r["points"], setup) + "\n")
@@ -362,7 +368,7 @@ def main() -> None:
         png = plot(results, setup, args.plot or work / "learning_curve.png")
         if png:
             print(f"plot: {png}")
-    print(f"results: {work / 'learn_bench.json'}")
+    print(f"results: {work / f'learn_bench-{args.train}-{args.variants}.json'}")
 
 
 if __name__ == "__main__":
