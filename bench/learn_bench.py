@@ -87,6 +87,11 @@ SOURCES = {"tum": ("tum", "tum", TUM), "redkitchen": ("7scenes", "7scenes", "red
            "stairs": ("7scenes", "7scenes", "stairs")}
 #: (source, first frame, last frame + 1)
 Range = tuple[str, int, int]
+#: The kinds of test views the synthetic mixes share.
+FAR_TUM = {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)], "map": [("tum", 0, 500)]}
+SEVEN_SCENES = {"name": "other source (7-Scenes)",
+                "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
+                "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]}
 SETUPS: dict[str, dict] = {
     "tum": {
         "train": [("tum", 0, 500)],
@@ -104,34 +109,16 @@ SETUPS: dict[str, dict] = {
     # textures, lights and sensor), alone and with real sources. (c) is a source the run
     # never saw a frame of; with 7-Scenes in training there is none left here, so that mix
     # reports (d), another scene of a source it saw, instead.
-    "syn": {
-        "train": [("synthetic", 0, 10**9)],
-        "weights": {"synthetic": 1.0},
-        "views": {
-            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
-                  "map": [("tum", 0, 500)]},
-            "c": {"name": "other source (7-Scenes)",
-                  "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
-                  "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
-        },
-    },
-    "syn+tum": {
-        "train": [("synthetic", 0, 10**9), ("tum", 0, 500)],
-        "weights": {"synthetic": 1.0, "tum": 1.0},
-        "views": {
-            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
-                  "map": [("tum", 0, 500)]},
-            "c": {"name": "other source (7-Scenes)",
-                  "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
-                  "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},
-        },
-    },
+    "syn": {"train": [("synthetic", 0, 10**9)], "weights": {"synthetic": 1.0},
+            "views": {"b": FAR_TUM, "c": SEVEN_SCENES}},
+    "syn+tum": {"train": [("synthetic", 0, 10**9), ("tum", 0, 500)],
+                "weights": {"synthetic": 1.0, "tum": 1.0},
+                "views": {"b": FAR_TUM, "c": SEVEN_SCENES}},
     "syn+tum+7s": {
         "train": [("synthetic", 0, 10**9), ("tum", 0, 500), ("redkitchen", 0, 40)],
         "weights": {"synthetic": 1.0, "tum": 1.0, "7scenes": 1.0},
         "views": {
-            "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
-                  "map": [("tum", 0, 500)]},
+            "b": FAR_TUM,
             "d": {"name": "another scene of a seen source (7-Scenes stairs)",
                   "pairs": [("stairs", 0, 100)], "map": [("stairs", 0, 100)]},
         },

@@ -143,8 +143,23 @@ def build_scene(rng: np.random.Generator, n_objects: int = 10, n_clutter: int = 
         meshes.append(_box(lo, hi))
     meshes += _clutter(rng, size, n_clutter)
 
-    verts, tris, mats = [], [], []
-    offset = 0
+    vertices, triangles, triangle_material = join_meshes(meshes)
+    materials = tuple(_random_material(rng) for _ in meshes)
+    return SynthScene(
+        vertices=vertices,
+        triangles=triangles,
+        triangle_material=triangle_material,
+        materials=materials,
+        room_size_m=size,
+        objects_region=(cx, cy, radius),
+    )
+
+
+def join_meshes(meshes: list[o3d.geometry.TriangleMesh]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One mesh of several: (V, 3) float64 vertices, (T, 3) int64 triangles and (T,) the
+    index of the mesh (its material) every triangle came from."""
+    verts, tris, mats, offset = [], [], [], 0
     for i, m in enumerate(meshes):
         v = np.asarray(m.vertices, dtype=np.float64)
         f = np.asarray(m.triangles, dtype=np.int64)
@@ -152,15 +167,7 @@ def build_scene(rng: np.random.Generator, n_objects: int = 10, n_clutter: int = 
         tris.append(f + offset)
         mats.append(np.full(len(f), i, dtype=np.int64))
         offset += len(v)
-    materials = tuple(_random_material(rng) for _ in meshes)
-    return SynthScene(
-        vertices=np.concatenate(verts),
-        triangles=np.concatenate(tris),
-        triangle_material=np.concatenate(mats),
-        materials=materials,
-        room_size_m=size,
-        objects_region=(cx, cy, radius),
-    )
+    return np.concatenate(verts), np.concatenate(tris), np.concatenate(mats)
 
 
 def _clutter(rng: np.random.Generator, size: np.ndarray, n: int

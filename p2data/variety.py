@@ -35,6 +35,7 @@ from p2data.synthetic import (
     _clutter,
     _hash01,
     _rot_z,
+    join_meshes,
 )
 
 #: The procedural texture families (solid textures: functions of the 3D point).
@@ -396,20 +397,12 @@ def build_room(params: SceneParams) -> VariedRoom:
         r, ang = inner * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
         meshes.append(_object(rng, cx + r * np.cos(ang), cy + r * np.sin(ang)))
     meshes += _clutter(rng, np.asarray(room.size_m), room.n_clutter)
-    verts, tris, mats, offset = [], [], [], 0
-    for i, m in enumerate(meshes):
-        v = np.asarray(m.vertices, dtype=np.float64)
-        f = np.asarray(m.triangles, dtype=np.int64)
-        verts.append(v)
-        tris.append(f + offset)
-        mats.append(np.full(len(f), i, dtype=np.int64))
-        offset += len(v)
+    vertices, triangles, triangle_material = join_meshes(meshes)
     trng = np.random.default_rng([params.seed, 11])
     textures = tuple(draw_texture(trng, i) for i in range(len(meshes)))
     full = SceneParams(params.seed, params.room, params.light, params.sensor, params.step_m,
                        textures)
-    return VariedRoom(np.concatenate(verts), np.concatenate(tris), np.concatenate(mats), full,
-                      (cx, cy, rx, ry))
+    return VariedRoom(vertices, triangles, triangle_material, full, (cx, cy, rx, ry))
 
 
 def _smooth_noise(q: np.ndarray, salt: int) -> np.ndarray:
