@@ -10,13 +10,6 @@ from pathlib import Path
 import click
 
 import p2data
-from p2data_cli.common import (
-    fail_cleanly,
-    list_option,
-    setup_logging,
-    subcommand_verbosity,
-    verbosity_options,
-)
 from p2data.config import (
     BUILD_PAIRS_PRESETS,
     DATASETS,
@@ -27,6 +20,13 @@ from p2data.config import (
     CheckDatasetConfig,
     ExportConfig,
     SynthConfig,
+)
+from p2data_cli.common import (
+    fail_cleanly,
+    list_option,
+    setup_logging,
+    subcommand_verbosity,
+    verbosity_options,
 )
 
 ROOT_ENV = "P2DATA_7SCENES_ROOT"
@@ -250,9 +250,9 @@ def build_pairs(root: Path | None, dataset: str, preset: str, scenes: tuple[str,
               "problems.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--render", "render_pair", type=int, default=None, metavar="PAIR",
-              help="Draw pair PAIR (its index in the shard) to --png.")
+              help="Draw pair PAIR (its index in the shard) to --png [default: none].")
 @click.option("--png", "out_png", type=click.Path(path_type=Path), default=None,
-              help="The PNG file --render writes.")
+              help="The PNG file --render writes [required with --render].")
 @click.option("--color-by", type=click.Choice(["depth", "residual"]), default="depth",
               show_default=True, help="What the labelled pixels' colour shows in --render.")
 @subcommand_verbosity

@@ -9,7 +9,13 @@ from pathlib import Path
 import click
 
 import p2data
-from p2data_cli.common import fail_cleanly, list_option, setup_logging, split_list, verbosity_options
+from p2data_cli.common import (
+    fail_cleanly,
+    list_option,
+    setup_logging,
+    split_list,
+    verbosity_options,
+)
 
 try:  # the trainer's configs hold the defaults the help shows; they need torch
     from p2net.evaluate import EvalConfig
@@ -86,7 +92,8 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json.")
 @list_option("--val-shards",
-             help="Validation shards (never the training frames, never the test split).")
+             help="Validation shards (never the training frames, never the test split) "
+                  "[default: none: no validation].")
 @click.option("--val-every", type=int, default=None, metavar="N",
               help=f"Validate every N steps (and at the last step) {_default('val_every')}.")
 @click.option("--source-weight", "source_weights", multiple=True, callback=_weights,
@@ -101,7 +108,8 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
               help="Named recipe (cpu: <= 20 min on 2 cores, on shards of `p2data "
                    "build-pairs --preset cpu` (2.5 cm); cpu-half: the earlier half-resolution "
                    "one; paper: the full recipe for a GPU); flags override it; every value "
-                   "goes to config.json.")
+                   "goes to config.json [default: none: the configs' own defaults, the "
+                   "paper's].")
 @click.option("--epochs", type=int, default=None,
               help=f"Passes over the training shards {_default('epochs')}.")
 @click.option("--steps", type=int, default=None,
@@ -125,7 +133,7 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
                    "metrics as TensorBoard scalars to OUT/tensorboard "
                    "(pip install 'p2data[tensorboard]').")
 @click.option("--checkpoint-every", type=int, default=None, metavar="N",
-              help="Also write OUT/last.pt every N steps.")
+              help=f"Also write OUT/last.pt every N steps {_default('checkpoint_every')}.")
 @click.option("--checkpoint-minutes", type=float, default=None, metavar="M",
               help=f"Also write OUT/last.pt M minutes after the last one (0: off) "
                    f"{_default('checkpoint_minutes')}.")
@@ -146,7 +154,7 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
                    f"{_default('model.point_width')}.")
 @click.option("--pixel-width", type=int, default=None,
               help="Scale the pixel branch: channels 32,32,64,64,128... times W/32 "
-                   "(the descriptor stays 128).")
+                   "(the descriptor stays 128) [default: the preset's channels].")
 @click.option("--first-voxel", type=float, default=None,
               help=f"First pyramid voxel in metres (must equal the shards' voxel size) "
                    f"{_default('model.first_voxel_m')}.")
@@ -207,16 +215,19 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
              help="Evaluation shards (files, folders, globs, a manifest); with --localize: "
                   "the query shards (test split).")
 @click.option("--checkpoint", type=click.Path(path_type=Path, exists=True, dir_okay=False),
-              default=None, help="A *.pt written by p2net-train.")
+              default=None, help="A *.pt written by p2net-train [default: none: score only "
+                                 "--features].")
 @click.option("--features", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Score any method's keypoints and descriptors from this HDF5 file "
-                   "(layout: docs/format.md, 'Features files').")
+                   "(layout: docs/format.md, 'Features files') [default: none].")
 @click.option("--export-features", type=click.Path(path_type=Path, dir_okay=False),
-              default=None, help="Write the trained model's features to this file.")
+              default=None, help="Write the trained model's features to this file "
+                                 "[default: none].")
 @click.option("--keypoints", type=int, default=None,
               help=f"K per image/fragment {_eval_default('eval', 'keypoints')}.")
 @click.option("--results", "out", type=click.Path(path_type=Path, dir_okay=False),
-              default=None, help="Write every result to this JSON file.")
+              default=None, help="Write every result to this JSON file [default: none: "
+                                 "the table only].")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
               help=f"auto: CUDA when there is one {_eval_default('eval', 'device')}.")
 @click.option("--compare-untrained", is_flag=True,
@@ -232,7 +243,8 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
 @click.option("--localize", is_flag=True,
               help="Visual localisation: each image of --shards against the fragments of "
                    "--map-shards, PnP-RANSAC; median errors and 5 cm / 5 deg recall.")
-@list_option("--map-shards", help="With --localize: the map's shards (training split).")
+@list_option("--map-shards", help="With --localize: the map's shards (training split) "
+             "[default: none; required there].")
 @click.option("--map-fragments", type=int, default=None,
               help=f"With --localize and the oracle retrieval: candidate map fragments per "
                    f"query {_eval_default('localize', 'map_fragments')}.")
@@ -241,7 +253,7 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
                    "fragments holding its retrieved database images in an hloc pairs file "
                    "(`query database` image names per line, relative to the scene), or "
                    "`oracle`: those the ground-truth pose overlaps most (an upper bound of "
-                   "retrieval).")
+                   "retrieval) [default: none: required].")
 @click.option("--retrieval-top-k", type=int, default=None,
               help=f"With --retrieval PAIRS.txt: retrieved database images used per query "
                    f"{_eval_default('localize', 'retrieval_top_k')}.")

@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages import build_pairs as bp
 from p2data.stages.locks import OutputLocked, output_lock
+from p2data_cli.main import main
 
 
 def _cfg(root: Path, out: Path, **kw) -> BuildPairsConfig:

@@ -8,9 +8,9 @@ import zipfile
 
 from click.testing import CliRunner
 
-from p2data_cli.main import main
 from p2data.config import CheckDatasetConfig
 from p2data.stages.check_dataset import check_dataset, format_report
+from p2data_cli.main import main
 from tests.conftest import make_7scenes_zip
 
 

@@ -64,8 +64,8 @@ def _steps_once(run: Path, total: int) -> list[dict]:
 def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
     shard = str(synth_pairs / "synth/seq-01.h5")
     total = 20
-    base = [sys.executable, "-m", "p2data_cli.p2net_train", "--shards", shard, "--steps", str(total),
-            *ARGS]
+    base = [sys.executable, "-m", "p2data_cli.p2net_train", "--shards", shard, "--steps",
+            str(total), *ARGS]
     ref = subprocess.run([*base, "--out", str(tmp_path / "ref")], env=ENV,
                          capture_output=True, text=True, timeout=600)
     assert ref.returncode == 0, ref.stderr[-2000:]

@@ -119,3 +119,28 @@ def test_build_pairs_builds_every_scene_given(monkeypatch, tmp_path):
                                   "--scene", "b"])
     assert r.exit_code == 0, r.output
     assert calls == ["a", "b"] and r.output.count(" shards in ") == 2
+
+
+def test_every_flag_says_what_it_does():
+    """The one grammar's last rule: every flag of every command has help, and every flag
+    with a value shows its default (the config's; a preset's for preset fields)."""
+    import click as c
+
+    from p2data_cli.p2net import eval_main as ev
+    from p2data_cli.p2net import train_main as tr
+
+    commands = {f"p2data {n}": cmd for n, cmd in main.commands.items()}
+    commands |= {"p2net-train": tr, "p2net-eval": ev}
+    missing, no_default = [], []
+    for name, cmd in commands.items():
+        for p in cmd.params:
+            if not isinstance(p, c.Option) or p.name in ("help", "version"):
+                continue
+            if not (p.help or "").strip():
+                missing.append(f"{name} {p.opts[0]}")
+            takes_value = not p.is_flag and not p.count
+            shown = p.show_default or "default:" in (p.help or "") or "[" in (p.help or "")
+            if takes_value and not p.required and not shown:
+                no_default.append(f"{name} {p.opts[0]}")
+    assert not missing, missing
+    assert not no_default, no_default

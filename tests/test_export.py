@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main as p2data_cli
 from p2data import schema
 from p2data.config import BuildPairsConfig, ExportConfig, SynthConfig
 from p2data.export import base
@@ -30,6 +29,7 @@ from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.export import export
 from p2data.stages.synth import synth_scene
+from p2data_cli.main import main as p2data_cli
 
 
 def _pairs(shards: list[Path]):

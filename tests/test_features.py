@@ -13,10 +13,10 @@ import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
 
-from p2data_cli.p2net import eval_main
 from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
+from p2data_cli.p2net import eval_main
 from p2net import retrieval
 from p2net.checkpoints import build_model, save_checkpoint
 from p2net.eval_data import EvalPairs

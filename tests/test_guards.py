@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main
-from p2data_cli.p2net import eval_main, train_main
 from p2data import build_manifest
 from p2data.config import BuildPairsConfig
 from p2data.datasets.registry import open_scene
 from p2data.errors import DatasetError, InputError
 from p2data.stages.build_pairs import build_pairs
+from p2data_cli.main import main
+from p2data_cli.p2net import eval_main, train_main
 from p2net.train import load_checkpoint, read_metrics
 
 TINY = ["--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8",

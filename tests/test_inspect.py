@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
+from p2data_cli.main import main
 
 DOCS = Path(__file__).parents[1] / "docs"
 

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.report import FIGURE_PX, write_card
+from p2data_cli.main import main
 
 SECTIONS = ("## Scene `synth`", "### Distributions", "### Where the labels are",
             "### Rendered pairs", "### What was dropped", "### Build",

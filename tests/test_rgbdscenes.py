@@ -15,7 +15,6 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig
 from p2data.datasets.registry import open_scene, selected_sequences
@@ -32,6 +31,7 @@ from p2data.geometry.transforms import (
 )
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.check_dataset import check_dataset, format_report
+from p2data_cli.main import main
 from tests.conftest import RGBDSCENES as SCENE
 from tests.label_truth import judge_shard
 

@@ -8,9 +8,9 @@ import shutil
 import pytest
 from click.testing import CliRunner
 
+from p2data import schema
 from p2data_cli.main import main
 from p2data_cli.p2net import eval_main, train_main
-from p2data import schema
 
 
 def _invoke(cmd, args):

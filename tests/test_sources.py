@@ -16,7 +16,6 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation, Slerp
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig, SynthConfig
 from p2data.datasets.manifest import load_manifest
@@ -25,6 +24,7 @@ from p2data.errors import DatasetError
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.check_dataset import check_dataset
 from p2data.stages.synth import synth_scene
+from p2data_cli.main import main
 from tests.label_truth import judge_shard
 
 TUM_ROOT = Path(__file__).parent / "data/real_tum"

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from p2data_cli.main import main
 from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.errors import InputError
@@ -27,6 +26,7 @@ from p2data.variety import (
     sensor_depth,
     texture_value,
 )
+from p2data_cli.main import main
 from tests.label_truth import judge_shard
 
 
