@@ -16,16 +16,8 @@ from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.errors import InputError
 from p2data.stages.build_pairs import build_pairs
 from p2data.stages.synth import synth_scene
-from p2data.variety import (
-    SensorParams,
-    TextureParams,
-    _motion_kernel,
-    build_room,
-    draw_params,
-    exposure_walk,
-    sensor_depth,
-    texture_value,
-)
+from p2data.variety import SensorParams, TextureParams, build_room, draw_params
+from p2data.variety_render import _motion_kernel, exposure_walk, sensor_depth, texture_value
 from p2data_cli.main import main
 from tests.label_truth import judge_shard
 

@@ -56,13 +56,8 @@ from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample
 from p2data.stages.workers import pin_threads
 from p2data.synthetic import build_scene, render_frame, trajectory
-from p2data.variety import (
-    build_room,
-    draw_params,
-    exposure_walk,
-    render_varied_frame,
-    varied_trajectory,
-)
+from p2data.variety import build_room, draw_params
+from p2data.variety_render import exposure_walk, render_varied_frame, varied_trajectory
 
 log = logging.getLogger(__name__)
 
