@@ -8,6 +8,9 @@ the shipped detector, since repeatability and recall grow with the count):
 - ``NMS 5x5 / 2x radius``: local maxima of the score over a wider window, top K by score;
 - ``local maxima, random order``: the shipped candidates, K of them drawn at random (what
   the score's ranking adds);
+- ``best score per cell``: the pixel (point) of best score in every 3x3-pixel cell (cube of
+  two voxels), the top K of them: spread over the view like random keypoints, chosen by the
+  score within each cell;
 - ``random``: K pixels with valid depth and K points drawn uniformly.
 
 It also asks whether the score predicts which matches are right: the mutual nearest
@@ -42,7 +45,8 @@ def _top(idx: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
     return idx[np.argsort(-score[idx], kind="stable")[:k]]
 
 
-def rules(model, item, th: Thresholds, k: int, rng: np.random.Generator) -> tuple[dict, dict]:
+def rules(model, item, th: Thresholds, k: int, rng: np.random.Generator, voxel_m: float
+          ) -> tuple[dict, dict]:
     """{rule: (ImageFeatures, FragmentFeatures)} and the dense maps of one pair."""
     x = torch.from_numpy(item["image"])[None]
     with torch.inference_mode():
@@ -74,8 +78,12 @@ def rules(model, item, th: Thresholds, k: int, rng: np.random.Generator) -> tupl
     every2 = every[:, 1] * w + every[:, 0]
     every3 = detect_3d(d3, s3, batch["neighbors"][0], len(sc3), th.min_neighbor_fraction
                        ).numpy()
+    grid2 = _cell_best(np.stack([flat_valid % w, flat_valid // w], 1), s2[flat_valid], 3)
+    grid3 = _cell_best(batch["points"][0].numpy(), sc3, 2 * voxel_m)
     choices = {
         "detector": (cand2, kp3),
+        "best score per cell (3x3 px / 2 voxels), top-K": (
+            _top(flat_valid[grid2], s2, n2), _top(grid3, sc3, n3)),
         "local maxima, random order": (
             rng.choice(every2, size=min(n2, len(every2)), replace=False),
             rng.choice(every3, size=min(n3, len(every3)), replace=False)),
@@ -94,6 +102,17 @@ def rules(model, item, th: Thresholds, k: int, rng: np.random.Generator) -> tupl
                        ff.FragmentFeatures(d3n[i3], indices=i3.astype(np.int64),
                                            scores=sc3[i3]))
     return out_f, {"s2": s2, "s3": sc3, "w": w, "rand": choices["random"]}
+
+
+def _cell_best(xyz: np.ndarray, score: np.ndarray, cell: float) -> np.ndarray:
+    """Rows of ``xyz`` (N, 2 or 3) that hold the best score of their cell (a grid of side
+    ``cell``): keypoints spread like random ones, chosen by the score within a cell."""
+    keys = np.floor(np.asarray(xyz, np.float64) / cell).astype(np.int64)
+    order = np.lexsort((-score, *keys.T[::-1]))
+    k = keys[order]
+    first = np.ones(len(k), bool)
+    first[1:] = (k[1:] != k[:-1]).any(axis=1)
+    return order[first]
 
 
 def calibration(f: tuple, dense: dict, item: dict, th: Thresholds) -> list[tuple[float, bool]]:
@@ -136,7 +155,7 @@ def main() -> None:
     data.new_fragment = lambda i: True  # every item with its cloud (no reuse here)
     for i in range(n):
         item = data[i]
-        feats, dense = rules(model, item, th, args.keypoints, rng)
+        feats, dense = rules(model, item, th, args.keypoints, rng, pyr.first_voxel_m)
         for name, f in feats.items():
             rows[name].append(score_features(*f, item, th, args.keypoints))
         cal += calibration(feats["random"], dense, item, th)

@@ -297,6 +297,26 @@ def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
     return path
 
 
+def evaluate_only(args, setup: dict, work: Path) -> None:
+    """Score one checkpoint on the views of a setup (no training)."""
+    from p2net.checkpoints import load_checkpoint
+
+    ck = load_checkpoint(args.evaluate)
+    voxel = float(ck["model_config"]["first_voxel_m"])
+    shards = build_all(args.data, work, voxel)
+    views, t = {}, time.perf_counter()
+    for key, view in setup["views"].items():
+        views[key] = score(args.evaluate, view, shards, args.keypoints, True,
+                           work / f"eval-{args.evaluate.parent.name}-{key}")
+    point = {"step": ck.get("state", {}).get("step"), "train_wall_s": float("nan"),
+             "train_cpu_s": float("nan"), "views": views}
+    print(table(str(args.evaluate), [point], setup))
+    out = work / f"learn_bench-evaluate-{args.evaluate.parent.name}-{args.train}.json"
+    out.write_text(json.dumps({"checkpoint": str(args.evaluate), "points": [point],
+                               "eval_s": time.perf_counter() - t}, indent=1))
+    print(f"results: {out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="laid out by get_real_data.sh")
@@ -314,10 +334,16 @@ def main() -> None:
                     help="Synthetic training rooms (--train syn...).")
     ap.add_argument("--synth-frames", type=int, default=40, help="Frames per synthetic room.")
     ap.add_argument("--synth-seed", type=int, default=1000, help="Seed of the first room.")
+    ap.add_argument("--evaluate", type=Path, default=None, metavar="CKPT",
+                    help="Only score this checkpoint (e.g. bench/synthetic_recipe.sh's) on "
+                         "the views of --train, beside its untrained twin.")
     args = ap.parse_args()
     torch.set_num_threads(2)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
     setup = SETUPS[args.train]
+    if args.evaluate is not None:
+        evaluate_only(args, setup, work)
+        return
     built: dict[float | None, dict] = {}
     results, architectures = [], set()
     steps: dict[str, int | None] = {}
