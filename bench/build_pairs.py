@@ -1,18 +1,19 @@
-"""Benchmark `p2data build-pairs` against the I/O floor measured in the same run.
+"""Benchmark `p2data build-pairs` at the scale users run it, against the I/O floor measured
+in the same run.
 
-    python bench/build_pairs.py [--frames 300] [--work DIR] [--repeat 3]
-        [--real DATA/7scenes]
+    python bench/build_pairs.py [--tum DATA/tum] [--frames 1000] [--work DIR] [--repeat 3]
 
-Makes (once, cached in --work) a synthetic sequence of --frames frames, then builds it with
-the p2net preset in fresh processes: with the numpy reference code (P2DATA_KERNELS=numpy,
-the code before the compiled kernels) and with the kernels, with 1 and 2 local workers
-(--repeat times each, so the 2-worker speed-up is seen in every run, not once), on local
-Ray with 2 CPUs, and on a prefix of a third of the frames (to see whether memory grows
-with sequence length). Prints, side by side: pairs/s, ms per pair per worker, peak RSS of
-the main process and of the workers, and the I/O floor: reading + decoding the same input
-files and writing the same shard bytes. Also the kernels' first-run compile cost (an empty
-numba cache) beside loading them from the cache, and with --real, the real redkitchen
-frames' pairs per second per core, numpy and kernels in the same run.
+Builds, in fresh processes with the p2net preset: a whole synthetic sequence of --frames
+frames (7-Scenes layout, made once and cached in --work) and its first fifth, and with
+--tum the whole real TUM RGB-D freiburg1_xyz sequence (798 frames; bench/get_real_data.sh).
+Each with 1 worker and with 2 (--repeat times each, interleaved, so every run has its own
+speed-up), plus, on the synthetic sequence, 2 workers the way builds ran before (chunks as
+the units of work, the main process writing every shard: P2DATA_BUILD_UNITS=chunks; and
+spawned workers: P2DATA_WORKER_START=spawn) and local Ray. Prints, side by side: seconds,
+pairs/s, ms per pair per worker, the I/O floor (read + decode the same input files, write
+the same shard bytes) and the ratio to it, CPU seconds of the main process and of the
+workers, peak RSS of the main process and of a worker, and the fixed and per-frame cost
+(fitted on the sequence and its first fifth).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -35,24 +35,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r"""
 import json, resource, sys, time
-# A forked child starts with its parent's peak RSS; reset it (Linux) so we measure the build.
-try:
-    open("/proc/self/clear_refs", "w").write("5")
-except OSError:
-    pass
+t0 = time.perf_counter()
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
-root, scene, out, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-executor = sys.argv[5]
+dataset, root, scene, out, workers, executor = sys.argv[1:7]
 t = time.perf_counter()
-paths = build_pairs(BuildPairsConfig.from_preset("p2net", root=root, scene=scene, out_dir=out,
-                                                 workers=workers, overwrite=True,
-                                                 executor=executor))
+paths = build_pairs(BuildPairsConfig.from_preset(
+    "p2net", dataset=dataset, root=root, scene=scene, out_dir=out, workers=int(workers),
+    overwrite=True, executor=executor, split="all"))
 dt = time.perf_counter() - t
-m = json.load(open(paths[-1]))["scenes"][scene]["train"]["totals"]
+m = json.load(open(paths[-1]))["scenes"][scene]["all"]
+shards = [s["build"] for s in m["shards"] if isinstance(s["build"], dict)]
 hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
-print(json.dumps({"seconds": dt, "pairs": m["pairs"], "rss_main_mb": int(hwm) / 1024,
-                  "rss_workers_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+print(json.dumps({"seconds": dt, "import_s": t - t0, "pairs": m["totals"]["pairs"],
+                  "shards": len(m["shards"]), "rss_main_mb": int(hwm) / 1024,
+                  "cpu_main_s": time.process_time(),
+                  "cpu_units_s": sum(s["cpu_seconds"] for s in shards),
+                  "rss_unit_mb": max(s["peak_rss_mb"] for s in shards)}))
 """
 
 
@@ -84,48 +83,39 @@ def prefix_scene(root: Path, scene: str, frames: int) -> str:
     return name
 
 
-COMPILE = r"""
-import json, time
-t = time.perf_counter()
-from p2data.geometry import kernels
-imported = time.perf_counter() - t
-print(json.dumps({"import_s": imported, "warm_up_s": kernels.warm_up()}))
-"""
-
-
-def compile_cost(work: Path) -> dict:
-    """Seconds to compile every kernel with an empty numba cache, then to load the cache."""
-    cache = work / "numba-cache"
-    shutil.rmtree(cache, ignore_errors=True)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache)}
-    out = {}
-    for name in ("first", "cached"):
-        r = subprocess.run([sys.executable, "-c", COMPILE], capture_output=True, text=True,
-                           env=env, check=True)
-        out[name] = json.loads(r.stdout.strip().splitlines()[-1])
-    return out
-
-
-def build(root: Path, scene: str, out: Path, workers: int, executor: str = "local",
-          kernels: str = "numba") -> dict:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "P2DATA_KERNELS": kernels}
-    r = subprocess.run([sys.executable, "-c", CHILD, str(root), scene, str(out), str(workers),
-                        executor], capture_output=True, text=True, env=env, check=True)
+def build(dataset: str, root: Path, scene: str, out: Path, workers: int,
+          executor: str = "local", env: dict | None = None) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
+    r = subprocess.run([sys.executable, "-c", CHILD, dataset, str(root), scene, str(out),
+                        str(workers), executor], capture_output=True, text=True, env=env)
+    if r.returncode:
+        raise SystemExit(r.stderr[-3000:])
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def io_floor(root: Path, scene: str, out: Path) -> dict:
-    """Read + decode every input file of the build; write the shards' bytes again."""
+def input_files(dataset: str, root: Path, scene: str) -> list[tuple[Path, int]]:
+    """(file, imread flag) of every input the build reads (pose files: flag -1)."""
+    if dataset == "tum":
+        d = root / scene
+        out = [(d / n, -1) for n in ("rgb.txt", "depth.txt", "groundtruth.txt")]
+        out += [(p, cv2.IMREAD_COLOR) for p in sorted((d / "rgb").glob("*.png"))]
+        return out + [(p, cv2.IMREAD_UNCHANGED) for p in sorted((d / "depth").glob("*.png"))]
     seq = root / scene / "seq-01"
-    t = time.perf_counter()
-    n = 0
+    out = []
     for pose in sorted(seq.glob("*.pose.txt")):
         stem = pose.name[: -len(".pose.txt")]
-        pose.read_bytes()
-        for kind, flag in (("depth", cv2.IMREAD_UNCHANGED), ("color", cv2.IMREAD_COLOR)):
-            data = np.frombuffer((seq / f"{stem}.{kind}.png").read_bytes(), np.uint8)
-            cv2.imdecode(data, flag)
-        n += 1
+        out += [(pose, -1), (seq / f"{stem}.depth.png", cv2.IMREAD_UNCHANGED),
+                (seq / f"{stem}.color.png", cv2.IMREAD_COLOR)]
+    return out
+
+
+def io_floor(dataset: str, root: Path, scene: str, out: Path) -> dict:
+    """Read + decode every input file of the build; write the shards' bytes again."""
+    t = time.perf_counter()
+    for path, flag in input_files(dataset, root, scene):
+        data = path.read_bytes()
+        if flag != -1:
+            cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     read_s = time.perf_counter() - t
     shards = sorted((out / scene).glob("*.h5"))
     write_s, size = 0.0, 0
@@ -135,137 +125,102 @@ def io_floor(root: Path, scene: str, out: Path) -> dict:
             t = time.perf_counter()
             with open(Path(d) / f"{i}.h5", "wb") as fh:
                 fh.write(blob)
+                fh.flush()
+                os.fsync(fh.fileno())
             write_s += time.perf_counter() - t
             size += len(blob)
-    return {"frames": n, "read_decode_s": read_s, "write_s": write_s, "shard_mb": size / 1e6}
-
-
-def read_rate(shard: Path, n: int = 40) -> float:
-    """Training items per second from one shard through the p2net Dataset (one process)."""
-    from p2net.data import DataConfig, ShardPairDataset
-    from p2net.model.p2net import ModelConfig
-
-    ds = ShardPairDataset([shard], DataConfig(), ModelConfig().pyramid())
-    ds[0]  # open the file
-    t = time.perf_counter()
-    for i in range(n):
-        ds[i % len(ds)]
-    return n / (time.perf_counter() - t)
-
-
-def bytes_and_reads(shard: Path, work: Path) -> None:
-    """Shard bytes per pair and Dataset reads/s, format 2 against the same shard in 1.x."""
-    from p2data import schema
-
-    old = schema.write_version_1(shard, work / "as-version-1.h5")
-
-    n = len(schema.ShardReader(shard))
-    print(f"\n{'layout':<28} {'MB/pair':>8} {'pairs read/s':>13} {'Dataset items/s':>16}")
-    for name, path in (("1.x (raw image, float depth)", old), ("2.0 (source PNG, uint16)", shard)):
-        r = schema.ShardReader(path)
-        r[0]
-        t = time.perf_counter()
-        for i in range(40):
-            r[i % n]
-        pairs_s = 40 / (time.perf_counter() - t)
-        r.close()
-        print(f"{name:<28} {path.stat().st_size / 1e6 / n:>8.3f} {pairs_s:>13.1f} "
-              f"{read_rate(path):>16.1f}")
-    print("pairs read/s: ShardReader[i] (image decoded, depth in metres, labels, fragment); "
-          "Dataset items/s: a whole training item (full image, whole fragment, KPConv "
-          "pyramid), one process")
-    old.unlink()
+    return {"read_decode_s": read_s, "write_s": write_s, "shard_mb": size / 1e6}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "p2data-bench")
     ap.add_argument("--repeat", type=int, default=3,
-                    help="Runs of the 1- and 2-worker kernel builds (the speed-up of each).")
-    ap.add_argument("--real", type=Path, default=None,
-                    help="A 7-Scenes root holding redkitchen (bench/get_real_data.sh).")
+                    help="Runs of the 1- and 2-worker builds of each sequence.")
+    ap.add_argument("--tum", type=Path, default=None,
+                    help="A TUM root holding rgbd_dataset_freiburg1_xyz (get_real_data.sh).")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     root, scene = make_scene(args.work, args.frames)
     print(f"scene {scene}: {args.frames} frames ({time.perf_counter() - t:.0f} s to make or "
           f"find)")
-    cost = compile_cost(args.work)
-    print(f"kernels: first run (empty numba cache) {cost['first']['warm_up_s']:.1f} s to "
-          f"compile; later runs {cost['cached']['warm_up_s']:.2f} s to load the cache "
-          f"(+ {cost['cached']['import_s']:.2f} s to import numba)")
-    short = prefix_scene(root, scene, args.frames // 3)
-    runs = [(root, short, 1, "local", "numba", 0), (root, scene, 1, "local", "numpy", 0),
-            (root, scene, 2, "local", "numpy", 0)]
+    short = prefix_scene(root, scene, args.frames // 5)
+    seqs = [("7scenes", root, scene)]
+    if args.tum is not None:
+        seqs.append(("tum", args.tum, "rgbd_dataset_freiburg1_xyz"))
+    runs = [("7scenes", root, short, 1, "local", {}, 0),
+            ("7scenes", root, short, 2, "local", {}, 0)]
     for k in range(args.repeat):  # interleaved, so a busy moment hits both alike
-        runs += [(root, scene, 1, "local", "numba", k), (root, scene, 2, "local", "numba", k)]
+        for ds, rt, name in seqs:
+            runs += [(ds, rt, name, 1, "local", {}, k), (ds, rt, name, 2, "local", {}, k)]
+    runs += [("7scenes", root, scene, 2, "local", {"P2DATA_BUILD_UNITS": "chunks"}, 0),
+             ("7scenes", root, scene, 2, "local", {"P2DATA_WORKER_START": "spawn"}, 0)]
     try:
         import ray  # noqa: F401
-        runs.append((root, scene, 2, "ray", "numba", 0))
+        runs.append(("7scenes", root, scene, 2, "ray", {}, 0))
     except ImportError:
         print("(ray not installed: no Ray row; pip install 'p2data[ray]')")
-    if args.real is not None:
-        runs += [(args.real, "redkitchen", 1, "local", "numpy", 0),
-                 (args.real, "redkitchen", 1, "local", "numba", 0)]
     rows = []
-    for rt, name, workers, ex, code, k in runs:  # all builds first, this process still small
-        out = args.work / f"out-{name}-w{workers}-{ex}-{code}-{k}"
-        r = build(rt, name, out, workers, ex, code)
-        rows.append({**r, "scene": name, "workers": workers, "executor": ex, "code": code,
+    for ds, rt, name, workers, ex, env, k in runs:
+        out = args.work / f"out-{name}-w{workers}-{ex}-{'-'.join(env.values()) or 'auto'}-{k}"
+        r = build(ds, rt, name, out, workers, ex, env)
+        mode = "ray" if ex == "ray" else (env.get("P2DATA_BUILD_UNITS") or
+                                          env.get("P2DATA_WORKER_START") or "auto")
+        rows.append({**r, "dataset": ds, "scene": name, "workers": workers, "mode": mode,
                      "run": k, "out": out, "root": rt})
+        print(f"  {name} {workers} workers {mode} run {k}: {r['seconds']:.1f} s", flush=True)
+    floors = {}
     for r in rows:
-        r.update(io_floor(r["root"], r["scene"], r["out"]))
+        key = r["scene"]
+        if key not in floors:
+            floors[key] = io_floor(r["dataset"], r["root"], r["scene"], r["out"])
+        r.update(floors[key])
+    table(rows)
+    fixed_and_per_frame(rows, scene, short, args.frames)
 
-    def base(r, workers=1, code=None):
-        return next(o for o in rows if o["scene"] == r["scene"] and o["workers"] == workers
-                    and o["executor"] == "local" and o["code"] == (code or r["code"])
-                    and o["run"] == (r["run"] if (code or r["code"]) == r["code"] else 0))
 
-    head = (f"{'scene':<17} {'code':>7} {'frames':>6} {'executor':>8} {'workers':>7} "
-            f"{'pairs':>5} {'s':>7} {'pairs/s':>8} {'pairs/s/core':>12} {'speed-up':>8} "
-            f"{'ms/pair/worker':>15} {'floor ms/pair':>14} {'ratio':>6} {'RSS main MB':>12} "
-            f"{'RSS worker MB':>14} {'shard MB':>9}")
-    print(head)
-    print("-" * len(head))
+def table(rows: list[dict]) -> None:
+    def one_worker(r):
+        return next(o for o in rows if o["scene"] == r["scene"] and o["workers"] == 1
+                    and o["run"] == r["run"])
+
+    print("\n| sequence | workers | units | run | pairs | shards | s | pairs/s | "
+          "speed-up | ms/pair/worker | floor ms/pair | ratio | CPU main s | CPU units s | "
+          "RSS main MB | RSS unit process MB |\n" + "|---" * 16 + "|")
     for r in rows:
         ms = 1000 * r["seconds"] * r["workers"] / r["pairs"]
         floor_ms = 1000 * (r["read_decode_s"] + r["write_s"]) / r["pairs"]
-        workers_rss = "-" if r["workers"] == 1 or r["executor"] == "ray" else \
-            f"{r['rss_workers_mb']:.0f}"
-        speed = (f"{base(r)['seconds'] / r['seconds']:.2f}x" if r["workers"] > 1 else "-")
-        per_core = r["pairs"] / r["seconds"] / r["workers"]
-        print(f"{r['scene']:<17} {r['code']:>7} {r['frames']:>6} {r['executor']:>8} "
-              f"{r['workers']:>7} {r['pairs']:>5} {r['seconds']:>7.1f} "
-              f"{r['pairs'] / r['seconds']:>8.2f} {per_core:>12.2f} "
-              f"{speed:>8} {ms:>15.1f} "
-              f"{floor_ms:>14.1f} {ms / floor_ms:>6.1f} {r['rss_main_mb']:>12.0f} "
-              f"{workers_rss:>14} {r['shard_mb']:>9.0f}")
-    print("\nfloor = read + decode the same PNG/pose files + write the same shard bytes, "
-          "measured in this run; ratio = ms/pair/worker / floor ms/pair; speed-up = against "
-          "1 local worker of the same code (and run)")
-    two = [r for r in rows if r["scene"] == scene and r["code"] == "numba"
-           and r["workers"] == 2 and r["executor"] == "local"]
-    ups = [base(r)["seconds"] / r["seconds"] for r in two]
-    print(f"2 workers / 1 worker, kernels, {len(ups)} runs: "
-          + ", ".join(f"{u:.2f}x" for u in ups)
-          + f" ({sum(u >= 1.8 for u in ups)} of {len(ups)} >= 1.8x)")
-    ray_rows = [r for r in rows if r["executor"] == "ray"]
-    if ray_rows:
-        best = min(r["seconds"] for r in two)
-        print(f"local Ray / fastest 2 local workers: {ray_rows[0]['seconds'] / best:.2f}x the "
-              "time")
-    for name in {r["scene"] for r in rows}:
-        n = [r for r in rows if r["scene"] == name and r["workers"] == 1]
-        old = [r for r in n if r["code"] == "numpy"]
-        new = [r for r in n if r["code"] == "numba"]
-        if old and new:
-            rate = [x["pairs"] / x["seconds"] for x in (old[0], new[0])]
-            print(f"{name}: 1 worker {rate[0]:.2f} -> {rate[1]:.2f} pairs/s per core "
-                  f"({rate[1] / rate[0]:.2f}x)")
-    bytes_and_reads(sorted((rows[3]["out"] / scene).glob("*.h5"))[0], args.work)
-    print(f"peak RSS of this process: "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+        speed = f"{one_worker(r)['seconds'] / r['seconds']:.2f}x" if r["workers"] > 1 else "-"
+        print(f"| {r['scene']} | {r['workers']} | {r['mode']} | {r['run']} | "
+              f"{r['pairs']} | {r['shards']} | {r['seconds']:.1f} | "
+              f"{r['pairs'] / r['seconds']:.2f} | {speed} | {ms:.1f} | {floor_ms:.1f} | "
+              f"{ms / floor_ms:.1f} | {r['cpu_main_s']:.1f} | {r['cpu_units_s']:.1f} | "
+              f"{r['rss_main_mb']:.0f} | {r['rss_unit_mb']:.0f} |")
+    print("\nfloor = read + decode the same input files + write the same shard bytes (fsync), "
+          "measured in this run; ratio = ms/pair/worker / floor ms/pair; CPU units = CPU "
+          "seconds of the units' work as the shards record it (the workers', or this "
+          "process's with 1 worker); RSS unit process = the peak of a process that built a "
+          "shard")
+    for scene in sorted({r["scene"] for r in rows}):
+        ups = [one_worker(r)["seconds"] / r["seconds"] for r in rows
+               if r["scene"] == scene and r["workers"] == 2 and r["mode"] == "auto"]
+        if ups:
+            print(f"{scene}: 2 workers / 1 worker: " + ", ".join(f"{u:.2f}x" for u in ups)
+                  + f" ({sum(u >= 1.8 for u in ups)} of {len(ups)} >= 1.8x)")
+
+
+def fixed_and_per_frame(rows: list[dict], scene: str, short: str, frames: int) -> None:
+    """time = fixed + frames x per-frame, from the sequence and its first fifth."""
+    for workers in (1, 2):
+        t_long = np.median([r["seconds"] for r in rows if r["scene"] == scene
+                            and r["workers"] == workers and r["mode"] == "auto"])
+        t_short = next(r["seconds"] for r in rows if r["scene"] == short
+                       and r["workers"] == workers)
+        per = (t_long - t_short) / (frames - frames // 5)
+        print(f"{workers} worker(s): fixed {t_short - per * (frames // 5):.1f} s + "
+              f"{1000 * per:.1f} ms per frame (fitted on {frames // 5} and {frames} frames)")
 
 
 if __name__ == "__main__":
