@@ -134,6 +134,9 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
                    "(pip install 'p2data[tensorboard]').")
 @click.option("--checkpoint-every", type=int, default=None, metavar="N",
               help=f"Also write OUT/last.pt every N steps {_default('checkpoint_every')}.")
+@click.option("--keep-every", type=int, default=None, metavar="N",
+              help=f"Also keep OUT/step-N.pt every N steps and at the last step, a learning "
+                   f"curve from one run {_default('keep_every')}.")
 @click.option("--checkpoint-minutes", type=float, default=None, metavar="M",
               help=f"Also write OUT/last.pt M minutes after the last one (0: off) "
                    f"{_default('checkpoint_minutes')}.")

@@ -307,6 +307,8 @@ def _train_process(cfg: TrainConfig, dist: Dist) -> Path:
                     validation()
                 if not last_step and checkpoint_due():
                     checkpoint("last.pt")
+                if cfg.keep_every and (last_step or state["step"] % cfg.keep_every == 0):
+                    checkpoint(f"step-{state['step']}.pt")
                 bar.update(1)
                 recent.setdefault(source, []).append(row["loss"])
                 recent[source] = recent[source][-100:]

@@ -60,6 +60,8 @@ class TrainConfig:
             holds a run (otherwise refused, so a run is never replaced by accident).
         checkpoint_every: also write ``last.pt`` every this many steps (None: no step
             interval).
+        keep_every: also keep ``step-N.pt`` every this many steps and at the last one
+            (None: none), so one run gives a learning curve (``p2net-eval`` each).
         checkpoint_minutes: also write ``last.pt`` when this many minutes passed since the
             last one (None: no time interval). With the default a kill loses at most 5
             minutes of training on either preset, not an epoch. A resume from any
@@ -103,6 +105,7 @@ class TrainConfig:
     resume: bool = run_field(False)
     overwrite: bool = run_field(False)
     checkpoint_every: int | None = run_field(None)
+    keep_every: int | None = run_field(None)
     checkpoint_minutes: float | None = run_field(5.0)
     workers: int = run_field(0)
     log_every: int = run_field(1)
@@ -121,7 +124,7 @@ class TrainConfig:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_minutes is not None and not self.checkpoint_minutes > 0:
             raise InputError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
-        for name in ("steps", "lr_decay_steps", "checkpoint_every", "val_every"):
+        for name in ("steps", "lr_decay_steps", "checkpoint_every", "keep_every", "val_every"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.resume and self.overwrite:
