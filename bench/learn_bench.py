@@ -119,8 +119,9 @@ SETUPS: dict[str, dict] = {
         "weights": {"synthetic": 1.0, "tum": 1.0, "7scenes": 1.0},
         "views": {
             "b": FAR_TUM,
+            # stairs' 9 public frames are its queries: no map left to localise against
             "d": {"name": "another scene of a seen source (7-Scenes stairs)",
-                  "pairs": [("stairs", 0, 100)], "map": [("stairs", 0, 100)]},
+                  "pairs": [("stairs", 0, 100)]},
         },
     },
     "7scenes": {
@@ -190,12 +191,14 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int, untrained: bool,
     res = evaluate(EvalConfig(shards=tuple(map(str, pairs)), checkpoint=ckpt,
                               keypoints=keypoints, compare_untrained=untrained,
                               out=out / "eval.json"))
+    rows = {k: v["all"] for k, v in res["summary"].items()}
+    if "map" not in view:  # no frames apart from the queries to map with: no localisation
+        return rows
     queries = select(shards, view.get("queries", view["pairs"]))
     loc = localize(LocalizeConfig(queries=tuple(map(str, queries)),
                                   map_shards=tuple(map(str, select(shards, view["map"]))),
                                   checkpoint=ckpt, keypoints=keypoints, retrieval="oracle",
                                   compare_untrained=untrained, out=out / "localize.json"))
-    rows = {k: v["all"] for k, v in res["summary"].items()}
     for k, v in loc["summary"].items():
         rows.setdefault(k, {}).update({"loc_recall": v["all"]["recall"],
                                        "loc_median_cm": v["all"]["median_translation_cm"],
@@ -298,22 +301,33 @@ def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
 
 
 def evaluate_only(args, setup: dict, work: Path) -> None:
-    """Score one checkpoint on the views of a setup (no training)."""
+    """Score given checkpoints (e.g. bench/synthetic_recipe.sh's step-N.pt) on the views of
+    a setup, without training: one table, and with several a curve (its time axis: the sum
+    of the run's step times up to each checkpoint, from its metrics.jsonl)."""
     from p2net.checkpoints import load_checkpoint
 
-    ck = load_checkpoint(args.evaluate)
-    voxel = float(ck["model_config"]["first_voxel_m"])
+    cks = sorted(args.evaluate, key=lambda p: load_checkpoint(p)["state"]["step"])
+    voxel = float(load_checkpoint(cks[0])["model_config"]["first_voxel_m"])
     shards = build_all(args.data, work, voxel)
-    views, t = {}, time.perf_counter()
-    for key, view in setup["views"].items():
-        views[key] = score(args.evaluate, view, shards, args.keypoints, True,
-                           work / f"eval-{args.evaluate.parent.name}-{key}")
-    point = {"step": ck.get("state", {}).get("step"), "train_wall_s": float("nan"),
-             "train_cpu_s": float("nan"), "views": views}
-    print(table(str(args.evaluate), [point], setup))
-    out = work / f"learn_bench-evaluate-{args.evaluate.parent.name}-{args.train}.json"
-    out.write_text(json.dumps({"checkpoint": str(args.evaluate), "points": [point],
+    points, t = [], time.perf_counter()
+    for k, ck in enumerate(cks):
+        step = load_checkpoint(ck)["state"]["step"]
+        rows = [r for r in read_metrics(ck.parent) if "step_s" in r and r["step"] <= step]
+        views = {key: score(ck, view, shards, args.keypoints, k == 0,
+                            work / f"eval-{ck.parent.parent.name}-{ck.stem}-{key}")
+                 for key, view in setup["views"].items()}
+        points.append({"step": step, "checkpoint": str(ck), "views": views,
+                       "train_wall_s": sum(r["step_s"] + r["data_s"] for r in rows),
+                       "train_cpu_s": float("nan")})
+        print(table(ck.parent.parent.name, points[-1:], setup), flush=True)
+    name = cks[0].parent.parent.name
+    print("\n" + table(name, points, setup))
+    out = work / f"learn_bench-evaluate-{name}-{args.train}.json"
+    out.write_text(json.dumps({"checkpoints": list(map(str, cks)), "points": points,
                                "eval_s": time.perf_counter() - t}, indent=1))
+    if len(points) > 1 and args.plot:
+        plot([{"variant": name, "points": points}], setup, args.plot)
+        print(f"plot: {args.plot}")
     print(f"results: {out}")
 
 
@@ -334,9 +348,10 @@ def main() -> None:
                     help="Synthetic training rooms (--train syn...).")
     ap.add_argument("--synth-frames", type=int, default=40, help="Frames per synthetic room.")
     ap.add_argument("--synth-seed", type=int, default=1000, help="Seed of the first room.")
-    ap.add_argument("--evaluate", type=Path, default=None, metavar="CKPT",
-                    help="Only score this checkpoint (e.g. bench/synthetic_recipe.sh's) on "
-                         "the views of --train, beside its untrained twin.")
+    ap.add_argument("--evaluate", type=Path, nargs="+", default=None, metavar="CKPT",
+                    help="Only score these checkpoints (e.g. bench/synthetic_recipe.sh's "
+                         "OUT/run/step-*.pt) on the views of --train, beside the untrained "
+                         "network; with several, a curve (--plot).")
     args = ap.parse_args()
     torch.set_num_threads(2)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
