@@ -104,10 +104,13 @@ def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ..
 @click.option("--allow-test-shards", is_flag=True, default=None,
               help="Train or validate on test-split shards anyway (refused without it; "
                    "recorded in config.json): the scores on them are then no test scores.")
-@click.option("--preset", type=click.Choice(["cpu", "cpu-half", "paper"]), default=None,
+@click.option("--preset", type=click.Choice(["cpu", "cpu-half", "transfer", "paper"]),
+              default=None,
               help="Named recipe (cpu: <= 20 min on 2 cores, on shards of `p2data "
                    "build-pairs --preset cpu` (2.5 cm); cpu-half: the earlier half-resolution "
-                   "one; paper: the full recipe for a GPU); flags override it; every value "
+                   "one; transfer: the cpu network for bench/synthetic_recipe.sh, keeping a "
+                   "checkpoint every 550 steps; paper: the full recipe for a GPU); flags "
+                   "override it; every value "
                    "goes to config.json [default: none: the configs' own defaults, the "
                    "paper's].")
 @click.option("--epochs", type=int, default=None,

@@ -28,6 +28,14 @@ TRAIN_PRESETS: dict[str, dict] = {
     "cpu": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
             "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
             "lr_decay_steps": 2000, "steps": 2200, "val_every": 500},
+    # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks.md,
+    # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
+    # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
+    # that scores best per CPU hour on a source the run never saw.
+    "transfer": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+                 "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
+                 "lr_decay_steps": 2000, "steps": 2200, "val_every": 550,
+                 "keep_every": 550},
     # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,

@@ -144,3 +144,13 @@ def test_every_flag_says_what_it_does():
                 no_default.append(f"{name} {p.opts[0]}")
     assert not missing, missing
     assert not no_default, no_default
+
+
+def test_train_preset_choices_are_the_presets():
+    # The choice list is written out (it must show without torch); it may not drift from
+    # the presets p2net-train knows.
+    from p2net.train_config import TRAIN_PRESETS
+
+    preset = next(p for p in train_main.params if p.name == "preset")
+    assert sorted(preset.type.choices) == sorted(TRAIN_PRESETS)
+    assert TRAIN_PRESETS["transfer"]["keep_every"] == 550
