@@ -96,12 +96,13 @@ def hashes(out: Path) -> dict[str, str]:
             for p in sorted(out.rglob("*.h5"))}
 
 
-def worker_peak_mb(out: Path) -> float:
+def shard_builds(out: Path) -> list[dict]:
+    """What the manifest records of each shard's build (CPU seconds, peak RSS)."""
     from p2data import build_manifest
 
     doc = build_manifest.read(out / "manifest.json")
-    return max(s["build"]["peak_rss_mb"] for _, _, e in build_manifest.builds(doc)
-               for s in e["shards"] if isinstance(s["build"], dict))
+    return [s["build"] for _, _, e in build_manifest.builds(doc) for s in e["shards"]
+            if isinstance(s["build"], dict)]
 
 
 def killed_and_resumed(root: Path, out: Path, kills: int, seconds: float, seed: int) -> list:
@@ -142,10 +143,16 @@ def main() -> None:
     b = timed(build_cmd(root, out))
     shards = len(list(out.rglob("*.h5")))
     disk = du(out)
-    worker = worker_peak_mb(out)
+    builds = shard_builds(out)
+    worker = max(s["peak_rss_mb"] for s in builds)
+    # The workers are the forkserver's children: their CPU time never reaches this
+    # process's rusage, so it is taken from what each shard records of its own build.
+    b["cpu_main_s"] = b["cpu_s"]
+    b["cpu_s"] += sum(s["cpu_seconds"] for s in builds)
     want = hashes(out)
     (args.work / "hashes.json").write_text(json.dumps(want, indent=1))
-    print(f"build: {b['seconds'] / 60:.1f} min, {b['cpu_s'] / 60:.1f} CPU min, {shards} "
+    print(f"build: {b['seconds'] / 60:.1f} min, {b['cpu_s'] / 60:.1f} CPU min (main "
+          f"{b['cpu_main_s'] / 60:.1f}), {shards} "
           f"shards ({shards / (b['seconds'] / 60):.1f} per minute), {disk:.1f} GB; peak RSS "
           f"main {b['rss_mb']:.0f} MB, worker {worker:.0f} MB; "
           f"{frames / b['cpu_s']:.1f} pairs per CPU second", flush=True)
