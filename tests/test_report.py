@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
-from p2data.stages.report import FIGURE_PX, write_card
+from p2data.stages.report import FIGURE_PX, Counts, write_card
 from p2data_cli.main import main
 
 SECTIONS = ("## Scene `synth`", "### Distributions", "### Where the labels are",
@@ -89,3 +89,20 @@ def test_cli_report(synth_pairs, tmp_path):
     r = CliRunner().invoke(main, ["report", str(synth_pairs), "--out", str(tmp_path / "c")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "c/README.md").is_file() and "dataset card:" in r.output
+
+
+def test_label_distributions_are_counted_in_bins_not_kept():
+    # A card over a whole dataset counts billions of labels: their distributions are
+    # histograms of fixed bins (memory bounded by the range, not the count), with
+    # percentiles within one bin of the exact ones.
+    rng = np.random.default_rng(0)
+    x = rng.gamma(2.0, 0.8, 200_000)
+    c = Counts(1e-3)
+    for part in np.array_split(x, 7):
+        c.add(part)
+    assert c.counts.sum() == len(x)
+    assert len(c.counts) == int(x.max() / 1e-3) + 1
+    got, want = c.percentiles([5, 50, 95]), np.percentile(x, [5, 50, 95])
+    assert np.all(np.abs(np.array(got) - want) <= 1e-3)
+    c.add(np.full(1_000_000, 0.5))  # many more labels: no more memory
+    assert len(c.counts) == int(x.max() / 1e-3) + 1

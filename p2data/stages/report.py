@@ -30,6 +30,36 @@ FIGURE_PX = (800, 280)
 CELL_PX = 16
 #: Rendered pairs per card.
 RENDERED = 3
+#: Bin widths of the per-label distributions, which are counted, not kept: a card's memory
+#: does not grow with the build's labels (43,000 pairs hold billions). Their percentiles are
+#: exact to the bin: 0.01 mm of depth residual, 1 mm of distance from the camera.
+RESIDUAL_BIN_M = 1e-5
+DISTANCE_BIN_M = 1e-3
+
+
+@dataclass
+class Counts:
+    """A histogram of non-negative values in fixed bins of ``width``, grown as needed."""
+
+    width: float
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def add(self, values: np.ndarray) -> None:
+        idx = np.floor(np.clip(np.asarray(values, np.float64), 0, None) / self.width)
+        c = np.bincount(idx.astype(np.int64))
+        if len(c) > len(self.counts):
+            self.counts = np.pad(self.counts, (0, len(c) - len(self.counts)))
+        self.counts[:len(c)] += c
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """(bin centres, counts) of the non-empty bins."""
+        nz = np.nonzero(self.counts)[0]
+        return (nz + 0.5) * self.width, self.counts[nz]
+
+    def percentiles(self, qs) -> list[float]:
+        x, c = self.centres()
+        cum = np.cumsum(c)
+        return [float(x[np.searchsorted(cum, q / 100 * cum[-1])]) for q in qs]
 
 
 @dataclass
@@ -43,8 +73,8 @@ class SceneStats:
     overlap: list[np.ndarray] = field(default_factory=list)
     corr_per_pair: list[np.ndarray] = field(default_factory=list)
     coverage: list[float] = field(default_factory=list)
-    residual_m: list[np.ndarray] = field(default_factory=list)
-    distance_m: list[np.ndarray] = field(default_factory=list)
+    residual_m: Counts = field(default_factory=lambda: Counts(RESIDUAL_BIN_M))
+    distance_m: Counts = field(default_factory=lambda: Counts(DISTANCE_BIN_M))
     labelled: np.ndarray | None = None  # (rows, cols) pairs with a label in the cell
     missing: np.ndarray | None = None  # pairs with valid depth but no label in the cell
     image_hw: tuple[int, int] | None = None
@@ -110,8 +140,8 @@ def _count_shard(path: Path, st: SceneStats, by_seq: dict[str, dict]) -> None:
             pixel, _, residual = r.labels(i)
             px = np.rint(pixel).astype(np.int64)
             z = units[px[:, 1], px[:, 0]].astype(np.float64) / float(a["depth_units_per_m"])
-            st.residual_m.append(np.abs(residual))
-            st.distance_m.append(z + residual)  # the labelled point's z in the camera
+            st.residual_m.add(np.abs(residual))
+            st.distance_m.add(z + residual)  # the labelled point's z in the camera
             if (h, w) != st.image_hw:
                 continue  # heat maps need one image size
             lab = np.zeros((gh, gw), bool)
@@ -123,10 +153,15 @@ def _count_shard(path: Path, st: SceneStats, by_seq: dict[str, dict]) -> None:
             st.missing += has_depth & ~lab
 
 
-def _pct(x: np.ndarray) -> str:
-    if not len(x):
-        return "none"
-    p5, med, p95 = np.percentile(x, [5, 50, 95])
+def _pct(x: np.ndarray | Counts, scale: float = 1.0) -> str:
+    if isinstance(x, Counts):
+        if not x.counts.sum():
+            return "none"
+        p5, med, p95 = (v * scale for v in x.percentiles([5, 50, 95]))
+    else:
+        if not len(x):
+            return "none"
+        p5, med, p95 = np.percentile(x, [5, 50, 95])
     return f"median {med:.4g}, 5th {p5:.4g}, 95th {p95:.4g}"
 
 
@@ -144,20 +179,20 @@ def _figures(st: SceneStats, out: Path) -> dict[str, str]:
     size = (FIGURE_PX[0] / dpi, FIGURE_PX[1] / dpi)
     files = {}
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in (
-        ("overlap", st.overlap), ("corr", st.corr_per_pair), ("residual", st.residual_m),
-        ("distance", st.distance_m))}
-    hists = [("overlap", cat["overlap"], "overlap (labelled points / fragment points)",
+        ("overlap", st.overlap), ("corr", st.corr_per_pair))}
+    res, res_n = st.residual_m.centres()
+    dist, dist_n = st.distance_m.centres()
+    hists = [("overlap", cat["overlap"], None, "overlap (labelled points / fragment points)",
               "pairs"),
-             ("correspondences", cat["corr"], "correspondences per pair", "pairs"),
-             ("coverage", np.asarray(st.coverage), "registered depth coverage (share of "
-              "pixels with depth)", "pairs"),
-             ("residual", cat["residual"] * 1000, "|depth residual| of the labels (mm)",
-              "labels"),
-             ("distance", cat["distance"], "distance of the labelled points from the "
-              "camera, z (m)", "labels")]
-    for key, values, xlabel, ylabel in hists:
+             ("correspondences", cat["corr"], None, "correspondences per pair", "pairs"),
+             ("coverage", np.asarray(st.coverage), None, "registered depth coverage (share "
+              "of pixels with depth)", "pairs"),
+             ("residual", res * 1000, res_n, "|depth residual| of the labels (mm)", "labels"),
+             ("distance", dist, dist_n, "distance of the labelled points from the camera, "
+              "z (m)", "labels")]
+    for key, values, weights, xlabel, ylabel in hists:
         fig, ax = plt.subplots(figsize=size, dpi=dpi)
-        ax.hist(values, bins=50, color="#3b75af")
+        ax.hist(values, bins=50, weights=weights, color="#3b75af")
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
@@ -279,14 +314,13 @@ def _scene_section(st: SceneStats, out: Path) -> list[str]:
                   "lists were not readable.)", ""]
     files = _figures(st, out)
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in (
-        ("overlap", st.overlap), ("corr", st.corr_per_pair), ("residual", st.residual_m),
-        ("distance", st.distance_m))}
+        ("overlap", st.overlap), ("corr", st.corr_per_pair))}
     lines += ["### Distributions", "",
               f"- overlap: {_pct(cat['overlap'])}",
               f"- correspondences per pair: {_pct(cat['corr'])}",
               f"- registered depth coverage: {_pct(np.asarray(st.coverage))}",
-              f"- |depth residual| (mm): {_pct(cat['residual'] * 1000)}",
-              f"- distance of labelled points from the camera (m): {_pct(cat['distance'])}",
+              f"- |depth residual| (mm): {_pct(st.residual_m, 1000)}",
+              f"- distance of labelled points from the camera (m): {_pct(st.distance_m)}",
               ""]
     for key in ("overlap", "correspondences", "coverage", "residual", "distance"):
         lines.append(f"![{key}]({files[key]})")
