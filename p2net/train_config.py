@@ -14,6 +14,11 @@ from p2net.model.p2net import ModelConfig
 
 CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
 
+#: The cpu preset's values (the transfer preset is the same network and regime).
+_CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+        "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
+        "lr_decay_steps": 2000, "steps": 2200, "val_every": 500}
+
 #: Named recipes of `p2net-train`: every field they set is printed in config.json and any
 #: flag overrides it. Dotted keys set fields of the composed configs.
 TRAIN_PRESETS: dict[str, dict] = {
@@ -25,17 +30,12 @@ TRAIN_PRESETS: dict[str, dict] = {
     # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
     # with --voxel-size 0.025), whole fragments, narrow branches, a larger learning rate,
     # 2200 steps of ~0.54 s.
-    "cpu": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
-            "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-            "lr_decay_steps": 2000, "steps": 2200, "val_every": 500},
+    "cpu": _CPU,
     # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks.md,
     # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
     # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
     # that scores best per CPU hour on a source the run never saw.
-    "transfer": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
-                 "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-                 "lr_decay_steps": 2000, "steps": 2200, "val_every": 550,
-                 "keep_every": 550},
+    "transfer": {**_CPU, "val_every": 550, "keep_every": 550},
     # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
