@@ -1,11 +1,12 @@
 """The candidates for build-pairs' largest loop, voxel grouping of one fragment, side by side.
 
-    python bench/voxel_candidates.py [--root DATA/7scenes --scene redkitchen] [--frames 5]
+    python bench/voxel_candidates.py [--root DATA/7scenes --scene redkitchen --start 8] [--frames 5]
 
 Fuses the first --frames frames of a sequence (a synthetic 640x480 one made in a temporary
 folder unless --root/--scene name one) as build-pairs does, then times (best of 3, this
 process) and compares with the numpy reference: the numba hash kernel, the same kernel
-fused with the depth cut and transforms, Open3D's tensor ``voxel_down_sample`` (C++ hash
+fused with the depth cut and transforms, the packed-key kernel that build-pairs runs
+(``kernels.fuse_voxels``, issue 39), Open3D's tensor ``voxel_down_sample`` (C++ hash
 map) and Open3D's legacy ``voxel_down_sample``. "bit-identical" means the same bytes as
 the reference, rows in the same order.
 """
@@ -23,6 +24,7 @@ import numpy as np
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.datasets.base import read_frames
 from p2data.geometry import kernels
+from p2data.geometry.kernels import voxel as kernel_voxel
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample_numpy
 from p2data.stages.build.readers import scene_of
@@ -44,6 +46,7 @@ def main() -> None:
     ap.add_argument("--scene", default="synth")
     ap.add_argument("--sequence", default="seq-01")
     ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--start", type=int, default=0, help="first frame (redkitchen's: 8)")
     args = ap.parse_args()
     tmp = tempfile.TemporaryDirectory()
     root = args.root
@@ -52,7 +55,8 @@ def main() -> None:
         synth_scene(SynthConfig(out_dir=root, scene=args.scene, num_sequences=1,
                                 frames_per_sequence=args.frames, seed=3))
     cfg = BuildPairsConfig.from_preset("p2net", root=root, scene=args.scene, out_dir=tmp.name)
-    frames, _ = read_frames(scene_of(cfg), args.sequence, list(range(args.frames)), "fail",
+    numbers = list(range(args.start, args.start + args.frames))
+    frames, _ = read_frames(scene_of(cfg), args.sequence, numbers, "fail",
                             logging.getLogger())
     T0 = invert_rigid(frames[0].T_world_depth)
     clouds = [f.points_depth for f in frames]
@@ -72,9 +76,15 @@ def main() -> None:
 
     t, out = best(lambda: kernels.voxel_downsample(pts, v, None)[0])
     rows.append(("numba: hash of voxel keys, one pass", t, len(out), verdict(out)))
-    t, out = best(lambda: kernels.fuse_voxels(clouds, Ts, cfg.depth_max_m, v))
+    T = np.asarray(Ts).reshape(-1, 4, 4)
+    args_ = (kernel_voxel._cloud_list(clouds), np.ascontiguousarray(T[:, :3, :3]),
+             np.ascontiguousarray(T[:, :3, 3]))
+    t, out = best(lambda: kernel_voxel._finish_voxels(kernel_voxel._voxel_kernel(
+        *args_, True, cfg.depth_max_m, v, np.zeros((0, 0))), v, False)[0])
     rows.append(("numba: fused with depth cut + transforms", t, len(out),
                  verdict(out) + f" (numpy needs {t_cut:.0f} ms more for those)"))
+    t, out = best(lambda: kernels.fuse_voxels(clouds, Ts, cfg.depth_max_m, v))
+    rows.append(("numba: the same, packed keys (fuse_voxels)", t, len(out), verdict(out)))
     import open3d as o3d
 
     tp = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts, o3d.core.float64))

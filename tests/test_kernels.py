@@ -91,6 +91,23 @@ def test_backproject_fuse_equals_reference(monkeypatch):
     same(*both(monkeypatch, backproject_fuse, clouds[:1], T[:1], 0.015, 0.1))  # all cut
 
 
+def test_fuse_packed_keys_grow_and_fall_back_far_from_the_origin(monkeypatch):
+    """fuse_voxels' packed-key kernel: a table that grows (300k voxels), points on voxel
+    edges, and clouds beyond +-2^20 voxels of the origin, where the general kernel takes
+    over (and keeps the span limit)."""
+    rng = np.random.default_rng(5)
+    T = [np.eye(4), rigid(rng)]
+    many = [rng.uniform(-3, 3, size=(150000, 3)) + [0, 0, 3.5] for _ in range(2)]
+    same(*both(monkeypatch, backproject_fuse, many, T, 0.01, 6.0))
+    edges = np.arange(-5, 6)[:, None].repeat(3, 1) * 0.015 + [0, 0, 1.5]
+    same(*both(monkeypatch, backproject_fuse, [edges, np.nextafter(edges, -1)], T, 0.015, 3.0))
+    off = np.eye(4)
+    off[0, 3] = 2.0 ** 20 * 0.015 + 2.0  # every cell past the packed key's range
+    far = [rng.normal(scale=0.5, size=(2000, 3)) + [0, 0, 2.0]]
+    same(*both(monkeypatch, backproject_fuse, far, [off], 0.015, 3.0))
+    assert len(backproject_fuse(far, [off], 0.015, 3.0)) > 100
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_backproject_depth_equals_reference(monkeypatch, dtype):
     rng = np.random.default_rng(3)

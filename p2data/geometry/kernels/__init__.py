@@ -1,0 +1,97 @@
+"""Compiled kernels (numba) for build-pairs' hot loops, bit-exact with the numpy code.
+
+Each kernel does what a numpy function in ``p2data.geometry`` / ``p2data.labels`` does, in
+one pass over the points and with the same floating-point operations in the same order
+(no fast-math, no fused multiply-add), so the shards are byte-identical whichever runs:
+
+- :func:`voxel_downsample` / :func:`fuse_voxels`: voxel grouping with a hash of voxel keys
+  instead of a sort (sums in input order, as ``np.bincount``; only the occupied voxels are
+  sorted), fused with the depth cut and the rigid transform of every frame;
+- :func:`backproject`: valid depth pixels to camera points;
+- :func:`splat_min`: the z-buffered splat that registers depth into the colour camera;
+- :func:`visible`: rules 1-3 of the labels (inside the image, depth agrees, no occluder);
+- :func:`free_rays`: rule 4's line-of-sight samples (each ray stops at its first unseen
+  sample).
+
+The numpy versions stay the reference: ``P2DATA_KERNELS=numpy`` runs them (tests compare
+both on random and edge-case input). Compiled code is cached on disk (numba's
+``cache=True``: beside this file, or in numba's user cache where that is read-only), so a
+machine compiles once; :func:`warm_up` compiles in the main process before workers start.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from p2data.geometry.kernels.camera import (
+    _backproject_kernel,
+    _free_kernel,
+    _splat_kernel,
+    _visible_kernel,
+    backproject,
+    free_rays,
+    splat_min,
+    visible,
+)
+from p2data.geometry.kernels.jit import MODE, enabled, numba_version
+from p2data.geometry.kernels.voxel import (
+    _fuse_kernel,
+    _voxel_kernel,
+    fuse_voxels,
+    voxel_downsample,
+)
+
+__all__ = ["MODE", "backproject", "cached", "enabled", "ensure_compiled", "free_rays",
+           "fuse_voxels", "numba_version", "splat_min", "visible", "voxel_downsample",
+           "warm_up"]
+
+# --- compile once --------------------------------------------------------------------------
+
+def _kernels():
+    """The kernels called from Python (their helpers compile into them)."""
+    return (_voxel_kernel, _fuse_kernel, _backproject_kernel, _splat_kernel, _visible_kernel,
+            _free_kernel)
+
+
+def cached() -> bool:
+    """Whether numba's on-disk cache holds every kernel for this source (a quick look at
+    its index files, without loading the compiled code)."""
+    if not enabled():
+        return False
+    try:
+        # numba's cache index; an index of another source stamp reads as empty.
+        return all(len(fn._cache._cache_file._load_index()) for fn in _kernels())
+    except Exception:  # another numba version's layout: say no, warm_up() will tell
+        return False
+
+
+def ensure_compiled() -> float:
+    """:func:`warm_up` unless the cache is complete already (then nothing is loaded here:
+    a process that only writes shards never needs the kernels); returns seconds spent."""
+    if not enabled() or cached():
+        return 0.0
+    return warm_up()
+
+
+def warm_up() -> float:
+    """Compile (or load from the on-disk cache) every kernel for the dtypes builds use;
+    returns the seconds it took. Called in the main process before workers start, so a
+    machine's first build compiles once and the workers load the cache."""
+    if not enabled():
+        return 0.0
+    t0 = time.perf_counter()
+    K = np.array([[500.0, 0, 2.0], [0, 500.0, 2.0], [0, 0, 1]])
+    T = np.eye(4)
+    for dtype in (np.float32, np.float64):
+        depth = np.ones((4, 4), dtype)
+        pts, _ = backproject(depth, K)
+        visible(pts, T, K, depth, 0.0, 0.01)
+        free_rays(np.ones((1, 3)), np.ones(3), np.ones(1), 1.0, np.ones(1, np.int64), depth,
+                  0.01)
+    splat_min(pts, T, K, (4, 4), 1, 0.6, np.full(16, np.inf))
+    voxel_downsample(pts, 0.1, None)
+    voxel_downsample(pts, 0.1, np.ones((len(pts), 3)))
+    fuse_voxels([pts], [T], 10.0, 0.1)
+    return time.perf_counter() - t0

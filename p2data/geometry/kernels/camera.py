@@ -1,0 +1,176 @@
+"""Camera kernels: back-projection, the registration splat, and the labels' visibility
+(rules 1-3) and line-of-sight (rule 4) loops."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from p2data.geometry.kernels.jit import jit
+
+
+@jit
+def _backproject_kernel(depth, fx, fy, cx, cy):
+    h, w = depth.shape
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            if depth[v, u] > 0:
+                n += 1
+    points = np.empty((n, 3))
+    pixels = np.empty((n, 2), np.int64)
+    k = 0
+    for v in range(h):
+        for u in range(w):
+            d = depth[v, u]
+            if d > 0:
+                z = np.float64(d)
+                points[k, 0] = (u - cx) / fx * z
+                points[k, 1] = (v - cy) / fy * z
+                points[k, 2] = z
+                pixels[k, 0] = u
+                pixels[k, 1] = v
+                k += 1
+    return points, pixels
+
+
+def backproject(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`p2data.geometry.camera.backproject_depth` on checked input."""
+    return _backproject_kernel(np.ascontiguousarray(depth_m), K[0, 0], K[1, 1], K[0, 2],
+                               K[1, 2])
+
+
+@jit
+def _rigid(points, i, R, t):
+    """Row i of points moved by R, t in apply_linear's order: ((x*m0 + y*m1) + z*m2) + t."""
+    x, y, z = points[i, 0], points[i, 1], points[i, 2]
+    px = x * R[0, 0] + y * R[0, 1] + z * R[0, 2]
+    px += t[0]
+    py = x * R[1, 0] + y * R[1, 1] + z * R[1, 2]
+    py += t[1]
+    pz = x * R[2, 0] + y * R[2, 1] + z * R[2, 2]
+    pz += t[2]
+    return px, py, pz
+
+
+@jit
+def _splat_kernel(points, R, t, fx, fy, cx, cy, h, w, n, half, out):
+    for i in range(points.shape[0]):
+        px, py, pz = _rigid(points, i, R, t)
+        if not pz > 0:
+            continue
+        u = fx * px / pz + cx
+        v = fy * py / pz + cy
+        ru, rv = np.rint(u), np.rint(v)
+        for dy in range(-n, n + 1):
+            row = rv + dy
+            if not (row >= 0 and row < h) or (half > 0 and not abs(row - v) <= half):
+                continue
+            for dx in range(-n, n + 1):
+                col = ru + dx
+                if not (col >= 0 and col < w) or (half > 0 and not abs(col - u) <= half):
+                    continue
+                idx = int(row) * w + int(col)
+                if pz < out[idx]:
+                    out[idx] = pz
+
+
+def splat_min(points: np.ndarray, T: np.ndarray, K: np.ndarray, shape: tuple[int, int],
+              n: int, half: float | None, out: np.ndarray) -> None:
+    """The z-buffer of :func:`p2data.geometry.registration.register_depth`: each point,
+    moved by ``T`` and projected with ``K``, lowers the (flat, inf-initialised) ``out`` at
+    its nearest pixel offset by up to ``n`` pixels, where within ``half`` of it (None: the
+    nearest pixel only)."""
+    T = np.asarray(T, np.float64)
+    _splat_kernel(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(T[:3, :3]),
+                  np.ascontiguousarray(T[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                  int(shape[0]), int(shape[1]), int(n), -1.0 if half is None else float(half),
+                  out)
+
+
+# --- labels --------------------------------------------------------------------------
+
+@jit
+def _visible_kernel(points, R, t, fx, fy, cx, cy, depth, border, tol):
+    h, w = depth.shape
+    m = points.shape[0]
+    index = np.empty(m, np.int64)
+    uv = np.empty((m, 2))
+    zs = np.empty(m)
+    res = np.empty(m)
+    u_hi = w - 1 - border
+    v_hi = h - 1 - border
+    k = 0
+    for i in range(m):
+        px, py, z = _rigid(points, i, R, t)
+        if not z > 0:
+            continue
+        u = fx * px / z + cx
+        v = fy * py / z + cy
+        if not (u >= border and u <= u_hi and v >= border and v <= v_hi):
+            continue
+        d = np.float64(depth[int(np.rint(v)), int(np.rint(u))])
+        r = z - d
+        if not (d > 0 and abs(r) <= tol):
+            continue
+        c0 = min(max(int(math.floor(u)), 0), w - 2)
+        r0 = min(max(int(math.floor(v)), 0), h - 2)
+        near = z - tol
+        ok = True
+        for dr in range(2):
+            for dc in range(2):
+                nb = np.float64(depth[r0 + dr, c0 + dc])
+                if nb > 0 and nb < near:
+                    ok = False
+        if ok:
+            index[k] = i
+            uv[k, 0] = u
+            uv[k, 1] = v
+            zs[k] = z
+            res[k] = r
+            k += 1
+    return index[:k].copy(), uv[:k].copy(), zs[:k].copy(), res[:k].copy()
+
+
+def visible(points: np.ndarray, T: np.ndarray, K: np.ndarray, depth_m: np.ndarray,
+            border_px: float, depth_tolerance_m: float):
+    """Rules 1-3 of :func:`p2data.labels.visible_points` on checked input: (index, uv, z,
+    residual) of the visible points, in input order."""
+    T = np.asarray(T, np.float64)
+    return _visible_kernel(np.ascontiguousarray(points, np.float64),
+                           np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                           K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ascontiguousarray(depth_m),
+                           float(border_px), float(depth_tolerance_m))
+
+
+@jit
+def _free_kernel(A, B, q_far, q_near, n, flat, h, w, tol):
+    m = A.shape[0]
+    ok = np.ones(m, np.bool_)
+    for i in range(m):
+        count = n[i]
+        a0, a1, a2 = A[i, 0], A[i, 1], A[i, 2]
+        for k in range(count):
+            q = q_far[i] + k / max(count - 1, 1) * (q_near - q_far[i])
+            hz = a2 + q * B[2]
+            col = np.rint((a0 + q * B[0]) / hz)
+            row = np.rint((a1 + q * B[1]) / hz)
+            seen = False
+            if hz > 0 and col >= 0 and col < w and row >= 0 and row < h:
+                d = np.float64(flat[int(row * w + col)])
+                seen = d > 0 and d >= hz / q - tol
+            if not seen:
+                ok[i] = False
+                break
+    return ok
+
+
+def free_rays(A: np.ndarray, B: np.ndarray, q_far: np.ndarray, q_near: float, n: np.ndarray,
+              depth: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """The sampling loop of :func:`p2data.labels.observed_free` (its set-up computed there)."""
+    h, w = depth.shape
+    return _free_kernel(np.ascontiguousarray(A), np.ascontiguousarray(B, np.float64),
+                        np.ascontiguousarray(q_far), float(q_near),
+                        np.ascontiguousarray(n, np.int64),
+                        np.ascontiguousarray(depth).ravel(), h, w, float(tolerance_m))

@@ -1,0 +1,32 @@
+"""How the compiled kernels are built: numba's njit with an on-disk cache, or nothing
+(``P2DATA_KERNELS=numpy``, or numba missing: the numpy reference code runs)."""
+
+from __future__ import annotations
+
+import os
+
+try:
+    import numba
+except ImportError:  # numba is a dependency; this keeps a broken install usable
+    numba = None
+
+#: "numba" (default) or "numpy" (the reference code), from the environment.
+MODE = os.environ.get("P2DATA_KERNELS", "numba").strip().lower()
+if MODE not in ("numba", "numpy"):
+    raise ValueError(f"P2DATA_KERNELS must be numba or numpy, got {MODE!r}")
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels run (numba importable and not switched off)."""
+    return numba is not None and MODE == "numba"
+
+
+def numba_version() -> str | None:
+    return None if numba is None else numba.__version__
+
+
+def jit(fn):
+    if numba is None:
+        return fn
+    # error_model="numpy": 0/0 gives NaN as in numpy (no ZeroDivisionError).
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)

@@ -1,0 +1,279 @@
+"""Voxel grouping: a hash of voxel keys instead of a sort, in one pass over the points."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from p2data.geometry.kernels.jit import jit, numba
+
+#: Bits per axis of the sort key (numpy's voxel_downsample: 21).
+_KEY_BITS = 21
+
+
+@jit
+def _hash3(a, b, c, mask):
+    h = (a * 73856093) ^ (b * 19349663) ^ (c * 83492791)
+    return h & mask
+
+
+@jit
+def _add_values(values, i, vsums, vcounts, k, nc):
+    """Row i's values into voxel k's sums, unless one of them is NaN or infinite."""
+    for j in range(nc):
+        if not math.isfinite(values[i, j]):
+            return
+    for j in range(nc):
+        vsums[k, j] += values[i, j]
+    vcounts[k] += 1
+
+
+@jit
+def _grown(cells, sums, counts, vsums, vcounts, nv, cap):
+    """The voxel arrays with room for cap // 2 voxels, and a table of cap slots holding the
+    first nv voxels."""
+    room = cap // 2
+    out = (np.empty((room, 3), np.int64), np.zeros((room, 3)), np.zeros(room, np.int64),
+           np.zeros((room, vsums.shape[1])), np.zeros(room, np.int64))
+    out[0][:nv] = cells[:nv]
+    out[1][:nv] = sums[:nv]
+    out[2][:nv] = counts[:nv]
+    out[3][:nv] = vsums[:nv]
+    out[4][:nv] = vcounts[:nv]
+    mask = cap - 1
+    table = np.full(cap, -1, np.int64)
+    for j in range(nv):
+        s = _hash3(out[0][j, 0], out[0][j, 1], out[0][j, 2], mask)
+        while table[s] >= 0:
+            s = (s + 1) & mask
+        table[s] = j
+    return out[0], out[1], out[2], out[3], out[4], table
+
+
+@jit
+def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
+    """Group points by voxel (``floor(p / voxel)``), summing in input order.
+
+    Cloud f (a list of (N_f, 3) arrays, no copy into one) is first cut at ``z <= depth_max``
+    and moved by ``R[f], t[f]`` when ``transform``; ``values`` rows follow the clouds' rows.
+    Returns the occupied voxels' cells (V, 3), point sums (V, 3), counts (V,), value sums
+    (V, C) over finite rows and their counts.
+    """
+    n = 0
+    for f in range(len(clouds)):
+        n += clouds[f].shape[0]
+    nc = values.shape[1]
+    cap = 1024
+    while cap < 2 * min(n, 1 << 17):
+        cap *= 2
+    mask = cap - 1
+    table = np.full(cap, -1, np.int64)
+    room = cap // 2
+    cells = np.empty((room, 3), np.int64)
+    sums = np.zeros((room, 3))
+    counts = np.zeros(room, np.int64)
+    vsums = np.zeros((room, nc))
+    vcounts = np.zeros(room, np.int64)
+    nv = 0
+    last, la, lb, lc = -1, np.int64(0), np.int64(0), np.int64(0)
+    i = -1
+    for f in range(len(clouds)):
+        points = clouds[f]
+        r00, r01, r02 = R[f, 0, 0], R[f, 0, 1], R[f, 0, 2]
+        r10, r11, r12 = R[f, 1, 0], R[f, 1, 1], R[f, 1, 2]
+        r20, r21, r22 = R[f, 2, 0], R[f, 2, 1], R[f, 2, 2]
+        t0, t1, t2 = t[f, 0], t[f, 1], t[f, 2]
+        for row in range(points.shape[0]):
+            i += 1
+            x, y, z = points[row, 0], points[row, 1], points[row, 2]
+            if not z <= depth_max:
+                continue
+            if transform:
+                # apply_linear's order: ((x*m0 + y*m1) + z*m2) + offset
+                px = x * r00 + y * r01 + z * r02
+                px += t0
+                py = x * r10 + y * r11 + z * r12
+                py += t1
+                pz = x * r20 + y * r21 + z * r22
+                pz += t2
+            else:
+                px, py, pz = x, y, z
+            a = np.int64(math.floor(px / voxel))
+            b = np.int64(math.floor(py / voxel))
+            c = np.int64(math.floor(pz / voxel))
+            # Neighbouring pixels mostly share a voxel: reuse the last one found.
+            if last >= 0 and a == la and b == lb and c == lc:
+                k = last
+            else:
+                s = _hash3(a, b, c, mask)
+                while True:
+                    k = table[s]
+                    if k < 0 or (cells[k, 0] == a and cells[k, 1] == b and cells[k, 2] == c):
+                        break
+                    s = (s + 1) & mask
+                if k < 0:
+                    if nv == room:  # full: twice the slots, rehashed
+                        cap *= 2
+                        mask = cap - 1
+                        room = cap // 2
+                        cells, sums, counts, vsums, vcounts, table = _grown(
+                            cells, sums, counts, vsums, vcounts, nv, cap)
+                        s = _hash3(a, b, c, mask)
+                        while table[s] >= 0:
+                            s = (s + 1) & mask
+                    k = nv
+                    table[s] = k
+                    cells[k, 0], cells[k, 1], cells[k, 2] = a, b, c
+                    nv += 1
+            sums[k, 0] += px
+            sums[k, 1] += py
+            sums[k, 2] += pz
+            counts[k] += 1
+            if nc:
+                _add_values(values, i, vsums, vcounts, k, nc)
+            last, la, lb, lc = k, a, b, c
+    return cells[:nv], sums[:nv], counts[:nv], vsums[:nv], vcounts[:nv]
+
+#: Packed keys of fuse_voxels' kernel: cell + _OFFSET on each axis in _KEY_BITS bits.
+_OFFSET = 1 << (_KEY_BITS - 1)
+#: Fibonacci hashing's multiplier (2^64 / golden ratio).
+_FIB = np.uint64(0x9E3779B97F4A7C15)
+
+
+@jit
+def _fuse_kernel(clouds, R, t, depth_max, voxel):
+    """``_voxel_kernel``'s grouping with a transform and no values, faster: each voxel is
+    one packed int64 key (cells within +-2^20 voxels of the origin), the table holds keys
+    and voxel numbers side by side (one cache line a probe) and a voxel's point sums and
+    count sit in one row. Same floating-point operations in the same order, so the same
+    sums. Returns the occupied voxels' keys (V,) and [sum x, sum y, sum z, count] (V, 4),
+    or ``ok`` False when a cell is outside the key's range (the caller falls back)."""
+    n = 0
+    for f in range(len(clouds)):
+        n += clouds[f].shape[0]
+    bits = 10
+    while (1 << bits) < 2 * min(n, 1 << 17):
+        bits += 1
+    cap = 1 << bits
+    table = np.full((cap, 2), -1, np.int64)
+    room = cap // 2
+    keys = np.empty(room, np.int64)
+    acc = np.zeros((room, 4))
+    nv = 0
+    lo, hi = -_OFFSET, _OFFSET
+    for f in range(len(clouds)):
+        points = clouds[f]
+        r00, r01, r02 = R[f, 0, 0], R[f, 0, 1], R[f, 0, 2]
+        r10, r11, r12 = R[f, 1, 0], R[f, 1, 1], R[f, 1, 2]
+        r20, r21, r22 = R[f, 2, 0], R[f, 2, 1], R[f, 2, 2]
+        t0, t1, t2 = t[f, 0], t[f, 1], t[f, 2]
+        for row in range(points.shape[0]):
+            x, y, z = points[row, 0], points[row, 1], points[row, 2]
+            if not z <= depth_max:
+                continue
+            # apply_linear's order: ((x*m0 + y*m1) + z*m2) + offset
+            px = x * r00 + y * r01 + z * r02
+            px += t0
+            py = x * r10 + y * r11 + z * r12
+            py += t1
+            pz = x * r20 + y * r21 + z * r22
+            pz += t2
+            fa, fb, fc = math.floor(px / voxel), math.floor(py / voxel), math.floor(pz / voxel)
+            if not (fa >= lo and fa < hi and fb >= lo and fb < hi and fc >= lo and fc < hi):
+                return keys[:0], acc[:0], False
+            key = (((np.int64(fa) + _OFFSET) << (2 * _KEY_BITS))
+                   | ((np.int64(fb) + _OFFSET) << _KEY_BITS) | (np.int64(fc) + _OFFSET))
+            s = np.int64((np.uint64(key) * _FIB) >> np.uint64(64 - bits))
+            while True:
+                if table[s, 0] == key:
+                    k = table[s, 1]
+                    break
+                if table[s, 0] < 0:
+                    if nv == room:  # full: twice the slots, rehashed
+                        bits += 1
+                        cap *= 2
+                        room = cap // 2
+                        table = np.full((cap, 2), -1, np.int64)
+                        grown_keys = np.empty(room, np.int64)
+                        grown_keys[:nv] = keys[:nv]
+                        grown_acc = np.zeros((room, 4))
+                        grown_acc[:nv] = acc[:nv]
+                        keys, acc = grown_keys, grown_acc
+                        for j in range(nv + 1):
+                            kj = key if j == nv else keys[j]
+                            sj = np.int64((np.uint64(kj) * _FIB) >> np.uint64(64 - bits))
+                            while table[sj, 0] >= 0:
+                                sj = (sj + 1) & (cap - 1)
+                            table[sj, 0] = kj
+                            table[sj, 1] = j
+                    else:
+                        table[s, 0] = key
+                        table[s, 1] = nv
+                    k = nv
+                    keys[k] = key
+                    nv += 1
+                    break
+                s = (s + 1) & (cap - 1)
+            acc[k, 0] += px
+            acc[k, 1] += py
+            acc[k, 2] += pz
+            acc[k, 3] += 1.0
+    return keys[:nv], acc[:nv], True
+
+
+def _finish_voxels(out, voxel_size_m: float, with_values: bool):
+    """Sort the occupied voxels as numpy's unique() does and divide the sums."""
+    cells, sums, counts, vsums, vcounts = out
+    if len(cells) == 0:
+        return np.zeros((0, 3)), (np.zeros((0, vsums.shape[1])) if with_values else None)
+    cells = cells - cells.min(axis=0)
+    if int(cells.max()) >= 1 << _KEY_BITS:
+        raise ValueError(f"points span more than {2 ** 21} voxels of {voxel_size_m} m on an axis")
+    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    order = np.argsort(keys)
+    centroids = sums[order] / counts[order][:, None]
+    if not with_values:
+        return centroids, None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = vsums[order] / vcounts[order].astype(np.float64)[:, None]
+    return centroids, means
+
+
+def _cloud_list(clouds):
+    """A numba typed list of C-contiguous float64 (N, 3) arrays (views where possible)."""
+    out = numba.typed.List()
+    for c in clouds:
+        out.append(np.ascontiguousarray(c, np.float64))
+    return out
+
+
+_EYE = np.eye(3)[None]
+_ZERO = np.zeros((1, 3))
+
+
+def voxel_downsample(points: np.ndarray, voxel_size_m: float,
+                     values: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`p2data.geometry.voxel.voxel_downsample` on checked float64 input."""
+    vals = np.zeros((len(points), 0)) if values is None else values
+    out = _voxel_kernel(_cloud_list([points]), _EYE, _ZERO, False, np.inf, float(voxel_size_m),
+                        np.ascontiguousarray(vals))
+    return _finish_voxels(out, voxel_size_m, values is not None)
+
+
+def fuse_voxels(clouds: list[np.ndarray], transforms: list[np.ndarray], depth_max_m: float,
+                voxel_size_m: float) -> np.ndarray:
+    """Cut each cloud at ``z <= depth_max_m``, move it by its 4x4 transform and
+    voxel-downsample the union: :func:`p2data.geometry.fusion.backproject_fuse`'s work in
+    one pass (points beyond +-2^20 voxels of the origin: the general kernel)."""
+    T = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
+    args = (_cloud_list(clouds), np.ascontiguousarray(T[:, :3, :3]),
+            np.ascontiguousarray(T[:, :3, 3]))
+    keys, acc, ok = _fuse_kernel(*args, float(depth_max_m), float(voxel_size_m))
+    if not ok:
+        out = _voxel_kernel(*args, True, float(depth_max_m), float(voxel_size_m),
+                            np.zeros((0, 0)))
+        return _finish_voxels(out, voxel_size_m, False)[0]
+    # The offset keys sort as numpy's keys (cells minus their minimum) do.
+    order = np.argsort(keys)
+    return acc[order, :3] / acc[order, 3:]
