@@ -187,6 +187,11 @@ BUILD_PAIRS_PRESETS: dict[str, dict] = {
 }
 
 
+#: Largest depth_tolerance_m: a shard's residual steps (p2data.schema's
+#: MAX_DEPTH_RESIDUAL_M, 3.2767 m) hold every residual of a visible point.
+MAX_DEPTH_TOLERANCE_M = 3.0
+
+
 #: Frames per shard when frames_per_shard is not set (rounded down to whole fragments).
 SHARD_FRAMES = 100
 
@@ -320,6 +325,11 @@ class BuildPairsConfig:
             raise InputError("min_correspondences and min_fragment_points must be >= 1")
         if self.border_px < 0:
             raise InputError(f"border_px must be >= 0, got {self.border_px}")
+        if self.depth_tolerance_m > MAX_DEPTH_TOLERANCE_M:
+            raise InputError(
+                f"depth_tolerance_m must be at most {MAX_DEPTH_TOLERANCE_M} m, got "
+                f"{self.depth_tolerance_m}: shards store depth residuals in 0.1 mm "
+                "steps as int16 (docs/format.md)")
         for name in ("plane_normal_radius_m", "free_space_near_m"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -41,7 +41,7 @@ def test_layout_and_manifest(synth_pairs):
     assert s["config"]["depth_tolerance_m"] == 0.03 and len(s["input_digest"]) == 64
     with h5py.File(synth_pairs / "synth/seq-01.h5") as f:
         a = schema.read_attrs(f)
-        assert a["format"] == "p2data.shard" and a["format_version"] == 2
+        assert a["format"] == "p2data.shard" and a["format_version"] == 3
         assert a["safe_radius_px"] == 12.0 and a["safe_radius_m"] == 0.015
         assert a["config"]["calibration"] == "registered" and a["split"] == "train"
         np.testing.assert_array_equal(f["fragments/source_frames"][()], [[0, 4], [5, 7]])
@@ -212,7 +212,7 @@ def test_real_sample_cross_sequence_residual(real_root, tmp_path):
         with h5py.File(tmp_path / f"stairs/{seq}.h5") as f:
             assert f["pairs/frame"].shape[0] == 3  # every frame paired across sequences
             assert list(f["fragments/sequence"][()]) == [other]
-            res.append(f["corr/depth_residual"][()])
+        res.append(schema.ShardReader(tmp_path / f"stairs/{seq}.h5").depth_residuals())
     res = np.concatenate(res)
     assert len(res) > 5000
     assert np.median(np.abs(res)) < 0.015

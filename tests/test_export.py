@@ -116,15 +116,20 @@ def test_2d3dmatr_layout_types_and_labels(shards, tmp_path):
                         (p.pixel[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(d))], 1)
         X = ray * d[:, None]
         P = transform_points(entry["cloud_to_image"], p.points[p.point].astype(np.float64))
-        # A label stored (float32) on a pixel edge may round to the neighbour of the pixel
-        # the build used (float64): 1 in ~35,000 here; those are left out of the check.
-        edge = np.any(np.abs(np.abs(p.pixel - np.floor(p.pixel)) - 0.5) < 1e-4, axis=1)
-        assert edge.mean() < 1e-3
+        # A label stored within half a step (1/64 px) of a pixel edge may round to the
+        # neighbour of the pixel the build used: about 6 % of them; those are left out.
+        half = 0.5 / attrs["pixel_units_per_px"] + 1e-6
+        edge = np.any(np.abs(np.abs(p.pixel - np.floor(p.pixel)) - 0.5) <= half, axis=1)
+        assert edge.mean() < 0.08
         ok = ~edge
-        assert np.all(d > 0)
-        np.testing.assert_allclose(P[ok, 2] - X[ok, 2], p.depth_residual[ok], atol=5e-4 + 1e-6)
+        assert np.all(d[ok] > 0)
+        # + the residual's own step (0.1 mm: at most 0.05 mm off) and the pixel's (1/64 px).
+        step = 0.5 / attrs["depth_residual_units_per_m"]
+        np.testing.assert_allclose(P[ok, 2] - X[ok, 2], p.depth_residual[ok],
+                                   atol=5e-4 + step + 1e-6)
         gap = np.linalg.norm(P - X, axis=1)[ok]
-        bound = (np.abs(p.depth_residual) + 5e-4) * np.linalg.norm(ray, axis=1) + 1e-5
+        bound = ((np.abs(p.depth_residual) + 5e-4 + step) * np.linalg.norm(ray, axis=1)
+                 + half / K[0, 0] * P[:, 2] * 2 + 1e-5)
         assert np.all(gap <= bound[ok])
 
 

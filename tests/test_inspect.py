@@ -43,7 +43,7 @@ def test_summary_text_and_json(built):
     shard = built / "synth/seq-01.h5"
     r = run(shard)
     assert r.exit_code == 0, r.output
-    assert "synth / seq-01 (train)" in r.output and "p2data.shard v2.0" in r.output
+    assert "synth / seq-01 (train)" in r.output and "p2data.shard v3.0" in r.output
     assert "R_I = 12.0 px, R_P = 0.015 m" in r.output
     assert "free_space_near_m=0.8" in r.output  # which label rules made the shard
     d = json.loads(run(shard, "--json").output)
@@ -60,14 +60,14 @@ def test_verify_passes_on_a_clean_shard(built):
 def test_verify_catches_a_flipped_byte_in_a_dataset(built, tmp_path):
     shard = copy_build(built, tmp_path)
     with h5py.File(shard) as f:
-        offset = f["corr/pixel"].id.get_chunk_info(0).byte_offset
+        offset = f["corr/pixel_units"].id.get_chunk_info(0).byte_offset
     data = bytearray(shard.read_bytes())
     data[offset + 100] ^= 0xFF
     shard.write_bytes(bytes(data))
     r = run(shard, "--verify", "--json")
     assert r.exit_code == 1
     problems = json.loads(r.output)["problems"]
-    assert any("corr/pixel" in p and "corrupt" in p for p in problems)
+    assert any("corr/pixel_units" in p and "corrupt" in p for p in problems)
     assert any("sha256" in p for p in problems)
 
 
@@ -108,9 +108,9 @@ def test_verify_catches_bad_indices_and_poses(built, tmp_path):
 def test_other_format_version_is_refused(built, tmp_path):
     shard = copy_build(built, tmp_path)
     with h5py.File(shard, "r+") as f:
-        f.attrs["format_version"] = 3
+        f.attrs["format_version"] = 99
     r = CliRunner().invoke(main, ["inspect", str(shard)])
-    assert r.exit_code == 2 and "format_version 3" in r.output
+    assert r.exit_code == 2 and "format_version 99" in r.output
     with pytest.raises(schema.FormatVersionError, match="rebuild"):
         len(schema.ShardReader(shard))
 
@@ -143,4 +143,4 @@ def test_format_doc_h5py_example_runs(built):
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     ns: dict = {}
     exec(code.replace("out/pairs/chess/seq-01.h5", str(built / "synth/seq-01.h5")), ns)
-    assert np.abs(ns["uv"] - ns["pix"]).max() < 1e-3
+    assert np.abs(ns["uv"] - ns["pix"]).max() < 1 / 64 + 1e-3  # 1/32 px steps (format 3)

@@ -63,7 +63,7 @@ def test_overfit_one_pair(one_pair, tmp_path):
     for name in ("init.pt", "last.pt", "config.json", "metrics.jsonl"):
         assert (tmp_path / name).exists()
     ck = load_checkpoint(tmp_path / "last.pt")  # weights_only=True inside
-    assert ck["state"]["step"] == 100 and ck["shard_format_version"] == 2
+    assert ck["state"]["step"] == 100 and ck["shard_format_version"] == 3
     assert set(ck) >= {"model", "optimizer", "scheduler", "config", "model_config"}
     with pytest.raises(FileExistsError, match="--resume"):
         train(cfg)

@@ -60,7 +60,7 @@ def test_other_format_version_and_folders(synth_pairs, tmp_path):
     r = _invoke(eval_main, ["--shards", shard, "--checkpoint", shard])
     assert r.exit_code != 0
     with pytest.raises(schema.FormatVersionError, match=r"format_version 9, this p2data reads "
-                                                        r"versions 1, 2; rebuild"):
+                                                        r"versions 1, 2, 3; rebuild"):
         schema.open_shard(shard)
     with pytest.raises(schema.NotAShard, match="is a folder, not a shard"):
         schema.open_shard(tmp_path)

@@ -132,7 +132,7 @@ def test_tum_cli_build_and_verify(tmp_path):
     assert r.exit_code == 0, r.output
     shard = out / TUM / f"{TUM}.h5"
     r = CliRunner().invoke(main, ["inspect", str(shard), "--verify"])
-    assert r.exit_code == 0 and "source tum" in r.output and "v2.0" in r.output
+    assert r.exit_code == 0 and "source tum" in r.output and "v3.0" in r.output
     r = CliRunner().invoke(main, ["build-pairs", "--dataset", "tum", "--scene", TUM])
     assert r.exit_code == 2 and "needs --root" in r.output
     r = CliRunner().invoke(main, ["check-dataset", "--dataset", "tum", "--root", str(TUM_ROOT)])

@@ -13,16 +13,26 @@ poses are 4x4 float64 camera-to-world; points in metres; depth float32 metres, 0
 
 from __future__ import annotations
 
-from p2data.schema.codecs import decode_image, depth_to_units, encode_png
+from p2data.schema.codecs import (
+    decode_image,
+    depth_to_units,
+    encode_png,
+    pixel_to_units,
+    residual_to_units,
+    units_to_pixel,
+    units_to_residual,
+)
 from p2data.schema.content import content_hash, file_sha256, iter_content
 from p2data.schema.layout import (
     ATTRS,
+    DEPTH_RESIDUAL_UNITS_PER_M,
     FIELD_BY_NAME,
     FIELDS,
     FORMAT,
     FORMAT_MINOR,
     FORMAT_VERSION,
     LOOK_ALIKE,
+    MAX_DEPTH_RESIDUAL_M,
     PART_NAME,
     READS,
     WRITTEN,
@@ -30,6 +40,7 @@ from p2data.schema.layout import (
     Field,
     dataset_attr,
     is_look_alike,
+    pixel_units_per_px,
     shard_filename,
     source_of,
 )
@@ -50,10 +61,12 @@ from p2data.schema.validate import validate
 from p2data.schema.write import UNCLOSED, ShardWriter
 
 __all__ = [
-    "ATTRS", "Attr", "FIELDS", "FIELD_BY_NAME", "FORMAT", "FORMAT_MINOR", "FORMAT_VERSION",
-    "Field", "FormatVersionError", "LOOK_ALIKE", "NotAShard", "PART_NAME", "PairData", "READS",
-    "REBUILD", "ReaderCache", "ShardReader", "ShardWriter", "UNCLOSED", "WRITTEN", "check_format",
-    "content_hash", "dataset_attr", "decode_image", "depth_to_units", "encode_png", "file_sha256",
-    "is_look_alike", "iter_content", "open_shard", "read_attrs", "resolve_shards",
-    "shard_filename", "source_of", "validate", "write_version_1"
+    "ATTRS", "Attr", "DEPTH_RESIDUAL_UNITS_PER_M", "FIELDS", "FIELD_BY_NAME", "FORMAT",
+    "FORMAT_MINOR", "FORMAT_VERSION", "MAX_DEPTH_RESIDUAL_M", "Field", "FormatVersionError",
+    "LOOK_ALIKE", "NotAShard", "PART_NAME", "PairData", "READS", "REBUILD", "ReaderCache",
+    "ShardReader", "ShardWriter", "UNCLOSED", "WRITTEN", "check_format", "content_hash",
+    "dataset_attr", "decode_image", "depth_to_units", "encode_png", "file_sha256", "is_look_alike",
+    "iter_content", "open_shard", "pixel_to_units", "pixel_units_per_px", "read_attrs",
+    "residual_to_units", "resolve_shards", "shard_filename", "source_of", "units_to_pixel",
+    "units_to_residual", "validate", "write_version_1"
 ]

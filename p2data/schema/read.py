@@ -15,7 +15,13 @@ import numpy as np
 
 from p2data import build_manifest
 from p2data.errors import InputError, MissingInput
-from p2data.schema.codecs import decode_image, depth_to_units, encode_png
+from p2data.schema.codecs import (
+    decode_image,
+    depth_to_units,
+    encode_png,
+    units_to_pixel,
+    units_to_residual,
+)
 from p2data.schema.layout import _JSON_ATTRS, FORMAT, PART_NAME, READS
 
 
@@ -175,16 +181,31 @@ class ShardReader:
 
     def labels(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixel (M, 2) float32 (u, v), point (M,) int32, depth_residual (M,) float32) of
-        pair i, without reading its image."""
+        pair i, without reading its image (version 3's stored steps decoded)."""
         f = self.file
         co = f["pairs/corr_offsets"]
         a, b = int(co[i]), int(co[i + 1])
-        return f["corr/pixel"][a:b], f["corr/point"][a:b], f["corr/depth_residual"][a:b]
+        if self._version < 3:
+            return f["corr/pixel"][a:b], f["corr/point"][a:b], f["corr/depth_residual"][a:b]
+        return (units_to_pixel(f["corr/pixel_units"][a:b], self.attrs["pixel_units_per_px"]),
+                f["corr/point"][a:b], self._residual(f["corr/depth_residual_units"][a:b]))
 
     def depth_residuals(self) -> np.ndarray:
         """(M,) float32 depth residual (m) of every correspondence of the shard: what a
         summary of its labels needs, without the pixels and points."""
-        return self.file["corr/depth_residual"][()]
+        if self._version < 3:
+            return self.file["corr/depth_residual"][()]
+        return self._residual(self.file["corr/depth_residual_units"][()])
+
+    def _residual(self, units: np.ndarray) -> np.ndarray:
+        return units_to_residual(units, self.attrs["depth_residual_units_per_m"])
+
+    def image_origin(self, i: int) -> int:
+        """0 when pair i's stored image is the source's own file, 1 when p2data encoded it
+        (version 3; older shards do not say: -1)."""
+        if self._version < 3:
+            return -1
+        return int(self.file["pairs/image_origin"][i])
 
     def __getitem__(self, i: int) -> PairData:
         n = len(self)

@@ -9,7 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.schema.codecs import decode_image
+from p2data.schema.codecs import decode_image, units_to_pixel
 from p2data.schema.layout import ATTRS, FIELDS, _dtype
 from p2data.schema.read import FormatVersionError, open_shard, read_attrs
 
@@ -37,7 +37,7 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
     with f:
         version = (int(f.attrs["format_version"]), int(f.attrs.get("format_minor", 0)))
         for a in ATTRS:
-            if a.since <= version and a.name not in f.attrs:
+            if a.in_version(*version) and a.name not in f.attrs:
                 problems.append(f"missing root attribute {a.name!r}")
         try:
             attrs = read_attrs(f)
@@ -95,6 +95,10 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
             u = attrs.get("depth_units_per_m")
             if not isinstance(u, float | int) or u <= 0:
                 problems.append(f"depth_units_per_m must be a positive number, got {u!r}")
+        if version[0] >= 3:
+            problems += _check_units(arrays, attrs)
+            if problems:
+                return problems
         problems += _check_indices(arrays, sizes, hw)
         sr = attrs.get("safe_radius_px")
         if not isinstance(sr, float | int) or sr <= 0:
@@ -124,6 +128,22 @@ def _check_images(f: h5py.File, a: dict[str, np.ndarray], sizes: dict[str, int],
             return [f"pairs/image_bytes: pair {n}'s image is {shape[1]}x{shape[0]}, its depth "
                     f"{hw[1]}x{hw[0]}"]
     return []
+
+
+def _check_units(a: dict[str, np.ndarray], attrs: dict) -> list[str]:
+    """Version 3: the label units are positive numbers and image_origin is 0 or 1; the
+    pixels are decoded into ``a["corr/pixel"]`` for the index checks."""
+    problems = []
+    for name in ("pixel_units_per_px", "depth_residual_units_per_m"):
+        v = attrs.get(name)
+        if not isinstance(v, float | int) or not v > 0:
+            problems.append(f"{name} must be a positive number, got {v!r}")
+    origin = a["pairs/image_origin"]
+    if len(origin) and origin.max() > 1:
+        problems.append("pairs/image_origin: values other than 0 and 1")
+    if not problems:
+        a["corr/pixel"] = units_to_pixel(a["corr/pixel_units"], attrs["pixel_units_per_px"])
+    return problems
 
 
 def _check_indices(a: dict[str, np.ndarray], sizes: dict[str, int],

@@ -9,29 +9,61 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from p2data.schema.codecs import depth_to_units, encode_png
+from p2data.schema.codecs import depth_to_units, encode_png, pixel_to_units, residual_to_units
 from p2data.schema.layout import (
     _JSON_ATTRS,
+    ATTRS,
+    DEPTH_RESIDUAL_UNITS_PER_M,
     FORMAT,
     FORMAT_MINOR,
     FORMAT_VERSION,
     WRITTEN,
+    Field,
     _dtype,
     _tail_shape,
+    pixel_units_per_px,
 )
+
+#: The filters of each Field.store (all built into h5py: a reader needs h5py alone).
+#: Measured on real 7-Scenes pairs (docs/format.md, "Storage"): gzip level 1 with shuffle
+#: stores the depth maps, the quantised labels and the points 10-25 % smaller than lzf and
+#: writes the smaller data in about the same time; levels above 1 save little more.
+_FILTERS = {
+    "lzf": {"compression": "lzf", "shuffle": True, "fletcher32": True},
+    "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True,
+             "fletcher32": True},
+    "checksum": {"fletcher32": True},
+    "text": {},
+}
+
+#: Rows of a text chunk: vlen strings are heap references, and a chunk is allocated whole
+#: (the 65536-row chunks of version 2 cost 1 MB a text field in every shard).
+_TEXT_CHUNK_ROWS = 256
+
+_ATTR_NAMES = {a.name for a in ATTRS if a.in_version(FORMAT_VERSION, FORMAT_MINOR)}
+
+
+def _chunks(fld: Field, tail: tuple[int, ...]) -> tuple[int, ...]:
+    if fld.chunk == "item":
+        return (1, *tail)
+    if fld.store == "text":
+        return (_TEXT_CHUNK_ROWS, *tail)
+    return (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
 
 
 class ShardWriter:
     """Append fragments and pairs to a new shard, then ``close()``.
 
-    Datasets are chunked, compressed (lzf + shuffle) and checksummed (fletcher32), so a
-    flipped byte in stored data is reported on read. Nothing is held in memory beyond the
-    current item: peak memory does not grow with the shard.
+    Datasets are chunked, compressed as their :attr:`Field.store` says and checksummed
+    (fletcher32), so a flipped byte in stored data is reported on read. Labels are stored
+    quantised (1/32 pixel, 0.1 mm: the attributes pixel_units_per_px and
+    depth_residual_units_per_m). Nothing is held in memory beyond the current shard's
+    buffered rows: peak memory does not grow with the shard.
 
     Args:
         path: file to create (the caller renames it into place when complete).
-        attrs: root attributes (see :data:`ATTRS`); ``format`` and ``format_version`` are set
-            here.
+        attrs: root attributes (see :data:`ATTRS`); ``format``, ``format_version`` and the
+            label units are set here.
         image_hw: (H, W) of the images.
     """
 
@@ -41,29 +73,24 @@ class ShardWriter:
         self.depth_units_per_m = float(attrs.get("depth_units_per_m", 1000.0))
         if not self.depth_units_per_m > 0:
             raise ValueError(f"depth_units_per_m must be > 0, got {self.depth_units_per_m}")
+        self.pixel_units_per_px = pixel_units_per_px(image_hw)
         self.f = h5py.File(self.path, "w", track_order=True)
         self.f.attrs["format"] = FORMAT
         self.f.attrs["format_version"] = FORMAT_VERSION
         self.f.attrs["format_minor"] = FORMAT_MINOR
-        for k, v in {**attrs, "depth_units_per_m": self.depth_units_per_m}.items():
+        unknown = sorted(set(attrs) - _ATTR_NAMES)
+        if unknown:
+            raise ValueError(f"not attributes of format {FORMAT_VERSION}: {', '.join(unknown)}")
+        for k, v in {**attrs, "depth_units_per_m": self.depth_units_per_m,
+                     "pixel_units_per_px": self.pixel_units_per_px,
+                     "depth_residual_units_per_m": DEPTH_RESIDUAL_UNITS_PER_M}.items():
             self.set_attr(k, v)
         for fld in WRITTEN:
             tail = _tail_shape(fld, image_hw)
             rows = 1 if fld.shape[0].endswith("+1") else 0
-            if fld.name == "pairs/depth_units":
-                chunks = (1, *tail)
-            else:
-                chunks = (max(1, 65536 // max(1, int(np.prod(tail)))), *tail)
-            # Variable-length strings cannot be filtered; encoded images are compressed
-            # already (checksummed only); everything else is compressed and checksummed.
-            # lzf (built into h5py) compresses depth twice as fast as gzip -1 at 25 % more
-            # bytes: writing is a large part of a build's cost.
-            filters = {} if fld.dtype == "str" else {"fletcher32": True} \
-                if fld.name == "pairs/image_bytes" else {
-                    "compression": "lzf", "shuffle": True, "fletcher32": True}
             self.f.create_dataset(
                 fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
-                chunks=chunks, track_times=False, **filters,
+                chunks=_chunks(fld, tail), track_times=False, **_FILTERS[fld.store],
             )
         self.n_fragments = 0
         self.n_points = 0
@@ -76,7 +103,7 @@ class ShardWriter:
     #: Written at once (one depth map per chunk); everything else is buffered, so that
     #: chunks are compressed once instead of being rewritten on every small append
     #: (measured: 15 ms per pair for the one-row datasets alone).
-    _DIRECT = ("pairs/depth_units",)
+    _DIRECT = tuple(f.name for f in WRITTEN if f.chunk == "item")
     _FLUSH_ROWS = 1 << 18
 
     def _append(self, name: str, values: np.ndarray) -> None:
@@ -128,6 +155,9 @@ class ShardWriter:
                 bytes, which must decode to ``image``) when given, else as lossless PNG.
             depth: (H, W) float32 metres, 0 = invalid; stored in ``depth_units_per_m`` units
                 (depths beyond the uint16 range are stored as invalid).
+            pixel: (M, 2) float (u, v), or uint16 in the shard's pixel units already
+                (:meth:`pixel_units`); depth_residual: (M,) float metres, or int16 units
+                (:meth:`residual_units`).
             depth_units: ``depth_to_units(depth, depth_units_per_m)`` when the caller has it
                 (then ``depth`` is not used).
         """
@@ -143,6 +173,7 @@ class ShardWriter:
         self._append("pairs/T_world_camera", np.asarray(T_world_camera, np.float64)[None])
         enc = image_encoded if image_encoded is not None else encode_png(image)
         self._append("pairs/image_bytes", np.frombuffer(enc, np.uint8))
+        self._append("pairs/image_origin", np.array([image_encoded is None], np.uint8))
         self.n_image_bytes += len(enc)
         self._append("pairs/image_offsets", np.array([self.n_image_bytes], np.int64))
         if depth_units is None:
@@ -151,13 +182,26 @@ class ShardWriter:
         self._append("pairs/overlap", np.array([overlap], np.float32))
         self._append("pairs/image_name", np.array([image_name], dtype=object))
         self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
-        self._append("corr/pixel", np.asarray(pixel, np.float32))
+        self._append("corr/pixel_units", self.pixel_units(pixel))
         self._append("corr/point", np.asarray(point, np.int32))
-        self._append("corr/depth_residual", np.asarray(depth_residual, np.float32))
+        self._append("corr/depth_residual_units", self.residual_units(depth_residual))
         self.n_corr += m
         self._append("pairs/corr_offsets", np.array([self.n_corr], np.int64))
         self.n_pairs += 1
         return self.n_pairs - 1
+
+    def pixel_units(self, pixel: np.ndarray) -> np.ndarray:
+        """(M, 2) pixels in this shard's stored units (uint16 passes as it is)."""
+        if pixel.dtype == np.uint16:
+            return pixel
+        return pixel_to_units(pixel, self.pixel_units_per_px)
+
+    @staticmethod
+    def residual_units(residual_m: np.ndarray) -> np.ndarray:
+        """(M,) depth residuals in the stored units (int16 passes as it is)."""
+        if residual_m.dtype == np.int16:
+            return residual_m
+        return residual_to_units(residual_m, DEPTH_RESIDUAL_UNITS_PER_M)
 
     def set_attr(self, name: str, value) -> None:
         """Set a root attribute; the JSON ones (config, calibration, dropped) are encoded."""

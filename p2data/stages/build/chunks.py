@@ -151,9 +151,9 @@ class PairRecord:
     image: np.ndarray
     depth: np.ndarray
     overlap: float
-    pixel: np.ndarray
+    pixel: np.ndarray  # uint16 in the shard's units (schema.pixel_units_per_px)
     point: np.ndarray
-    depth_residual: np.ndarray
+    depth_residual: np.ndarray  # int16 in the shard's units
     image_name: str
     timestamp_s: float
     image_encoded: bytes | None
@@ -174,6 +174,8 @@ class ChunkResult:
 
     def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig,
             units_per_m: float) -> None:
+        """Keep a pair (unless it has too few labels), its labels in the shard's units
+        already: what a worker sends the writer is half the bytes."""
         if len(vis) < cfg.min_correspondences:
             self.pair_drops["too_few_correspondences"] += 1
             return
@@ -185,8 +187,10 @@ class ChunkResult:
             frame.color if frame.color_encoded is None else None,
             # in the shard's units already: half the bytes a worker sends the writer
             schema.depth_to_units(frame.depth_color_m, units_per_m),
-            len(vis) / len(frag.points), vis.pixel.astype(np.float32),
-            vis.index.astype(np.int32), vis.depth_residual.astype(np.float32),
+            len(vis) / len(frag.points),
+            schema.pixel_to_units(vis.pixel, schema.pixel_units_per_px(frame.color.shape[:2])),
+            vis.index.astype(np.int32),
+            schema.residual_to_units(vis.depth_residual, schema.DEPTH_RESIDUAL_UNITS_PER_M),
             frame.image_name, frame.timestamp_s, frame.color_encoded))
 
 
