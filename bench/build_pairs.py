@@ -1,11 +1,16 @@
 """Benchmark `p2data build-pairs` at the scale users run it, against the I/O floor measured
 in the same run.
 
-    python bench/build_pairs.py [--tum DATA/tum] [--frames 1000] [--work DIR] [--repeat 3]
+    python bench/build_pairs.py [--tum DATA/tum] [--redkitchen DATA/7scenes] [--frames 1000]
+                                [--work DIR] [--repeat 3] [--only-real]
 
 Builds, in fresh processes with the p2net preset: a whole synthetic sequence of --frames
-frames (7-Scenes layout, made once and cached in --work) and its first fifth, and with
---tum the whole real TUM RGB-D freiburg1_xyz sequence (798 frames; bench/get_real_data.sh).
+frames (7-Scenes layout, made once and cached in --work) and its first fifth; with --tum
+the whole real TUM RGB-D freiburg1_xyz sequence (798 frames; bench/get_real_data.sh); with
+--redkitchen a real 7-Scenes sequence of --frames frames: the 50 public frames of
+redkitchen seq-01 (get_real_data.sh) cycled (frame i is public frame 8 + i mod 50, linked,
+not copied), since no whole 7-Scenes sequence is public outside the original download.
+--only-real leaves out the synthetic sequence and its variant rows.
 Each with 1 worker and with 2 (--repeat times each, interleaved, so every run has its own
 speed-up), plus, on the synthetic sequence, 2 workers the way builds ran before (chunks as
 the units of work, the main process writing every shard: P2DATA_BUILD_UNITS=chunks; and
@@ -64,6 +69,27 @@ def make_scene(work: Path, frames: int) -> tuple[Path, str]:
     synth_scene(SynthConfig(out_dir=root, scene=scene, num_sequences=1, frames_per_sequence=frames,
                             seed=3))
     return root, scene
+
+
+def cycled_redkitchen(data: Path, work: Path, frames: int) -> tuple[Path, str]:
+    """A 7-Scenes root in ``work`` whose redkitchen seq-01 holds ``frames`` frames: the 50
+    real ones of ``data/redkitchen/seq-01`` (frames 8-57) again and again (symlinks)."""
+    src = data / "redkitchen" / "seq-01"
+    real = sorted(int(p.name[6:12]) for p in src.glob("frame-*.pose.txt"))
+    if not real:
+        raise SystemExit(f"{src}: no frames (run bench/get_real_data.sh DATA first)")
+    root = work / f"redkitchen-cycled-{frames}"
+    seq = root / "redkitchen" / "seq-01"
+    if not seq.exists() or len(list(seq.glob("*.pose.txt"))) != frames:
+        shutil.rmtree(root, ignore_errors=True)
+        seq.mkdir(parents=True)
+        for i in range(frames):
+            j = real[i % len(real)]
+            for kind in ("color.png", "depth.png", "pose.txt"):
+                (seq / f"frame-{i:06d}.{kind}").symlink_to(src / f"frame-{j:06d}.{kind}")
+        (root / "redkitchen" / "TrainSplit.txt").write_bytes(b"sequence1\r\n")
+        (root / "redkitchen" / "TestSplit.txt").write_bytes(b"")
+    return root, "redkitchen"
 
 
 def prefix_scene(root: Path, scene: str, frames: int) -> str:
@@ -141,28 +167,40 @@ def main() -> None:
                     help="Runs of the 1- and 2-worker builds of each sequence.")
     ap.add_argument("--tum", type=Path, default=None,
                     help="A TUM root holding rgbd_dataset_freiburg1_xyz (get_real_data.sh).")
+    ap.add_argument("--redkitchen", type=Path, default=None,
+                    help="A 7-Scenes root holding redkitchen/seq-01 (get_real_data.sh): "
+                         "its 50 frames cycled to --frames.")
+    ap.add_argument("--only-real", action="store_true",
+                    help="Only the real sequences (--tum, --redkitchen).")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    t = time.perf_counter()
-    root, scene = make_scene(args.work, args.frames)
-    print(f"scene {scene}: {args.frames} frames ({time.perf_counter() - t:.0f} s to make or "
-          f"find)")
-    short = prefix_scene(root, scene, args.frames // 5)
-    seqs = [("7scenes", root, scene)]
+    seqs, runs = [], []
+    if not args.only_real:
+        t = time.perf_counter()
+        root, scene = make_scene(args.work, args.frames)
+        print(f"scene {scene}: {args.frames} frames ({time.perf_counter() - t:.0f} s to make "
+              f"or find)")
+        short = prefix_scene(root, scene, args.frames // 5)
+        seqs.append(("7scenes", root, scene))
+        runs += [("7scenes", root, short, 1, "local", {}, 0),
+                 ("7scenes", root, short, 2, "local", {}, 0)]
+    if args.redkitchen is not None:
+        seqs.append(("7scenes", *cycled_redkitchen(args.redkitchen, args.work, args.frames)))
     if args.tum is not None:
         seqs.append(("tum", args.tum, "rgbd_dataset_freiburg1_xyz"))
-    runs = [("7scenes", root, short, 1, "local", {}, 0),
-            ("7scenes", root, short, 2, "local", {}, 0)]
+    if not seqs:
+        raise SystemExit("--only-real needs --tum or --redkitchen")
     for k in range(args.repeat):  # interleaved, so a busy moment hits both alike
         for ds, rt, name in seqs:
             runs += [(ds, rt, name, 1, "local", {}, k), (ds, rt, name, 2, "local", {}, k)]
-    runs += [("7scenes", root, scene, 2, "local", {"P2DATA_BUILD_UNITS": "chunks"}, 0),
-             ("7scenes", root, scene, 2, "local", {"P2DATA_WORKER_START": "spawn"}, 0)]
-    try:
-        import ray  # noqa: F401
-        runs.append(("7scenes", root, scene, 2, "ray", {}, 0))
-    except ImportError:
-        print("(ray not installed: no Ray row; pip install 'p2data[ray]')")
+    if not args.only_real:
+        runs += [("7scenes", root, scene, 2, "local", {"P2DATA_BUILD_UNITS": "chunks"}, 0),
+                 ("7scenes", root, scene, 2, "local", {"P2DATA_WORKER_START": "spawn"}, 0)]
+        try:
+            import ray  # noqa: F401
+            runs.append(("7scenes", root, scene, 2, "ray", {}, 0))
+        except ImportError:
+            print("(ray not installed: no Ray row; pip install 'p2data[ray]')")
     rows = []
     for ds, rt, name, workers, ex, env, k in runs:
         out = args.work / f"out-{name}-w{workers}-{ex}-{'-'.join(env.values()) or 'auto'}-{k}"
@@ -174,12 +212,13 @@ def main() -> None:
         print(f"  {name} {workers} workers {mode} run {k}: {r['seconds']:.1f} s", flush=True)
     floors = {}
     for r in rows:
-        key = r["scene"]
+        key = (str(r["root"]), r["scene"])
         if key not in floors:
             floors[key] = io_floor(r["dataset"], r["root"], r["scene"], r["out"])
         r.update(floors[key])
     table(rows)
-    fixed_and_per_frame(rows, scene, short, args.frames)
+    if not args.only_real:
+        fixed_and_per_frame(rows, scene, short, args.frames)
 
 
 def table(rows: list[dict]) -> None:
@@ -187,15 +226,16 @@ def table(rows: list[dict]) -> None:
         return next(o for o in rows if o["scene"] == r["scene"] and o["workers"] == 1
                     and o["run"] == r["run"])
 
-    print("\n| sequence | workers | units | run | pairs | shards | s | pairs/s | "
+    print("\n| sequence | workers | units | run | pairs | shards | MB/pair | s | pairs/s | "
           "speed-up | ms/pair/worker | floor ms/pair | ratio | CPU main s | CPU units s | "
-          "RSS main MB | RSS unit process MB |\n" + "|---" * 16 + "|")
+          "RSS main MB | RSS unit process MB |\n" + "|---" * 17 + "|")
     for r in rows:
         ms = 1000 * r["seconds"] * r["workers"] / r["pairs"]
         floor_ms = 1000 * (r["read_decode_s"] + r["write_s"]) / r["pairs"]
         speed = f"{one_worker(r)['seconds'] / r['seconds']:.2f}x" if r["workers"] > 1 else "-"
         print(f"| {r['scene']} | {r['workers']} | {r['mode']} | {r['run']} | "
-              f"{r['pairs']} | {r['shards']} | {r['seconds']:.1f} | "
+              f"{r['pairs']} | {r['shards']} | {r['shard_mb'] / r['pairs']:.3f} | "
+              f"{r['seconds']:.1f} | "
               f"{r['pairs'] / r['seconds']:.2f} | {speed} | {ms:.1f} | {floor_ms:.1f} | "
               f"{ms / floor_ms:.1f} | {r['cpu_main_s']:.1f} | {r['cpu_units_s']:.1f} | "
               f"{r['rss_main_mb']:.0f} | {r['rss_unit_mb']:.0f} |")
