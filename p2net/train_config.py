@@ -32,12 +32,12 @@ TRAIN_PRESETS: dict[str, dict] = {
               "data.image_norm": "per-image", "data.jitter_kind": "uniform",
               "model.norm": "none"},
     # What a laptop runs in <= 20 minutes on 2 cores, the best of the recipes measured on
-    # views far from the training ones (docs/benchmarks.md, "Test views far from the
+    # views far from the training ones (docs/benchmarks-history.md, "Test views far from the
     # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
     # with --voxel-size 0.025), whole fragments, narrow branches, a larger learning rate,
     # 2200 steps of ~0.54 s.
     "cpu": _CPU,
-    # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks.md,
+    # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks-history.md,
     # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
     # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
     # that scores best per CPU hour on a source the run never saw.
@@ -50,9 +50,11 @@ TRAIN_PRESETS: dict[str, dict] = {
 }
 
 
-#: Seconds a step of each preset takes on 2 CPU cores here (docs/benchmarks.md), for the
-#: time a run on a CPU is expected to take.
-CPU_SECONDS_PER_STEP = {"paper": 9.6, "cpu": 0.54, "transfer": 0.54, "cpu-half": 2.35}
+#: Seconds a step of each preset takes on 2 CPU cores (docs/benchmarks.md, "Trainer"), for
+#: the time a run on a CPU is expected to take. `paper` was measured (5 steps, median 23.9 s)
+#: on a machine about 2x slower than the one that measured the others, so its estimate errs
+#: long, not short.
+CPU_SECONDS_PER_STEP = {"paper": 24.0, "cpu": 0.54, "transfer": 0.54, "cpu-half": 2.35}
 
 
 def choose_preset(shards: tuple[str, ...], device: str = "auto") -> tuple[str, str]:

@@ -105,7 +105,7 @@ def test_the_paper_recipe_on_a_cpu_says_how_long_it_takes(caplog):
     say_expected_time(cfg, torch.device("cpu"), 20 * 26000)
     msg = caplog.records[-1]
     assert msg.levelno == logging.WARNING
-    assert "520000 steps of the paper recipe on a CPU: about 9.6 s a step" in msg.getMessage()
+    assert "520000 steps of the paper recipe on a CPU: about 24 s a step" in msg.getMessage()
     assert "hours here" in msg.getMessage() and "--preset cpu" in msg.getMessage()
 
 

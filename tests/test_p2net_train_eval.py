@@ -87,6 +87,30 @@ def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
         assert torch.equal(wa[k], wb[k]), k
 
 
+def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp_path):
+    """Two runs of the same command, each a new process (its own allocator, thread pool and
+    library initialisation): the same losses and the same weights, bit for bit."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    shard = str(synth_pairs / "synth/seq-01.h5")
+    for run in ("a", "b"):
+        code = ("import sys; from p2data_cli.p2net import train_main; "
+                "train_main(sys.argv[1:], standalone_mode=True)")
+        args = ["--shards", shard, "--out", str(tmp_path / run), "--steps", "6",
+                "--crop", "64", "--crop-points", "--width", "16", "--seed", "3", "-q"]
+        r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                           text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+    a = [r["loss"] for r in read_metrics(tmp_path / "a") if "loss" in r]
+    b = [r["loss"] for r in read_metrics(tmp_path / "b") if "loss" in r]
+    assert len(a) == 6 and a == b
+    wa = load_checkpoint(tmp_path / "a/last.pt")["model"]
+    wb = load_checkpoint(tmp_path / "b/last.pt")["model"]
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
 def test_validation_and_best_checkpoint(synth_pairs, tmp_path):
     # seq-02 is the fixture's test sequence: validating on it needs the flag.
     train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
