@@ -4,7 +4,7 @@
 # cameras), built with the cpu preset (2.5 cm fragments), and the cpu network trained on them
 # alone (`--preset transfer`), validated on two other rooms. Reads no real frame. Measured on
 # 2 idle CPU cores: 39.0 min in all (rooms 7.8, shards 0.9, 2200 training steps 30.3;
-# docs/benchmarks.md, "Transfer").
+# docs/benchmarks-history.md, "Transfer").
 #
 #   bash bench/synthetic_recipe.sh OUT        -> OUT/run/best.pt (and last.pt)
 #

@@ -177,7 +177,7 @@ BUILD_PAIRS_PRESETS: dict[str, dict] = {
     # 3DMatch-style TSDF fragments of 50 frames. Extracted surfaces lie a few mm off the
     # depth, so the depth test is tighter (1 cm), and points must face the camera
     # (min_view_cos, by the TSDF gradient and the local plane's normal): on five synthetic
-    # scenes 99.93-99.98 % of labels within 1 cm (docs/benchmarks.md, "TSDF labels").
+    # scenes 99.93-99.98 % of labels within 1 cm (docs/benchmarks-history.md, "TSDF labels").
     "tsdf": {"fragments": "tsdf", "frames_per_fragment": 50, "pairs": "own",
              "depth_tolerance_m": 0.01},
     # The p2net preset at 2.5 cm voxels: what `p2net-train --preset cpu` trains on as it is
@@ -244,7 +244,7 @@ class BuildPairsConfig:
         plane_normal_radius_m: ``tsdf`` only: the facing test also uses the normal of the
             plane fitted to each point's fragment neighbours within this radius (both must
             face the camera); 0 uses the TSDF gradient alone, as shards made before this
-            field did (docs/benchmarks.md, "TSDF labels").
+            field did (docs/benchmarks-history.md, "TSDF labels").
         free_space_near_m: where depth is registered from another camera, a point is
             labelled only when the depth camera saw the colour camera's line of sight to it
             as free from this distance on (0: no such test, as shards made before this

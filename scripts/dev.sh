@@ -56,7 +56,7 @@ demo() {
   local out="${P2_DEMO_OUT:-$ROOT/out/demo}" bin="$VENV/bin"
   # Clutter and wall relief give the geometry-only point branch local detail to learn from.
   # Five trajectories through one room: seq-01..04 train (TrainSplit), seq-05 is held out.
-  # More trajectories, not more steps, are what lifted held-out matching (docs/benchmarks.md,
+  # More trajectories, not more steps, are what lifted held-out matching (docs/benchmarks-history.md,
   # "The demo's comparison on validation sequences").
   "$bin/p2data" synth --out "$out/7scenes" --scene synth --num-sequences 5 \
     --frames-per-sequence 60 --seed 0 --num-clutter 150 --overwrite
@@ -70,7 +70,7 @@ demo() {
   # A short run of the cpu recipe on the train sequences (seq-01..04), at quarter-resolution
   # images and the shards' 2.5 cm pyramid: a step takes a third of the time and each pixel
   # and point sees more of the room, so the network learns within the demo's minutes
-  # (docs/benchmarks.md, "The demo") ...
+  # (docs/benchmarks-history.md, "The demo") ...
   "$bin/p2net-train" --preset cpu --shards "$out/pairs/synth/seq-0[1-4].h5" --out "$out/run" \
     --steps "${P2_DEMO_STEPS:-300}" --overwrite
   # ... evaluated on the held-out test sequence (seq-05, all 60 pairs: 10 pairs left the

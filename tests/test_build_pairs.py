@@ -129,7 +129,7 @@ def test_labels_meet_the_bar_clean_and_with_2mm_noise(tmp_path, seed, frames, pr
     # Synthetic scenes with exact truth; 2 mm depth noise, constant over depth (the set-up
     # of issue 9's figures; a Kinect-like z^2 model at 2 mm / 1 m is 18 mm at 3 m, beyond
     # the 1 cm bar itself). Both presets meet the bar, clean and noisy; the rule named in
-    # ``without`` is what the scene needs (docs/benchmarks.md, "TSDF labels").
+    # ``without`` is what the scene needs (docs/benchmarks-history.md, "TSDF labels").
     from p2data.config import SynthConfig
     from p2data.synth import synth_scene
 

@@ -128,7 +128,7 @@ def plane_normals(points: np.ndarray, radius_m: float, orient_like: np.ndarray) 
     signed to agree with ``orient_like``; a point with fewer than 3 neighbours keeps its
     ``orient_like`` row. Used beside the TSDF gradient: near edges and at grazing views the
     gradient can tilt by 10 degrees or more, enough to pass the facing test at grazing
-    incidence (docs/benchmarks.md, "TSDF labels").
+    incidence (docs/benchmarks-history.md, "TSDF labels").
 
     Args:
         points: (P, 3) points. radius_m: neighbourhood radius (> 0).
