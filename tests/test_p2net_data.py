@@ -29,7 +29,9 @@ def reprojection_error(item) -> float:
     return float(np.abs(uv - item["pixel"]).max())
 
 
-EXACT = DataConfig(jitter_m=0.0)  # no jitter: labels reproject exactly
+EXACT = DataConfig(jitter_m=0.0)  # no jitter: labels reproject within their stored step
+#: Format 3 stores pixels in 1/32 px steps: a label is at most 1/64 px from its projection.
+LABEL_PX = 1 / 64 + 1e-3
 
 
 def test_items_shapes_and_labels_reproject(synth_pairs):
@@ -40,7 +42,7 @@ def test_items_shapes_and_labels_reproject(synth_pairs):
     assert it["pixel"].shape == (128, 2) and it["point_index"].shape == (128,)
     assert len(np.unique(it["point_index"])) == 128  # without replacement
     assert it["safe_radius_px"] == 12.0 and it["safe_radius_m"] == 0.015
-    assert reprojection_error(it) < 1e-3
+    assert reprojection_error(it) < LABEL_PX
     assert len(it["pyramid"]["points"]) == 5
 
 
@@ -64,7 +66,7 @@ def test_crop_keeps_inside_labels_and_view_points(synth_pairs):
         it, ic = whole[i], cut[i]
         assert it["image"].shape == (3, 96, 96) and it["depth"].shape == (96, 96)
         assert it["pixel"].min() >= 0 and it["pixel"].max() <= 95
-        assert reprojection_error(it) < 1e-3 and reprojection_error(ic) < 1e-3
+        assert reprojection_error(it) < LABEL_PX and reprojection_error(ic) < LABEL_PX
         # By default KPConv sees the whole fragment, as in evaluation; crop_points cuts it
         # to the crop's view frustum.
         frag = whole.readers[0][i].points
@@ -89,7 +91,7 @@ def test_sampled_correspondences_are_spaced_by_the_safe_radii(synth_pairs):
         assert du[off].min() < u["safe_radius_px"]  # negative control: uniform crowds
         h = half[i]
         assert h["image"].shape == (3, 240, 320) and h["safe_radius_px"] == 6.0
-        assert reprojection_error(h) < 1e-3
+        assert reprojection_error(h) < LABEL_PX
         dh = np.linalg.norm(h["pixel"][:, None] - h["pixel"][None], axis=2)
         assert dh[off].min() > 6.0
 
@@ -125,7 +127,7 @@ def test_photometric_augmentation_changes_only_the_image(synth_pairs):
     np.testing.assert_array_equal(a["image"], b["image"])  # seeded per (seed, epoch, index)
     for k in ("pixel", "point_index", "points", "depth", "K"):
         np.testing.assert_array_equal(a[k], plain[k])  # labels and geometry untouched
-    assert reprojection_error(a) < 1e-3
+    assert reprojection_error(a) < LABEL_PX
     diff = np.abs(a["image"] - plain["image"]).mean()
     assert diff > 0.05, diff  # normalised units: the image did change
     # Still an image in [0, 1] before normalisation, and blurred or not, its layout intact.
