@@ -132,9 +132,11 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int | None, untrained
 
 
 def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | None,
-                keypoints: int | None, untrained: bool, curve: bool, tag: str = "") -> dict:
-    run = work / f"run-{name}{tag}"
+                keypoints: int | None, untrained: bool, curve: bool, tag: str = "",
+                seed: int = 0) -> dict:
+    run = work / f"run-{name}{tag}" if seed == 0 else work / f"run-{name}{tag}-seed{seed}"
     over = dict(VARIANTS[name])
+    over.setdefault("seed", seed)
     if "weights" in setup:
         over.setdefault("source_weights", tuple(setup["weights"].items()))
     train_s = select(shards, setup["train"])
@@ -162,8 +164,8 @@ def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | N
                                run / f"eval-{done}-{key}")
         points.append({"step": done, "train_wall_s": wall, "train_cpu_s": cpu, "views": views})
         print(table(name, points[-1:], setup), flush=True)
-    return {"variant": name, "overrides": {k: list(v) if isinstance(v, tuple) else v
-                                           for k, v in over.items()},
+    return {"variant": name, "seed": over["seed"],
+            "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in over.items()},
             "train_pairs": len(train_s), "points": points}
 
 
@@ -318,6 +320,11 @@ def main() -> None:
                     help="Synthetic training rooms (--train syn...).")
     ap.add_argument("--synth-frames", type=int, default=40, help="Frames per synthetic room.")
     ap.add_argument("--synth-seed", type=int, default=1000, help="Seed of the first room.")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="Seed of the weights, the data order and the samples (a variant "
+                         "that sets one keeps it).")
+    ap.add_argument("--result", type=Path, default=None,
+                    help="Also write the results JSON here (bench/queue.py's result file).")
     ap.add_argument("--evaluate", type=Path, nargs="+", default=None, metavar="CKPT",
                     help="Only score these checkpoints (e.g. bench/synthetic_recipe.sh's "
                          "OUT/run/step-*.pt) on the views of --train, beside the untrained "
@@ -369,9 +376,13 @@ def main() -> None:
         architectures.add(arch)
         results.append(run_variant(name, setup, built[voxel], work, steps.get(name),
                                    args.keypoints, untrained, args.curve,
-                                   "" if args.train == "tum" else f"-{args.train}"))
+                                   "" if args.train == "tum" else f"-{args.train}",
+                                   args.seed))
         (work / f"learn_bench-{args.train}-{args.variants}.json").write_text(
             json.dumps(results, indent=1))
+    if args.result is not None:
+        args.result.parent.mkdir(parents=True, exist_ok=True)
+        args.result.write_text(json.dumps(results, indent=1))
     print()
     for r in results:
         print(table(r["variant"], r["points"], setup) + "\n")
