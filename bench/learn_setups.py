@@ -4,6 +4,26 @@ views, never mixed)."""
 
 from __future__ import annotations
 
+from p2net.pyramid import OFFICIAL_NEIGHBOR_LIMITS, SLIM_NEIGHBOR_LIMITS
+
+#: The official values of the choices the cpu preset makes otherwise (p2net.train_config).
+OFFICIAL: dict = {
+    "loss.desc_divide_by_zeta": True, "loss.masked_negatives": "official",
+    "loss.det_hardest": "mean", "det_warmup_epochs": 1.0, "data.image_norm": "per-image",
+    "data.jitter_kind": "uniform", "model.norm": "none", "model.pixel_bias": "official",
+    "model.point_layout": "official", "model.neighbor_limits": OFFICIAL_NEIGHBOR_LIMITS}
+#: The pieces of OFFICIAL a leave-one-out run gives back to the cpu preset's values.
+LEAVE_OUT: dict[str, dict] = {
+    "loss": {"loss.desc_divide_by_zeta": False, "loss.masked_negatives": "dropped",
+             "loss.det_hardest": "max"},
+    "warmup": {"det_warmup_epochs": 0.0},
+    "perimage": {"data.image_norm": "imagenet"},
+    "uniform": {"data.jitter_kind": "gaussian"},
+    "nonorm": {"model.norm": "instance"},
+    "network": {"model.pixel_bias": "all", "model.point_layout": "slim",
+                "model.neighbor_limits": SLIM_NEIGHBOR_LIMITS},
+}
+
 VARIANTS: dict[str, dict] = {
     # the cpu preset: quarter-resolution images, a 2.5 cm pyramid (the best 20-minute
     # recipe measured on (b) and (c))
@@ -42,6 +62,14 @@ VARIANTS: dict[str, dict] = {
     # ... and image-scale augmentation over the 2x between TUM's and 7-Scenes' depths
     "cpu-scale": {"data.scale_jitter": 0.4},
     "cpu-nonorm": {"model.norm": "none"},  # 9: biases only in the point branch
+    # Issue 43: the cpu widths and resolution with every official choice (the official
+    # loss, its masked negatives and detector term, one epoch of descriptors then both,
+    # per-image colour, uniform jitter, biases only in the point branch, the official pixel
+    # biases, point blocks and neighbour caps; evaluation detects as the official code by
+    # default) ...
+    "cpu-official": OFFICIAL,
+    # ... and each official piece left out in turn (its cpu value back)
+    **{f"cpu-official-no-{name}": {**OFFICIAL, **back} for name, back in LEAVE_OUT.items()},
 }
 METRICS = ("inlier_ratio", "feature_matching_recall", "keypoint_repeatability", "recall",
            "registration_recall")

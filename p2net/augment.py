@@ -25,15 +25,17 @@ def normalise_image(img: np.ndarray, mode: str) -> np.ndarray:
 
     ``imagenet``: minus the ImageNet mean, over its std, per channel (fixed statistics:
     a sensor's gain, exposure and white balance stay in the input). ``per-image``: minus
-    the image's own mean, over its own std, per channel (the official loader's
-    ``online_img_trans``, in training and evaluation).
+    the image's own mean, over its own std, per channel, as the official loader's
+    ``online_img_trans`` computes it on the 0-255 image: (x - mean) / (std + 1e-5) in 0-255
+    units, i.e. 1e-5 / 255 added to the std of this [0, 1] image (in training and
+    evaluation).
     """
     if mode == "imagenet":
         out = (img - MEAN_RGB) / STD_RGB
     elif mode == "per-image":
-        mean = img.mean(axis=(0, 1), dtype=np.float64).astype(np.float32)
-        std = img.std(axis=(0, 1), dtype=np.float64).astype(np.float32)
-        out = (img - mean) / (std + np.float32(1e-5))
+        x = img.astype(np.float64) * 255.0
+        mean = x.mean(axis=(0, 1))
+        out = (x - mean) / (x.std(axis=(0, 1)) + 1e-5)
     else:
         raise ValueError(f"image normalisation must be one of {', '.join(IMAGE_NORMS)}, "
                          f"got {mode!r}")

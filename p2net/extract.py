@@ -18,7 +18,7 @@ from p2net.data import POINT_FEATURES
 from p2net.eval_data import NetworkInput, cloud_batch, nearest_pixel, to_shard_pixels
 from p2net.matching import detect_2d, detect_3d
 from p2net.metrics import DEFAULT_KEYPOINT_SHARE, Thresholds, keypoint_budget
-from p2net.model.detection import score_2d
+from p2net.model.detection import score_2d, score_3d
 from p2net.model.p2net import ModelConfig, P2Net
 
 
@@ -88,7 +88,11 @@ class ModelFeatures:
         else:
             out = self.model.image_outputs(x)
         feat = out["feat_2d"][0].float()
-        desc, score = out["desc_2d"][0].float(), out["score_2d"][0].float()
+        desc = out["desc_2d"][0].float()
+        # The score that ranks the keypoints: the official test-time one (no max scaling)
+        # or the training one (Thresholds.eval_score).
+        score = (out["score_2d"][0] if self.th.eval_score == "scaled"
+                 else score_2d(out["feat_2d"].float(), by_max=False)[0]).float()
         h, w = score.shape
         if need_depth:
             v, u = np.mgrid[0:h, 0:w]
@@ -100,7 +104,7 @@ class ModelFeatures:
         else:
             valid = torch.ones((h, w), dtype=torch.bool)
         kp = detect_2d(feat, score, valid.to(self.device), self.budget(item),
-                       self.th.edge_ratio).cpu()
+                       self.th.edge_ratio, self.th.border_px).cpu()
         feats = ff.ImageFeatures(
             to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
             desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
@@ -120,10 +124,13 @@ class ModelFeatures:
         batch = cloud_batch(item["cloud"], self.device)
         with self._autocast():
             out = self.model.point_outputs(batch)
-        desc, score = out["desc_3d"].float(), out["score_3d"].float()
-        kp = detect_3d(out["feat_3d"].float(), score, batch["neighbors"][0],
+        desc, f3 = out["desc_3d"].float(), out["feat_3d"].float()
+        score = (out["score_3d"].float() if self.th.eval_score == "scaled"
+                 else score_3d(f3, batch["neighbors"][0], by_max=False))
+        kp = detect_3d(f3, score, batch["neighbors"][0],
                        self.budget(item) if k is None else k,
-                       self.th.min_neighbor_fraction, self.th.rule_3d)
+                       self.th.min_neighbor_fraction, self.th.rule_3d,
+                       shadow=self.th.shadow_3d, fill=self.th.fill_3d)
         feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
                                     scores=score[kp].cpu().numpy())
         self._fragment = (item["fragment_key"], (feats, desc.cpu()))

@@ -10,10 +10,20 @@ with scale zeta = 10 and margin m = 0.2. For pixel X_i the negatives are the sam
 farther than R_P from Y_i; for point Y_i, the sampled pixels farther than R_I from X_i. The
 two directions are averaged.
 
-Detector loss (Eq. 6): with s_n*_i = max(hardest negative of X_i among points, hardest
-negative of Y_i among pixels),
-    L_det = sum_i (xi_X_i xi_Y_i / sum_q xi_X_q xi_Y_q) (s_n*_i - s_p_i),
-so high scores are pushed to where the positive beats the hardest negative.
+The official loss (networks/loss_p2net.py, ``descriptor_loss``) does not drop the masked
+entries (the positive and every sample inside the safe radius): it subtracts 128 from
+their similarity, ``neg_mat = dist_mat - 128 * mask``, and weighs it by
+``clamp_min(neg_mat + m, 1e-6)``, so each masked entry keeps a logit of about
+-10 * 128 * 1e-6 and adds about exp(0) = 1 to the negatives' sum. ``masked_negatives``
+``official`` computes exactly that (the ``paper`` preset); ``dropped`` leaves them out of
+the sum (the loss as Eq. 4-5 write it).
+
+Detector loss (Eq. 6), with the hardest negative s_n*_i of correspondence i,
+    L_det = sum_i (xi_X_i xi_Y_i / (sum_q xi_X_q xi_Y_q + 1e-6)) (s_n*_i - s_p_i),
+so high scores are pushed to where the positive beats the hardest negative. The official
+``detector_loss`` averages the two directions, s_n*_i - s_p_i = ((hardest among points of
+X_i) + (hardest among pixels of Y_i)) / 2 - s_p_i (``det_hardest`` ``mean``); ``max`` takes
+the larger of the two (the harder negative).
 Total (Eq. 7): L = L_desc + lambda L_det. The official code divides the circle loss by
 its scale zeta (``log_scale``) before the sum (``desc_divide_by_zeta``), which weighs the
 detector term 10x more against the descriptor term than Eq. 7 read literally.
@@ -30,6 +40,11 @@ from p2data.errors import InputError
 from p2data.fields import content_field
 from p2net.model.pixel import sample_bilinear
 
+#: How the circle loss treats masked negatives (LossConfig.masked_negatives).
+MASKED_NEGATIVES = ("dropped", "official")
+#: The detector loss's hardest negative (LossConfig.det_hardest).
+DET_HARDEST = ("max", "mean")
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -44,6 +59,11 @@ class LossConfig:
         safe_radius_scale: the circle loss's negatives lie farther than this times the
             shard's safe radii R_P (m) and R_I (px) from the anchor's correspondence (1: the
             shard's radii, the official values).
+        masked_negatives: ``official`` (each masked entry, the positive and the samples
+            inside the safe radius, adds about 1 to the negatives' sum, as loss_p2net.py
+            computes it) or ``dropped`` (left out of the sum).
+        det_hardest: the detector loss's hardest negative: ``mean`` of the two directions'
+            (the official ``detector_loss``) or their ``max``.
     """
 
     zeta: float = content_field(10.0)
@@ -52,26 +72,42 @@ class LossConfig:
     det_weight: float = content_field(1.0)
     det_negatives: str = content_field("sampled")
     safe_radius_scale: float = content_field(1.0)
+    masked_negatives: str = content_field("dropped")
+    det_hardest: str = content_field("max")
 
     def __post_init__(self) -> None:
+        if self.masked_negatives not in MASKED_NEGATIVES:
+            raise InputError(f"masked_negatives must be one of {', '.join(MASKED_NEGATIVES)}, "
+                             f"got {self.masked_negatives!r}")
+        if self.det_hardest not in DET_HARDEST:
+            raise InputError(f"det_hardest must be one of {', '.join(DET_HARDEST)}, got "
+                             f"{self.det_hardest!r}")
         if self.det_negatives not in ("sampled", "full"):
             raise InputError(f"det_negatives must be sampled or full, got {self.det_negatives}")
         if not self.safe_radius_scale > 0:
             raise InputError(f"safe_radius_scale must be > 0, got {self.safe_radius_scale}")
 
 
-def circle_loss(sim: torch.Tensor, neg_mask: torch.Tensor, zeta: float, m: float
-                ) -> torch.Tensor:
+def circle_loss(sim: torch.Tensor, neg_mask: torch.Tensor, zeta: float, m: float,
+                masked: str = "dropped") -> torch.Tensor:
     """Circle loss per anchor (row): positives on the diagonal, negatives where neg_mask.
 
     Args:
         sim: (C, C) similarities, row i = anchor i against candidates j.
         neg_mask: (C, C) bool, True where j is a valid negative of anchor i.
+        masked: ``dropped`` (entries outside neg_mask are not in the sum) or ``official``
+            (loss_p2net.py: they enter as sim - 128, weighted by clamp_min(. + m, 1e-6),
+            about exp(0) = 1 each; the weights' floor is 1e-6 there, not 0).
 
     Returns:
         (C,) loss per anchor (0 for an anchor without negatives and a satisfied positive).
     """
     s_p = sim.diagonal()
+    if masked == "official":
+        neg = sim - 128.0 * (~neg_mask).to(sim.dtype)
+        logit_p = zeta * (1 - m - s_p) * (1 + m - s_p).clamp(min=1e-6).detach()
+        logit_n = zeta * (neg - m) * (neg + m).clamp(min=1e-6).detach()
+        return F.softplus(logit_p + torch.logsumexp(logit_n, dim=1))
     eta_p = (zeta * (1 + m - s_p)).clamp(min=0).detach()
     eta_n = (zeta * (sim + m)).clamp(min=0).detach()
     logit_p = eta_p * (1 - m - s_p)
@@ -123,14 +159,18 @@ def p2_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig(), det: bool = 
             xi_x = sample_bilinear(out["score_2d"][b][None], pix)[:, 0]
             xi_y = out["score_3d"][pidx]
         Y = out["desc_3d"][pidx]  # (C, D)
-        sim = X @ Y.T  # (C, C): pixel i vs point j
+        # (C, C): pixel i vs point j, clamped to [-1, 1] as the official get_dist_mat
+        # (rounding can put a unit vectors' product a little outside)
+        sim = (X @ Y.T).clamp(-1, 1)
         p3 = pts0[pidx]
         scale = cfg.safe_radius_scale
         dist_3d = torch.cdist(p3, p3)
-        far_3d = dist_3d > scale * float(batch["safe_radius_m"][b])  # point j far from Y_i
-        far_2d = torch.cdist(pix, pix) > scale * float(batch["safe_radius_px"][b])  # pixel j
-        loss_x = circle_loss(sim, far_3d, cfg.zeta, cfg.margin)  # anchors: pixels
-        loss_y = circle_loss(sim.T, far_2d, cfg.zeta, cfg.margin)  # anchors: points
+        # A negative lies at least the safe radius away (the official masks d < R: pixels
+        # exactly R apart, common at integer positions, are negatives).
+        far_3d = dist_3d >= scale * float(batch["safe_radius_m"][b])  # point j far from Y_i
+        far_2d = torch.cdist(pix, pix) >= scale * float(batch["safe_radius_px"][b])  # pixel j
+        loss_x = circle_loss(sim, far_3d, cfg.zeta, cfg.margin, cfg.masked_negatives)
+        loss_y = circle_loss(sim.T, far_2d, cfg.zeta, cfg.margin, cfg.masked_negatives)
         desc_l.append(0.5 * (loss_x.mean() + loss_y.mean()))
 
         s_p = sim.diagonal()
@@ -151,8 +191,10 @@ def p2_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig(), det: bool = 
             far2 = torch.cdist(pix, grid) > float(batch["safe_radius_px"][b])
             hard_y = (Y @ d2).masked_fill(~far2, -2).max(dim=1).values
         s_n = torch.maximum(hard_x, hard_y)
+        # s_n* - s_p per correspondence (the mean's form in the official order of operations)
+        gap = s_n - s_p if cfg.det_hardest == "max" else ((hard_x - s_p) + (hard_y - s_p)) / 2
         w_det = xi_x * xi_y
-        det_l.append((w_det / w_det.sum().clamp(min=1e-12) * (s_n - s_p)).sum())
+        det_l.append((gap * w_det).sum() / (w_det.sum() + 1e-6))
         with torch.no_grad():
             d_pos.append(torch.sqrt((2 - 2 * s_p).clamp(min=0)).mean())
             d_neg.append(torch.sqrt((2 - 2 * s_n).clamp(min=0)).mean())

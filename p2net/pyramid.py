@@ -22,8 +22,12 @@ from scipy.spatial import cKDTree
 from p2data.fields import content_field
 from p2data.geometry.voxel import voxel_downsample
 
-#: Neighbour caps per level when not calibrated from data (KPConv-like values at 2.5 voxels).
-DEFAULT_NEIGHBOR_LIMITS = (40, 40, 40, 40, 40)
+#: Neighbour caps per level of the official P2-Net (data/common.py, PointCloudDataset's
+#: neighborhood_limits at 2.5 voxels): the network's default.
+OFFICIAL_NEIGHBOR_LIMITS = (51, 42, 35, 31, 30)
+#: The caps of this project's networks before they followed the official one (the ``cpu``
+#: preset's, and the value of checkpoints written before).
+SLIM_NEIGHBOR_LIMITS = (40, 40, 40, 40, 40)
 
 
 @dataclass(frozen=True)

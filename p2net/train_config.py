@@ -11,13 +11,20 @@ from p2data.fields import content_field, record_field, run_field
 from p2net.data import POINT_FEATURES, DataConfig
 from p2net.losses import LossConfig
 from p2net.model.p2net import ModelConfig
+from p2net.pyramid import SLIM_NEIGHBOR_LIMITS
 
 CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
 
+#: The cpu preset's network where it is not the official one (docs/p2net.md, "Where this
+#: differs from the official code"): every pixel convolution with a bias, the slim point
+#: branch (one resnet block a level, KPConv divided by the neighbour count) and its
+#: neighbour caps.
+_CPU_NETWORK = {"model.pixel_bias": "all", "model.point_layout": "slim",
+                "model.neighbor_limits": SLIM_NEIGHBOR_LIMITS}
 #: The cpu preset's values (the transfer preset is the same network and regime).
 _CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
         "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-        "lr_decay_steps": 2000, "steps": 2200, "val_every": 500}
+        "lr_decay_steps": 2000, "steps": 2200, "val_every": 500, **_CPU_NETWORK}
 
 #: Named recipes of `p2net-train`: every field they set is printed in config.json and any
 #: flag overrides it. Dotted keys set fields of the composed configs.
@@ -26,9 +33,12 @@ TRAIN_PRESETS: dict[str, dict] = {
     # fragments, Adam 1e-4 with the official code's decay, 20 epochs, and the official
     # code's choices where it departs from our defaults (docs/p2net.md, "Where this differs
     # from the official code"): the circle loss over zeta, descriptors alone for the first
-    # epoch, each image standardised by its own statistics, U[0, 5 mm) point jitter, biases
-    # only in the point branch.
+    # epoch, then both (the official --loss_mode Ours at --switch_epoch 1), the official
+    # circle loss's masked negatives and its detector loss's mean of the two directions'
+    # hardest negatives, each image standardised by its own statistics, U[0, 5 mm) point
+    # jitter, biases only in the point branch.
     "paper": {"val_every": 5000, "loss.desc_divide_by_zeta": True, "det_warmup_epochs": 1.0,
+              "loss.masked_negatives": "official", "loss.det_hardest": "mean",
               "data.image_norm": "per-image", "data.jitter_kind": "uniform",
               "model.norm": "none"},
     # What a laptop runs in <= 20 minutes on 2 cores, the best of the recipes measured on
@@ -46,7 +56,7 @@ TRAIN_PRESETS: dict[str, dict] = {
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
                  "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320,
-                 "val_every": 80},
+                 "val_every": 80, **_CPU_NETWORK},
 }
 
 

@@ -355,10 +355,11 @@ def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: L
         out = p2_loss(res, batch, loss_cfg)
         f2 = res["feat_2d"]
         out["candidates_2d"] = np.mean([len(candidates_2d(
-            f2[b], batch["depth"][b] > 0, th.edge_ratio)[0]) for b in range(len(f2))])
+            f2[b], batch["depth"][b] > 0, th.edge_ratio, th.border_px)[0])
+            for b in range(len(f2))])
         out["candidates_3d"] = len(candidates_3d(
             res["feat_3d"], batch["neighbors"][0], th.min_neighbor_fraction,
-            th.rule_3d)) / len(f2)
+            th.rule_3d, shadow=th.shadow_3d)) / len(f2)
         out["keypoints"] = keypoint_budget(None, DEFAULT_KEYPOINT_SHARE, *f2.shape[2:])
         for k, v in out.items():
             if k == "margin_far" and math.isnan(float(v)):

@@ -41,8 +41,9 @@ def test_detect_2d_runs_on_raw_maps_where_normalised_maxima_differ():
     valid = torch.ones(5, 5, dtype=torch.bool)
     score = torch.zeros(5, 5)
     score[2, 2] = 1.0
-    raw = detect_2d(f, score, valid, 10, edge_ratio=1e9)
-    normalised = detect_2d(torch.nn.functional.normalize(f, dim=0), score, valid, 10, 1e9)
+    raw = detect_2d(f, score, valid, 10, edge_ratio=1e9, border=0)
+    normalised = detect_2d(torch.nn.functional.normalize(f, dim=0), score, valid, 10, 1e9,
+                           border=0)
     assert [2, 2] in raw.tolist()
     assert [2, 2] not in normalised.tolist()
 
@@ -75,7 +76,7 @@ def test_model_features_detect_on_the_raw_maps():
     # normalised maps would drop it, the official any-channel rule on raw maps keeps it.
     f3 = torch.tensor([[2.0, 1.9], [1.0, 0.0]])
     mf = ModelFeatures(_Stub(f2, f3), torch.device("cpu"),
-                       Thresholds(edge_ratio=1e9), keypoints=10)
+                       Thresholds(edge_ratio=1e9, border_px=0), keypoints=10)
     item = {"image_key": "i", "fragment_key": "f", "image": np.zeros((3, 5, 5), np.float32),
             "depth": np.ones((5, 5), np.float32), "scale": (1.0, 1.0), "shard": "s",
             "pair": 0,

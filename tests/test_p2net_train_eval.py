@@ -177,14 +177,18 @@ def test_mutual_nn_and_detectors_by_hand():
     desc[1, 1, 1] = 0.5
     score = torch.zeros(9, 9)
     score[4, 4], score[1, 1] = 2.0, 1.0
-    kp = detect_2d(desc, score, torch.ones(9, 9, dtype=torch.bool), 10)
+    kp = detect_2d(desc, score, torch.ones(9, 9, dtype=torch.bool), 10, border=0)
     assert kp[0].tolist() == [4, 4]
+    # the official 5-px frame leaves nothing of a 9 x 9 image
+    assert len(detect_2d(desc, score, torch.ones(9, 9, dtype=torch.bool), 10)) == 0
     desc3 = torch.tensor([[1.0, 0], [0.5, -0.5], [0, 1]])
     nb = torch.tensor([[0, 1], [1, 0], [2, 3]])
     # point 1 is a local max of no channel (0.5 < 1.0, -0.5 < 0)
-    assert detect_3d(desc3, torch.tensor([0.2, 0.9, 0.5]), nb, 5).tolist() == [2, 0]
-    assert detect_3d(desc3, torch.tensor([0.2, 0.9, 0.5]), nb, 5, rule="argmax").tolist() \
-        == [2, 0]
+    s3 = torch.tensor([0.2, 0.9, 0.5])
+    assert detect_3d(desc3, s3, nb, 5, fill=False).tolist() == [2, 0]
+    assert detect_3d(desc3, s3, nb, 5, rule="argmax", fill=False).tolist() == [2, 0]
+    # K = 5 > 2 detections: the official argsort fills K with the remaining point
+    assert detect_3d(desc3, s3, nb, 5).tolist() == [2, 0, 1]
 
 
 def test_detect_3d_leaves_out_the_fragment_cut():
@@ -203,8 +207,9 @@ def test_detect_3d_leaves_out_the_fragment_cut():
     rng = np.random.default_rng(0)
     desc = torch.from_numpy(rng.random((len(pts), 4)) + 5.0 * border[:, None]).float()
     score = torch.from_numpy(rng.random(len(pts))).float()
-    every = detect_3d(desc, score, nb, 1000).numpy()
-    inner = detect_3d(desc, score, nb, 1000, min_neighbor_fraction=0.9).numpy()
+    # the detections alone (fill=False): K is larger than their count
+    every = detect_3d(desc, score, nb, 1000, fill=False).numpy()
+    inner = detect_3d(desc, score, nb, 1000, min_neighbor_fraction=0.9, fill=False).numpy()
     assert border[every].mean() > 1.5 * border.mean()  # without the rule the cut is favoured
     assert len(inner) > 0 and not border[inner].any()
     assert (count[inner] >= 0.9 * count.float().median()).all()

@@ -1,13 +1,17 @@
 """The paper's soft detection score (P2-Net Sec. 3.2), for both branches.
 
-For raw features F (before L2 normalisation), first scaled as the official code does,
-F <- F / max(F) (the maximum over the item's whole feature map or cloud, so the softplus
-works on a fixed range whatever the feature magnitude), then per location and channel c:
+For raw features F (before L2 normalisation), in training first scaled as the official code
+does, F <- F / max(F) (the maximum over the item's whole feature map or cloud, so the
+softplus works on a fixed range whatever the feature magnitude), then per location and
+channel c:
     alpha_c = softplus(F_c - mean of F_c over the location's neighbourhood)  (spatial),
     beta_c  = softplus(F_c - mean over channels of F at the location)      (channel-wise),
     score   = max_c alpha_c * beta_c.
-Neighbourhood: the 3x3 pixels in 2D, the first-level radius neighbours in 3D. The official
-code scales only in training; here the score is the same function in training and testing.
+Neighbourhood: the 3x3 pixels in 2D, reflect-padded at the image border (the official
+``Ops.peakiness_score``: ``F.pad(..., mode='reflect')``), the first-level radius neighbours in
+3D. The official code scales only in training (``isTrain``); its test-time score is the same
+function of the unscaled map (``by_max=False``), which evaluation uses by default
+(p2net.metrics.Thresholds.eval_score).
 """
 
 from __future__ import annotations
@@ -19,11 +23,14 @@ import torch.nn.functional as F
 _EPS = 1e-6
 
 
-def score_2d(features: torch.Tensor) -> torch.Tensor:
-    """(B, C, H, W) raw features -> (B, H, W) detection scores."""
-    scale = features.amax(dim=(1, 2, 3)).clamp(min=_EPS)  # (any memory layout)
-    f = features / scale[:, None, None, None]
-    local_mean = F.avg_pool2d(f, 3, stride=1, padding=1, count_include_pad=False)
+def score_2d(features: torch.Tensor, by_max: bool = True) -> torch.Tensor:
+    """(B, C, H, W) raw features -> (B, H, W) detection scores (``by_max``: each item's map
+    divided by its maximum first, as in training)."""
+    f = features
+    if by_max:
+        scale = features.amax(dim=(1, 2, 3)).clamp(min=_EPS)  # (any memory layout)
+        f = features / scale[:, None, None, None]
+    local_mean = F.avg_pool2d(F.pad(f, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
     alpha = F.softplus(f - local_mean)
     beta = F.softplus(f - f.mean(dim=1, keepdim=True))
     return (alpha * beta).max(dim=1).values
@@ -58,18 +65,25 @@ def score_2d_at(features: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
               * (1 - (v[..., None] - cv).abs()).clamp(min=0))  # (B, S, 4)
     wu = torch.tensor([-1, 0, 1] * 3, device=u.device)
     wv = torch.tensor([-1] * 3 + [0] * 3 + [1] * 3, device=u.device)
-    nu, nv = cu[..., None] + wu, cv[..., None] + wv  # (B, S, 4, 9); window 4 = the centre
-    inside = ((nu >= 0) & (nu < w) & (nv >= 0) & (nv < h)).to(f.dtype)
-    idx = nv.clamp(0, h - 1) * w + nu.clamp(0, w - 1)
+    # the 3x3 window reflected at the border, as score_2d's reflect padding (-1 -> 1, w -> w-2)
+    nu, nv = _reflect(cu[..., None] + wu, w), _reflect(cv[..., None] + wv, h)  # (B, S, 4, 9)
+    idx = nv * w + nu
     s_ = idx.shape[1]
     g = f.gather(2, idx.view(b, 1, -1).expand(-1, c, -1)).view(b, c, s_, 4, 9)
     g = g / scale[:, None, None, None, None]
-    local_mean = (g * inside[:, None]).sum(-1) / inside.sum(-1)[:, None]  # (B, C, S, 4)
+    local_mean = g.mean(-1)  # (B, C, S, 4)
     centre = g[..., 4]
     alpha = F.softplus(centre - local_mean)
     beta = F.softplus(centre - centre.mean(dim=1, keepdim=True))
     score = (alpha * beta).max(dim=1).values  # (B, S, 4)
     return (score * weight).sum(-1)
+
+
+def _reflect(i: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices reflected into [0, n) about the border pixels (numpy's / torch's 'reflect')."""
+    if n == 1:
+        return torch.zeros_like(i)
+    return (n - 1) - ((n - 1) - i.abs()).abs()
 
 
 def neighbour_mean(x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
@@ -87,22 +101,26 @@ def neighbour_mean(x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
 
 
 def score_3d(features: torch.Tensor, neighbors: torch.Tensor,
-             segments: torch.Tensor | None = None, at: torch.Tensor | None = None
-             ) -> torch.Tensor:
+             segments: torch.Tensor | None = None, at: torch.Tensor | None = None,
+             by_max: bool = True) -> torch.Tensor:
     """(N, C) raw features, (N, H) level-0 neighbour indices (shadow = N) -> (N,) scores.
 
     Args:
         segments: (N,) int64 cloud index of every stacked point (None: one cloud); each
             cloud is scaled by its own maximum.
         at: (S,) int64 point indices: return only their (S,) scores (what training needs).
+        by_max: scale each cloud by its maximum first (training; False: the official
+            test-time score).
     """
-    if segments is None:
-        segments = torch.zeros(len(features), dtype=torch.long, device=features.device)
-    n_seg = int(segments.max()) + 1 if len(features) else 0
-    per_point = features.max(dim=1).values
-    scale = torch.full((n_seg,), -torch.inf, dtype=features.dtype, device=features.device)
-    scale = scale.scatter_reduce(0, segments, per_point, reduce="amax").clamp(min=_EPS)
-    f = features / scale[segments, None]
+    f = features
+    if by_max:
+        if segments is None:
+            segments = torch.zeros(len(features), dtype=torch.long, device=features.device)
+        n_seg = int(segments.max()) + 1 if len(features) else 0
+        per_point = features.max(dim=1).values
+        scale = torch.full((n_seg,), -torch.inf, dtype=features.dtype, device=features.device)
+        scale = scale.scatter_reduce(0, segments, per_point, reduce="amax").clamp(min=_EPS)
+        f = features / scale[segments, None]
     if at is not None:
         local_mean = neighbour_mean(f, neighbors[at])
         f = f[at]

@@ -2,10 +2,11 @@
 
 Rigid kernel, linear influence: the output at a query point x is
     g(x) = sum_{neighbours y} sum_k max(0, 1 - |y - x - p_k| / sigma) W_k f(y),
-divided by the number of neighbours with non-zero features (as the official code), where
-the K = 15 kernel points p_k lie inside the neighbourhood ball of radius r = 2.5 voxels and
-sigma = 2 voxels is the kernel point extent. Neighbour lists use the shadow-index convention
-of :mod:`p2net.pyramid`.
+where the K = 15 kernel points p_k lie inside the neighbourhood ball of radius r = 2.5
+voxels and sigma = 2 voxels is the kernel point extent. P2-Net's KPConv (networks/libs/
+kpconv_lib.py) returns that sum; the later KPConv-PyTorch divides it by the number of
+neighbours with non-zero features (``divide``: this project's ``slim`` layout). Neighbour
+lists use the shadow-index convention of :mod:`p2net.pyramid`.
 """
 
 from __future__ import annotations
@@ -45,11 +46,13 @@ class KPConv(nn.Module):
         in_channels, out_channels: feature sizes.
         radius: neighbourhood radius in metres (kernel points are placed inside it).
         sigma: kernel point influence extent in metres.
+        divide: divide the sum by the number of neighbours with non-zero features.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float
-                 ) -> None:
+    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float,
+                 divide: bool = True) -> None:
         super().__init__()
+        self.divide = divide
         kp = kernel_points(radius)
         self.register_buffer("kernel_points", torch.tensor(kp, dtype=torch.float32))
         self.sigma = float(sigma)
@@ -86,6 +89,8 @@ class KPConv(nn.Module):
         f = gather_with_shadow(x, neighbors, 0.0)  # (M, H, C)
         weighted = torch.einsum("mhk,mhc->mkc", w, f)  # (M, K, C)
         out = torch.einsum("mkc,kco->mo", weighted, self.weights)
+        if not self.divide:
+            return out
         # Neighbours with non-zero features, counted on x's rows (C times fewer values
         # than on the gathered (M, H, C) tensor; the shadow row is zero).
         with torch.no_grad():
@@ -175,9 +180,10 @@ class UnaryBlock(nn.Module):
 class SimpleBlock(nn.Module):
     """KPConv + norm + LeakyReLU: the first layer."""
 
-    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, norm: str) -> None:
+    def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, norm: str,
+                 divide: bool = True) -> None:
         super().__init__()
-        self.conv = KPConv(c_in, c_out, radius, sigma)
+        self.conv = KPConv(c_in, c_out, radius, sigma, divide)
         self.norm = PointNorm(norm, c_out)
         self.act = nn.LeakyReLU(0.1)
 
@@ -194,12 +200,12 @@ class ResnetBottleneck(nn.Module):
     """
 
     def __init__(self, c_in: int, c_out: int, radius: float, sigma: float, strided: bool,
-                 norm: str) -> None:
+                 norm: str, divide: bool = True) -> None:
         super().__init__()
         mid = max(1, c_out // 4)
         self.strided = strided
         self.unary1 = UnaryBlock(c_in, mid, norm) if c_in != mid else None
-        self.conv = KPConv(mid, mid, radius, sigma)
+        self.conv = KPConv(mid, mid, radius, sigma, divide)
         self.norm = PointNorm(norm, mid)
         self.unary2 = nn.Linear(mid, c_out, bias=False)
         self.norm2 = PointNorm(norm, c_out)
@@ -223,17 +229,28 @@ class ResnetBottleneck(nn.Module):
         return self.act(h + sc)
 
 
+#: Block layouts of the point branch (``ModelConfig.point_layout``).
+LAYOUTS = ("official", "slim")
+
+
 class PointBranch(nn.Module):
     """KPFCNN U-Net: 5 levels, widths ``width * 2**l`` (paper: 128 ... 2048), 128-D head.
 
-    Encoder: level 0: simple + resnet block; level l > 0: strided resnet (pooling from level
-    l - 1) + resnet. Decoder (as KPFCNN): at levels L-2 ... 1 nearest upsampling from the
-    level above, concatenation with the encoder's skip features and a unary to
-    ``widths[l]``; at level 0 the upsampled features concatenated with the level-0 skip go
-    through a plain linear head (no norm, no activation), so the head sees
-    ``widths[1] + widths[0]`` channels (384 at the paper's width).
+    ``layout="official"`` is P2-Net's d3f.py with its options' architecture list (simple,
+    resnetb, then per level resnetb_strided, resnetb, resnetb; the decoder of
+    nearest_upsample + unary, and the HeadBlock): level 0 a simple block at ``width / 2``
+    and a resnet block to ``width``; each level l > 0 a strided resnet block that keeps
+    level l - 1's width, then two resnet blocks (to ``widths[l]``, and at it); KPConv sums
+    without dividing by the neighbour count; the head has no bias. ``layout="slim"`` (this
+    project's network before it followed the official one, and the ``cpu`` preset's): a
+    simple block at ``width``, one resnet block per level after the strided one (which
+    widens), KPConv divided by the neighbour count, a head with a bias.
 
-    ``decoder="halving"`` is the layout before this decoder (every unary to
+    Decoder (as KPFCNN): at levels L-2 ... 1 nearest upsampling from the level above,
+    concatenation with the encoder's skip features and a unary to ``widths[l]``; at level 0
+    the upsampled features concatenated with the level-0 skip go through a plain linear head
+    (no norm, no activation), so the head sees ``widths[1] + widths[0]`` channels (384 at the
+    paper's width). ``decoder="halving"`` is the layout before this decoder (every unary to
     ``widths[l] // 2``, a unary at level 0 and the head on ``widths[0] // 2`` channels),
     kept only so the ablation in docs/p2net.md can be re-run.
 
@@ -243,16 +260,20 @@ class PointBranch(nn.Module):
         num_levels: levels of the pyramid.
         first_voxel_m: level-0 voxel; radius and kernel extent in voxels per level.
         norm: see :class:`PointNorm`.
+        layout: :data:`LAYOUTS`.
     """
 
     def __init__(self, width: int, out_channels: int, num_levels: int, first_voxel_m: float,
                  conv_radius_voxels: float, kp_extent_voxels: float, in_channels: int,
-                 norm: str = "batch", decoder: str = "kpfcnn") -> None:
+                 norm: str = "batch", decoder: str = "kpfcnn", layout: str = "slim") -> None:
         super().__init__()
         if decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {decoder!r}")
-        self.num_levels, self.decoder = num_levels, decoder
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        self.num_levels, self.decoder, self.layout = num_levels, decoder, layout
         widths = [width * 2**lvl for lvl in range(num_levels)]
+        official = layout == "official"
 
         def r(lvl):
             return conv_radius_voxels * first_voxel_m * 2**lvl
@@ -260,16 +281,25 @@ class PointBranch(nn.Module):
         def sg(lvl):
             return kp_extent_voxels * first_voxel_m * 2**lvl
 
-        self.enc_first = SimpleBlock(in_channels, widths[0], r(0), sg(0), norm)
-        self.enc_res0 = ResnetBottleneck(widths[0], widths[0], r(0), sg(0), False, norm)
+        def block(c_in, c_out, lvl, strided=False):
+            return ResnetBottleneck(c_in, c_out, r(lvl), sg(lvl), strided, norm, not official)
+
+        first = max(1, widths[0] // 2) if official else widths[0]
+        self.enc_first = SimpleBlock(in_channels, first, r(0), sg(0), norm, not official)
+        self.enc_res0 = block(first, widths[0], 0)
+        # Per level l > 0: the strided block, its first resnet block (enc_res) and, in the
+        # official layout, a second one (enc_res2); the slim layout's parameter names are
+        # those of its checkpoints.
         self.enc_strided = nn.ModuleList()
         self.enc_res = nn.ModuleList()
+        self.enc_res2 = nn.ModuleList()
         for lvl in range(1, num_levels):
             # Pooling convolves level l-1 features at level l queries with level l-1's radius.
-            self.enc_strided.append(ResnetBottleneck(widths[lvl - 1], widths[lvl], r(lvl - 1),
-                                                     sg(lvl - 1), True, norm))
-            self.enc_res.append(ResnetBottleneck(widths[lvl], widths[lvl], r(lvl), sg(lvl),
-                                                 False, norm))
+            pooled = widths[lvl - 1] if official else widths[lvl]
+            self.enc_strided.append(block(widths[lvl - 1], pooled, lvl - 1, True))
+            self.enc_res.append(block(pooled, widths[lvl], lvl))
+            if official:
+                self.enc_res2.append(block(widths[lvl], widths[lvl], lvl))
         self.dec = nn.ModuleList()
         c_up = widths[-1]
         last = 1 if decoder == "kpfcnn" else 0
@@ -278,8 +308,21 @@ class PointBranch(nn.Module):
             self.dec.append(UnaryBlock(c_up + widths[lvl], c_out, norm))
             c_up = c_out
         self.head_in_channels = c_up + widths[0] if decoder == "kpfcnn" else c_up
-        self.head = nn.Linear(self.head_in_channels, out_channels)
+        self.head = nn.Linear(self.head_in_channels, out_channels, bias=not official)
         self.out_channels = out_channels
+
+    def convolutions(self) -> list[KPConv]:
+        """Every KPConv, in the order the forward pass runs them (the official
+        encoder_blocks' order)."""
+        return [b.conv for b in self._encoder()]
+
+    def _encoder(self) -> list[nn.Module]:
+        blocks = [self.enc_first, self.enc_res0]
+        for lvl in range(self.num_levels - 1):
+            blocks += [self.enc_strided[lvl], self.enc_res[lvl]]
+            if len(self.enc_res2):
+                blocks.append(self.enc_res2[lvl])
+        return blocks
 
     def forward(self, batch: dict) -> torch.Tensor:
         """Keys: points, neighbors (per level), pools, upsamples (per level but the last),
@@ -291,15 +334,20 @@ class PointBranch(nn.Module):
         x = batch.get("features")
         if x is None:  # the paper's input: a constant 1 per point
             x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
-        # Both level-0 convolutions have the same points, neighbours, radius and extent.
-        w0 = self.enc_first.conv.influence(pts[0], pts[0], nb[0])
-        x = self.enc_first(pts[0], pts[0], nb[0], x, seg[0], w0)
-        x = self.enc_res0(pts[0], pts[0], nb[0], x, seg[0], seg[0], w0)
+        # Convolutions on the same points and neighbours with the same radius, extent and
+        # kernel points share their influences (geometry only).
+        shared = _SharedInfluence()
+        x = self.enc_first(pts[0], pts[0], nb[0], x, seg[0],
+                           shared(self.enc_first.conv, pts[0], pts[0], nb[0]))
+        x = self.enc_res0(pts[0], pts[0], nb[0], x, seg[0], seg[0],
+                          shared(self.enc_res0.conv, pts[0], pts[0], nb[0]))
         skips = [x]
         for lvl in range(1, self.num_levels):
             x = self.enc_strided[lvl - 1](pts[lvl], pts[lvl - 1], batch["pools"][lvl - 1], x,
                                           seg[lvl], seg[lvl - 1])
-            x = self.enc_res[lvl - 1](pts[lvl], pts[lvl], nb[lvl], x, seg[lvl], seg[lvl])
+            for blk in (self.enc_res[lvl - 1], *self.enc_res2[lvl - 1:lvl]):
+                x = blk(pts[lvl], pts[lvl], nb[lvl], x, seg[lvl], seg[lvl],
+                        shared(blk.conv, pts[lvl], pts[lvl], nb[lvl]))
             skips.append(x)
         levels = list(range(self.num_levels - 2, -1, -1))
         for i, lvl in enumerate(levels):
@@ -308,6 +356,24 @@ class PointBranch(nn.Module):
             if i < len(self.dec):
                 x = self.dec[i](x, seg[lvl])
         return self.head(x)
+
+
+class _SharedInfluence:
+    """KPConv influences of one forward pass, reused by a later convolution with the same
+    queries, supports, neighbours, extent and kernel points."""
+
+    def __init__(self) -> None:
+        self._last: tuple | None = None
+
+    def __call__(self, conv: KPConv, q: torch.Tensor, s: torch.Tensor, nb: torch.Tensor
+                 ) -> torch.Tensor:
+        last = self._last
+        if last is not None and last[0] is q and last[1] is s and last[2] is nb and \
+                last[3] == conv.sigma and torch.equal(last[4], conv.kernel_points):
+            return last[5]
+        w = conv.influence(q, s, nb)
+        self._last = (q, s, nb, conv.sigma, conv.kernel_points, w)
+        return w
 
 
 #: Decoder layouts of the point branch (``ModelConfig.decoder``).

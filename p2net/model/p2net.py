@@ -11,9 +11,9 @@ from torch import nn
 from p2data.errors import InputError
 from p2data.fields import content_field
 from p2net.model.detection import score_2d, score_2d_at, score_3d
-from p2net.model.kpconv import DECODERS, NORMS, PointBranch, cloud_segments
-from p2net.model.pixel import CHANNELS, DILATIONS, PixelBranch, sample_bilinear
-from p2net.pyramid import DEFAULT_NEIGHBOR_LIMITS, PyramidConfig
+from p2net.model.kpconv import DECODERS, LAYOUTS, NORMS, PointBranch, cloud_segments
+from p2net.model.pixel import BIASES, CHANNELS, DILATIONS, PixelBranch, sample_bilinear
+from p2net.pyramid import OFFICIAL_NEIGHBOR_LIMITS, PyramidConfig
 
 
 @dataclass(frozen=True)
@@ -32,11 +32,18 @@ class ModelConfig:
         descriptor_dim: shared descriptor size (None: the pixel branch's last width).
         num_levels, first_voxel_m, conv_radius_voxels, kp_extent_voxels: KPConv geometry
             (first_voxel_m must equal the shards' fragment voxel size).
-        neighbor_limits: neighbour caps per pyramid level.
+        neighbor_limits: neighbour caps per pyramid level (the official 51, 42, 35, 31, 30).
         point_in_channels: input features per point (1: the paper's constant; 4 with rgb).
         norm: point-branch normalisation (``instance``, ``batch``, ``group`` or ``none``; see
             :class:`p2net.model.kpconv.PointNorm`).
         decoder: ``kpfcnn`` (the paper's) or ``halving`` (the earlier layout, ablation only).
+        pixel_bias: ``official`` (the pixel branch's six activated convolutions have no bias,
+            as the official d2_lib.py) or ``all`` (every convolution has one: checkpoints
+            written before this field).
+        point_layout: the point branch's blocks: ``official`` (P2-Net's d3f.py: two resnet
+            blocks a level, a half-width first block, KPConv sums, no head bias) or ``slim``
+            (one resnet block a level: checkpoints written before this field, and the ``cpu``
+            preset); see :class:`p2net.model.kpconv.PointBranch`.
     """
 
     point_width: int = content_field(128)
@@ -47,12 +54,20 @@ class ModelConfig:
     first_voxel_m: float = content_field(0.015)
     conv_radius_voxels: float = content_field(2.5)
     kp_extent_voxels: float = content_field(2.0)
-    neighbor_limits: tuple[int, ...] = content_field(DEFAULT_NEIGHBOR_LIMITS)
+    neighbor_limits: tuple[int, ...] = content_field(OFFICIAL_NEIGHBOR_LIMITS)
     point_in_channels: int = content_field(1)
     norm: str = content_field("instance")
     decoder: str = content_field("kpfcnn")
+    pixel_bias: str = content_field("official")
+    point_layout: str = content_field("official")
 
     def __post_init__(self) -> None:
+        if self.point_layout not in LAYOUTS:
+            raise InputError(f"point_layout must be one of {', '.join(LAYOUTS)}, got "
+                             f"{self.point_layout!r}")
+        if self.pixel_bias not in BIASES:
+            raise InputError(f"pixel_bias must be one of {', '.join(BIASES)}, got "
+                             f"{self.pixel_bias!r}")
         if self.norm not in NORMS:
             raise InputError(f"norm must be one of {', '.join(NORMS)}, got {self.norm!r}")
         if self.decoder not in DECODERS:
@@ -82,6 +97,8 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         d = dict(d)
+        d.setdefault("pixel_bias", "all")  # written before the field: every layer had one
+        d.setdefault("point_layout", "slim")  # likewise: the one layout there was
         for k in ("pixel_channels", "pixel_dilations", "neighbor_limits"):
             if k in d:
                 d[k] = tuple(d[k])
@@ -100,11 +117,12 @@ class P2Net(nn.Module):
     def __init__(self, cfg: ModelConfig = ModelConfig()) -> None:
         super().__init__()
         self.cfg = cfg
-        self.pixel = PixelBranch(3, cfg.pixel_channels, tuple(cfg.pixel_dilations))
+        self.pixel = PixelBranch(3, cfg.pixel_channels, tuple(cfg.pixel_dilations),
+                                 cfg.pixel_bias)
         self.point = PointBranch(cfg.point_width, cfg.descriptor_dim, cfg.num_levels,
                                  cfg.first_voxel_m, cfg.conv_radius_voxels,
                                  cfg.kp_extent_voxels, cfg.point_in_channels, cfg.norm,
-                                 cfg.decoder)
+                                 cfg.decoder, cfg.point_layout)
 
     def forward(self, batch: dict, scores: str = "dense") -> dict:
         """Keys read: image (B, 3, H, W); points, neighbors, pools, upsamples (pyramid);

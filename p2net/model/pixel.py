@@ -2,7 +2,11 @@
 
 Nine 3x3 convolutions at stride 1 (full resolution throughout), channels
 32, 32, 64, 64, 128, 128, 128, 128, 128 and dilations 1, 1, 1, 2, 2, 4, 4, 8, 16; each of
-the first six is followed by LeakyReLU(0.1), the last three are linear.
+the first six is followed by LeakyReLU(0.1), the last three are linear. As in the official
+d2_lib.py (``D2.conv``), the six activated convolutions have no bias (``bias=False``: 729,312
+parameters at the paper's widths) and the three linear ones have one; ``bias="all"`` gives
+every layer a bias (this project's network before it followed the official one, and its
+checkpoints).
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ from torch import nn
 CHANNELS = (32, 32, 64, 64, 128, 128, 128, 128, 128)
 DILATIONS = (1, 1, 1, 2, 2, 4, 4, 8, 16)
 N_ACTIVATED = 6
+#: Which convolutions have a learned bias (PixelBranch's ``bias``).
+BIASES = ("official", "all")
 
 
 def scaled_channels(width: int) -> tuple[int, ...]:
@@ -30,18 +36,31 @@ class PixelBranch(nn.Module):
         in_channels: 3 for RGB.
         channels: output channels per layer (last = descriptor dimension).
         dilations: dilation per layer.
+        bias: ``official`` (no bias before the activations) or ``all``.
     """
 
     def __init__(self, in_channels: int = 3, channels: tuple[int, ...] = CHANNELS,
-                 dilations: tuple[int, ...] = DILATIONS) -> None:
+                 dilations: tuple[int, ...] = DILATIONS, bias: str = "official") -> None:
         super().__init__()
         if len(channels) != len(dilations):
             raise ValueError(f"{len(channels)} channels but {len(dilations)} dilations")
+        if bias not in BIASES:
+            raise ValueError(f"bias must be one of {', '.join(BIASES)}, got {bias!r}")
         layers: list[nn.Module] = []
         c_in = in_channels
         for i, (c, d) in enumerate(zip(channels, dilations, strict=True)):
-            layers.append(nn.Conv2d(c_in, c, 3, stride=1, padding=d, dilation=d))
-            if i < N_ACTIVATED:
+            activated = i < N_ACTIVATED
+            conv = nn.Conv2d(c_in, c, 3, stride=1, padding=d, dilation=d,
+                             bias=bias == "all" or not activated)
+            if conv.bias is None:
+                # A constant zero bias (a buffer: no parameter, not saved) keeps every
+                # layer's ``bias`` a tensor, so code that reads or copies it layer by layer
+                # (weights copied from another network, fused kernels) needs no case for
+                # None; the output is that of bias=False.
+                del conv.bias
+                conv.register_buffer("bias", torch.zeros(c), persistent=False)
+            layers.append(conv)
+            if activated:
                 layers.append(nn.LeakyReLU(0.1))
             c_in = c
         self.net = nn.Sequential(*layers)
