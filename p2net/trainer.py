@@ -381,14 +381,26 @@ def say_expected_time(cfg: TrainConfig, device: torch.device, total: int) -> Non
     per = CPU_SECONDS_PER_STEP.get(cfg.preset or "paper")
     if device.type != "cpu" or per is None:
         return
-    hours = total * per * 2 / max(1, torch.get_num_threads()) / 3600
+    seconds = total * per * 2 / max(1, torch.get_num_threads())
+    hours = seconds / 3600
     msg = (f"{total} steps of the {cfg.preset or 'default (paper)'} recipe on a CPU: about "
-           f"{per:g} s a step on 2 cores, so about {hours:.1f} hours here")
+           f"{per:g} s a step on 2 cores, so about {duration(seconds)} here")
     if hours > 2:
         log.warning("%s; a GPU trains it (--device cuda), --preset cpu is the 20-minute CPU "
                     "recipe, --steps N stops earlier; --resume continues after a stop", msg)
     else:
         log.info("%s", msg)
+
+
+def duration(seconds: float) -> str:
+    """A run's expected length in the unit that reads: seconds, minutes, hours or days."""
+    if seconds < 90:
+        return f"{max(1, round(seconds))} s"
+    if seconds < 90 * 60:
+        return f"{round(seconds / 60)} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} hours"
+    return f"{seconds / 86400:.1f} days"
 
 
 def _grad_norm(model: torch.nn.Module) -> float:

@@ -106,7 +106,20 @@ def test_the_paper_recipe_on_a_cpu_says_how_long_it_takes(caplog):
     msg = caplog.records[-1]
     assert msg.levelno == logging.WARNING
     assert "520000 steps of the paper recipe on a CPU: about 24 s a step" in msg.getMessage()
-    assert "hours here" in msg.getMessage() and "--preset cpu" in msg.getMessage()
+    assert "days here" in msg.getMessage() and "--preset cpu" in msg.getMessage()
+    # a short run says minutes, not "about 0.0 hours"
+    caplog.set_level(logging.INFO, logger="p2net.trainer")
+    cpu = TrainConfig.from_preset("cpu", shards=("x",), out_dir=Path("."))
+    say_expected_time(cpu, torch.device("cpu"), 300)
+    short = caplog.records[-1].getMessage()
+    assert short.endswith(" min here") and "0.0 hours" not in short
+
+
+def test_durations_read_in_their_unit():
+    from p2net.trainer import duration
+
+    assert [duration(s) for s in (12, 300, 4 * 3600, 5 * 86400)] == \
+        ["12 s", "5 min", "4.0 hours", "5.0 days"]
 
 
 def test_folders_give_the_train_split_without_the_validation_shards(synth_pairs, tmp_path,

@@ -82,10 +82,12 @@ class KPConv(nn.Module):
             return d2.view(*neighbors.shape, len(kp))
 
     def forward(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
-                x: torch.Tensor, influence: torch.Tensor | None = None) -> torch.Tensor:
+                x: torch.Tensor, cache: SharedInfluence | None = None) -> torch.Tensor:
         """(M, 3) queries, (N, 3) supports, (M, H) neighbour indices, (N, C) features
-        -> (M, out_channels). ``influence``: a precomputed :meth:`influence` to reuse."""
-        w = self.influence(q_points, s_points, neighbors) if influence is None else influence
+        -> (M, out_channels). ``cache``: the forward pass's :class:`SharedInfluence`, to reuse
+        the influences of the convolution before when they are the same."""
+        w = cache(self, q_points, s_points, neighbors) if cache is not None else \
+            self.influence(q_points, s_points, neighbors)
         f = gather_with_shadow(x, neighbors, 0.0)  # (M, H, C)
         weighted = torch.einsum("mhk,mhc->mkc", w, f)  # (M, K, C)
         out = torch.einsum("mkc,kco->mo", weighted, self.weights)
@@ -152,10 +154,14 @@ class PointNorm(nn.Module):
             return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                 training=train, momentum=self.momentum, eps=self.eps)
         if segments is None or len(x) == 0 or bool((segments == segments[0]).all()):
-            # One cloud (batch size 1, as the official code trains): plain statistics.
-            mean = x.mean(0, keepdim=True)
-            var = x.var(0, unbiased=False, keepdim=True) if len(x) > 1 else torch.zeros_like(mean)
-            return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+            # One cloud (batch size 1, as the official code trains): plain statistics, by
+            # batch_norm's fused kernel without running statistics (its statistics over
+            # the points are instance norm's here; 5-8x faster than the expression, forward
+            # and backward, on CPU).
+            if len(x) > 1:
+                return F.batch_norm(x, None, None, self.weight, self.bias, training=True,
+                                    eps=self.eps)
+            return torch.zeros_like(x) * self.weight + self.bias  # no variance of one value
         n_seg = int(segments.max()) + 1
         count = torch.bincount(segments, minlength=n_seg).clamp(min=1).to(x.dtype)[:, None]
         mean = x.new_zeros(n_seg, x.shape[1]).index_add_(0, segments, x) / count
@@ -187,8 +193,8 @@ class SimpleBlock(nn.Module):
         self.norm = PointNorm(norm, c_out)
         self.act = nn.LeakyReLU(0.1)
 
-    def forward(self, q, s, neighbors, x, seg=None, influence=None):
-        return self.act(self.norm(self.conv(q, s, neighbors, x, influence), seg))
+    def forward(self, q, s, neighbors, x, seg=None, cache=None):
+        return self.act(self.norm(self.conv(q, s, neighbors, x, cache), seg))
 
 
 class ResnetBottleneck(nn.Module):
@@ -215,11 +221,11 @@ class ResnetBottleneck(nn.Module):
             self.norm_sc = PointNorm(norm, c_out)
         self.act = nn.LeakyReLU(0.1)
 
-    def forward(self, q, s, neighbors, x, seg_q=None, seg_s=None, influence=None):
+    def forward(self, q, s, neighbors, x, seg_q=None, seg_s=None, cache=None):
         """seg_q / seg_s: cloud index of each query / support point (instance norm);
-        influence: precomputed kernel influences of the convolution."""
+        cache: the forward pass's :class:`SharedInfluence` (influences reused)."""
         h = self.unary1(x, seg_s) if self.unary1 is not None else x
-        h = self.act(self.norm(self.conv(q, s, neighbors, h, influence), seg_q))
+        h = self.act(self.norm(self.conv(q, s, neighbors, h, cache), seg_q))
         h = self.norm2(self.unary2(h), seg_q)
         sc = x
         if self.strided:
@@ -335,19 +341,16 @@ class PointBranch(nn.Module):
         if x is None:  # the paper's input: a constant 1 per point
             x = torch.ones(len(pts[0]), 1, device=pts[0].device, dtype=pts[0].dtype)
         # Convolutions on the same points and neighbours with the same radius, extent and
-        # kernel points share their influences (geometry only).
-        shared = _SharedInfluence()
-        x = self.enc_first(pts[0], pts[0], nb[0], x, seg[0],
-                           shared(self.enc_first.conv, pts[0], pts[0], nb[0]))
-        x = self.enc_res0(pts[0], pts[0], nb[0], x, seg[0], seg[0],
-                          shared(self.enc_res0.conv, pts[0], pts[0], nb[0]))
+        # kernel points share their influences (geometry only; the torch path).
+        cache = SharedInfluence()
+        x = self.enc_first(pts[0], pts[0], nb[0], x, seg[0], cache)
+        x = self.enc_res0(pts[0], pts[0], nb[0], x, seg[0], seg[0], cache)
         skips = [x]
         for lvl in range(1, self.num_levels):
             x = self.enc_strided[lvl - 1](pts[lvl], pts[lvl - 1], batch["pools"][lvl - 1], x,
-                                          seg[lvl], seg[lvl - 1])
+                                          seg[lvl], seg[lvl - 1], cache)
             for blk in (self.enc_res[lvl - 1], *self.enc_res2[lvl - 1:lvl]):
-                x = blk(pts[lvl], pts[lvl], nb[lvl], x, seg[lvl], seg[lvl],
-                        shared(blk.conv, pts[lvl], pts[lvl], nb[lvl]))
+                x = blk(pts[lvl], pts[lvl], nb[lvl], x, seg[lvl], seg[lvl], cache)
             skips.append(x)
         levels = list(range(self.num_levels - 2, -1, -1))
         for i, lvl in enumerate(levels):
@@ -358,9 +361,9 @@ class PointBranch(nn.Module):
         return self.head(x)
 
 
-class _SharedInfluence:
-    """KPConv influences of one forward pass, reused by a later convolution with the same
-    queries, supports, neighbours, extent and kernel points."""
+class SharedInfluence:
+    """KPConv influences of one forward pass (the torch path), reused by the next
+    convolution with the same queries, supports, neighbours, extent and kernel points."""
 
     def __init__(self) -> None:
         self._last: tuple | None = None

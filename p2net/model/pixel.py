@@ -64,6 +64,9 @@ class PixelBranch(nn.Module):
                 layers.append(nn.LeakyReLU(0.1))
             c_in = c
         self.net = nn.Sequential(*layers)
+        # NHWC: oneDNN's convolutions (forward and backward) run ~1.2-1.5x faster on CPU in
+        # this layout (bench/step_commits.py); values are the same up to summation order.
+        self.to(memory_format=torch.channels_last)
         self.out_channels = channels[-1]
         #: Index in ``net`` of the first convolution without an activation after it.
         self._tail_from = 2 * N_ACTIVATED
@@ -72,7 +75,7 @@ class PixelBranch(nn.Module):
         """(B, 3, H, W) normalised image -> (B, D, H, W) raw features (not normalised)."""
         if image.ndim != 4:
             raise ValueError(f"image must have shape (B, 3, H, W), got {tuple(image.shape)}")
-        x = image
+        x = image.contiguous(memory_format=torch.channels_last)
         for i, layer in enumerate(self.net):
             # The linear tail (no activation after it) gets gradients only where the loss
             # reads the map: its backward works on those pixels (see conv_sparse_grad).
