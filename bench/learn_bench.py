@@ -51,6 +51,7 @@ from p2data.stages.build_pairs import build_pairs
 from p2data.synth import scene_names, synth_scene
 from p2net.evaluate import EvalConfig, evaluate
 from p2net.localize import LocalizeConfig, localize
+from p2net.metrics import Thresholds
 from p2net.run_dir import read_metrics
 from p2net.train import train
 from p2net.train_config import TrainConfig
@@ -109,13 +110,20 @@ def select(shards: dict[str, list[Path]], ranges: list[Range]) -> list[Path]:
 LOCALIZE = True
 
 
+#: Evaluation thresholds (``--threshold NAME=VALUE``; default: p2net-eval's).
+THRESHOLDS = Thresholds()
+#: The detection before it followed the official evaluation (``--detection before``): no
+#: border, padding that never counts, no filled K, the training (max-scaled) score.
+BEFORE = {"border_px": 0, "shadow_3d": "ignore", "fill_3d": False, "eval_score": "scaled"}
+
+
 def score(ckpt: Path, view: dict, shards: dict, keypoints: int | None, untrained: bool,
           out: Path) -> dict:
     """Pair metrics and localisation of one checkpoint on one kind of test view."""
     pairs = select(shards, view["pairs"])
     res = evaluate(EvalConfig(shards=tuple(map(str, pairs)), checkpoint=ckpt,
                               keypoints=keypoints, compare_untrained=untrained,
-                              out=out / "eval.json"))
+                              out=out / "eval.json", thresholds=THRESHOLDS))
     rows = {k: v["all"] for k, v in res["summary"].items()}
     if "map" not in view or not LOCALIZE:  # no frames apart from the queries to map with
         return rows
@@ -250,8 +258,12 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
     name = cks[0].parent.parent.name
     print("\n" + table(name, points, setup))
     out = work / f"learn_bench-evaluate-{name}-{args.train}.json"
-    out.write_text(json.dumps({"checkpoints": list(map(str, cks)), "points": points,
-                               "eval_s": time.perf_counter() - t}, indent=1))
+    record = {"checkpoints": list(map(str, cks)), "points": points,
+              "thresholds": vars(THRESHOLDS), "eval_s": time.perf_counter() - t}
+    out.write_text(json.dumps(record, indent=1))
+    if args.result is not None:
+        args.result.parent.mkdir(parents=True, exist_ok=True)
+        args.result.write_text(json.dumps(record, indent=1))
     if len(points) > 1 and args.plot:
         plot([{"variant": name, "points": points}], setup, args.plot)
         print(f"plot: {args.plot}")
@@ -325,14 +337,27 @@ def main() -> None:
                          "that sets one keeps it).")
     ap.add_argument("--result", type=Path, default=None,
                     help="Also write the results JSON here (bench/queue.py's result file).")
+    ap.add_argument("--detection", choices=("official", "before"), default="official",
+                    help="Hard detection and ranking score: the official evaluation's "
+                         "(p2net-eval's default) or this project's before it followed it.")
+    ap.add_argument("--threshold", action="append", default=[], metavar="NAME=VALUE",
+                    help="An evaluation threshold (p2net.metrics.Thresholds), repeated.")
     ap.add_argument("--evaluate", type=Path, nargs="+", default=None, metavar="CKPT",
                     help="Only score these checkpoints (e.g. bench/synthetic_recipe.sh's "
                          "OUT/run/step-*.pt) on the views of --train, beside the untrained "
                          "network; with several, a curve (--plot).")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    global LOCALIZE
+    global LOCALIZE, THRESHOLDS
     LOCALIZE = not args.no_localize
+    over = dict(BEFORE) if args.detection == "before" else {}
+    kinds = {k: type(v) for k, v in vars(Thresholds()).items()}
+    for item in args.threshold:
+        k, _, v = item.partition("=")
+        if k not in kinds:
+            raise SystemExit(f"--threshold {item!r}: NAME is one of {', '.join(kinds)}")
+        over[k] = (v.lower() in ("1", "true", "yes")) if kinds[k] is bool else kinds[k](v)
+    THRESHOLDS = Thresholds(**over)
     work = args.work or Path(tempfile.mkdtemp(prefix="learn_bench-"))
     setup = SETUPS[args.train]
     if args.views:

@@ -123,10 +123,20 @@ def _thresholds(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, object]
             raise click.BadParameter(f"{v!r}: give NAME=VALUE with NAME one of "
                                      f"{', '.join(kinds)}")
         try:
-            out.append((name, kinds[name](value)))
+            out.append((name, _typed(kinds[name], value)))
         except ValueError:
             raise click.BadParameter(f"{v!r}: {name} takes a {kinds[name].__name__}") from None
     return tuple(out)
+
+
+def _typed(kind: type, value: str):
+    """``value`` as a ``kind`` (a bool from true/false/1/0/yes/no: bool("false") is True)."""
+    if kind is bool:
+        low = value.strip().lower()
+        if low not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(value)
+        return low in ("true", "1", "yes")
+    return kind(value)
 
 
 def _weights(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
