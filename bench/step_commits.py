@@ -12,7 +12,8 @@ once with this checkout's code. Each commit then builds its own shards from it
 working tree as it is) in a fresh process with its code first on PYTHONPATH and ``--threads``
 torch threads. Printed per commit: the median and min of the steps' ``step_s`` (forward,
 backward and optimiser on the device) and of ``data_s`` (waiting for the loader), over the
-steps after the first 5, and the ratio of each median to the first commit's. ``--profile N``
+steps after the first 5, the ratio of each median to the first commit's, and a digest of the
+trained weights (a refactor that keeps them bit-identical shows one digest for all). ``--profile N``
 also runs N steps under torch.profiler per commit and prints its operators by self CPU time
 (what got slower, side by side).
 """
@@ -49,7 +50,16 @@ cfg = TrainConfig.from_preset(preset, shards=(shard,), out_dir=out / "run", step
 train(cfg)
 rows = [json.loads(l) for l in (out / "run" / "metrics.jsonl").read_text().splitlines()]
 rows = [r for r in rows if "step_s" in r]
-res = {"step_s": [r["step_s"] for r in rows], "data_s": [r["data_s"] for r in rows]}
+res = {"step_s": [r["step_s"] for r in rows], "data_s": [r["data_s"] for r in rows],
+       "losses": [r["loss"] for r in rows]}
+# the trained weights, tensor by tensor in name order: equal digests = bit-identical weights
+import hashlib
+state = torch.load(out / "run" / "last.pt", weights_only=True)["model"]
+h = hashlib.sha256()
+for k in sorted(state):
+    h.update(k.encode())
+    h.update(state[k].detach().contiguous().cpu().numpy().tobytes())
+res["weights_sha256"] = h.hexdigest()
 if profile:
     from torch.profiler import ProfilerActivity, profile as prof
     cfg = TrainConfig.from_preset(preset, shards=(shard,), out_dir=out / "run-prof",
@@ -111,7 +121,9 @@ def main() -> None:
             if p.returncode or not line:
                 raise SystemExit(f"{c}: the run failed\n{p.stderr[-3000:]}")
             r = json.loads(line[0][7:])
-            acc = results.setdefault(c, {"label": label, "step_s": [], "data_s": [], "ops": []})
+            acc = results.setdefault(c, {"label": label, "step_s": [], "data_s": [], "ops": [],
+                                         "weights_sha256": set()})
+            acc["weights_sha256"].add(r["weights_sha256"])
             acc["step_s"] += r["step_s"][5:]
             acc["data_s"] += r["data_s"][5:]
             acc["ops"] = acc["ops"] or r.get("ops", [])
@@ -120,12 +132,16 @@ def main() -> None:
     base = median(results[commits[0]]["step_s"])
     print(f"\n{a.preset} preset, {a.steps} steps on seq-01 of a 2 x 40-frame synthetic scene "
           f"(150 clutter), {a.threads} threads, {a.repeat} run(s) per commit, steps 6 on\n")
-    print("| commit | step median (s) | step min (s) | data median (s) | step vs first |")
-    print("|---|---|---|---|---|")
+    print("| commit | step median (s) | step min (s) | data median (s) | step vs first | "
+          "weights (sha256 of last.pt's tensors) |")
+    print("|---|---|---|---|---|---|")
     for c in commits:
         r = results[c]
+        digests = ", ".join(sorted(d[:16] for d in r["weights_sha256"]))
         print(f"| {c} ({r['label']}) | {median(r['step_s']):.3f} | {min(r['step_s']):.3f} | "
-              f"{median(r['data_s']):.3f} | {median(r['step_s']) / base:.2f}x |")
+              f"{median(r['data_s']):.3f} | {median(r['step_s']) / base:.2f}x | {digests} |")
+    same = len({d for r in results.values() for d in r["weights_sha256"]}) == 1
+    print(f"\nweights bit-identical across every run and commit: {'yes' if same else 'no'}")
     if a.profile:
         names = {}
         for c in commits:
@@ -138,6 +154,8 @@ def main() -> None:
         for k in top:
             print(f"| {k} | " + " | ".join(f"{names[k].get(c, 0.0):.4f}" for c in commits)
                   + " |")
+    for r in results.values():
+        r["weights_sha256"] = sorted(r["weights_sha256"])
     (work / "step_commits.json").write_text(json.dumps(results, indent=1))
     print(f"\nresults: {work / 'step_commits.json'}")
 
