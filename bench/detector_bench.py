@@ -34,10 +34,10 @@ import numpy as np
 import torch
 
 from p2data import features as ff
-from p2net.eval_data import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
-from p2net.extract import load_models
-from p2net.matching import candidates_2d, candidates_3d
-from p2net.metrics import Thresholds, keypoint_budget, score_features
+from p2net.eval.extract import load_models
+from p2net.eval.metrics import Thresholds, keypoint_budget, score_features
+from p2net.eval.pairs import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
+from p2net.model.keypoints import candidates_2d, candidates_3d
 from p2net.model.p2net import ModelConfig
 
 METRICS = ("inlier_ratio", "keypoint_repeatability", "recall", "registration_recall")
@@ -60,14 +60,14 @@ def dense(model, item: dict) -> dict:
         o2 = model.image_outputs(x)
         batch = cloud_batch(item["cloud"], torch.device("cpu"))
         o3 = model.point_outputs(batch)
-    h, w = o2["score_2d"].shape[1:]
+    h, w = o2.score_2d.shape[1:]
     v, u = np.mgrid[0:h, 0:w]
     full = nearest_pixel(to_shard_pixels(np.stack([u.ravel(), v.ravel()], 1), item["scale"]))
     depth = item["depth"]
     full = np.minimum(full, [depth.shape[1] - 1, depth.shape[0] - 1])
     valid = torch.from_numpy((depth[full[:, 1], full[:, 0]] > 0).reshape(h, w))
-    return {"f2": o2["feat_2d"][0], "d2": o2["desc_2d"][0], "s2": o2["score_2d"][0],
-            "f3": o3["feat_3d"], "d3": o3["desc_3d"], "s3": o3["score_3d"],
+    return {"f2": o2.feat_2d[0], "d2": o2.desc_2d[0], "s2": o2.score_2d[0],
+            "f3": o3.feat_3d, "d3": o3.desc_3d, "s3": o3.score_3d,
             "nb": batch["neighbors"][0], "valid": valid, "hw": (h, w)}
 
 

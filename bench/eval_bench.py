@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 RUN = """
 import json, sys, time, torch
 torch.set_num_threads({threads})
-from p2net.evaluate import EvalConfig, evaluate
+from p2net.eval.evaluate import EvalConfig, evaluate
 kw = json.loads(sys.argv[1])
 t = time.perf_counter()
 res = evaluate(EvalConfig(shards=tuple(kw.pop("shards")), **kw))
@@ -43,8 +43,8 @@ print("RESULT " + json.dumps({{"wall_s": wall, "pairs": m["pairs"], "ir": m["inl
 
 
 def paper_checkpoint(path: Path) -> Path:
-    from p2net.checkpoints import build_model, save_checkpoint
     from p2net.model.p2net import ModelConfig
+    from p2net.train.checkpoints import build_model, save_checkpoint
 
     mcfg = ModelConfig()
     save_checkpoint(path, {"model": build_model(mcfg, 0).state_dict(),

@@ -49,12 +49,12 @@ from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.build_pairs import build_pairs
 from p2data.synth import scene_names, synth_scene
-from p2net.evaluate import EvalConfig, evaluate
-from p2net.localize import LocalizeConfig, localize
-from p2net.metrics import Thresholds
-from p2net.run_dir import read_metrics
+from p2net.eval.evaluate import EvalConfig, evaluate
+from p2net.eval.localize import LocalizeConfig, localize
+from p2net.eval.metrics import Thresholds
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train.config import TrainConfig
+from p2net.train.run_dir import read_metrics
 
 
 def build_all(data: Path, work: Path, voxel_m: float) -> dict[str, list[Path]]:
@@ -239,7 +239,7 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
     """Score given checkpoints (e.g. bench/synthetic_recipe.sh's step-N.pt) on the views of
     a setup, without training: one table, and with several a curve (its time axis: the sum
     of the run's step times up to each checkpoint, from its metrics.jsonl)."""
-    from p2net.checkpoints import load_checkpoint
+    from p2net.train.checkpoints import load_checkpoint
 
     cks = sorted(args.evaluate, key=lambda p: load_checkpoint(p)["state"]["step"])
     voxel = float(load_checkpoint(cks[0])["model_config"]["first_voxel_m"])

@@ -4,7 +4,7 @@ views, never mixed)."""
 
 from __future__ import annotations
 
-from p2net.pyramid import OFFICIAL_NEIGHBOR_LIMITS, SLIM_NEIGHBOR_LIMITS
+from p2net.model.pyramid import OFFICIAL_NEIGHBOR_LIMITS, SLIM_NEIGHBOR_LIMITS
 
 #: The official values of the choices the cpu preset makes otherwise (p2net.train_config).
 OFFICIAL: dict = {

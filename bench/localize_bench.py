@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from p2net.localize import LocalizeConfig, localize
-from p2net.oracle import write_oracle_features
+from p2net.eval.localize import LocalizeConfig, localize
+from p2net.eval.oracle import write_oracle_features
 
 
 def markdown(res: dict) -> str:

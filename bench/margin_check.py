@@ -20,11 +20,11 @@ from dataclasses import replace
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from p2net.checkpoints import build_model, load_checkpoint
-from p2net.collate import collate
-from p2net.data import ShardPairDataset
-from p2net.train_config import TrainConfig
-from p2net.trainer import validate
+from p2net.data.collate import collate
+from p2net.data.dataset import ShardPairDataset
+from p2net.train.checkpoints import build_model, load_checkpoint
+from p2net.train.config import TrainConfig
+from p2net.train.trainer import validate
 
 KEYS = ("d_pos", "d_neg", "margin", "margin_far", "accuracy")
 

@@ -135,7 +135,7 @@ def _cells_apart(pts: np.ndarray, dl: float) -> int:
 def compare_pyramid(ref, pts: np.ndarray, label: str) -> bool:
     from scipy.spatial import cKDTree
 
-    from p2net.pyramid import PyramidConfig, build_pyramid
+    from p2net.model.pyramid import PyramidConfig, build_pyramid
 
     off = official_pyramid(ref, pts)
     ours = build_pyramid(pts, PyramidConfig(5, ref.opt.first_subsampling_dl, ref.opt.conv_radius,

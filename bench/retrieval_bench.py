@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from p2data import features as ff
-from p2net import retrieval
+from p2net.eval import retrieval
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 

@@ -32,9 +32,9 @@ import torch  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
 from p2data import schema  # noqa: E402
-from p2net.collate import collate  # noqa: E402
-from p2net.data import ShardPairDataset  # noqa: E402
-from p2net.train_config import TrainConfig  # noqa: E402
+from p2net.data.collate import collate  # noqa: E402
+from p2net.data.dataset import ShardPairDataset  # noqa: E402
+from p2net.train.config import TrainConfig  # noqa: E402
 
 
 def spread(paths: list[Path], n: int) -> list[tuple[int, int]]:

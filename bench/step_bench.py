@@ -27,11 +27,11 @@ import numpy as np
 import torch
 
 import p2net.model.pixel as pixel
-import p2net.pyramid as pyramid
+import p2net.model.pyramid as pyramid
 from p2net.model import kpconv
-from p2net.run_dir import read_metrics
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train.config import TrainConfig
+from p2net.train.run_dir import read_metrics
 
 
 def _influence_before(self, q_points, s_points, neighbors):
@@ -82,10 +82,10 @@ def run(shards: list[str], steps: int, threads: int, work: Path, name: str) -> d
 
 def parts(shards: list[str], n: int = 6) -> dict[str, float]:
     """Mean seconds per part over n items of the preset (after one warm-up)."""
-    from p2net.checkpoints import build_model
-    from p2net.collate import collate
-    from p2net.data import ShardPairDataset
-    from p2net.losses import p2_loss
+    from p2net.data.collate import collate
+    from p2net.data.dataset import ShardPairDataset
+    from p2net.train.checkpoints import build_model
+    from p2net.train.losses import p2_loss
 
     torch.set_num_threads(2)
     cfg = TrainConfig.from_preset(PRESET, shards=tuple(shards), out_dir="unused")

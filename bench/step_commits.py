@@ -3,7 +3,7 @@ machine, on the same small synthetic scene (run it with nothing else running: tw
 on 2 cores slow each other).
 
     python bench/step_commits.py --commits 26ed02a,. [--preset cpu] [--steps 30]
-        [--repeat 1] [--threads 2] [--profile 10] [--work DIR]
+        [--repeat 1] [--threads 2] [--profile 10] [--set JSON] [--work DIR]
 
 The scene (``p2data synth``: 2 sequences of 40 frames, 150 clutter objects, seed 0) is made
 once with this checkout's code. Each commit then builds its own shards from it
@@ -39,14 +39,15 @@ torch.set_num_threads(int(sys.argv[5]))
 from p2data.config import BuildPairsConfig
 from p2data.stages.build_pairs import build_pairs
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train_config import TrainConfig  # the path every commit has
 scene, out, preset, steps, _, profile = (Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3],
                                          int(sys.argv[4]), sys.argv[5], int(sys.argv[6]))
+over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(sys.argv[7]).items()}
 build_pairs(BuildPairsConfig.from_preset("cpu", root=scene, scene="synth", split="all",
                                          out_dir=out / "pairs", workers=2))
 shard = str(out / "pairs" / "synth" / "seq-01.h5")
 cfg = TrainConfig.from_preset(preset, shards=(shard,), out_dir=out / "run", steps=steps,
-                              overwrite=True, checkpoint_minutes=None, val_every=None)
+                              overwrite=True, checkpoint_minutes=None, val_every=None, **over)
 train(cfg)
 rows = [json.loads(l) for l in (out / "run" / "metrics.jsonl").read_text().splitlines()]
 rows = [r for r in rows if "step_s" in r]
@@ -64,7 +65,7 @@ if profile:
     from torch.profiler import ProfilerActivity, profile as prof
     cfg = TrainConfig.from_preset(preset, shards=(shard,), out_dir=out / "run-prof",
                                   steps=profile, overwrite=True, checkpoint_minutes=None,
-                                  val_every=None)
+                                  val_every=None, **over)
     with prof(activities=[ProfilerActivity.CPU]) as p:
         train(cfg)
     res["ops"] = [(e.key, e.self_cpu_time_total / 1e6 / profile, e.count / profile)
@@ -99,6 +100,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--profile", type=int, default=0, metavar="N")
     ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--set", default="{}", metavar="JSON",
+                    help='config overrides as JSON, e.g. \'{"model.norm": "none"}\'')
     a = ap.parse_args()
     work = (a.work or Path(tempfile.mkdtemp(prefix="step-commits-"))).resolve()
     scene = work / "7scenes"
@@ -115,7 +118,8 @@ def main() -> None:
             env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(a.threads),
                    "MKL_NUM_THREADS": str(a.threads)}
             p = subprocess.run([sys.executable, "-c", CHILD, str(scene), str(out), a.preset,
-                                str(a.steps), str(a.threads), str(a.profile if rep == 0 else 0)],
+                                str(a.steps), str(a.threads), str(a.profile if rep == 0 else 0),
+                                a.set],
                                cwd=tree, env=env, capture_output=True, text=True)
             line = [x for x in p.stdout.splitlines() if x.startswith("RESULT ")]
             if p.returncode or not line:

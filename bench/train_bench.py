@@ -25,12 +25,12 @@ from torch.utils.data import DataLoader
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.build_pairs import build_pairs
 from p2data.synth import synth_scene
-from p2net.checkpoints import build_model, pick_device, to_device
-from p2net.collate import collate
-from p2net.data import ShardPairDataset
-from p2net.losses import p2_loss
-from p2net.sampling import EpochSampler
-from p2net.train_config import TrainConfig
+from p2net.data.collate import collate
+from p2net.data.dataset import ShardPairDataset
+from p2net.data.sampling import EpochSampler
+from p2net.train.checkpoints import build_model, pick_device, to_device
+from p2net.train.config import TrainConfig
+from p2net.train.losses import p2_loss
 
 RECIPES = {
     "cpu preset (half-res image, whole fragment)": ("cpu", {}),

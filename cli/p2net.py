@@ -25,9 +25,9 @@ from p2data_cli.common import (
 if importlib.util.find_spec("torch") is not None:
     # the trainer's configs hold the defaults the help shows (an ImportError here is a bug
     # of ours and keeps its traceback)
-    from p2net.evaluate import EvalConfig
-    from p2net.localize import LocalizeConfig
-    from p2net.train_config import TRAIN_PRESETS, TrainConfig
+    from p2net.eval.evaluate import EvalConfig
+    from p2net.eval.localize import LocalizeConfig
+    from p2net.train.config import TRAIN_PRESETS, TrainConfig
 
     _NO_TORCH = False
 else:  # p2data installed without the train extra
@@ -100,7 +100,7 @@ def _eval_default(cls_name: str, field: str) -> str:
 def _threshold_defaults() -> str:
     if EvalConfig is None:
         return ""
-    from p2net.metrics import Thresholds
+    from p2net.eval.metrics import Thresholds
 
     return ", ".join(f"{f}={v}" for f, v in vars(Thresholds()).items())
 
@@ -112,7 +112,7 @@ def _thresholds(ctx, param, values: tuple[str, ...]) -> tuple[tuple[str, object]
     """NAME=VALUE pairs of p2net.metrics.Thresholds, each VALUE of the field's type."""
     if not values:
         return ()
-    from p2net.metrics import Thresholds
+    from p2net.eval.metrics import Thresholds
 
     kinds = {k: type(v) for k, v in vars(Thresholds()).items()}
     out = []
@@ -319,7 +319,7 @@ def train_main(verbose: int, quiet: int, preset: str | None, pixel_width: int | 
     setup_logging(verbose, quiet)
     from p2net.model.pixel import scaled_channels
     from p2net.train import train
-    from p2net.train_config import TrainConfig, choose_preset
+    from p2net.train.config import TrainConfig, choose_preset
 
     overrides = {TRAIN_FLAGS.get(k, k): v for k, v in kw.items()
                  if v is not None and v != ()}
@@ -420,15 +420,15 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     kw = {k: v for k, v in kw.items() if v is not None and v != ()}  # defaults: configs
     kw["shards"] = tuple(kw["shards"])
     if "thresholds" in kw:
-        from p2net.metrics import Thresholds
+        from p2net.eval.metrics import Thresholds
 
         kw["thresholds"] = Thresholds(**dict(kw["thresholds"]))
     map_opts = {k: kw.pop(k) for k in ("map_shards", "map_fragments", "retrieval",
                                        "retrieval_top_k", "max_queries") if k in kw}
     if localize:
-        from p2net.localize import LocalizeConfig
-        from p2net.localize import localize as run
-        from p2net.report import format_localization_table
+        from p2net.eval.localize import LocalizeConfig
+        from p2net.eval.localize import localize as run
+        from p2net.eval.tables import format_localization_table
 
         for k in ("max_pairs", "workers", "export_features", "seed"):
             if kw.pop(k, None) is not None:
@@ -443,8 +443,8 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     if map_opts:
         raise click.UsageError("--map-shards, --map-fragments, --retrieval and "
                                "--max-queries need --localize")
-    from p2net.evaluate import EvalConfig, evaluate
-    from p2net.report import format_table
+    from p2net.eval.evaluate import EvalConfig, evaluate
+    from p2net.eval.tables import format_table
 
     res = evaluate(EvalConfig(**kw))
     click.echo(json.dumps({k: res[k] for k in ("summary", "training_overlap")}, indent=1)

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from p2net.checkpoints import load_checkpoint
-from p2net.run_dir import read_metrics
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train.checkpoints import load_checkpoint
+from p2net.train.config import TrainConfig
+from p2net.train.run_dir import read_metrics
 
 # 8 training pairs (one epoch = 8 steps at batch 1, 4 global steps with 2 ranks); a
 # checkpoint every 3 steps lands mid-epoch.

@@ -175,7 +175,7 @@ def test_the_default_check_finds_a_flag_without_its_default():
 def test_train_preset_choices_are_the_presets():
     # The choice list is written out (it must show without torch); it may not drift from
     # the presets p2net-train knows.
-    from p2net.train_config import TRAIN_PRESETS
+    from p2net.train.config import TRAIN_PRESETS
 
     preset = next(p for p in train_main.params if p.name == "preset")
     assert sorted(preset.type.choices) == sorted(TRAIN_PRESETS)

@@ -10,8 +10,8 @@ import sys
 
 import torch
 
-from p2net.checkpoints import load_checkpoint
-from p2net.sampling import EpochSampler
+from p2net.data.sampling import EpochSampler
+from p2net.train.checkpoints import load_checkpoint
 
 # The cpu preset as users run it: quarter-resolution images, 2.5 cm shards, its widths.
 ARGS = ["--preset", "cpu", "--seed", "5", "-q"]

@@ -84,13 +84,13 @@ def _make_file(spec: list[str], cwd: Path) -> None:
     """A file the reader of the doc brings: a features file or an hloc pairs file."""
     name, kind, queries, map_shards = spec
     if kind == "features":
-        from p2net.oracle import write_oracle_features
+        from p2net.eval.oracle import write_oracle_features
 
         write_oracle_features([str(cwd / q) for q in queries.split(",")],
                               [str(cwd / m) for m in map_shards.split(",")], cwd / name)
     elif kind == "pairs":
         from p2data.schema import resolve_shards
-        from p2net.retrieval import image_names
+        from p2net.eval.retrieval import image_names
 
         q = [n for _, n in image_names(resolve_shards([cwd / x for x in queries.split(",")]))]
         db = [n for _, n in image_names(resolve_shards([cwd / x

@@ -17,17 +17,18 @@ from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
 from p2data_cli.p2net import eval_main
-from p2net import retrieval
-from p2net.checkpoints import build_model, save_checkpoint
-from p2net.eval_data import EvalPairs
-from p2net.evaluate import EvalConfig, evaluate
-from p2net.localize import LocalizeConfig, localize
-from p2net.matching import detect_2d, mutual_nn
-from p2net.metrics import backproject_pixels
+from p2net.eval import retrieval
+from p2net.eval.evaluate import EvalConfig, evaluate
+from p2net.eval.localize import LocalizeConfig, localize
+from p2net.eval.matching import mutual_nn
+from p2net.eval.metrics import backproject_pixels
+from p2net.eval.oracle import write_oracle_features
+from p2net.eval.pairs import EvalPairs
+from p2net.eval.retrieval import RetrievalError
+from p2net.eval.tables import format_localization_table
+from p2net.model.keypoints import detect_2d
 from p2net.model.p2net import ModelConfig
-from p2net.oracle import write_oracle_features
-from p2net.report import format_localization_table
-from p2net.retrieval import RetrievalError
+from p2net.train.checkpoints import build_model, save_checkpoint
 
 NARROW = ModelConfig(point_width=8, pixel_channels=(8, 8, 8, 8, 16, 16, 16, 16, 32))
 

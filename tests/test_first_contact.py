@@ -89,7 +89,7 @@ def test_defaults_compose_build_pairs_then_p2net_train(synth_root, tmp_path, mon
                         "-q"], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out/pairs-cpu/synth/seq-01.h5").exists()
-    from p2net.train_config import choose_preset
+    from p2net.train.config import choose_preset
 
     assert choose_preset((str(tmp_path / "out/pairs-cpu"),), "cpu")[0] == "cpu"
 
@@ -97,8 +97,8 @@ def test_defaults_compose_build_pairs_then_p2net_train(synth_root, tmp_path, mon
 def test_the_paper_recipe_on_a_cpu_says_how_long_it_takes(caplog):
     import torch
 
-    from p2net.train_config import TrainConfig
-    from p2net.trainer import say_expected_time
+    from p2net.train.config import TrainConfig
+    from p2net.train.trainer import say_expected_time
 
     caplog.set_level(logging.INFO, logger="p2net.train")
     cfg = TrainConfig.from_preset("paper", shards=("x",), out_dir=Path("."))
@@ -108,7 +108,7 @@ def test_the_paper_recipe_on_a_cpu_says_how_long_it_takes(caplog):
     assert "520000 steps of the paper recipe on a CPU: about 24 s a step" in msg.getMessage()
     assert "days here" in msg.getMessage() and "--preset cpu" in msg.getMessage()
     # a short run says minutes, not "about 0.0 hours"
-    caplog.set_level(logging.INFO, logger="p2net.trainer")
+    caplog.set_level(logging.INFO, logger="p2net.train.trainer")
     cpu = TrainConfig.from_preset("cpu", shards=("x",), out_dir=Path("."))
     say_expected_time(cpu, torch.device("cpu"), 300)
     short = caplog.records[-1].getMessage()
@@ -116,7 +116,7 @@ def test_the_paper_recipe_on_a_cpu_says_how_long_it_takes(caplog):
 
 
 def test_durations_read_in_their_unit():
-    from p2net.trainer import duration
+    from p2net.train.trainer import duration
 
     assert [duration(s) for s in (12, 300, 4 * 3600, 5 * 86400)] == \
         ["12 s", "5 min", "4.0 hours", "5.0 days"]
@@ -126,9 +126,9 @@ def test_folders_give_the_train_split_without_the_validation_shards(synth_pairs,
                                                                     caplog):
     """One --out holds train (seq-01) and test (seq-02) shards: a folder trains on the
     train split; a validation sequence given is left out of training."""
-    from p2net.provenance import select_training_shards
+    from p2net.data.provenance import select_training_shards
 
-    caplog.set_level(logging.INFO, logger="p2net.provenance")
+    caplog.set_level(logging.INFO, logger="p2net.data.provenance")
     train, val = select_training_shards((str(synth_pairs),), (), False)
     assert [p.name for p in train] == ["seq-01.h5"]
     assert "1 test-split shards left out of training (seq-02.h5)" in caplog.text
@@ -211,13 +211,13 @@ def test_without_torch_the_trainer_says_what_to_install_and_exits_2(monkeypatch)
 
 def test_help_lists_every_field_of_every_config():
     """Every field of every command's config has a flag (or is named as derived from one)."""
-    from p2net.data import DataConfig
-    from p2net.evaluate import EvalConfig
-    from p2net.localize import LocalizeConfig
-    from p2net.losses import LossConfig
-    from p2net.metrics import Thresholds
+    from p2net.data.dataset import DataConfig
+    from p2net.eval.evaluate import EvalConfig
+    from p2net.eval.localize import LocalizeConfig
+    from p2net.eval.metrics import Thresholds
     from p2net.model.p2net import ModelConfig
-    from p2net.train_config import TrainConfig
+    from p2net.train.config import TrainConfig
+    from p2net.train.losses import LossConfig
 
     def dests(cmd) -> set[str]:
         return {p.name for p in cmd.params}

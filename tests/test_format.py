@@ -48,8 +48,8 @@ def test_a_format_2_shard_still_reads_verifies_and_keeps_its_content_hash(v2_sha
 
 def test_a_format_2_shard_reads_through_the_training_dataset(v2_shard):
     pytest.importorskip("torch")
-    from p2net.data import DataConfig, ShardPairDataset  # noqa: PLC0415 - train extra
-    from p2net.pyramid import PyramidConfig  # noqa: PLC0415
+    from p2net.data.dataset import DataConfig, ShardPairDataset  # noqa: PLC0415 - train extra
+    from p2net.model.pyramid import PyramidConfig  # noqa: PLC0415
 
     pyramid = PyramidConfig(num_levels=2, first_voxel_m=0.05, conv_radius_voxels=2.5,
                             neighbor_limits=(16, 16))

@@ -21,8 +21,8 @@ from p2data.errors import DatasetError, InputError
 from p2data.stages.build_pairs import build_pairs
 from p2data_cli.main import main
 from p2data_cli.p2net import eval_main, train_main
-from p2net.checkpoints import load_checkpoint
-from p2net.run_dir import read_metrics
+from p2net.train.checkpoints import load_checkpoint
+from p2net.train.run_dir import read_metrics
 
 TINY = ["--crop", "64", "--crop-points", "--width", "8", "--pixel-width", "8",
         "--first-voxel", "0.015", "-q"]
@@ -131,7 +131,7 @@ def test_a_checkpoint_records_what_it_trained_on(run, stairs):
 
 def test_evaluation_counts_pairs_seen_in_training(run, stairs, tmp_path, caplog):
     out = tmp_path / "seen.json"
-    caplog.set_level(logging.WARNING, logger="p2net.evaluate")
+    caplog.set_level(logging.WARNING, logger="p2net.eval.evaluate")
     r = CliRunner().invoke(eval_main, ["--shards", str(stairs / "stairs/seq-02.h5"),
                                        "--checkpoint", str(run / "last.pt"), "--keypoints",
                                        "200", "--results", str(out), "-q"])

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from p2net.losses import LossConfig, circle_loss, p2_loss, sample_bilinear
+from p2net.train.losses import LossConfig, circle_loss, p2_loss, sample_bilinear
 
 
 def test_circle_loss_hand_computed():

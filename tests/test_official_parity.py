@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from p2net.augment import normalise_image
-from p2net.losses import LossConfig, circle_loss, p2_loss
-from p2net.matching import candidates_2d, candidates_3d, detect_2d, detect_3d
-from p2net.metrics import Thresholds
+from p2net.data.augment import normalise_image
+from p2net.eval.metrics import Thresholds
 from p2net.model.detection import score_2d, score_2d_at, score_3d
+from p2net.model.keypoints import candidates_2d, candidates_3d, detect_2d, detect_3d
 from p2net.model.p2net import ModelConfig
 from p2net.model.pixel import PixelBranch
-from p2net.train_config import TrainConfig
+from p2net.train.config import TrainConfig
+from p2net.train.losses import LossConfig, circle_loss, p2_loss
 
 
 def softplus(x: float) -> float:

@@ -14,12 +14,12 @@ from torch.utils.data import DataLoader
 from p2data.geometry.camera import project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.schema import FormatVersionError, resolve_shards
-from p2net.augment import MEAN_RGB, STD_RGB, photometric_jitter
-from p2net.collate import collate
-from p2net.data import DataConfig, ShardPairDataset
+from p2net.data.augment import MEAN_RGB, STD_RGB, photometric_jitter
+from p2net.data.collate import collate
+from p2net.data.dataset import DataConfig, ShardPairDataset
+from p2net.data.sampling import EpochSampler, sample_spaced
 from p2net.model.p2net import ModelConfig, P2Net
-from p2net.sampling import EpochSampler, sample_spaced
-from p2net.train_config import TrainConfig
+from p2net.train.config import TrainConfig
 
 
 def reprojection_error(item) -> float:
@@ -233,13 +233,13 @@ def test_rgb_point_features(synth_pairs):
     net = P2Net(ModelConfig(point_width=16, pixel_channels=(8,) * 8 + (32,), descriptor_dim=32,
                             point_in_channels=4))
     out = net(collate([it]))
-    assert out["desc_3d"].shape == (len(it["points"]), 32)
+    assert out.desc_3d.shape == (len(it["points"]), 32)
     with pytest.raises(ValueError, match="point_features"):
         DataConfig(point_features="xyz")
 
 
 def test_weighted_order_draws_sources_by_weight_and_cycles_each_source():
-    from p2net.sampling import weighted_order
+    from p2net.data.sampling import weighted_order
 
     sources = np.array(["tum"] * 90 + ["synthetic"] * 10, dtype=object)
     rng = np.random.default_rng(0)
@@ -272,9 +272,9 @@ def test_training_on_two_sources_reports_each(synth_pairs, tmp_path):
 
     from p2data.config import BuildPairsConfig
     from p2data.stages.build_pairs import build_pairs
-    from p2net.run_dir import read_metrics
     from p2net.train import train
-    from p2net.train_config import TrainConfig
+    from p2net.train.config import TrainConfig
+    from p2net.train.run_dir import read_metrics
 
     tum = build_pairs(BuildPairsConfig.from_preset(
         "p2net", dataset="tum", root=Path(__file__).parent / "data/real_tum",

@@ -3,6 +3,8 @@ force, detection scores by hand."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +13,12 @@ from p2net.model.detection import neighbour_mean, score_2d, score_2d_at, score_3
 from p2net.model.kpconv import KPConv, PointBranch, PointNorm, kernel_points
 from p2net.model.p2net import ModelConfig, P2Net
 from p2net.model.pixel import PixelBranch, sample_bilinear
-from p2net.pyramid import PyramidConfig, build_pyramid, calibrate_neighbor_limits, radius_neighbors
+from p2net.model.pyramid import (
+    PyramidConfig,
+    build_pyramid,
+    calibrate_neighbor_limits,
+    radius_neighbors,
+)
 
 NARROW = ModelConfig(point_width=8, pixel_channels=(4, 4, 8, 8, 16, 16, 16, 16, 32),
                      descriptor_dim=32)
@@ -113,11 +120,13 @@ def test_point_branch_and_p2net_shapes():
     batch["image"] = torch.zeros(1, 3, 24, 32)
     net = P2Net(NARROW)
     out = net(batch)
-    assert out["desc_2d"].shape == (1, 32, 24, 32) and out["score_2d"].shape == (1, 24, 32)
-    assert out["desc_3d"].shape == (800, 32) and out["score_3d"].shape == (800,)
-    torch.testing.assert_close(out["desc_3d"].norm(dim=1), torch.ones(800))
-    torch.testing.assert_close(out["desc_2d"].norm(dim=1), torch.ones(1, 24, 32))
-    assert all(v.dtype == torch.float32 for v in out.values())
+    assert out.desc_2d.shape == (1, 32, 24, 32) and out.score_2d.shape == (1, 24, 32)
+    assert out.desc_3d.shape == (800, 32) and out.score_3d.shape == (800,)
+    torch.testing.assert_close(out.desc_3d.norm(dim=1), torch.ones(800))
+    torch.testing.assert_close(out.desc_2d.norm(dim=1), torch.ones(1, 24, 32))
+    computed = [getattr(out, f.name) for f in dataclasses.fields(out)
+                if getattr(out, f.name) is not None]
+    assert len(computed) == 6 and all(v.dtype == torch.float32 for v in computed)
     paper = P2Net(ModelConfig()).point
     assert paper.enc_res[-1].unary2.out_features == 2048  # paper widths
 

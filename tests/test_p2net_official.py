@@ -12,18 +12,19 @@ import pytest
 import torch
 from torch import nn
 
-from p2net.augment import normalise_image
-from p2net.data import DataConfig, ShardPairDataset
-from p2net.eval_data import EvalPairs, NetworkInput
-from p2net.extract import ModelFeatures
-from p2net.losses import LossConfig, circle_loss, p2_loss
-from p2net.matching import candidates_3d, detect_2d, detect_3d
-from p2net.metrics import Thresholds, keypoint_budget
+from p2net.data.augment import normalise_image
+from p2net.data.dataset import DataConfig, ShardPairDataset
+from p2net.eval.extract import ModelFeatures
+from p2net.eval.metrics import Thresholds, keypoint_budget
+from p2net.eval.pairs import EvalPairs, NetworkInput
+from p2net.model.keypoints import candidates_3d, detect_2d, detect_3d
 from p2net.model.kpconv import PointNorm
+from p2net.model.outputs import P2NetOutput
 from p2net.model.p2net import ModelConfig, P2Net
-from p2net.run_dir import read_metrics
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train.config import TrainConfig
+from p2net.train.losses import LossConfig, circle_loss, p2_loss
+from p2net.train.run_dir import read_metrics
 
 
 def _raw_and_normalised_disagree() -> torch.Tensor:
@@ -61,12 +62,13 @@ class _Stub(nn.Module):
         f = self.f2[None]
         score = torch.zeros(f.shape[0], *f.shape[2:])
         score[:, 2, 2] = 1.0
-        return {"feat_2d": f, "desc_2d": torch.nn.functional.normalize(f, dim=1),
-                "score_2d": score}
+        return P2NetOutput(feat_2d=f, desc_2d=torch.nn.functional.normalize(f, dim=1),
+                           score_2d=score)
 
     def point_outputs(self, batch):
-        return {"feat_3d": self.f3, "desc_3d": torch.nn.functional.normalize(self.f3, dim=1),
-                "score_3d": torch.arange(len(self.f3), dtype=torch.float32)}
+        return P2NetOutput(feat_3d=self.f3,
+                           desc_3d=torch.nn.functional.normalize(self.f3, dim=1),
+                           score_3d=torch.arange(len(self.f3), dtype=torch.float32))
 
 
 def test_model_features_detect_on_the_raw_maps():
@@ -204,8 +206,8 @@ def test_per_image_standardisation(synth_pairs):
 
 
 def test_checkpoints_before_the_field_keep_imagenet_statistics(synth_pairs, tmp_path):
-    from p2net.checkpoints import save_checkpoint
-    from p2net.extract import load_models
+    from p2net.eval.extract import load_models
+    from p2net.train.checkpoints import save_checkpoint
 
     mcfg = ModelConfig(point_width=8, pixel_channels=(4, 4, 4, 4, 8, 8, 8, 8, 16))
     ck = {"model": P2Net(mcfg).state_dict(), "model_config": mcfg.to_dict(),

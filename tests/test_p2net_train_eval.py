@@ -18,12 +18,13 @@ from p2data.geometry.camera import intrinsics_matrix
 from p2data.stages.build_pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data_cli.p2net import eval_main, train_main
-from p2net.checkpoints import load_checkpoint
-from p2net.matching import detect_2d, detect_3d, mutual_nn
-from p2net.metrics import Thresholds, pair_metrics
-from p2net.run_dir import read_metrics
+from p2net.eval.matching import mutual_nn
+from p2net.eval.metrics import Thresholds, pair_metrics
+from p2net.model.keypoints import detect_2d, detect_3d
 from p2net.train import train
-from p2net.train_config import TrainConfig
+from p2net.train.checkpoints import load_checkpoint
+from p2net.train.config import TrainConfig
+from p2net.train.run_dir import read_metrics
 
 NARROW = {"model.point_width": 16, "model.pixel_channels": (8, 8, 16, 16, 32, 32, 32, 32, 64)}
 

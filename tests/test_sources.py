@@ -417,7 +417,7 @@ def test_version_1_shards_still_read_and_validate(synth_pairs, tmp_path, minor):
     r.close()
     new.close()
     # The p2net Dataset reads it too.
-    from p2net.data import DataConfig, ShardPairDataset
+    from p2net.data.dataset import DataConfig, ShardPairDataset
     from p2net.model.p2net import ModelConfig
 
     item = ShardPairDataset([old], DataConfig(), ModelConfig().pyramid())[0]

@@ -12,8 +12,9 @@ from p2data.errors import InputError
 from p2data.fields import content_field
 from p2net.model.detection import score_2d, score_2d_at, score_3d
 from p2net.model.kpconv import DECODERS, LAYOUTS, NORMS, PointBranch, cloud_segments
+from p2net.model.outputs import P2NetOutput
 from p2net.model.pixel import BIASES, CHANNELS, DILATIONS, PixelBranch, sample_bilinear
-from p2net.pyramid import OFFICIAL_NEIGHBOR_LIMITS, PyramidConfig
+from p2net.model.pyramid import OFFICIAL_NEIGHBOR_LIMITS, PyramidConfig
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,7 @@ class P2Net(nn.Module):
                                  cfg.kp_extent_voxels, cfg.point_in_channels, cfg.norm,
                                  cfg.decoder, cfg.point_layout)
 
-    def forward(self, batch: dict, scores: str = "dense") -> dict:
+    def forward(self, batch: dict, scores: str = "dense") -> P2NetOutput:
         """Keys read: image (B, 3, H, W); points, neighbors, pools, upsamples (pyramid);
         lengths (per level, points per cloud) when several clouds are stacked.
 
@@ -134,41 +135,37 @@ class P2Net(nn.Module):
                 and ``point_index`` (B, C): what the loss needs, at a fraction of the cost).
 
         Returns:
-            desc_3d: (N_0, D) L2-normalised point descriptors; dense: desc_2d (B, D, H, W)
-            L2-normalised pixel descriptors, score_2d (B, H, W), score_3d (N_0,), and the
-            raw maps feat_2d (B, D, H, W), feat_3d (N_0, D); sampled:
-            desc_2d_at (B, C, D) (the raw map interpolated at the pixels, then normalised),
-            score_2d_at (B, C), score_3d_at (B, C), and feat_2d (B, D, H, W) the raw map.
+            :class:`P2NetOutput`: feat_3d, desc_3d and feat_2d always; dense: desc_2d,
+            score_2d, score_3d; sampled: desc_2d_at, score_2d_at, score_3d_at.
         """
         if scores not in ("dense", "sampled"):
             raise ValueError(f"scores must be dense or sampled, got {scores!r}")
         if scores == "dense":
-            return self.image_outputs(batch["image"]) | self.point_outputs(batch)
+            return self.image_outputs(batch["image"]).merged(self.point_outputs(batch))
         f2 = self.pixel(batch["image"])
         f3 = self.point(batch)
-        out = {"desc_3d": F.normalize(f3, dim=1), "feat_3d": f3}
         seg = cloud_segments(batch)[0]
         pidx = batch["point_index"]
         pix = batch["pixel"].to(f2.dtype)
-        out["feat_2d"] = f2
-        out["desc_2d_at"] = F.normalize(torch.stack([
-            sample_bilinear(f2[b], pix[b]) for b in range(len(f2))]), dim=2)
-        out["score_2d_at"] = score_2d_at(f2, pix)
-        out["score_3d_at"] = score_3d(f3, batch["neighbors"][0], seg,
-                                      at=pidx.flatten()).view(pidx.shape)
-        return out
+        return P2NetOutput(
+            feat_3d=f3, desc_3d=F.normalize(f3, dim=1), feat_2d=f2,
+            desc_2d_at=F.normalize(torch.stack([
+                sample_bilinear(f2[b], pix[b]) for b in range(len(f2))]), dim=2),
+            score_2d_at=score_2d_at(f2, pix),
+            score_3d_at=score_3d(f3, batch["neighbors"][0], seg,
+                                 at=pidx.flatten()).view(pidx.shape))
 
-    def image_outputs(self, image: torch.Tensor) -> dict:
+    def image_outputs(self, image: torch.Tensor) -> P2NetOutput:
         """Pixel branch alone (evaluation runs it once per image): (B, 3, H, W) ->
         feat_2d (B, D, H, W) raw (what hard detection runs on), desc_2d (B, D, H, W)
         L2-normalised, score_2d (B, H, W)."""
         f2 = self.pixel(image)
-        return {"feat_2d": f2, "desc_2d": F.normalize(f2, dim=1), "score_2d": score_2d(f2)}
+        return P2NetOutput(feat_2d=f2, desc_2d=F.normalize(f2, dim=1), score_2d=score_2d(f2))
 
-    def point_outputs(self, batch: dict) -> dict:
+    def point_outputs(self, batch: dict) -> P2NetOutput:
         """Point branch alone (evaluation runs it once per fragment): the pyramid keys ->
         feat_3d (N_0, D) raw, desc_3d (N_0, D) L2-normalised, score_3d (N_0,)."""
         f3 = self.point(batch)
         seg = cloud_segments(batch)[0]
-        return {"feat_3d": f3, "desc_3d": F.normalize(f3, dim=1),
-                "score_3d": score_3d(f3, batch["neighbors"][0], seg)}
+        return P2NetOutput(feat_3d=f3, desc_3d=F.normalize(f3, dim=1),
+                           score_3d=score_3d(f3, batch["neighbors"][0], seg))

@@ -46,12 +46,11 @@ from p2data.fields import content_field, run_field
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.progress import progress
 from p2data.schema import resolve_shards
-from p2net import retrieval
-from p2net.checkpoints import pick_device
-from p2net.eval_data import EvalPairs, NetworkInput, nearest_pixel
-from p2net.extract import load_models
-from p2net.matching import mutual_nn
-from p2net.metrics import (
+from p2net.data.provenance import TrainingFrames, check_voxel_size, overlap_warning
+from p2net.eval import retrieval
+from p2net.eval.extract import load_models
+from p2net.eval.matching import mutual_nn
+from p2net.eval.metrics import (
     DEFAULT_KEYPOINT_SHARE,
     Thresholds,
     keypoint_budget,
@@ -59,11 +58,12 @@ from p2net.metrics import (
     pose_errors,
     top_keypoints,
 )
+from p2net.eval.pairs import EvalPairs, NetworkInput, nearest_pixel
+from p2net.eval.retrieval import ORACLE
+from p2net.eval.tables import summarize_localization
 from p2net.model.p2net import ModelConfig
-from p2net.provenance import TrainingFrames, check_voxel_size, overlap_warning
-from p2net.pyramid import build_pyramid
-from p2net.report import summarize_localization
-from p2net.retrieval import ORACLE
+from p2net.model.pyramid import build_pyramid
+from p2net.train.checkpoints import pick_device
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,8 @@ import numpy as np
 
 from p2data import features as ff
 from p2data.geometry.transforms import invert_rigid, transform_points
-from p2net.eval_data import EvalPairs, nearest_pixel
-from p2net.localize import candidates, read_map
+from p2net.eval.localize import candidates, read_map
+from p2net.eval.pairs import EvalPairs, nearest_pixel
 
 
 def write_oracle_features(queries, map_shards, out: str | Path, map_fragments: int = 3,

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from p2data import atomic, schema
 from p2data.errors import InputError, MissingInput
-from p2net import provenance
-from p2net.checkpoints import load_checkpoint
+from p2net.data import provenance
+from p2net.train.checkpoints import load_checkpoint
 
 log = logging.getLogger(__name__)
 

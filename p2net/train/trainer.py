@@ -28,16 +28,21 @@ import p2data
 from p2data import atomic, schema
 from p2data.errors import InputError, OutputExists
 from p2data.progress import Progress
-from p2net import provenance, run_dir
-from p2net.checkpoints import build_model, pick_device, save_checkpoint, to_device
-from p2net.collate import collate
-from p2net.data import ShardPairDataset
-from p2net.losses import LossConfig, p2_loss
-from p2net.matching import candidates_2d, candidates_3d
-from p2net.metrics import DEFAULT_KEYPOINT_SHARE, Thresholds, keypoint_budget
+from p2net.data import provenance
+from p2net.data.collate import collate
+from p2net.data.dataset import ShardPairDataset
+from p2net.data.sampling import EpochSampler
+from p2net.model.keypoints import (
+    DEFAULT_KEYPOINT_SHARE,
+    candidates_2d,
+    candidates_3d,
+    keypoint_budget,
+)
 from p2net.model.p2net import P2Net
-from p2net.sampling import EpochSampler
-from p2net.train_config import CPU_SECONDS_PER_STEP, TrainConfig
+from p2net.train import run_dir
+from p2net.train.checkpoints import build_model, pick_device, save_checkpoint, to_device
+from p2net.train.config import CPU_SECONDS_PER_STEP, TrainConfig
+from p2net.train.losses import LossConfig, p2_loss
 
 log = logging.getLogger(__name__)
 
@@ -347,19 +352,17 @@ def validate(model: P2Net, loader: DataLoader, device: torch.device, loss_cfg: L
     sums: dict[str, float] = {}
     per: dict[str, list[float]] = {}
     counts: dict[str, int] = {}
-    th = Thresholds()
     for batch in loader:
         src = _batch_source(batch, sources)
         batch = to_device(batch, device)
         res = model(batch, scores="sampled")
         out = p2_loss(res, batch, loss_cfg)
-        f2 = res["feat_2d"]
-        out["candidates_2d"] = np.mean([len(candidates_2d(
-            f2[b], batch["depth"][b] > 0, th.edge_ratio, th.border_px)[0])
-            for b in range(len(f2))])
-        out["candidates_3d"] = len(candidates_3d(
-            res["feat_3d"], batch["neighbors"][0], th.min_neighbor_fraction,
-            th.rule_3d, shadow=th.shadow_3d)) / len(f2)
+        f2 = res.feat_2d
+        # the hard detection's candidates under p2net-eval's default rules (the functions'
+        # defaults: the official evaluation's)
+        out["candidates_2d"] = np.mean([len(candidates_2d(f2[b], batch["depth"][b] > 0)[0])
+                                        for b in range(len(f2))])
+        out["candidates_3d"] = len(candidates_3d(res.feat_3d, batch["neighbors"][0])) / len(f2)
         out["keypoints"] = keypoint_budget(None, DEFAULT_KEYPOINT_SHARE, *f2.shape[2:])
         for k, v in out.items():
             if k == "margin_far" and math.isnan(float(v)):

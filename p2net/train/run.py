@@ -8,9 +8,9 @@ from pathlib import Path
 
 import torch
 
-from p2net.checkpoints import pick_device
-from p2net.train_config import TrainConfig
-from p2net.trainer import Dist, Trainer
+from p2net.train.checkpoints import pick_device
+from p2net.train.config import TrainConfig
+from p2net.train.trainer import Dist, Trainer
 
 __all__ = ["train"]
 

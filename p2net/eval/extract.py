@@ -13,13 +13,14 @@ import torch.nn.functional as F
 
 from p2data import features as ff
 from p2data.errors import InputError
-from p2net.checkpoints import build_model, load_checkpoint
-from p2net.data import POINT_FEATURES
-from p2net.eval_data import NetworkInput, cloud_batch, nearest_pixel, to_shard_pixels
-from p2net.matching import detect_2d, detect_3d
-from p2net.metrics import DEFAULT_KEYPOINT_SHARE, Thresholds, keypoint_budget
+from p2net.data.dataset import POINT_FEATURES
+from p2net.eval.metrics import Thresholds
+from p2net.eval.pairs import NetworkInput, cloud_batch, nearest_pixel, to_shard_pixels
 from p2net.model.detection import score_2d, score_3d
+from p2net.model.keypoints import DEFAULT_KEYPOINT_SHARE, detect_2d, detect_3d, keypoint_budget
+from p2net.model.outputs import P2NetOutput
 from p2net.model.p2net import ModelConfig, P2Net
+from p2net.train.checkpoints import build_model, load_checkpoint
 
 
 def first_keypoints(feats, n: int):
@@ -84,15 +85,15 @@ class ModelFeatures:
             with self._autocast():
                 x = layers[:-1](x)
             f2 = layers[-1](x.float())
-            out = {"feat_2d": f2, "desc_2d": F.normalize(f2, dim=1), "score_2d": score_2d(f2)}
+            out = P2NetOutput(feat_2d=f2, desc_2d=F.normalize(f2, dim=1), score_2d=score_2d(f2))
         else:
             out = self.model.image_outputs(x)
-        feat = out["feat_2d"][0].float()
-        desc = out["desc_2d"][0].float()
+        feat = out.feat_2d[0].float()
+        desc = out.desc_2d[0].float()
         # The score that ranks the keypoints: the official test-time one (no max scaling)
         # or the training one (Thresholds.eval_score).
-        score = (out["score_2d"][0] if self.th.eval_score == "scaled"
-                 else score_2d(out["feat_2d"].float(), by_max=False)[0]).float()
+        score = (out.score_2d[0] if self.th.eval_score == "scaled"
+                 else score_2d(out.feat_2d.float(), by_max=False)[0]).float()
         h, w = score.shape
         if need_depth:
             v, u = np.mgrid[0:h, 0:w]
@@ -124,8 +125,8 @@ class ModelFeatures:
         batch = cloud_batch(item["cloud"], self.device)
         with self._autocast():
             out = self.model.point_outputs(batch)
-        desc, f3 = out["desc_3d"].float(), out["feat_3d"].float()
-        score = (out["score_3d"].float() if self.th.eval_score == "scaled"
+        desc, f3 = out.desc_3d.float(), out.feat_3d.float()
+        score = (out.score_3d.float() if self.th.eval_score == "scaled"
                  else score_3d(f3, batch["neighbors"][0], by_max=False))
         kp = detect_3d(f3, score, batch["neighbors"][0],
                        self.budget(item) if k is None else k,

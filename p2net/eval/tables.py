@@ -7,9 +7,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from p2net.metrics import METRICS, Thresholds
-from p2net.provenance import overlap_warning
-from p2net.retrieval import ORACLE
+from p2net.data.provenance import overlap_warning
+from p2net.eval.metrics import METRICS, Thresholds
+from p2net.eval.retrieval import ORACLE
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:

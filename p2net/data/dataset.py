@@ -17,7 +17,7 @@ from p2data import schema
 from p2data.errors import InputError
 from p2data.fields import content_field
 from p2data.schema import resolve_shards
-from p2net.augment import (
+from p2net.data.augment import (
     IMAGE_NORMS,
     JITTER_KINDS,
     in_view,
@@ -27,10 +27,10 @@ from p2net.augment import (
     random_crop,
     resize_item,
 )
+from p2net.data.provenance import check_voxel_size
+from p2net.data.sampling import sample_spaced
 from p2net.model.p2net import ModelConfig
-from p2net.provenance import check_voxel_size
-from p2net.pyramid import PyramidConfig, build_pyramid
-from p2net.sampling import sample_spaced
+from p2net.model.pyramid import PyramidConfig, build_pyramid
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,9 @@ from p2data import features as ff
 from p2data import schema
 from p2data.geometry.transforms import invert_rigid
 from p2data.schema import resolve_shards
-from p2net.augment import normalise_image, resize_item
-from p2net.provenance import check_voxel_size
-from p2net.pyramid import PyramidConfig, build_pyramid
+from p2net.data.augment import normalise_image, resize_item
+from p2net.data.provenance import check_voxel_size
+from p2net.model.pyramid import PyramidConfig, build_pyramid
 
 
 @dataclass(frozen=True)

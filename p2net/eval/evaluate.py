@@ -37,13 +37,14 @@ from p2data import features as ff
 from p2data.errors import InputError
 from p2data.fields import content_field, run_field
 from p2data.progress import progress
-from p2net.checkpoints import pick_device
-from p2net.eval_data import EvalPairs, NetworkInput
-from p2net.extract import first_keypoints, load_models
-from p2net.metrics import DEFAULT_KEYPOINT_SHARE, Thresholds, keypoint_budget, score_features
+from p2net.data.provenance import TrainingFrames, overlap_warning
+from p2net.eval.extract import first_keypoints, load_models
+from p2net.eval.metrics import Thresholds, score_features
+from p2net.eval.pairs import EvalPairs, NetworkInput
+from p2net.eval.tables import summarize
+from p2net.model.keypoints import DEFAULT_KEYPOINT_SHARE, keypoint_budget
 from p2net.model.p2net import ModelConfig
-from p2net.provenance import TrainingFrames, overlap_warning
-from p2net.report import summarize
+from p2net.train.checkpoints import pick_device
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,243 @@
+"""The metrics of one (image, fragment) pair and of one localised image, pure functions
+of arrays: what evaluation and localisation both use.
+- matching: mutual nearest neighbours in Euclidean descriptor distance (for unit
+  descriptors: the largest cosine).
+- metrics (thresholds are arguments and are written with the results):
+  inlier ratio (a match is correct when the pixel, back-projected with the registered depth
+  and the true pose, lies within 4.5 cm of the matched point); feature matching recall
+  (pairs with inlier ratio > 0.5); keypoint repeatability (2 cm: image keypoints in the
+  overlap that have a point keypoint within 2 cm, and point keypoints labelled visible that
+  have an image keypoint within 2 cm, averaged); recall (correct matches over the image
+  keypoints that have a point keypoint within 4.5 cm); registration recall (pose from
+  OpenCV's solvePnPRansac on the matches, refined by Levenberg-Marquardt on its inliers;
+  success when the RMSE of the pair's ground-truth points between estimated and true
+  camera frames is < 5 cm) and localisation accuracy (camera centre within 5 cm and
+  rotation within 5 degrees).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from p2data import features as ff
+from p2data.errors import InputError
+from p2data.fields import content_field
+from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.eval.matching import mutual_nn
+from p2net.eval.pairs import nearest_pixel
+from p2net.model.keypoints import (  # noqa: F401 (K is part of the metrics' API)
+    BORDER_PX,
+    DEFAULT_KEYPOINT_SHARE,
+    RULES_3D,
+    SHADOWS_3D,
+    keypoint_budget,
+)
+
+METRICS = ("feature_matching_recall", "inlier_ratio", "keypoint_repeatability", "recall",
+           "registration_recall", "localization_accuracy")
+
+
+#: The score that ranks keypoints in evaluation (Thresholds.eval_score).
+EVAL_SCORES = ("official", "scaled")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """All thresholds of the evaluation (stored with every result)."""
+
+    inlier_m: float = content_field(0.045)
+    fmr_inlier_ratio: float = content_field(0.5)
+    repeatability_m: float = content_field(0.02)
+    registration_rmse_m: float = content_field(0.05)
+    localization_m: float = content_field(0.05)
+    localization_deg: float = content_field(5.0)
+    pnp_reprojection_px: float = content_field(8.0)
+    pnp_iterations: int = content_field(2000)
+    edge_ratio: float = content_field(10.0)
+    #: 3D candidates need >= this fraction of the cloud's median radius-neighbour count
+    #: (points on the fragment's cut are left out); 0: every point, as the official code.
+    min_neighbor_fraction: float = content_field(0.0)
+    #: 3D hard detection (p2net.matching.detect_3d): ``any-channel`` (the official d3f.py)
+    #: or ``argmax`` (only the arg-max channel's local maximum, as in 2D).
+    rule_3d: str = content_field("any-channel")
+    #: Image keypoints keep this far (px of the network input) from the image's edge: the
+    #: official ``--eof_mask 5``; 0 keeps every pixel.
+    border_px: int = content_field(BORDER_PX)
+    #: The 3D neighbour lists' padding in the local-maximum test: ``zero`` (the official
+    #: shadow point of zero features) or ``ignore`` (p2net.matching.SHADOWS_3D).
+    shadow_3d: str = content_field("zero")
+    #: Fill K point keypoints with points that are not detections when fewer are detected
+    #: (the official argsort does); False keeps only the detections.
+    fill_3d: bool = content_field(True)
+    #: The detection score that ranks the keypoints: ``official`` (the official test-time
+    #: score, of the unscaled maps) or ``scaled`` (the training score: each map divided by
+    #: its maximum first).
+    eval_score: str = content_field("official")
+
+    def __post_init__(self) -> None:
+        if self.rule_3d not in RULES_3D:
+            raise InputError(f"rule_3d must be one of {', '.join(RULES_3D)}, got "
+                             f"{self.rule_3d!r}")
+        if self.shadow_3d not in SHADOWS_3D:
+            raise InputError(f"shadow_3d must be one of {', '.join(SHADOWS_3D)}, got "
+                             f"{self.shadow_3d!r}")
+        if self.eval_score not in EVAL_SCORES:
+            raise InputError(f"eval_score must be one of {', '.join(EVAL_SCORES)}, got "
+                             f"{self.eval_score!r}")
+        if self.border_px < 0:
+            raise InputError(f"border_px must be >= 0, got {self.border_px}")
+
+
+def backproject_pixels(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                       T_fragment_camera: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels (u, v), integer or sub-pixel, whose nearest pixel has valid depth ->
+    (N, 3) points in the fragment frame (the ray through (u, v) at that pixel's depth)."""
+    px = nearest_pixel(np.asarray(pixels, np.float64))
+    z = depth[px[:, 1], px[:, 0]].astype(np.float64)
+    u, v = pixels[:, 0], pixels[:, 1]
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    return transform_points(T_fragment_camera, cam)
+
+
+def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: np.ndarray,
+                 K: np.ndarray, T_camera_fragment: np.ndarray, points: np.ndarray,
+                 gt_points: np.ndarray, th: Thresholds) -> dict:
+    """Metrics of one pair from its keypoints and matches (see the module docstring).
+
+    Args:
+        kp2: (K2, 2) pixels (u, v) whose nearest pixel has valid depth.
+        kp3: (K3,) point indices, or (K3, 3) positions in the fragment frame (then a keypoint
+            counts as visible in the pair when a labelled point lies within half the
+            repeatability distance).
+        matches: (M, 2) rows into kp2 and kp3.
+        depth: (H, W) registered depth; K: (3, 3); T_camera_fragment: (4, 4) true pose.
+        points: (N, 3) fragment points; gt_points: (G,) indices of the pair's labelled points.
+    """
+    T_fc = invert_rigid(T_camera_fragment)
+    X2 = backproject_pixels(kp2, depth, K, T_fc) if len(kp2) else np.zeros((0, 3))
+    as_xyz = kp3.ndim == 2
+    if as_xyz:
+        P3 = kp3.astype(np.float64).reshape(-1, 3)
+        visible = np.zeros(len(P3), bool)
+        if len(P3) and len(gt_points):
+            visible = cKDTree(points[gt_points]).query(
+                P3, distance_upper_bound=th.repeatability_m / 2)[0] < np.inf
+    else:
+        P3 = points[kp3] if len(kp3) else np.zeros((0, 3))
+        visible = np.isin(kp3, gt_points)
+    out: dict = {"matches": int(len(matches)), "keypoints_2d": int(len(kp2)),
+                 "keypoints_3d": int(len(kp3))}
+    if len(matches):
+        err = np.linalg.norm(X2[matches[:, 0]] - P3[matches[:, 1]], axis=1)
+        correct = err < th.inlier_m
+    else:
+        correct = np.zeros(0, bool)
+    out["inlier_ratio"] = float(correct.mean()) if len(correct) else 0.0
+    out["feature_matching_recall"] = float(out["inlier_ratio"] > th.fmr_inlier_ratio)
+    # Repeatability, both ways, restricted to the overlap.
+    reps = []
+    if len(kp2) and len(kp3):
+        in_overlap = cKDTree(points).query(X2, distance_upper_bound=th.repeatability_m)[0] < np.inf
+        if in_overlap.any():
+            d = cKDTree(P3).query(X2[in_overlap])[0]
+            reps.append(float((d < th.repeatability_m).mean()))
+        if visible.any():
+            d = cKDTree(X2).query(P3[visible])[0]
+            reps.append(float((d < th.repeatability_m).mean()))
+    out["keypoint_repeatability"] = float(np.mean(reps)) if reps else 0.0
+    if len(kp2) and len(kp3):
+        possible = int((cKDTree(P3).query(X2)[0] < th.inlier_m).sum())
+    else:
+        possible = 0
+    out["recall"] = float(correct.sum() / possible) if possible else 0.0
+    out.update(_registration(X2, P3, kp2, matches, K, T_camera_fragment, points[gt_points], th))
+    return out
+
+
+def pnp_pose(obj: np.ndarray, img: np.ndarray, K: np.ndarray, th: Thresholds
+             ) -> np.ndarray | None:
+    """T_camera_obj (4, 4) from (M, 3) points and their (M, 2) pixels by OpenCV's
+    PnP-RANSAC (EPnP minimal solver, the thresholds' reprojection error and iterations),
+    then Levenberg-Marquardt on the inliers; None with fewer than 6 matches or when RANSAC
+    fails."""
+    if len(obj) < 6:
+        return None
+    obj, img = obj.astype(np.float64), img.astype(np.float64)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        obj, img, K, None, iterationsCount=th.pnp_iterations,
+        reprojectionError=th.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok:
+        return None
+    if inliers is not None and len(inliers) >= 6:  # least squares on the inliers
+        inl = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+    return T
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(camera-centre distance in m, rotation angle in degrees) between two T_camera_x."""
+    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
+    c_true = -T_true[:3, :3].T @ T_true[:3, 3]
+    cos = (np.trace(T_est[:3, :3] @ T_true[:3, :3].T) - 1) / 2
+    return float(np.linalg.norm(c_est - c_true)), float(np.degrees(np.arccos(np.clip(cos, -1,
+                                                                                    1))))
+
+
+def _registration(X2, P3, kp2, matches, K, T_cf_true, gt_pts, th) -> dict:
+    fail = {"registration_recall": 0.0, "localization_accuracy": 0.0, "rmse_m": None,
+            "translation_error_m": None, "rotation_error_deg": None}
+    T_est = pnp_pose(P3[matches[:, 1]], kp2[matches[:, 0]], K, th) if len(matches) else None
+    if T_est is None:
+        return fail
+    if len(gt_pts):
+        diff = transform_points(T_est, gt_pts) - transform_points(T_cf_true, gt_pts)
+        rmse = float(np.sqrt((diff ** 2).sum(1).mean()))
+    else:
+        rmse = float("inf")
+    t_err, r_err = pose_errors(T_est, T_cf_true)
+    return {"registration_recall": float(rmse < th.registration_rmse_m),
+            "localization_accuracy": float(t_err < th.localization_m
+                                           and r_err < th.localization_deg),
+            "rmse_m": rmse, "translation_error_m": t_err, "rotation_error_deg": r_err}
+
+
+def top_keypoints(n: int, scores: np.ndarray | None, k: int) -> np.ndarray:
+    """Rows kept: the k best by score (stable), else the first k."""
+    if scores is None:
+        return np.arange(min(n, k))
+    return np.argsort(-np.asarray(scores, np.float64), kind="stable")[:k]
+
+
+def score_features(im: ff.ImageFeatures, fr: ff.FragmentFeatures, item: dict,
+                   th: Thresholds, k: int) -> dict:
+    """Metrics of one pair from any method's keypoints and descriptors.
+
+    At most ``k`` keypoints per side (by score, else the first). Image keypoints whose
+    nearest pixel has no valid registered depth cannot be judged and are left out before
+    matching (counted in ``keypoints_2d_without_depth``), as our detector never proposes
+    them. Matching: mutual nearest neighbours (Euclidean).
+    """
+    depth = item["depth"]
+    keep2 = top_keypoints(len(im.keypoints), im.scores, k)
+    uv, d2 = im.keypoints[keep2], im.descriptors[keep2]
+    px = nearest_pixel(uv)
+    has_depth = depth[px[:, 1], px[:, 0]] > 0
+    uv, d2 = uv[has_depth], d2[has_depth]
+    kp3 = fr.indices if fr.indices is not None else fr.xyz
+    keep3 = top_keypoints(len(kp3), fr.scores, k)
+    kp3, d3 = kp3[keep3], fr.descriptors[keep3]
+    m = mutual_nn(torch.from_numpy(np.ascontiguousarray(d2)),
+                  torch.from_numpy(np.ascontiguousarray(d3))).numpy()
+    row = pair_metrics(uv, kp3, m, depth, item["K"], item["T_camera_fragment"],
+                       item["points"], item["gt_points"], th)
+    row["keypoints_2d_without_depth"] = int((~has_depth).sum())
+    row["keypoint_budget"] = int(k)
+    row.update(scene=item["scene"], shard=item["shard"], pair=item["pair"])
+    return row

@@ -1,0 +1,169 @@
+"""Hard detection (the paper's Sec. 3.2, the official evaluation's rules): the keypoints of an
+image and of a cloud from the raw feature maps, ranked by a detection score, and K as a
+share of the image's pixels. Pure functions on tensors (any device); memory stays bounded by
+chunking."""
+
+from __future__ import annotations
+
+import torch
+
+#: The 3D hard-detection rules (:func:`detect_3d`).
+RULES_3D = ("argmax", "any-channel")
+
+
+#: Border (px of the network input) where no image keypoint is detected: the official
+#: evaluation's ``--eof_mask 5`` (d2_lib.py ``pixel_hard_selection``).
+BORDER_PX = 5
+#: What a 3D neighbour list's padding (the shadow index) holds in the local-maximum test
+#: (:func:`candidates_3d`): ``zero`` (the official d3f.py's shadow point of zero features:
+#: a point whose list is padded and whose channel maximum is below 0 is no maximum) or
+#: ``ignore`` (the padding never counts).
+SHADOWS_3D = ("zero", "ignore")
+
+
+def detect_2d(feat: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: int,
+              edge_ratio: float = 10.0, border: int = BORDER_PX) -> torch.Tensor:
+    """Hard detection in an image (the paper's Sec. 3.2; the official ``pixel_hard_selection``).
+
+    A pixel is a candidate when it lies ``border`` px or more from the image's edge, its
+    arg-max channel c* is a local maximum of channel c* in its 3x3 window and passes the edge
+    test tr(H)^2 / det(H) <= (r + 1)^2 / r, det(H) > 0 on c* (H from 3x3 finite differences
+    that read 0 outside the image, as the official zero-padded convolutions). ``feat`` is the
+    **raw** feature map (before L2 normalisation), as the paper and the official d2f.py
+    detect on: normalising divides every channel of a pixel by that pixel's norm, which
+    keeps c* but moves the local maxima between pixels.
+
+    Args:
+        feat: (D, H, W) raw features; score: (H, W); valid: (H, W) bool allowed pixels.
+        k: keypoints kept (top by score).
+        edge_ratio: r of the edge test.
+        border: frame of pixels left out (the official 5; 0: none).
+
+    Returns:
+        (K', 2) int64 (u, v), K' <= k, by descending score.
+    """
+    return _by_score(candidates_2d(feat, valid, edge_ratio, border), score, k)
+
+
+def candidates_2d(feat: torch.Tensor, valid: torch.Tensor, edge_ratio: float = 10.0,
+                  border: int = BORDER_PX) -> tuple[torch.Tensor, torch.Tensor]:
+    """(v, u) int64 of every hard-detection candidate of :func:`detect_2d` (any order)."""
+    _, h, w = feat.shape
+    cstar = feat.argmax(dim=0)  # (H, W)
+    rows = torch.arange(h, device=feat.device)[:, None].expand(h, w)
+    cols = torch.arange(w, device=feat.device)[None, :].expand(h, w)
+    at = feat[cstar, rows, cols]
+
+    # Channel c* of each pixel at its neighbours. Indexing only c* (not padding all D
+    # channels) keeps this at 8 (H, W) gathers. For the maximum, clamped at the border (the
+    # outside neighbours repeat pixels of the window: the official max-pool's -inf padding);
+    # for the edge test, 0 outside the image (the official zero-padded convolutions).
+    def shifted(dy: int, dx: int) -> tuple[torch.Tensor, torch.Tensor]:
+        r, c = rows + dy, cols + dx
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        x = feat[cstar, r.clamp(0, h - 1), c.clamp(0, w - 1)]
+        return x, torch.where(inside, x, torch.zeros_like(x))
+
+    n, z = {}, {}
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if (dy, dx) != (0, 0):
+                n[dy, dx], z[dy, dx] = shifted(dy, dx)
+    is_max = at >= torch.stack(list(n.values())).amax(dim=0)
+    dxx = z[0, 1] - 2 * at + z[0, -1]
+    dyy = z[1, 0] - 2 * at + z[-1, 0]
+    dxy = 0.25 * (z[1, 1] - z[1, -1] - z[-1, 1] + z[-1, -1])
+    det = dxx * dyy - dxy * dxy
+    tr = dxx + dyy
+    not_edge = (det > 0) & (tr * tr / det <= (edge_ratio + 1) ** 2 / edge_ratio)
+    keep = is_max & not_edge & valid
+    if border > 0:
+        inner = torch.zeros_like(keep)
+        inner[border:h - border, border:w - border] = True
+        keep &= inner
+    return torch.nonzero(keep, as_tuple=True)
+
+
+def _by_score(vu: tuple[torch.Tensor, torch.Tensor], score: torch.Tensor, k: int
+              ) -> torch.Tensor:
+    v, u = vu
+    order = torch.argsort(score[v, u], descending=True, stable=True)[:k]
+    return torch.stack([u[order], v[order]], dim=1)
+
+
+def detect_3d(feat: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, k: int,
+              min_neighbor_fraction: float = 0.0, rule: str = "any-channel",
+              chunk: int = 2048, shadow: str = "zero", fill: bool = True) -> torch.Tensor:
+    """Hard detection on a cloud, on the **raw** point features (before L2 normalisation).
+
+    Rules (``rule``):
+        ``any-channel``: a point is a candidate where any channel is a maximum among its
+            radius neighbours (the official d3f.py ``point_hard_selection``).
+        ``argmax``: only its arg-max channel counts (the 2D rule, the paper's text).
+
+    Args:
+        feat: (N, D) raw features; score: (N,); neighbors: (N, H) level-0 indices
+            (shadow = N).
+        min_neighbor_fraction: points with fewer radius neighbours than this fraction of
+            the cloud's median count are not candidates: they lie on the fragment's cut,
+            where a truncated neighbourhood gives extreme features that no other view
+            repeats (the 3D counterpart of leaving out image borders). 0 keeps every point
+            (the official code).
+        chunk: points per step (their (chunk, H, D) neighbour values are formed).
+        shadow: what the padding of a neighbour list holds (:data:`SHADOWS_3D`).
+        fill: with fewer than k candidates, fill k with other points as the official code
+            does (its ``argsort`` of score x detected: the candidates by score, then points
+            of score 0); False: return only the candidates.
+
+    Returns:
+        (K',) int64 point indices, the candidates by descending score first.
+    """
+    idx = candidates_3d(feat, neighbors, min_neighbor_fraction, rule, chunk, shadow)
+    if fill and len(idx) < min(k, len(feat)):
+        masked = torch.zeros_like(score)
+        masked[idx] = score[idx]
+        return torch.argsort(masked, descending=True)[:k]
+    order = torch.argsort(score[idx], descending=True, stable=True)[:k]
+    return idx[order]
+
+
+def candidates_3d(feat: torch.Tensor, neighbors: torch.Tensor,
+                  min_neighbor_fraction: float = 0.0, rule: str = "any-channel",
+                  chunk: int = 2048, shadow: str = "zero") -> torch.Tensor:
+    """(M,) int64 indices of the candidates of :func:`detect_3d`, ascending."""
+    if rule not in RULES_3D:
+        raise ValueError(f"rule must be one of {', '.join(RULES_3D)}, got {rule!r}")
+    if shadow not in SHADOWS_3D:
+        raise ValueError(f"shadow must be one of {', '.join(SHADOWS_3D)}, got {shadow!r}")
+    n = len(feat)
+    pad = 0.0 if shadow == "zero" else -torch.inf
+    padded = torch.cat([feat, feat.new_full((1, feat.shape[1]), pad)])
+    keep = torch.empty(n, dtype=torch.bool, device=feat.device)
+    if rule == "argmax":
+        cstar = feat.argmax(dim=1)
+        own = feat.gather(1, cstar[:, None])[:, 0]
+        for a in range(0, n, chunk):
+            nb = neighbors[a:a + chunk]
+            c = cstar[a:a + chunk, None].expand_as(nb)
+            keep[a:a + chunk] = own[a:a + chunk] >= padded[nb, c].amax(dim=1)
+    else:
+        for a in range(0, n, chunk):
+            local_max = padded[neighbors[a:a + chunk]].amax(dim=1)  # (chunk, D)
+            keep[a:a + chunk] = (feat[a:a + chunk] >= local_max).any(dim=1)
+    if min_neighbor_fraction > 0:
+        count = (neighbors < n).sum(dim=1).float()
+        keep &= count >= min_neighbor_fraction * count.median()
+    return torch.nonzero(keep)[:, 0]
+
+
+#: K as a share of the input image's pixels, the default of p2net-eval and --localize.
+DEFAULT_KEYPOINT_SHARE = 0.03
+
+
+def keypoint_budget(keypoints: int | None, share: float, h: int, w: int) -> int:
+    """K per side of a pair: ``keypoints`` when given, else ``share`` of the h x w pixels of
+    the image the keypoints are found in (the network's input for our model; the official
+    evaluation keeps 10000 of 640 x 480 pixels, 3.3 %), at least 1."""
+    if keypoints is not None:
+        return int(keypoints)
+    return max(1, round(share * h * w))

@@ -1,0 +1,262 @@
+"""`p2net-train`'s configuration: named recipes (presets) and the frozen TrainConfig that
+composes the model, data and loss configs with the optimisation."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from p2data.errors import InputError
+from p2data.fields import content_field, record_field, run_field
+from p2net.data.dataset import POINT_FEATURES, DataConfig
+from p2net.model.p2net import ModelConfig
+from p2net.model.pyramid import SLIM_NEIGHBOR_LIMITS
+from p2net.train.losses import LossConfig
+
+CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
+
+#: The cpu preset's network where it is not the official one (docs/p2net.md, "Where this
+#: differs from the official code"): every pixel convolution with a bias, the slim point
+#: branch (one resnet block a level, KPConv divided by the neighbour count) and its
+#: neighbour caps.
+_CPU_NETWORK = {"model.pixel_bias": "all", "model.point_layout": "slim",
+                "model.neighbor_limits": SLIM_NEIGHBOR_LIMITS}
+#: The cpu preset's values (the transfer preset is the same network and regime).
+_CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+        "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
+        "lr_decay_steps": 2000, "steps": 2200, "val_every": 500, **_CPU_NETWORK}
+
+#: Named recipes of `p2net-train`: every field they set is printed in config.json and any
+#: flag overrides it. Dotted keys set fields of the composed configs.
+TRAIN_PRESETS: dict[str, dict] = {
+    # The paper's network and regime, for a GPU: full widths, full 480x640 images, whole
+    # fragments, Adam 1e-4 with the official code's decay, 20 epochs, and the official
+    # code's choices where it departs from our defaults (docs/p2net.md, "Where this differs
+    # from the official code"): the circle loss over zeta, descriptors alone for the first
+    # epoch, then both (the official --loss_mode Ours at --switch_epoch 1), the official
+    # circle loss's masked negatives and its detector loss's mean of the two directions'
+    # hardest negatives, each image standardised by its own statistics, U[0, 5 mm) point
+    # jitter, biases only in the point branch.
+    "paper": {"val_every": 5000, "loss.desc_divide_by_zeta": True, "det_warmup_epochs": 1.0,
+              "loss.masked_negatives": "official", "loss.det_hardest": "mean",
+              "data.image_norm": "per-image", "data.jitter_kind": "uniform",
+              "model.norm": "none"},
+    # What a laptop runs in <= 20 minutes on 2 cores, the best of the recipes measured on
+    # views far from the training ones (docs/benchmarks-history.md, "Test views far from the
+    # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
+    # with --voxel-size 0.025), whole fragments, narrow branches, a larger learning rate,
+    # 2200 steps of ~0.54 s.
+    "cpu": _CPU,
+    # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks-history.md,
+    # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
+    # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
+    # that scores best per CPU hour on a source the run never saw.
+    "transfer": {**_CPU, "val_every": 550, "keep_every": 550},
+    # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
+    # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
+    "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
+                 "data.resize": 0.5, "lr": 1e-3, "lr_decay_steps": 2000, "steps": 320,
+                 "val_every": 80, **_CPU_NETWORK},
+}
+
+
+#: Seconds a step of each preset takes on 2 CPU cores (docs/benchmarks.md, "Trainer"), for
+#: the time a run on a CPU is expected to take. `paper` was measured (5 steps, median 23.9 s)
+#: on a machine about 2x slower than the one that measured the others, so its estimate errs
+#: long, not short.
+CPU_SECONDS_PER_STEP = {"paper": 24.0, "cpu": 0.54, "transfer": 0.54, "cpu-half": 2.35}
+
+
+def choose_preset(shards: tuple[str, ...], device: str = "auto") -> tuple[str, str]:
+    """The recipe `p2net-train` runs when no ``--preset`` is given, and why: on a GPU the
+    paper's (on 1.5 cm shards); without one the CPU recipe that fits the shards' voxel:
+    ``cpu`` on 2.5 cm shards (``p2data build-pairs --preset cpu``), ``cpu-half`` on the
+    1.5 cm shards of build-pairs' default preset. Shards of another voxel get the paper's
+    configuration (the Dataset then names the mismatch and the remedies)."""
+    from p2data.schema import ShardReader, resolve_shards
+
+    paths = resolve_shards(list(shards))
+    with ShardReader(paths[0]) as r:
+        voxel = (r.attrs.get("config") or {}).get("voxel_size_m")
+    gpu = device == "cuda" or (device == "auto" and _cuda())
+    at = f"{paths[0]} holds {voxel:g} m fragments" if voxel is not None else \
+        f"{paths[0]} records no voxel size"
+    if voxel is not None and abs(voxel - 0.025) < 1e-9:
+        return "cpu", f"{at}: the cpu recipe (quarter-resolution images; ~20 min on 2 cores)"
+    if gpu:
+        return "paper", f"a GPU and {at}: the paper's recipe"
+    if voxel is not None and abs(voxel - 0.015) < 1e-9:
+        return "cpu-half", (
+            f"no GPU and {at}: the cpu-half recipe (half-resolution images; ~20 min on 2 "
+            f"cores); the better CPU recipe is --preset cpu on shards of `p2data build-pairs "
+            f"--preset cpu`; --preset paper is the paper's (about "
+            f"{CPU_SECONDS_PER_STEP['paper']:g} s a step on 2 cores: days for its 20 epochs)")
+    return "paper", f"{at}: no recipe is measured at that voxel; the paper's configuration"
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`p2net-train`: the model, data and loss configs plus the optimisation.
+
+    Attributes:
+        shards: training shards (files, folders, globs or a manifest.json).
+        out_dir: run folder (checkpoints, metrics.jsonl, config.json).
+        val_shards: validation shards (must not overlap the training ones).
+        model, data, loss: the composed configs (each holds its own defaults; the Dataset's
+            pyramid derives from ``model``).
+        preset: the recipe the values came from (recorded only).
+        epochs: passes over the data; steps: stop after this many optimiser steps (None:
+            run all epochs).
+        batch_size, lr, weight_decay.
+        lr_decay_steps: the learning rate decays exponentially per step by 0.1 over this many
+            steps (the official code: 240,000); None keeps it constant.
+        grad_clip_value: point-branch gradients clipped to +-this (the official code: 100;
+            0 = off).
+        det_warmup_epochs: the first this many epochs (a fraction counts: 0.5 = half an
+            epoch's steps) train the descriptors alone, then the detector loss joins (the
+            official code's ``switch_epoch``: 1; 0 = from the first step).
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        seed: seeds the weights, the data order and every sample.
+        resume: continue from out_dir/last.pt. overwrite: start again in a folder that
+            holds a run (otherwise refused, so a run is never replaced by accident).
+        checkpoint_every: also write ``last.pt`` every this many steps (None: no step
+            interval).
+        keep_every: also keep ``step-N.pt`` every this many steps and at the last one
+            (None: none), so one run gives a learning curve (``p2net-eval`` each).
+        checkpoint_minutes: also write ``last.pt`` when this many minutes passed since the
+            last one (None or 0: no time interval). With the default a kill loses at most 5
+            minutes of training on either preset, not an epoch. A resume from any
+            checkpoint continues the same seeded order from the next batch.
+        workers: DataLoader processes.
+        log_every: steps between metrics lines.
+        val_every: validate (``val_shards``) every this many steps (None: not on a step
+            schedule); val_every_epochs: also at the end of every this many epochs;
+            val_pairs: validate on at most this many pairs, evenly spread over the
+            validation shards (None: all of them). A run
+            with validation shards also validates at its last step, so it always writes
+            ``val_*`` rows and ``best.pt``.
+        allow_test_shards: train (or validate) on shards of the test split; refused
+            without it (recorded in config.json).
+        source_weights: ((source, weight), ...): each step draws its item from a source
+            with probability weight / sum of the weights of the sources present (a source
+            left out weighs 1; see p2net.data.shard_source for the names: ``synthetic``,
+            ``tum``, ``7scenes``, ...); empty: every item once per epoch, as usual. The
+            metrics name each step's source; validation reports a loss per source.
+        tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
+            norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
+            (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
+        fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
+            them: a debugging / overfitting mode.
+    """
+
+    shards: tuple[str, ...] = content_field()
+    out_dir: Path = run_field()
+    val_shards: tuple[str, ...] = content_field(())
+    model: ModelConfig = content_field(ModelConfig())
+    data: DataConfig = content_field(DataConfig())
+    loss: LossConfig = content_field(LossConfig())
+    preset: str | None = record_field(None)
+    epochs: int = content_field(20)
+    steps: int | None = content_field(None)
+    batch_size: int = content_field(1)
+    lr: float = content_field(1e-4)
+    lr_decay_steps: int | None = content_field(240000)
+    weight_decay: float = content_field(0.0)
+    grad_clip_value: float = content_field(100.0)
+    det_warmup_epochs: float = content_field(0.0)
+    device: str = run_field("auto")
+    seed: int = content_field(0)
+    resume: bool = run_field(False)
+    overwrite: bool = run_field(False)
+    checkpoint_every: int | None = run_field(None)
+    keep_every: int | None = run_field(None)
+    checkpoint_minutes: float | None = run_field(5.0)
+    workers: int = run_field(0)
+    log_every: int = run_field(1)
+    val_every: int | None = run_field(None)
+    val_every_epochs: int = run_field(1)
+    val_pairs: int | None = content_field(None)
+    allow_test_shards: bool = record_field(False)
+    source_weights: tuple[tuple[str, float], ...] = content_field(())
+    tensorboard: bool = run_field(False)
+    fixed_samples: bool = content_field(False)
+
+    def __post_init__(self) -> None:
+        if not self.shards:
+            raise InputError("give at least one training shard (--shards)")
+        for name in ("epochs", "batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.det_warmup_epochs < 0:
+            raise InputError(f"det_warmup_epochs must be >= 0, got {self.det_warmup_epochs}")
+        if self.checkpoint_minutes == 0:  # 0: no time interval, as None
+            object.__setattr__(self, "checkpoint_minutes", None)
+        if self.checkpoint_minutes is not None and not self.checkpoint_minutes > 0:
+            raise InputError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+        for name in ("steps", "lr_decay_steps", "checkpoint_every", "keep_every", "val_every",
+                     "val_pairs"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.resume and self.overwrite:
+            raise InputError("--resume and --overwrite exclude each other")
+        object.__setattr__(self, "source_weights", tuple(
+            (str(k), float(v)) for k, v in (self.source_weights.items()
+                                            if isinstance(self.source_weights, dict)
+                                            else self.source_weights)))
+        if any(w < 0 for _, w in self.source_weights) or (
+                self.source_weights and not sum(w for _, w in self.source_weights) > 0):
+            raise InputError(f"source weights must be >= 0 with a positive sum, got "
+                             f"{dict(self.source_weights)}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise InputError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if POINT_FEATURES[self.data.point_features] != self.model.point_in_channels:
+            raise InputError(f"point_features {self.data.point_features!r} gives "
+                             f"{POINT_FEATURES[self.data.point_features]} input channels, the "
+                             f"model takes {self.model.point_in_channels}")
+
+    @classmethod
+    def from_preset(cls, name: str | None, **overrides) -> TrainConfig:
+        """A preset's values, then ``overrides`` (flat fields or dotted ``model.x`` keys).
+
+        ``data.point_features`` also sets the model's input channels.
+        """
+        if name is not None and name not in TRAIN_PRESETS:
+            raise InputError(f"unknown preset {name!r}; choose one of "
+                             f"{', '.join(TRAIN_PRESETS)}")
+        values = {**(TRAIN_PRESETS[name] if name else {}), **overrides}
+        nested: dict[str, dict] = {"model": {}, "data": {}, "loss": {}}
+        flat = {"preset": name}
+        for k, v in values.items():
+            head, _, tail = k.partition(".")
+            if tail:
+                if head not in nested:
+                    raise InputError(f"unknown config group {head!r} in {k!r}")
+                nested[head][tail] = v
+            else:
+                flat[k] = v
+        if "point_features" in nested["data"]:
+            nested["model"].setdefault("point_in_channels",
+                                       POINT_FEATURES[nested["data"]["point_features"]])
+        return cls(model=ModelConfig(**nested["model"]), data=DataConfig(**nested["data"]),
+                   loss=LossConfig(**nested["loss"]), **flat)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["out_dir"] = str(self.out_dir)
+        d["shards"], d["val_shards"] = list(self.shards), list(self.val_shards)
+        d["model"] = self.model.to_dict()
+        return d
+
+    def data_config(self, train: bool) -> DataConfig:
+        """The training items (seeded by ``seed``), or validation items: no jitter, no
+        photometric augmentation, another seed."""
+        if train:
+            return replace(self.data, seed=self.seed)
+        return replace(self.data, seed=self.seed + 1, jitter_m=0.0, photometric=0.0,
+                       scale_jitter=0.0)
