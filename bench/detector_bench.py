@@ -34,9 +34,11 @@ import numpy as np
 import torch
 
 from p2data import features as ff
+from p2net.eval.config import Thresholds
 from p2net.eval.extract import load_models
-from p2net.eval.metrics import Thresholds, keypoint_budget, score_features
+from p2net.eval.metrics import score_features
 from p2net.eval.pairs import EvalPairs, cloud_batch, nearest_pixel, to_shard_pixels
+from p2net.model.config import keypoint_budget
 from p2net.model.keypoints import candidates_2d, candidates_3d
 from p2net.model.p2net import ModelConfig
 

@@ -1,12 +1,18 @@
-"""What every command shares: logging set-up and turning input errors into clean exits."""
+"""What every command shares: logging set-up, turning input errors into clean exits, the
+list grammar, and options made from a config's fields (:func:`config_options`: a knob is
+declared once, as a field with its help)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import os
 import sys
 import traceback
+import types
+import typing
+from pathlib import Path
 
 import click
 
@@ -149,3 +155,184 @@ def fail_cleanly(f):
             sys.exit(EXIT_BAD_INPUT)
 
     return wrapper
+
+
+# --- options made from a config's fields ------------------------------------------------
+
+
+def _dest(key: str) -> str:
+    """A click parameter name for a config key (``model.norm`` -> ``model__norm``)."""
+    return key.replace(".", "__")
+
+
+def _key(dest: str) -> str:
+    return dest.replace("__", ".")
+
+
+def _unwrap(hint):
+    """The type of a field (``X | None`` -> X)."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 1:
+        return args[0]
+    return hint
+
+
+def _click_type(hint, meta: dict):
+    if meta.get("choices"):
+        return click.Choice([str(c) for c in meta["choices"]])
+    t = _unwrap(hint)
+    if t is Path:
+        return click.Path(path_type=Path)
+    return t if t in (int, float, str) else str
+
+
+def _typed(kind: type, value: str):
+    """``value`` as a ``kind`` (a bool from true/false/1/0/yes/no: bool("false") is True)."""
+    if kind is bool:
+        low = value.strip().lower()
+        if low not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(value)
+        return low in ("true", "1", "yes")
+    return kind(value)
+
+
+def _ints(ctx, param, values) -> tuple[int, ...]:
+    out = split_list(ctx, param, values)
+    try:
+        return tuple(int(v) for v in out)
+    except ValueError:
+        raise click.BadParameter("give integers, e.g. 1,1,2,4") from None
+
+
+def _pairs(ctx, param, values) -> tuple[tuple[str, float], ...]:
+    out = []
+    for v in split_list(ctx, param, values):
+        name, sep, w = v.partition("=")
+        try:
+            out.append((name.strip(), float(w)))
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise click.BadParameter(f"{v!r}: give NAME=NUMBER, e.g. synthetic=2")
+    return tuple(out)
+
+
+def _assign(cls):
+    """A callback reading NAME=VALUE values into ((name, value), ...) of ``cls``'s fields."""
+    hints = typing.get_type_hints(cls)
+    kinds = {f.name: _unwrap(hints[f.name]) for f in dataclasses.fields(cls)}
+
+    def parse(ctx, param, values):
+        out = []
+        for v in split_list(ctx, param, values):
+            name, sep, value = v.partition("=")
+            name = name.strip().replace("-", "_")
+            if not sep or name not in kinds:
+                raise click.BadParameter(f"{v!r}: give NAME=VALUE with NAME one of "
+                                         f"{', '.join(kinds)}")
+            try:
+                out.append((name, _typed(kinds[name], value)))
+            except ValueError:
+                raise click.BadParameter(
+                    f"{v!r}: {name} takes a {kinds[name].__name__}") from None
+        return tuple(out)
+
+    return parse
+
+
+def config_fields(cls, prefix: str = "") -> list[tuple[str, dataclasses.Field, object]]:
+    """(key, field, type) of every field of ``cls`` that has a flag, nested configs' fields
+    with ``prefix.`` keys, in declaration order."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        form = f.metadata.get("cli", "option")
+        if form == "nested":
+            out += config_fields(_unwrap(hints[f.name]), f"{prefix}{f.name}.")
+        elif form != "derived":
+            out.append((prefix + f.name, f, hints[f.name]))
+    return out
+
+
+def derived_fields(cls, prefix: str = "") -> dict[str, str]:
+    """key -> where its value comes from, for the fields of ``cls`` without a flag."""
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for f in dataclasses.fields(cls):
+        form = f.metadata.get("cli", "option")
+        if form == "nested":
+            out |= derived_fields(_unwrap(hints[f.name]), f"{prefix}{f.name}.")
+        elif form == "derived":
+            out[prefix + f.name] = f.metadata.get("help", "")
+    return out
+
+
+def config_options(cls, default_text, skip: tuple[str, ...] = (),
+                   required: tuple[str, ...] = ()):
+    """Click options for the fields of the config dataclass ``cls`` (nested configs' fields
+    too, as ``group.field`` keys), made from their metadata (p2data.fields): the flag, the
+    help with ``default_text(key, field)`` after it, the type, the choices. Every option's
+    value is None (or empty) unless given, so a preset's value stands; :func:`given` turns
+    the command's keyword arguments back into config keys. ``skip``: keys declared by hand
+    (options several commands share); ``required``: keys the command cannot run without."""
+    decorators = []
+    for key, f, hint in config_fields(cls):
+        if key in skip:
+            continue
+        meta, name = f.metadata, key.rsplit(".", 1)[-1]
+        form = meta.get("cli", "option")
+        flag = meta.get("flag") or "--" + name.replace("_", "-")
+        text = meta.get("help", "")
+        shown = default_text(key, f)
+        helptext = f"{text} {shown}".strip() if shown and "[default" not in text else text
+        kw = {"help": helptext}
+        if meta.get("metavar"):
+            kw["metavar"] = meta["metavar"]
+        if form == "list":
+            decorators.append(list_option(flag, _dest(key), required=key in required, **kw))
+        elif form == "ints":
+            decorators.append(click.option(flag, _dest(key), multiple=True, callback=_ints,
+                                           **kw))
+        elif form == "pairs":
+            decorators.append(click.option(flag, _dest(key), multiple=True, callback=_pairs,
+                                           **kw))
+        elif form == "assign":
+            nested = _unwrap(hint)
+            fields_help = ", ".join(f"{g.name}={g.default}"
+                                    for g in dataclasses.fields(nested))
+            kw["help"] = f"{text} [defaults: {fields_help}]"
+            decorators.append(click.option(flag, _dest(key), multiple=True,
+                                           callback=_assign(nested), **kw))
+        elif form == "flag":
+            decorators.append(click.option(flag, _dest(key), is_flag=True, default=None,
+                                           **kw))
+        elif form == "switch":
+            decl = flag if "/" in flag else f"{flag}/--no-{flag[2:]}"
+            decorators.append(click.option(decl, _dest(key), default=None, **kw))
+        else:
+            decorators.append(click.option(flag, _dest(key), type=_click_type(hint, meta),
+                                           default=None, **kw))
+
+    def apply(fn):
+        for d in reversed(decorators):
+            fn = d(fn)
+        return fn
+
+    return apply
+
+
+def given(kwargs: dict, cls) -> dict:
+    """The config keys of ``cls`` a command's keyword arguments set (None and empty lists
+    are "not given": the preset's or the config's value stands); other arguments are left
+    out."""
+    keys = {_dest(k): k for k, _, _ in config_fields(cls)}
+    return {keys[d]: v for d, v in kwargs.items()
+            if d in keys and v is not None and v != ()}
+
+
+def flag_of(cls, key: str) -> str:
+    """The flag of a config key (for messages)."""
+    for k, f, _ in config_fields(cls):
+        if k == key:
+            return f.metadata.get("flag") or "--" + k.rsplit(".", 1)[-1].replace("_", "-")
+    raise KeyError(key)

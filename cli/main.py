@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -23,7 +24,9 @@ from p2data.config import (
 )
 from p2data_cli.common import (
     ListCommand,
+    config_options,
     fail_cleanly,
+    given,
     list_option,
     setup_logging,
     subcommand_verbosity,
@@ -186,21 +189,16 @@ def default_pairs_out(preset: str) -> Path:
     return Path("out/pairs" if preset == "p2net" else f"out/pairs-{preset}")
 
 
-def _preset_default(name: str) -> str:
+def _preset_default(key: str, field) -> str:
     """``[p2net: 5; tsdf: 50]``: a build-pairs field's value in every preset (the config's
     default where a preset does not set it), for the help of its flag."""
-    base = BuildPairsConfig.__dataclass_fields__[name].default
-    values = {p: v.get(name, base) for p, v in BUILD_PAIRS_PRESETS.items()}
+    if field.metadata.get("cli") in ("flag", "list") or field.default is dataclasses.MISSING:
+        return ""
+    base = field.default
+    values = {p: v.get(key, base) for p, v in BUILD_PAIRS_PRESETS.items()}
     if len(set(map(str, values.values()))) == 1:
         return f"[default: {base}]"
     return "[" + "; ".join(f"{p}: {v}" for p, v in values.items()) + "]"
-
-
-def _field_option(flag: str, name: str, help: str, **kw):
-    """A build-pairs flag for a config field: no default of its own (None: the preset's),
-    its help ending with the values the presets give it."""
-    return click.option(flag, name, default=None, help=f"{help} {_preset_default(name)}",
-                        **kw)
 
 
 @main.command("build-pairs")
@@ -210,80 +208,15 @@ def _field_option(flag: str, name: str, help: str, **kw):
                   "[default: every scene under the root].")
 @_root_option
 @_dataset_option
-@click.option("--split", type=click.Choice(["train", "val", "test", "all"]), default=None,
-              help="Which sequences: train, val (rgbdscenes scenes 9-10, ScanNet), test or "
-              "all [default: train where the source has a split, else all].")
-@list_option("--sequences", "sequences",
-             help="Only these sequences of the split [default: all of them].")
-@click.option("--preset", type=click.Choice(list(BUILD_PAIRS_PRESETS)),
-              default=BuildPairsConfig.preset, show_default=True,
-              help="Named defaults; the flags below override them (cpu: the p2net preset at "
-                   "2.5 cm voxels, what p2net-train --preset cpu trains on).")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Output root (a folder): OUT/SCENE/*.h5 and OUT/manifest.json [default: "
-                   "out/pairs for the p2net preset, out/pairs-PRESET for the others].")
-@click.option("--workers", type=int, default=BuildPairsConfig.workers, show_default=True,
-              help="Processes (local), or CPUs of a local Ray instance.")
-@click.option("--executor", type=click.Choice(["local", "ray"]),
-              default=BuildPairsConfig.executor, show_default=True,
-              help="ray: every shard a Ray task (pip install p2data[ray]).")
-@click.option("--ray-address", default=None,
-              help="Ray cluster to join (auto, ray://HOST:10001) [default: a local Ray].")
-@click.option("--overwrite", is_flag=True, help="Rebuild shards that already exist.")
-@click.option("--on-error", type=click.Choice(["fail", "skip"]),
-              default=BuildPairsConfig.on_error, show_default=True,
-              help="skip: leave bad frames out and record why.")
-@_field_option("--fragments", "fragments", "backproject: voxel centroids of the fused depth; "
-               "tsdf: the surface of a TSDF.", type=click.Choice(["backproject", "tsdf"]))
-@_field_option("--frames-per-fragment", "frames_per_fragment",
-               "Consecutive frames fused into one fragment.", type=int)
-@_field_option("--frames-per-shard", "frames_per_shard", "Frames per shard, a multiple of "
-               "--frames-per-fragment (None: the largest multiple up to 100).", type=int)
-@_field_option("--voxel-size", "voxel_size_m", "Fragment voxel size, metres.", type=float)
-@_field_option("--tsdf-voxel-size", "tsdf_voxel_size_m", "TSDF voxel size (tsdf), metres.",
-               type=float)
-@_field_option("--tsdf-trunc", "tsdf_trunc_voxels", "TSDF truncation (tsdf), in voxels.",
-               type=float)
-@_field_option("--depth-max", "depth_max_m", "Depth beyond this is not fused, metres.",
-               type=float)
-@_field_option("--pairs", "pairs", "own: each image with its own chunk's fragment; cross: "
-               "with fragments that do not hold it.", type=click.Choice(["own", "cross"]))
-@click.option("--across-sequences/--within-sequence", default=None,
-              help=f"cross: also pair with fragments of the split's other sequences "
-                   f"{_preset_default('across_sequences')}.")
-@_field_option("--min-overlap", "min_overlap", "cross: least labelled points / fragment "
-               "points of a pair.", type=float)
-@_field_option("--max-pairs-per-frame", "max_pairs_per_frame",
-               "cross: fragments kept per image, highest overlap first.", type=int)
-@_field_option("--calibration", "calibration", "registered: colour camera by the published "
-               "extrinsics, depth registered into it; raw: as P2-Net did (docs/conventions.md).",
-               type=click.Choice(["registered", "raw"]))
-@_field_option("--min-correspondences", "min_correspondences",
-               "Pairs with fewer labelled points are dropped (counted).", type=int)
-@_field_option("--min-fragment-points", "min_fragment_points",
-               "Fragments with fewer points are dropped (counted).", type=int)
-@_field_option("--depth-tolerance", "depth_tolerance_m",
-               "Visibility: largest |z - registered depth|, metres.", type=float)
-@_field_option("--border", "border_px", "Projections closer to the image edge are not "
-               "labelled, pixels.", type=float)
-@_field_option("--min-view-cos", "min_view_cos", "tsdf: a point is labelled when its normal "
-               "faces the camera by at least this cosine.", type=float)
-@_field_option("--plane-normal-radius", "plane_normal_radius_m", "tsdf: radius of the local "
-               "plane whose normal must face the camera too (0: off), metres.", type=float)
-@_field_option("--free-space-near", "free_space_near_m", "Labels need the depth camera to "
-               "have seen the colour camera's line of sight free from this distance on (the "
-               "sensor's minimum range; 0: no such test), metres.", type=float)
-@_field_option("--safe-radius-px", "safe_radius_px",
-               "R_I of the P2-Net loss, stored in the shards, pixels.", type=float)
-@_field_option("--safe-radius-m", "safe_radius_m",
-               "R_P of the P2-Net loss, stored in the shards, metres.", type=float)
+@config_options(BuildPairsConfig, _preset_default, skip=("root", "scene", "dataset"))
 @subcommand_verbosity
 @fail_cleanly
-def build_pairs(root: Path | None, dataset: str, preset: str, scenes: tuple[str, ...],
-                **flags) -> None:
+def build_pairs(root: Path | None, dataset: str, scenes: tuple[str, ...], **kw) -> None:
     """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
     from p2data.stages.build_pairs import build_pairs as run
 
+    flags = given(kw, BuildPairsConfig)
+    preset = flags.pop("preset", BuildPairsConfig.preset)
     if flags.get("out_dir") is None:
         flags["out_dir"] = default_pairs_out(preset)
     root = resolve_root(root, dataset)

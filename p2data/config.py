@@ -198,98 +198,105 @@ SHARD_FRAMES = 100
 
 @dataclass(frozen=True)
 class BuildPairsConfig:
-    """`p2data build-pairs`: fragments, pairs and labelled correspondences.
+    """`p2data build-pairs`: fragments, pairs and labelled correspondences (each field's help
+    says what it is: ``p2data build-pairs --help`` prints them with every preset's value).
 
-    Attributes:
-        root: dataset root (``<root>/<scene>/`` or ``<root>/<scene>.zip``).
-        scene: scene name.
-        dataset: the source (see :data:`DATASETS`).
-        sequences: build only these sequences of the split (empty: all of them); a
-            selection, so it is not stored in the shards (a shard does not depend on it).
-        out_dir: output root; shards go to ``out_dir/scene/``.
-        split: ``train``, ``val`` (rgbdscenes, ScanNet), ``test`` or ``all``; None: what
-            the source has (``train`` where it defines one, else ``all``), resolved when the
-            build opens the scene (:func:`p2data.stages.build_pairs.build_pairs`).
-        preset: name of the preset the defaults came from (recorded).
-        workers: processes (1 = in this process). Does not change the output.
-        executor: ``local`` (a process pool of ``workers``) or ``ray`` (every shard a Ray
-            task; ``workers`` CPUs for a local Ray, the cluster's otherwise). Does not
-            change the output.
-        ray_address: the Ray cluster to join (``auto``, ``ray://host:10001``); None starts
-            a local Ray instance.
-        overwrite: rebuild shards that already exist and validate.
-        on_error: ``fail`` stops at the first bad frame; ``skip`` leaves it out and records
-            why in the shard and the manifest.
-        fragments: ``backproject`` (voxel centroids of back-projected depth) or ``tsdf``
-            (surface of an open3d VoxelBlockGrid).
-        frames_per_fragment: consecutive frames fused into one fragment.
-        voxel_size_m: final voxel size of fragment points (centroids).
-        tsdf_voxel_size_m: TSDF voxel size (``tsdf`` only).
-        tsdf_trunc_voxels: TSDF truncation in voxels (``tsdf`` only).
-        depth_max_m: depth beyond this is not fused.
-        pairs: ``own`` (each frame with its own chunk's fragment) or ``cross`` (fragments
-            that do not contain the frame).
-        across_sequences: with ``cross``, also pair with fragments of the other sequences of
-            the same split (never across train/test).
-        min_overlap: with ``cross``, least overlap (labelled points / fragment points).
-        max_pairs_per_frame: with ``cross``, keep at most this many fragments per frame
-            (highest overlap first).
-        calibration: ``registered`` or ``raw`` (see docs/conventions.md).
-        min_correspondences: pairs with fewer labelled points are dropped (counted).
-        min_fragment_points: fragments with fewer points are dropped (counted).
-        border_px: projections closer than this to the image edge are not labelled.
-        depth_tolerance_m: largest |z - registered depth| of a visible point.
-        min_view_cos: fragments with normals (``tsdf``) label a point only when its normal
-            faces the camera at least this cosine (0.3: within 72.5 degrees of head-on).
-        plane_normal_radius_m: ``tsdf`` only: the facing test also uses the normal of the
-            plane fitted to each point's fragment neighbours within this radius (both must
-            face the camera); 0 uses the TSDF gradient alone, as shards made before this
-            field did (docs/benchmarks-history.md, "TSDF labels").
-        free_space_near_m: where depth is registered from another camera, a point is
-            labelled only when the depth camera saw the colour camera's line of sight to it
-            as free from this distance on (0: no such test, as shards made before this
-            field). 0.8 m is the Kinect v1's minimum range (7-Scenes depth has no valid
-            value below 801 mm): nothing nearer can be checked.
-        safe_radius_px: R_I of the P2-Net loss (stored).
-        safe_radius_m: R_P of the P2-Net loss (stored).
-        frames_per_shard: frames per shard (a multiple of frames_per_fragment; None: the
-            largest multiple up to 100, e.g. 99 for 3-frame fragments); longer sequences
-            are split into parts, which are also the units of parallel work.
+    ``root``, ``scene`` and ``dataset`` are the options every command shares (``--scene``
+    takes several scenes, built one after the other); ``sequences`` is a selection, so it is
+    not stored in the shards (a shard does not depend on it); ``split`` None is resolved
+    when the build opens the scene (:func:`p2data.stages.build_pairs.build_pairs`).
     """
 
-    root: Path = run_field()
-    scene: str = content_field()
-    out_dir: Path = run_field()
-    dataset: str = content_field("7scenes")
-    sequences: tuple[str, ...] = run_field(())
-    split: str | None = content_field(None)
-    preset: str = record_field("p2net")
-    workers: int = run_field(1)
-    executor: str = run_field("local")
-    ray_address: str | None = run_field(None)
-    overwrite: bool = run_field(False)
-    on_error: str = content_field("fail")
-    fragments: str = content_field("backproject")
-    frames_per_fragment: int = content_field(5)
-    voxel_size_m: float = content_field(0.015)
-    tsdf_voxel_size_m: float = content_field(0.01)
-    tsdf_trunc_voxels: float = content_field(4.0)
-    depth_max_m: float = content_field(4.0)
-    pairs: str = content_field("own")
-    across_sequences: bool = content_field(False)
-    min_overlap: float = content_field(0.3)
-    max_pairs_per_frame: int = content_field(3)
-    calibration: str = content_field("registered")
-    min_correspondences: int = content_field(128)
-    min_fragment_points: int = content_field(128)
-    border_px: float = content_field(5.0)
-    depth_tolerance_m: float = content_field(0.03)
-    min_view_cos: float = content_field(0.3)
-    plane_normal_radius_m: float = content_field(0.03)
-    free_space_near_m: float = content_field(0.8)
-    safe_radius_px: float = content_field(12.0)
-    safe_radius_m: float = content_field(0.015)
-    frames_per_shard: int | None = content_field(None)
+    root: Path = run_field(help="dataset root (<root>/<scene>/ or <root>/<scene>.zip)")
+    scene: str = content_field(help="scene name")
+    out_dir: Path = run_field(
+        flag="--out", help="Output root (a folder): OUT/SCENE/*.h5 and OUT/manifest.json "
+                           "[default: out/pairs for the p2net preset, out/pairs-PRESET for "
+                           "the others].")
+    dataset: str = content_field("7scenes", choices=DATASETS,
+                                 help="The source's layout (docs/sources.md).")
+    sequences: tuple[str, ...] = run_field(
+        (), cli="list", help="Only these sequences of the split [default: all of them].")
+    split: str | None = content_field(
+        None, choices=("train", "val", "test", "all"),
+        help="Which sequences: train, val (rgbdscenes scenes 9-10, ScanNet), test or all "
+             "[default: train where the source has a split, else all].")
+    preset: str = record_field(
+        "p2net", choices=tuple(BUILD_PAIRS_PRESETS),
+        help="Named defaults; the flags below override them (cpu: the p2net preset at 2.5 cm "
+             "voxels, what p2net-train --preset cpu trains on).")
+    workers: int = run_field(
+        1, help="Processes (local), or CPUs of a local Ray instance (the output is the same "
+                "for any count).")
+    executor: str = run_field("local", choices=("local", "ray"),
+                              help="ray: every shard a Ray task (pip install p2data[ray]).")
+    ray_address: str | None = run_field(
+        None, help="Ray cluster to join (auto, ray://HOST:10001) [default: a local Ray].")
+    overwrite: bool = run_field(False, cli="flag",
+                                help="Rebuild shards that already exist.")
+    on_error: str = content_field("fail", choices=("fail", "skip"),
+                                  help="skip: leave bad frames out and record why.")
+    fragments: str = content_field(
+        "backproject", choices=("backproject", "tsdf"),
+        help="backproject: voxel centroids of the fused depth; tsdf: the surface of a TSDF "
+             "(an open3d VoxelBlockGrid).")
+    frames_per_fragment: int = content_field(
+        5, help="Consecutive frames fused into one fragment.")
+    voxel_size_m: float = content_field(
+        0.015, flag="--voxel-size", help="Fragment voxel size (the points' centroids), metres.")
+    tsdf_voxel_size_m: float = content_field(
+        0.01, flag="--tsdf-voxel-size", help="TSDF voxel size (tsdf), metres.")
+    tsdf_trunc_voxels: float = content_field(
+        4.0, flag="--tsdf-trunc", help="TSDF truncation (tsdf), in voxels.")
+    depth_max_m: float = content_field(
+        4.0, flag="--depth-max", help="Depth beyond this is not fused, metres.")
+    pairs: str = content_field(
+        "own", choices=("own", "cross"),
+        help="own: each image with its own chunk's fragment; cross: with fragments that do "
+             "not hold it.")
+    across_sequences: bool = content_field(
+        False, cli="switch", flag="--across-sequences/--within-sequence",
+        help="cross: also pair with fragments of the split's other sequences (never across "
+             "train/test).")
+    min_overlap: float = content_field(
+        0.3, help="cross: least labelled points / fragment points of a pair.")
+    max_pairs_per_frame: int = content_field(
+        3, help="cross: fragments kept per image, highest overlap first.")
+    calibration: str = content_field(
+        "registered", choices=("registered", "raw"),
+        help="registered: colour camera by the published extrinsics, depth registered into "
+             "it; raw: as P2-Net did (docs/conventions.md).")
+    min_correspondences: int = content_field(
+        128, help="Pairs with fewer labelled points are dropped (counted).")
+    min_fragment_points: int = content_field(
+        128, help="Fragments with fewer points are dropped (counted).")
+    border_px: float = content_field(
+        5.0, flag="--border",
+        help="Projections closer to the image edge are not labelled, pixels.")
+    depth_tolerance_m: float = content_field(
+        0.03, flag="--depth-tolerance",
+        help="Visibility: largest |z - registered depth|, metres.")
+    min_view_cos: float = content_field(
+        0.3, help="tsdf: a point is labelled when its normal faces the camera by at least "
+                  "this cosine (0.3: within 72.5 degrees of head-on).")
+    plane_normal_radius_m: float = content_field(
+        0.03, flag="--plane-normal-radius",
+        help="tsdf: radius of the local plane whose normal must face the camera too (0: off, "
+             "the TSDF gradient alone, as shards made before this field; "
+             "docs/benchmarks-history.md, 'TSDF labels'), metres.")
+    free_space_near_m: float = content_field(
+        0.8, flag="--free-space-near",
+        help="Labels need the depth camera to have seen the colour camera's line of sight "
+             "free from this distance on (the sensor's minimum range: 0.8 m for the Kinect v1, "
+             "whose 7-Scenes depth has no value below 801 mm; 0: no such test), metres.")
+    safe_radius_px: float = content_field(
+        12.0, help="R_I of the P2-Net loss, stored in the shards, pixels.")
+    safe_radius_m: float = content_field(
+        0.015, help="R_P of the P2-Net loss, stored in the shards, metres.")
+    frames_per_shard: int | None = content_field(
+        None, help="Frames per shard, a multiple of --frames-per-fragment (None: the largest "
+                   "multiple up to 100); longer sequences are split into parts, the units of "
+                   "parallel work.")
 
     def __post_init__(self) -> None:
         choices = {"split": (None, "train", "val", "test", "all"),

@@ -14,9 +14,10 @@ from torch import nn
 
 from p2net.data.augment import normalise_image
 from p2net.data.dataset import DataConfig, ShardPairDataset
+from p2net.eval.config import Thresholds
 from p2net.eval.extract import ModelFeatures
-from p2net.eval.metrics import Thresholds, keypoint_budget
 from p2net.eval.pairs import EvalPairs, NetworkInput
+from p2net.model.config import keypoint_budget
 from p2net.model.keypoints import candidates_3d, detect_2d, detect_3d
 from p2net.model.kpconv import PointNorm
 from p2net.model.outputs import P2NetOutput

@@ -10,14 +10,11 @@ import numpy as np
 from p2data.errors import InputError
 from p2data.geometry.camera import in_image, project_points
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.data.config import IMAGE_NORMS
 
 #: ImageNet statistics (the ``imagenet`` image normalisation).
 MEAN_RGB = np.array([0.485, 0.456, 0.406], np.float32)
 STD_RGB = np.array([0.229, 0.224, 0.225], np.float32)
-#: How the network's input image is normalised (:func:`normalise_image`).
-IMAGE_NORMS = ("imagenet", "per-image")
-#: Point jitter distributions (DataConfig.jitter_kind).
-JITTER_KINDS = ("gaussian", "uniform")
 
 
 def normalise_image(img: np.ndarray, mode: str) -> np.ndarray:

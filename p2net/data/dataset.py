@@ -7,7 +7,6 @@ worker: the Dataset only counts pairs (opening and closing each file) when it is
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +14,8 @@ from torch.utils.data import Dataset
 
 from p2data import schema
 from p2data.errors import InputError
-from p2data.fields import content_field
 from p2data.schema import resolve_shards
 from p2net.data.augment import (
-    IMAGE_NORMS,
-    JITTER_KINDS,
     in_view,
     jitter_points,
     normalise_image,
@@ -27,82 +23,11 @@ from p2net.data.augment import (
     random_crop,
     resize_item,
 )
+from p2net.data.config import DataConfig
 from p2net.data.provenance import check_voxel_size
 from p2net.data.sampling import sample_spaced
-from p2net.model.p2net import ModelConfig
+from p2net.model.config import ModelConfig
 from p2net.model.pyramid import PyramidConfig, build_pyramid
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """What each item holds.
-
-    Attributes:
-        num_correspondences: C, correspondences sampled per item.
-        spacing: sampled correspondences are at least ``spacing`` safe radii apart, both
-            in the image (R_I, px) and in the fragment (R_P, m), as the paper samples over
-            the whole image: every other sample is then a true negative. 0 = uniform
-            sampling (samples may crowd inside one another's safe radius).
-        crop_px: square random crop size (None: full image). A crop keeps the
-            correspondences inside it.
-        crop_points: with a crop, also drop the fragment points outside the crop's view
-            frustum (cheaper, but KPConv then sees a cut fragment; evaluation never crops).
-        resize: image scale factor applied before cropping (1 = none); K, the labels and
-            the pixel safe radius are scaled with it.
-        scale_jitter: training images are resized by ``resize`` times a factor drawn
-            log-uniformly from [1 / (1 + s), 1 + s] (0 = none): the same metric fragment
-            seen at other image scales, as another sensor or distance gives them.
-        jitter_m: point jitter per axis (0 = none): the std of zero-mean Gaussian jitter
-            (``jitter_kind`` ``gaussian``), or the width a of U[0, a) (``uniform``: the
-            official loader's ``rand() * aug_noise``, a per-point offset of mean a / 2 and
-            std a / sqrt(12)).
-        jitter_kind: ``gaussian`` or ``uniform``.
-        image_norm: ``imagenet`` or ``per-image`` (see :func:`normalise_image`).
-        point_features: input feature of each point: ``ones`` (the paper: geometry only)
-            or ``ones+rgb`` (a constant 1 and the point's colour in [0, 1]).
-        photometric: strength s of training-time photometric augmentation of the image
-            (0 = none): brightness, contrast and saturation each scaled by a factor drawn
-            from [1 - s, 1 + s], then a Gaussian blur of sigma drawn from [0, 2 s] px (at
-            the network's resolution). Labels are unchanged; validation items never get it.
-        seed: base seed; item randomness is seeded from (seed, epoch, index).
-    """
-
-    num_correspondences: int = content_field(128)
-    spacing: float = content_field(1.0)
-    crop_px: int | None = content_field(None)
-    crop_points: bool = content_field(False)
-    resize: float = content_field(1.0)
-    scale_jitter: float = content_field(0.0)
-    jitter_m: float = content_field(0.005)
-    jitter_kind: str = content_field("gaussian")
-    image_norm: str = content_field("imagenet")
-    point_features: str = content_field("ones")
-    photometric: float = content_field(0.0)
-    seed: int = content_field(0)
-
-    def __post_init__(self) -> None:
-        if self.point_features not in POINT_FEATURES:
-            raise InputError(f"point_features must be one of {', '.join(POINT_FEATURES)}, got "
-                             f"{self.point_features!r}")
-        if self.num_correspondences < 1:
-            raise InputError(f"num_correspondences must be >= 1, got {self.num_correspondences}")
-        if not 0 <= self.photometric < 1:
-            raise InputError(f"photometric must be in [0, 1), got {self.photometric}")
-        if self.spacing < 0 or self.jitter_m < 0 or not self.resize > 0 or \
-                self.scale_jitter < 0:
-            raise InputError(f"spacing, jitter_m and scale_jitter must be >= 0 and resize > 0, "
-                             f"got {self.spacing}, {self.jitter_m}, {self.scale_jitter}, "
-                             f"{self.resize}")
-        if self.jitter_kind not in JITTER_KINDS:
-            raise InputError(f"jitter_kind must be one of {', '.join(JITTER_KINDS)}, got "
-                             f"{self.jitter_kind!r}")
-        if self.image_norm not in IMAGE_NORMS:
-            raise InputError(f"image_norm must be one of {', '.join(IMAGE_NORMS)}, got "
-                             f"{self.image_norm!r}")
-
-
-#: Input channels of the point branch per choice of point features.
-POINT_FEATURES = {"ones": 1, "ones+rgb": 4}
 
 
 class ShardPairDataset(Dataset):

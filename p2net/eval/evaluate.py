@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -34,67 +34,18 @@ from torch.utils.data import DataLoader
 
 from p2data import atomic
 from p2data import features as ff
-from p2data.errors import InputError
-from p2data.fields import content_field, run_field
 from p2data.progress import progress
 from p2net.data.provenance import TrainingFrames, overlap_warning
+from p2net.eval.config import EvalConfig
 from p2net.eval.extract import first_keypoints, load_models
-from p2net.eval.metrics import Thresholds, score_features
+from p2net.eval.metrics import score_features
 from p2net.eval.pairs import EvalPairs, NetworkInput
 from p2net.eval.tables import summarize
-from p2net.model.keypoints import DEFAULT_KEYPOINT_SHARE, keypoint_budget
+from p2net.model.config import keypoint_budget
 from p2net.model.p2net import ModelConfig
 from p2net.train.checkpoints import pick_device
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """`p2net-eval`.
-
-    Attributes:
-        shards: evaluation shards.
-        checkpoint: a ``*.pt`` written by p2net-train (None: score only ``features``).
-        features: a features file (p2data.features) to score beside / instead of the model.
-        export_features: write the trained model's keypoints and descriptors there.
-        keypoints: K per image and per fragment (None: ``keypoint_share``).
-        keypoint_share: K as this share of the pixels of the image the keypoints are found
-            in (our network's input; a features file's: the shard's image), the same K for
-            the pair's fragment. out: JSON file for the results.
-        compare_untrained: also evaluate the same architecture with its initial weights.
-        max_pairs: evaluate at most this many pairs (None: all). seed: random baseline.
-        resize: network input scale (None: the one the checkpoint was trained with).
-        workers: DataLoader processes reading pairs (0: in the main process).
-        precision: ``fp32`` or ``bf16`` network inference.
-    """
-
-    shards: tuple[str, ...] = content_field()
-    checkpoint: Path | None = content_field(None)
-    features: Path | None = content_field(None)
-    export_features: Path | None = run_field(None)
-    keypoints: int | None = content_field(None)
-    keypoint_share: float = content_field(DEFAULT_KEYPOINT_SHARE)
-    out: Path | None = run_field(None)
-    device: str = run_field("auto")
-    compare_untrained: bool = content_field(False)
-    max_pairs: int | None = content_field(None)
-    seed: int = content_field(0)
-    resize: float | None = content_field(None)
-    workers: int = run_field(0)
-    precision: str = content_field("fp32")
-    thresholds: Thresholds = content_field(default_factory=Thresholds)
-
-    def __post_init__(self) -> None:
-        if self.checkpoint is None and self.features is None:
-            raise InputError("give a --checkpoint, a --features file, or both")
-        if self.checkpoint is None and (self.export_features or self.compare_untrained):
-            raise InputError("--export-features and --compare-untrained need a --checkpoint")
-        if (self.keypoints is not None and self.keypoints < 1) or self.workers < 0:
-            raise InputError(f"keypoints must be >= 1 and workers >= 0, got "
-                             f"{self.keypoints} and {self.workers}")
-        if not 0 < self.keypoint_share <= 1:
-            raise InputError(f"keypoint_share must be in (0, 1], got {self.keypoint_share}")
 
 
 def _as_is(x):

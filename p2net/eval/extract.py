@@ -13,11 +13,12 @@ import torch.nn.functional as F
 
 from p2data import features as ff
 from p2data.errors import InputError
-from p2net.data.dataset import POINT_FEATURES
+from p2net.data.config import POINT_FEATURES
 from p2net.eval.metrics import Thresholds
 from p2net.eval.pairs import NetworkInput, cloud_batch, nearest_pixel, to_shard_pixels
+from p2net.model.config import DEFAULT_KEYPOINT_SHARE, keypoint_budget
 from p2net.model.detection import score_2d, score_3d
-from p2net.model.keypoints import DEFAULT_KEYPOINT_SHARE, detect_2d, detect_3d, keypoint_budget
+from p2net.model.keypoints import detect_2d, detect_3d
 from p2net.model.outputs import P2NetOutput
 from p2net.model.p2net import ModelConfig, P2Net
 from p2net.train.checkpoints import build_model, load_checkpoint

@@ -41,27 +41,19 @@ import torch
 
 from p2data import atomic, schema
 from p2data import features as ff
-from p2data.errors import InputError
-from p2data.fields import content_field, run_field
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.progress import progress
 from p2data.schema import resolve_shards
 from p2net.data.provenance import TrainingFrames, check_voxel_size, overlap_warning
 from p2net.eval import retrieval
+from p2net.eval.config import LocalizeConfig, Thresholds
 from p2net.eval.extract import load_models
 from p2net.eval.matching import mutual_nn
-from p2net.eval.metrics import (
-    DEFAULT_KEYPOINT_SHARE,
-    Thresholds,
-    keypoint_budget,
-    pnp_pose,
-    pose_errors,
-    top_keypoints,
-)
+from p2net.eval.metrics import pnp_pose, pose_errors, top_keypoints
 from p2net.eval.pairs import EvalPairs, NetworkInput, nearest_pixel
 from p2net.eval.retrieval import ORACLE
 from p2net.eval.tables import summarize_localization
-from p2net.model.p2net import ModelConfig
+from p2net.model.config import ModelConfig, keypoint_budget
 from p2net.model.pyramid import build_pyramid
 from p2net.train.checkpoints import pick_device
 
@@ -72,65 +64,6 @@ RETRIEVAL = "retrieval pose (best candidate's frame)"
 #: Map points per fragment used to count overlap (every n-th point).
 _OVERLAP_STRIDE = 7
 _OVERLAP_DEPTH_M = 0.05
-
-
-@dataclass(frozen=True)
-class LocalizeConfig:
-    """`p2net-eval --localize`.
-
-    Attributes:
-        queries: shards whose images are localised (the test split).
-        map_shards: shards whose fragments form the map (the training split).
-        checkpoint / features: the method (our model, a features file, or both).
-        map_fragments: candidate map fragments per query with the oracle retrieval.
-        retrieval: ``oracle`` (ground-truth overlap) or an hloc pairs file (see the module
-            doc); required: the oracle is an upper bound, never a silent default.
-        retrieval_top_k: with a pairs file, the retrieved database images used per query.
-        keypoints, keypoint_share: K per query image and per map fragment (as in
-            EvalConfig; a map fragment takes the queries' image size).
-        max_queries: localise at most this many query images (the first ones; None: all).
-        compare_untrained, device, resize, precision, seed, out: as in EvalConfig.
-    """
-
-    queries: tuple[str, ...] = content_field()
-    map_shards: tuple[str, ...] = content_field()
-    checkpoint: Path | None = content_field(None)
-    features: Path | None = content_field(None)
-    map_fragments: int = content_field(3)
-    retrieval: str | None = content_field(None)
-    retrieval_top_k: int = content_field(10)
-    keypoints: int | None = content_field(None)
-    keypoint_share: float = content_field(DEFAULT_KEYPOINT_SHARE)
-    compare_untrained: bool = content_field(False)
-    device: str = run_field("auto")
-    resize: float | None = content_field(None)
-    precision: str = content_field("fp32")
-    out: Path | None = run_field(None)
-    max_queries: int | None = content_field(None)
-    thresholds: Thresholds = content_field(default_factory=Thresholds)
-
-    def __post_init__(self) -> None:
-        if self.max_queries is not None and self.max_queries < 1:
-            raise InputError(f"max_queries must be >= 1, got {self.max_queries}")
-        if not self.map_shards:
-            raise InputError("localisation needs --map-shards (the training split's shards)")
-        if self.checkpoint is None and self.features is None:
-            raise InputError("give a --checkpoint, a --features file, or both")
-        if not 0 < self.keypoint_share <= 1 or (self.keypoints is not None
-                                                and self.keypoints < 1):
-            raise InputError(f"keypoints must be >= 1 and keypoint_share in (0, 1], got "
-                             f"{self.keypoints}, {self.keypoint_share}")
-        if self.map_fragments < 1 or self.retrieval_top_k < 1:
-            raise InputError(f"map_fragments and retrieval_top_k must be >= 1, got "
-                             f"{self.map_fragments}, {self.retrieval_top_k}")
-        if self.retrieval is None:
-            raise InputError(f"localisation needs --retrieval: an hloc pairs file (each "
-                             f"query's retrieved database images), or {ORACLE} to choose the "
-                             "map fragments by the ground-truth pose (an upper bound of "
-                             "retrieval, not a localisation result)")
-        if self.retrieval != ORACLE and not Path(self.retrieval).is_file():
-            raise InputError(f"--retrieval {self.retrieval}: no such pairs file (give an "
-                             f"hloc pairs file, or {ORACLE} for the ground-truth overlap)")
 
 
 @dataclass

@@ -17,80 +17,19 @@ of arrays: what evaluation and localisation both use.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from p2data import features as ff
-from p2data.errors import InputError
-from p2data.fields import content_field
 from p2data.geometry.transforms import invert_rigid, transform_points
+from p2net.eval.config import Thresholds
 from p2net.eval.matching import mutual_nn
 from p2net.eval.pairs import nearest_pixel
-from p2net.model.keypoints import (  # noqa: F401 (K is part of the metrics' API)
-    BORDER_PX,
-    DEFAULT_KEYPOINT_SHARE,
-    RULES_3D,
-    SHADOWS_3D,
-    keypoint_budget,
-)
 
 METRICS = ("feature_matching_recall", "inlier_ratio", "keypoint_repeatability", "recall",
            "registration_recall", "localization_accuracy")
-
-
-#: The score that ranks keypoints in evaluation (Thresholds.eval_score).
-EVAL_SCORES = ("official", "scaled")
-
-
-@dataclass(frozen=True)
-class Thresholds:
-    """All thresholds of the evaluation (stored with every result)."""
-
-    inlier_m: float = content_field(0.045)
-    fmr_inlier_ratio: float = content_field(0.5)
-    repeatability_m: float = content_field(0.02)
-    registration_rmse_m: float = content_field(0.05)
-    localization_m: float = content_field(0.05)
-    localization_deg: float = content_field(5.0)
-    pnp_reprojection_px: float = content_field(8.0)
-    pnp_iterations: int = content_field(2000)
-    edge_ratio: float = content_field(10.0)
-    #: 3D candidates need >= this fraction of the cloud's median radius-neighbour count
-    #: (points on the fragment's cut are left out); 0: every point, as the official code.
-    min_neighbor_fraction: float = content_field(0.0)
-    #: 3D hard detection (p2net.matching.detect_3d): ``any-channel`` (the official d3f.py)
-    #: or ``argmax`` (only the arg-max channel's local maximum, as in 2D).
-    rule_3d: str = content_field("any-channel")
-    #: Image keypoints keep this far (px of the network input) from the image's edge: the
-    #: official ``--eof_mask 5``; 0 keeps every pixel.
-    border_px: int = content_field(BORDER_PX)
-    #: The 3D neighbour lists' padding in the local-maximum test: ``zero`` (the official
-    #: shadow point of zero features) or ``ignore`` (p2net.matching.SHADOWS_3D).
-    shadow_3d: str = content_field("zero")
-    #: Fill K point keypoints with points that are not detections when fewer are detected
-    #: (the official argsort does); False keeps only the detections.
-    fill_3d: bool = content_field(True)
-    #: The detection score that ranks the keypoints: ``official`` (the official test-time
-    #: score, of the unscaled maps) or ``scaled`` (the training score: each map divided by
-    #: its maximum first).
-    eval_score: str = content_field("official")
-
-    def __post_init__(self) -> None:
-        if self.rule_3d not in RULES_3D:
-            raise InputError(f"rule_3d must be one of {', '.join(RULES_3D)}, got "
-                             f"{self.rule_3d!r}")
-        if self.shadow_3d not in SHADOWS_3D:
-            raise InputError(f"shadow_3d must be one of {', '.join(SHADOWS_3D)}, got "
-                             f"{self.shadow_3d!r}")
-        if self.eval_score not in EVAL_SCORES:
-            raise InputError(f"eval_score must be one of {', '.join(EVAL_SCORES)}, got "
-                             f"{self.eval_score!r}")
-        if self.border_px < 0:
-            raise InputError(f"border_px must be >= 0, got {self.border_px}")
 
 
 def backproject_pixels(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,

@@ -7,18 +7,13 @@ from __future__ import annotations
 
 import torch
 
-#: The 3D hard-detection rules (:func:`detect_3d`).
-RULES_3D = ("argmax", "any-channel")
-
-
-#: Border (px of the network input) where no image keypoint is detected: the official
-#: evaluation's ``--eof_mask 5`` (d2_lib.py ``pixel_hard_selection``).
-BORDER_PX = 5
-#: What a 3D neighbour list's padding (the shadow index) holds in the local-maximum test
-#: (:func:`candidates_3d`): ``zero`` (the official d3f.py's shadow point of zero features:
-#: a point whose list is padded and whose channel maximum is below 0 is no maximum) or
-#: ``ignore`` (the padding never counts).
-SHADOWS_3D = ("zero", "ignore")
+from p2net.model.config import (  # noqa: F401 (K, with the rules, is detection's API)
+    BORDER_PX,
+    DEFAULT_KEYPOINT_SHARE,
+    RULES_3D,
+    SHADOWS_3D,
+    keypoint_budget,
+)
 
 
 def detect_2d(feat: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: int,
@@ -154,16 +149,3 @@ def candidates_3d(feat: torch.Tensor, neighbors: torch.Tensor,
         count = (neighbors < n).sum(dim=1).float()
         keep &= count >= min_neighbor_fraction * count.median()
     return torch.nonzero(keep)[:, 0]
-
-
-#: K as a share of the input image's pixels, the default of p2net-eval and --localize.
-DEFAULT_KEYPOINT_SHARE = 0.03
-
-
-def keypoint_budget(keypoints: int | None, share: float, h: int, w: int) -> int:
-    """K per side of a pair: ``keypoints`` when given, else ``share`` of the h x w pixels of
-    the image the keypoints are found in (the network's input for our model; the official
-    evaluation keeps 10000 of 640 x 480 pixels, 3.3 %), at least 1."""
-    if keypoints is not None:
-        return int(keypoints)
-    return max(1, round(share * h * w))

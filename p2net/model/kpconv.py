@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from p2net.model.config import DECODERS, LAYOUTS, NORMS
+
 
 def kernel_points(radius: float) -> np.ndarray:
     """15 fixed kernel points: the centre, 6 octahedron and 8 cube directions at 2r/3.
@@ -101,8 +103,6 @@ class KPConv(nn.Module):
         return out / n_valid[:, None].to(out.dtype)
 
 
-#: Normalisations of the point branch (``ModelConfig.norm``).
-NORMS = ("batch", "instance", "group", "none")
 
 
 class PointNorm(nn.Module):
@@ -235,8 +235,6 @@ class ResnetBottleneck(nn.Module):
         return self.act(h + sc)
 
 
-#: Block layouts of the point branch (``ModelConfig.point_layout``).
-LAYOUTS = ("official", "slim")
 
 
 class PointBranch(nn.Module):
@@ -379,8 +377,6 @@ class SharedInfluence:
         return w
 
 
-#: Decoder layouts of the point branch (``ModelConfig.decoder``).
-DECODERS = ("kpfcnn", "halving")
 
 
 def cloud_segments(batch: dict) -> list[torch.Tensor | None]:

@@ -15,11 +15,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-CHANNELS = (32, 32, 64, 64, 128, 128, 128, 128, 128)
-DILATIONS = (1, 1, 1, 2, 2, 4, 4, 8, 16)
+from p2net.model.config import BIASES, CHANNELS, DILATIONS
+
 N_ACTIVATED = 6
-#: Which convolutions have a learned bias (PixelBranch's ``bias``).
-BIASES = ("official", "all")
 
 
 def scaled_channels(width: int) -> tuple[int, ...]:

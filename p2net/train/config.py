@@ -8,10 +8,14 @@ from pathlib import Path
 
 from p2data.errors import InputError
 from p2data.fields import content_field, record_field, run_field
-from p2net.data.dataset import POINT_FEATURES, DataConfig
-from p2net.model.p2net import ModelConfig
+from p2net.data.config import POINT_FEATURES, DataConfig
+from p2net.model.config import ModelConfig
 from p2net.model.pyramid import SLIM_NEIGHBOR_LIMITS
-from p2net.train.losses import LossConfig
+
+#: How the circle loss treats masked negatives (LossConfig.masked_negatives).
+MASKED_NEGATIVES = ("dropped", "official")
+#: The detector loss's hardest negative (LossConfig.det_hardest).
+DET_HARDEST = ("max", "mean")
 
 CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
 
@@ -101,91 +105,134 @@ def _cuda() -> bool:
 
 
 @dataclass(frozen=True)
+class LossConfig:
+    """The P2-Loss (p2net.train.losses; each field's help says what it is)."""
+
+    zeta: float = content_field(10.0, help="Scale zeta of the circle loss.")
+    margin: float = content_field(0.2, help="Margin m of the circle loss.")
+    desc_divide_by_zeta: bool = content_field(
+        False, cli="switch",
+        help="Divide the circle loss by its scale zeta before adding the detector loss (the "
+             "official loss_p2net.py).")
+    det_weight: float = content_field(
+        1.0, help="lambda of the detector loss; 0 = descriptor-only training.")
+    det_negatives: str = content_field(
+        "sampled", choices=("sampled", "full"),
+        help="Hardest negatives of the detector loss among the step's other sampled "
+             "correspondences or over the whole image and fragment, outside the safe radii.")
+    safe_radius_scale: float = content_field(
+        1.0,
+        help="The circle loss's negatives lie at least this times the shard's safe radii R_P, "
+             "R_I from the anchor's correspondence (1: the shard's, the official values).")
+    masked_negatives: str = content_field(
+        "dropped", choices=MASKED_NEGATIVES,
+        help="The circle loss's masked entries (the positive, the samples inside the safe "
+             "radii): official (about exp(0) = 1 each in the negatives' sum, as "
+             "loss_p2net.py's neg_mat = dist_mat - 128 * mask) or dropped (left out).")
+    det_hardest: str = content_field(
+        "max", choices=DET_HARDEST,
+        help="The detector loss's hardest negative: mean of the two directions' (the "
+             "official detector_loss) or their max.")
+
+    def __post_init__(self) -> None:
+        if self.masked_negatives not in MASKED_NEGATIVES:
+            raise InputError(f"masked_negatives must be one of {', '.join(MASKED_NEGATIVES)}, "
+                             f"got {self.masked_negatives!r}")
+        if self.det_hardest not in DET_HARDEST:
+            raise InputError(f"det_hardest must be one of {', '.join(DET_HARDEST)}, got "
+                             f"{self.det_hardest!r}")
+        if self.det_negatives not in ("sampled", "full"):
+            raise InputError(f"det_negatives must be sampled or full, got {self.det_negatives}")
+        if not self.safe_radius_scale > 0:
+            raise InputError(f"safe_radius_scale must be > 0, got {self.safe_radius_scale}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
-    """`p2net-train`: the model, data and loss configs plus the optimisation.
+    """`p2net-train`: the model, data and loss configs plus the optimisation (each field's
+    help says what it is: ``p2net-train --help`` prints them with every preset's value)."""
 
-    Attributes:
-        shards: training shards (files, folders, globs or a manifest.json).
-        out_dir: run folder (checkpoints, metrics.jsonl, config.json).
-        val_shards: validation shards (must not overlap the training ones).
-        model, data, loss: the composed configs (each holds its own defaults; the Dataset's
-            pyramid derives from ``model``).
-        preset: the recipe the values came from (recorded only).
-        epochs: passes over the data; steps: stop after this many optimiser steps (None:
-            run all epochs).
-        batch_size, lr, weight_decay.
-        lr_decay_steps: the learning rate decays exponentially per step by 0.1 over this many
-            steps (the official code: 240,000); None keeps it constant.
-        grad_clip_value: point-branch gradients clipped to +-this (the official code: 100;
-            0 = off).
-        det_warmup_epochs: the first this many epochs (a fraction counts: 0.5 = half an
-            epoch's steps) train the descriptors alone, then the detector loss joins (the
-            official code's ``switch_epoch``: 1; 0 = from the first step).
-        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        seed: seeds the weights, the data order and every sample.
-        resume: continue from out_dir/last.pt. overwrite: start again in a folder that
-            holds a run (otherwise refused, so a run is never replaced by accident).
-        checkpoint_every: also write ``last.pt`` every this many steps (None: no step
-            interval).
-        keep_every: also keep ``step-N.pt`` every this many steps and at the last one
-            (None: none), so one run gives a learning curve (``p2net-eval`` each).
-        checkpoint_minutes: also write ``last.pt`` when this many minutes passed since the
-            last one (None or 0: no time interval). With the default a kill loses at most 5
-            minutes of training on either preset, not an epoch. A resume from any
-            checkpoint continues the same seeded order from the next batch.
-        workers: DataLoader processes.
-        log_every: steps between metrics lines.
-        val_every: validate (``val_shards``) every this many steps (None: not on a step
-            schedule); val_every_epochs: also at the end of every this many epochs;
-            val_pairs: validate on at most this many pairs, evenly spread over the
-            validation shards (None: all of them). A run
-            with validation shards also validates at its last step, so it always writes
-            ``val_*`` rows and ``best.pt``.
-        allow_test_shards: train (or validate) on shards of the test split; refused
-            without it (recorded in config.json).
-        source_weights: ((source, weight), ...): each step draws its item from a source
-            with probability weight / sum of the weights of the sources present (a source
-            left out weighs 1; see p2net.data.shard_source for the names: ``synthetic``,
-            ``tum``, ``7scenes``, ...); empty: every item once per epoch, as usual. The
-            metrics name each step's source; validation reports a loss per source.
-        tensorboard: also write the metrics lines' loss, accuracy, learning rate, gradient
-            norm and validation metrics as TensorBoard scalars in out_dir/tensorboard/
-            (``pip install 'p2data[tensorboard]'``); metrics.jsonl stays the record.
-        fixed_samples: draw every item's crop and correspondences once (epoch 0) and reuse
-            them: a debugging / overfitting mode.
-    """
-
-    shards: tuple[str, ...] = content_field()
-    out_dir: Path = run_field()
-    val_shards: tuple[str, ...] = content_field(())
-    model: ModelConfig = content_field(ModelConfig())
-    data: DataConfig = content_field(DataConfig())
-    loss: LossConfig = content_field(LossConfig())
-    preset: str | None = record_field(None)
-    epochs: int = content_field(20)
-    steps: int | None = content_field(None)
-    batch_size: int = content_field(1)
-    lr: float = content_field(1e-4)
-    lr_decay_steps: int | None = content_field(240000)
-    weight_decay: float = content_field(0.0)
-    grad_clip_value: float = content_field(100.0)
-    det_warmup_epochs: float = content_field(0.0)
-    device: str = run_field("auto")
-    seed: int = content_field(0)
-    resume: bool = run_field(False)
-    overwrite: bool = run_field(False)
-    checkpoint_every: int | None = run_field(None)
-    keep_every: int | None = run_field(None)
-    checkpoint_minutes: float | None = run_field(5.0)
-    workers: int = run_field(0)
-    log_every: int = run_field(1)
-    val_every: int | None = run_field(None)
-    val_every_epochs: int = run_field(1)
-    val_pairs: int | None = content_field(None)
-    allow_test_shards: bool = record_field(False)
-    source_weights: tuple[tuple[str, float], ...] = content_field(())
-    tensorboard: bool = run_field(False)
-    fixed_samples: bool = content_field(False)
+    shards: tuple[str, ...] = content_field(
+        cli="list", help="Training shards: .h5 files, folders, globs (quoted) or a "
+                         "manifest.json.")
+    out_dir: Path = run_field(
+        flag="--out", help="Run folder: checkpoints (*.pt), metrics.jsonl, config.json "
+                           "[default: out/run-PRESET].")
+    val_shards: tuple[str, ...] = content_field(
+        (), cli="list",
+        help="Validation shards (never the training frames, never the test split) [default: "
+             "none: no validation].")
+    model: ModelConfig = content_field(ModelConfig(), cli="nested")
+    data: DataConfig = content_field(DataConfig(), cli="nested")
+    loss: LossConfig = content_field(LossConfig(), cli="nested")
+    preset: str | None = record_field(
+        None, choices=("cpu", "cpu-half", "transfer", "paper"),
+        help="Named recipe (cpu: <= 20 min on 2 cores, on shards of `p2data build-pairs "
+             "--preset cpu` (2.5 cm); cpu-half: the earlier half-resolution one; transfer: the "
+             "cpu network for bench/synthetic_recipe.sh, keeping a checkpoint every 550 steps; "
+             "paper: the full recipe for a GPU); flags override it; every value goes to "
+             "config.json [default: by the shards and the device, said in the log: cpu on 2.5 "
+             "cm shards, paper on a GPU, cpu-half on 1.5 cm shards without one].")
+    epochs: int = content_field(20, help="Passes over the training shards.")
+    steps: int | None = content_field(None, help="Stop after N optimiser steps.")
+    batch_size: int = content_field(1, help="Items per step and process.")
+    lr: float = content_field(1e-4, help="Adam's learning rate.")
+    lr_decay_steps: int | None = content_field(
+        240000, help="lr x 0.1 over this many steps (exponential, per step; the official "
+                     "code: 240,000).")
+    weight_decay: float = content_field(0.0, help="Adam's weight decay.")
+    grad_clip_value: float = content_field(
+        100.0, help="Point-branch gradients clipped to +-this (the official code: 100; 0: "
+                    "off).")
+    det_warmup_epochs: float = content_field(
+        0.0, metavar="E",
+        help="Train the descriptors alone for the first E epochs (fractions count), then add "
+             "the detector loss (the official code's switch_epoch: 1).")
+    device: str = run_field("auto", choices=("auto", "cpu", "cuda"),
+                            help="auto: CUDA when there is one.")
+    seed: int = content_field(0, help="Seeds the weights, the data order and every sample.")
+    resume: bool = run_field(
+        False, cli="flag",
+        help="Continue from OUT/last.pt (written at the end of every epoch and by "
+             "--checkpoint-every / --checkpoint-minutes).")
+    overwrite: bool = run_field(
+        False, cli="flag",
+        help="Start again in a folder that holds a run (otherwise refused, so a run is "
+             "never replaced by accident).")
+    checkpoint_every: int | None = run_field(
+        None, metavar="N", help="Also write OUT/last.pt every N steps.")
+    keep_every: int | None = run_field(
+        None, metavar="N",
+        help="Also keep OUT/step-N.pt every N steps and at the last step, a learning curve "
+             "from one run.")
+    checkpoint_minutes: float | None = run_field(
+        5.0, metavar="M",
+        help="Also write OUT/last.pt M minutes after the last one (0: off): a kill loses at "
+             "most that, not an epoch.")
+    workers: int = run_field(0, help="DataLoader processes.")
+    log_every: int = run_field(1, help="Steps between metrics.jsonl lines.")
+    val_every: int | None = run_field(
+        None, metavar="N", help="Validate every N steps (and at the last step).")
+    val_every_epochs: int = run_field(1, help="Also validate at the end of every N epochs.")
+    val_pairs: int | None = content_field(
+        None, metavar="N",
+        help="Validate on at most N pairs, evenly spread over --val-shards [default: all].")
+    allow_test_shards: bool = record_field(
+        False, cli="flag",
+        help="Train or validate on test-split shards anyway (refused without it; recorded in "
+             "config.json): the scores on them are then no test scores.")
+    source_weights: tuple[tuple[str, float], ...] = content_field(
+        (), cli="pairs", flag="--source-weight", metavar="SOURCE=W",
+        help="Sampling weight of a source (repeatable): each step draws its item from SOURCE "
+             "with probability W / sum (synthetic, tum, 7scenes, folder, ...; absent sources "
+             "weigh 1) [default: every item once per epoch].")
+    tensorboard: bool = run_field(
+        False, cli="flag",
+        help="Also write loss, accuracy, learning rate, gradient norm and validation metrics "
+             "as TensorBoard scalars to OUT/tensorboard (pip install 'p2data[tensorboard]').")
+    fixed_samples: bool = content_field(
+        False, cli="flag",
+        help="Reuse epoch 0's crops and samples every epoch (an overfitting check).")
 
     def __post_init__(self) -> None:
         if not self.shards:

@@ -32,63 +32,15 @@ detector term 10x more against the descriptor term than Eq. 7 read literally.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from p2data.errors import InputError
-from p2data.fields import content_field
 from p2net.model.outputs import P2NetOutput
 from p2net.model.pixel import sample_bilinear
+from p2net.train.config import LossConfig
 
-#: How the circle loss treats masked negatives (LossConfig.masked_negatives).
-MASKED_NEGATIVES = ("dropped", "official")
-#: The detector loss's hardest negative (LossConfig.det_hardest).
-DET_HARDEST = ("max", "mean")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    """Attributes:
-        zeta: circle loss scale. margin: m.
-        desc_divide_by_zeta: the descriptor loss is the circle loss divided by zeta (the
-            official loss_p2net.py) instead of the circle loss itself.
-        det_weight: lambda (0 = descriptor-only training).
-        det_negatives: ``sampled`` (hardest among the step's other sampled correspondences,
-            everything but the positive itself) or ``full`` (hardest over the whole image and
-            fragment, outside the safe radii).
-        safe_radius_scale: the circle loss's negatives lie farther than this times the
-            shard's safe radii R_P (m) and R_I (px) from the anchor's correspondence (1: the
-            shard's radii, the official values).
-        masked_negatives: ``official`` (each masked entry, the positive and the samples
-            inside the safe radius, adds about 1 to the negatives' sum, as loss_p2net.py
-            computes it) or ``dropped`` (left out of the sum).
-        det_hardest: the detector loss's hardest negative: ``mean`` of the two directions'
-            (the official ``detector_loss``) or their ``max``.
-    """
-
-    zeta: float = content_field(10.0)
-    margin: float = content_field(0.2)
-    desc_divide_by_zeta: bool = content_field(False)
-    det_weight: float = content_field(1.0)
-    det_negatives: str = content_field("sampled")
-    safe_radius_scale: float = content_field(1.0)
-    masked_negatives: str = content_field("dropped")
-    det_hardest: str = content_field("max")
-
-    def __post_init__(self) -> None:
-        if self.masked_negatives not in MASKED_NEGATIVES:
-            raise InputError(f"masked_negatives must be one of {', '.join(MASKED_NEGATIVES)}, "
-                             f"got {self.masked_negatives!r}")
-        if self.det_hardest not in DET_HARDEST:
-            raise InputError(f"det_hardest must be one of {', '.join(DET_HARDEST)}, got "
-                             f"{self.det_hardest!r}")
-        if self.det_negatives not in ("sampled", "full"):
-            raise InputError(f"det_negatives must be sampled or full, got {self.det_negatives}")
-        if not self.safe_radius_scale > 0:
-            raise InputError(f"safe_radius_scale must be > 0, got {self.safe_radius_scale}")
-
+__all__ = ["LossConfig", "circle_loss", "descriptor_loss", "detector_loss", "p2_loss"]
 
 def circle_loss(sim: torch.Tensor, neg_mask: torch.Tensor, zeta: float, m: float,
                 masked: str = "dropped") -> torch.Tensor:
