@@ -42,7 +42,7 @@ CHILD = r"""
 import json, resource, sys, time
 t0 = time.perf_counter()
 from p2data.config import BuildPairsConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 dataset, root, scene, out, workers, executor = sys.argv[1:7]
 t = time.perf_counter()
 paths = build_pairs(BuildPairsConfig.from_preset(

@@ -26,7 +26,7 @@ import numpy as np
 
 from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"

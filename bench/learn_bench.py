@@ -47,7 +47,7 @@ from learn_setups import METRICS, SETUPS, SOURCES, VARIANTS, Range  # noqa: E402
 
 from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import scene_names, synth_scene
 from p2net.eval.evaluate import EvalConfig, evaluate
 from p2net.eval.localize import LocalizeConfig, localize

@@ -51,7 +51,10 @@ def _cycled(data: Path, work: Path, frames: int) -> Path:
 
 def _code(root: Path, out: Path) -> str:
     return ("from p2data.config import BuildPairsConfig\n"
-            "from p2data.stages.build_pairs import build_pairs\n"
+            "try:\n"
+            "    from p2data.stages.pairs import build_pairs\n"
+            "except ImportError:  # a checkout before build-pairs was one package\n"
+            "    from p2data.stages.build_pairs import build_pairs\n"
             f"build_pairs(BuildPairsConfig.from_preset('p2net', root={str(root)!r}, "
             f"scene='redkitchen', out_dir={str(out)!r}, workers=1, overwrite=True, "
             "split='all'))\n")

@@ -37,7 +37,10 @@ from pathlib import Path
 import torch
 torch.set_num_threads(int(sys.argv[5]))
 from p2data.config import BuildPairsConfig
-from p2data.stages.build_pairs import build_pairs
+try:
+    from p2data.stages.pairs import build_pairs
+except ImportError:  # a commit before build-pairs was one package
+    from p2data.stages.build_pairs import build_pairs
 from p2net.train import train
 from p2net.train_config import TrainConfig  # the path every commit has
 scene, out, preset, steps, _, profile = (Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3],

@@ -23,7 +23,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from p2data.config import BuildPairsConfig, SynthConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2net.data.collate import collate
 from p2net.data.dataset import ShardPairDataset

@@ -27,7 +27,7 @@ from p2data.geometry import kernels
 from p2data.geometry.kernels import voxel as kernel_voxel
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.geometry.voxel import voxel_downsample_numpy
-from p2data.stages.build.readers import scene_of
+from p2data.stages.pairs.context import context
 from p2data.synth import synth_scene
 
 
@@ -56,7 +56,7 @@ def main() -> None:
                                 frames_per_sequence=args.frames, seed=3))
     cfg = BuildPairsConfig.from_preset("p2net", root=root, scene=args.scene, out_dir=tmp.name)
     numbers = list(range(args.start, args.start + args.frames))
-    frames, _ = read_frames(scene_of(cfg), args.sequence, numbers, "fail",
+    frames, _ = read_frames(context(cfg).scene, args.sequence, numbers, "fail",
                             logging.getLogger())
     T0 = invert_rigid(frames[0].T_world_depth)
     clouds = [f.points_depth for f in frames]

@@ -213,7 +213,7 @@ def _preset_default(key: str, field) -> str:
 @fail_cleanly
 def build_pairs(root: Path | None, dataset: str, scenes: tuple[str, ...], **kw) -> None:
     """Fragments, image-fragment pairs and calibrated occlusion-aware labels, as HDF5 shards."""
-    from p2data.stages.build_pairs import build_pairs as run
+    from p2data.stages.pairs import build_pairs as run
 
     flags = given(kw, BuildPairsConfig)
     preset = flags.pop("preset", BuildPairsConfig.preset)
@@ -317,7 +317,7 @@ def export_cmd(shards: tuple[str, ...], val_sequences: tuple[str, ...],
 def report_cmd(build: Path, report_dir: Path | None, scenes: tuple[str, ...]) -> None:
     """Write a dataset card of a build: per-sequence counts, distributions, label heat maps,
     rendered pairs, what was dropped, the config and the source's licence."""
-    from p2data.stages.report import write_card
+    from p2data.stages.dataset_card import write_card
 
     click.echo(f"dataset card: {write_card(build, report_dir, scenes)}")
 

@@ -3,7 +3,7 @@ lists its shards.
 
 A build writes, per scene and ``--split`` of ``--out``, one entry: the config, the source,
 frame counts, every shard (path relative to ``<out>``, sha256, sequence, split, counts) and
-what was dropped (:mod:`p2data.stages.build.report` composes the entry). Builds of other
+what was dropped (:mod:`p2data.stages.pairs.manifest_entry` composes the entry). Builds of other
 splits of the same scene are kept beside it, so ``--split train`` and then ``--split test``
 into one ``--out`` list both; a shard path is listed once, under the build that wrote it
 last. Every ``--shards`` option takes a manifest; ``p2data inspect --verify`` checks a

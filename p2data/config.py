@@ -204,7 +204,7 @@ class BuildPairsConfig:
     ``root``, ``scene`` and ``dataset`` are the options every command shares (``--scene``
     takes several scenes, built one after the other); ``sequences`` is a selection, so it is
     not stored in the shards (a shard does not depend on it); ``split`` None is resolved
-    when the build opens the scene (:func:`p2data.stages.build_pairs.build_pairs`).
+    when the build opens the scene (:func:`p2data.stages.pairs.build_pairs`).
     """
 
     root: Path = run_field(help="dataset root (<root>/<scene>/ or <root>/<scene>.zip)")

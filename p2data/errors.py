@@ -48,7 +48,7 @@ class OutputLocked(P2DataError, RuntimeError):
     holder."""
 
 
-class DatasetError(P2DataError):
+class DatasetError(P2DataError, ValueError):
     """A problem with an input file or folder.
 
     The message always names the file and says what to do about it.

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from p2data.config import BuildPairsConfig, SynthConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 
 DATA = Path(__file__).parent / "data"
@@ -43,7 +43,7 @@ def synth_pairs(synth_root, tmp_path_factory) -> Path:
     """build-pairs (preset p2net, split all) on ``synth_root``: synth/seq-01.h5 (train),
     synth/seq-02.h5 (test), manifest.json (read-only)."""
     from p2data.config import BuildPairsConfig
-    from p2data.stages.build_pairs import build_pairs
+    from p2data.stages.pairs import build_pairs
 
     out = tmp_path_factory.mktemp("pairs")
     build_pairs(BuildPairsConfig.from_preset("p2net", root=synth_root, scene="synth",

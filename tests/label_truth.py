@@ -1,4 +1,4 @@
-"""Judge labels against a synthetic scene's ground truth (used by tests and bench)."""
+"""Judge labels against a synthetic scene's ground truth (used by the tests)."""
 
 from __future__ import annotations
 

@@ -141,3 +141,20 @@ def test_bulk_read_skips_with_reasons(real_copy):
         read_frames(s, "seq-02", [0, 1, 2], on_error="fail")
     with pytest.raises(ValueError, match="on_error"):
         read_frames(s, "seq-02", [0], on_error="ignore")
+
+
+@pytest.mark.parametrize("name, module, call", [
+    ("P2DATA_KERNELS", "p2data.geometry.kernels", lambda m: m.enabled()),
+    ("P2DATA_BUILD_UNITS", "p2data.stages.pairs.run", lambda m: m.by_chunks(1, 2)),
+    ("P2DATA_WORKER_START", "p2data.stages.pairs.run", lambda m: m.process_pool(1)),
+])
+def test_an_environment_setting_is_checked_where_it_is_used(monkeypatch, name, module, call):
+    import importlib
+
+    from p2data.errors import InputError
+
+    monkeypatch.setenv(name, "bogus")
+    mod = importlib.import_module(module)  # importing never fails on it ...
+    with pytest.raises(InputError, match=f"environment variable {name}='bogus': must be one "
+                                         f"of"):
+        call(mod)  # ... using it says which variable and what it takes

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.stages import build_pairs as bp
+from p2data.stages import pairs as bp
 from p2data.stages.locks import OutputLocked, output_lock
 from p2data_cli.main import main
 

@@ -20,7 +20,7 @@ from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import InputError
 from p2data.geometry.fusion import plane_normals
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from tests.label_truth import judge_shard
 
 
@@ -90,6 +90,7 @@ def test_raw_calibration_shows_its_misalignment(synth_root, tmp_path):
 
 def test_no_point_twice_and_pixels_inside_border(synth_pairs):
     r = schema.ShardReader(synth_pairs / "synth/seq-02.h5")
+    assert len(r) > 0 and all(len(r[i].point) for i in range(len(r)))  # something to check
     for i in range(len(r)):
         p = r[i]
         assert len(np.unique(p.point)) == len(p.point)
@@ -291,8 +292,8 @@ def test_workers_of_a_backprojection_build_do_not_import_open3d():
     # A worker imports build_pairs (forked from a forkserver that preloaded the build's
     # modules); open3d (0.6 s of a start) is only needed for TSDF fusion and by the main
     # process's manifest.
-    code = ("import sys, p2data.stages.build_pairs, p2data.geometry.fusion, "
-            "p2data.stages.build.preload; sys.exit('open3d' in sys.modules)")
+    code = ("import sys, p2data.stages.pairs, p2data.geometry.fusion, "
+            "p2data.stages.pairs.preload; sys.exit('open3d' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
@@ -333,7 +334,7 @@ def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
     out = tmp_path / "killed"
     script = (
         "from p2data.config import BuildPairsConfig as B;"
-        "from p2data.stages.build_pairs import build_pairs;"
+        "from p2data.stages.pairs import build_pairs;"
         f"build_pairs(B.from_preset('p2net', root={str(synth_root)!r}, scene='synth', "
         f"out_dir={str(out)!r}, split='all', frames_per_shard=5))"
     )

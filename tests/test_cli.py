@@ -45,7 +45,7 @@ def test_synth_cli_writes_a_scene_and_rejects_bad_config(tmp_path):
 
 
 def test_build_pairs_flags_override_the_preset(monkeypatch, tmp_path):
-    import p2data.stages.build_pairs as bp
+    import p2data.stages.pairs as bp
 
     seen = {}
 
@@ -75,7 +75,7 @@ def test_verbosity_after_the_subcommand(monkeypatch, tmp_path):
     """``p2data build-pairs ... -q`` is accepted and sets the same level as ``p2data -q``."""
     import logging
 
-    import p2data.stages.build_pairs as bp
+    import p2data.stages.pairs as bp
 
     monkeypatch.setattr(bp, "build_pairs", lambda cfg: [tmp_path / "manifest.json"])
     args = ["build-pairs", "--scene", "x", "--root", str(tmp_path)]
@@ -111,7 +111,7 @@ def test_frames_per_fragment_alone_works_and_a_conflict_names_both_flags(synth_r
 
 
 def test_build_pairs_builds_every_scene_given(monkeypatch, tmp_path):
-    import p2data.stages.build_pairs as bp
+    import p2data.stages.pairs as bp
 
     calls = []
     monkeypatch.setattr(bp, "build_pairs",

@@ -14,7 +14,7 @@ import pytest
 from p2data.config import BuildPairsConfig
 from p2data.errors import InputError
 from p2data.fields import ROLES, names_with
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 
 ROOT = Path(__file__).parents[1]
 

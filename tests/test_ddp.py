@@ -57,7 +57,7 @@ def _moment(ck: dict) -> torch.Tensor:
 
 def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_root, tmp_path):
     from p2data.config import BuildPairsConfig
-    from p2data.stages.build_pairs import build_pairs
+    from p2data.stages.pairs import build_pairs
 
     shard = str(build_pairs(BuildPairsConfig.from_preset(
         "cpu", root=synth_root, scene="synth", out_dir=tmp_path / "pairs",

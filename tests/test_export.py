@@ -28,8 +28,8 @@ from p2data.export.base import ExportDir, ExportError
 from p2data.export.p2net_release import CROSS, SAME_PIXEL, round_labels
 from p2data.geometry.transforms import invert_rigid, transform_points
 from p2data.names import safe_component
-from p2data.stages.build_pairs import build_pairs
 from p2data.stages.export import export
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data_cli.main import main as p2data_cli
 

@@ -19,7 +19,7 @@ from click.testing import CliRunner
 
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig, ExportConfig, SynthConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data_cli import p2net as p2net_cli
 from p2data_cli.main import main
 from p2data_cli.p2net import DERIVED, TRAIN_FLAGS, eval_main, train_main

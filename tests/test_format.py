@@ -15,7 +15,7 @@ import pytest
 from p2data import schema
 from p2data.config import MAX_DEPTH_TOLERANCE_M, BuildPairsConfig
 from p2data.errors import InputError
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 
 DATA = Path(__file__).parent / "data"
 V2_SHARD = DATA / "shards/stairs-seq-01-format2.h5.gz"
@@ -184,3 +184,18 @@ def test_a_source_files_bytes_still_count_as_bytes(new_shards, tmp_path):
     shutil.copy(shard, other)
     _reencode_images(other, level=9)
     assert schema.content_hash(other) != schema.content_hash(shard)
+
+
+def test_the_writer_takes_quantised_labels_only_at_its_own_step(tmp_path):
+    # A caller that quantised the labels says with which step; the shard's step is derived
+    # from its image size in one place (schema.pixel_units_per_px), so a mismatch is refused.
+    w = schema.ShardWriter(tmp_path / "s.h5", {}, (480, 640))
+    step = schema.pixel_units_per_px((480, 640))
+    px = schema.pixel_to_units(np.array([[10.0, 20.0]]), step)
+    assert w.pixel_units(px, step) is px
+    with pytest.raises(ValueError, match="quantised at"):
+        w.pixel_units(px, step / 2)
+    res = schema.residual_to_units(np.array([0.001]), schema.DEPTH_RESIDUAL_UNITS_PER_M)
+    with pytest.raises(ValueError, match="quantised at"):
+        w.residual_units(res, None)
+    w.abandon()

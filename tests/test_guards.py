@@ -18,7 +18,7 @@ from p2data import build_manifest
 from p2data.config import BuildPairsConfig
 from p2data.datasets.registry import open_scene
 from p2data.errors import DatasetError, InputError
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data_cli.main import main
 from p2data_cli.p2net import eval_main, train_main
 from p2net.train.checkpoints import load_checkpoint
@@ -207,7 +207,7 @@ def test_a_changed_pose_file_rebuilds_that_shard_and_only_it(real_root, tmp_path
     values = pose.read_text().split()
     values[3] = f"{float(values[3]) + 0.002:.6f}"  # a corrected translation: 2 mm
     pose.write_text(" ".join(values) + "\n")
-    caplog.set_level(logging.INFO, logger="p2data.stages.build_pairs")
+    caplog.set_level(logging.INFO, logger="p2data.stages.pairs")
     again = build(root, out, split="train")
     assert again[0].stat().st_mtime_ns == mtimes["seq-02.h5"]  # kept
     assert again[1].stat().st_mtime_ns != mtimes["seq-03.h5"]  # rebuilt
@@ -249,7 +249,7 @@ def test_a_changed_frame_rebuilds_the_cross_shards_that_pair_with_it(real_root, 
     values = pose.read_text().split()
     values[7] = f"{float(values[7]) + 0.002:.6f}"
     pose.write_text(" ".join(values) + "\n")
-    caplog.set_level(logging.INFO, logger="p2data.stages.build_pairs")
+    caplog.set_level(logging.INFO, logger="p2data.stages.pairs")
     build(root, out, split="train", preset="cross", min_overlap=0.05)
     why = [r.getMessage() for r in caplog.records if r.getMessage().startswith("rebuilding")]
     # Across sequences: seq-02's shard pairs with seq-03's fragments too.
@@ -258,9 +258,9 @@ def test_a_changed_frame_rebuilds_the_cross_shards_that_pair_with_it(real_root, 
 
 
 def test_names_from_data_never_become_paths(synth_root, tmp_path):
-    from tests.test_sources import _folder_scene
+    from tests.scenes import folder_scene
 
-    root = _folder_scene(synth_root, tmp_path / "own")
+    root = folder_scene(synth_root, tmp_path / "own")
     toml = root / "capture/scene.toml"
     toml.write_text(toml.read_text().replace('sequences = ["seq-01", "seq-02"]',
                                              'sequences = ["seq-01", "../x"]'))
@@ -276,7 +276,7 @@ def test_names_from_data_never_become_paths(synth_root, tmp_path):
 
 
 def test_our_bugs_keep_their_traceback(synth_root, tmp_path, monkeypatch):
-    import p2data.stages.build_pairs as bp
+    import p2data.stages.pairs.step as bp
 
     def broken(*a, **kw):
         raise ValueError("operands could not be broadcast together with shapes (3,) (4,)")
@@ -325,12 +325,12 @@ def test_file_digests_equal_the_frames_source_sha256(real_root, synth_root, tmp_
     from p2data.datasets.base import frame_digest
     from p2data.synth import synth_scene
     from tests.conftest import make_7scenes_zip
-    from tests.test_sources import _folder_scene
+    from tests.scenes import folder_scene
 
     zroot = tmp_path / "zips"
     zroot.mkdir()
     make_7scenes_zip(real_root / "stairs", zroot / "stairs.zip", zipfile.ZIP_STORED)
-    folder = _folder_scene(synth_root, tmp_path / "own")
+    folder = folder_scene(synth_root, tmp_path / "own")
     synth_scene(SynthConfig(out_dir=tmp_path / "12", scene="room", num_sequences=2,
                             frames_per_sequence=3,
                             seed=3, layout="12scenes"))

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data_cli.main import main
 
 DOCS = Path(__file__).parents[1] / "docs"

@@ -160,9 +160,12 @@ def test_visible_points_and_observed_free_equal_reference(monkeypatch):
 
 
 def test_warm_up_compiles_every_kernel_once_per_machine():
-    assert kernels.warm_up() >= 0.0
-    for fn in kernels._kernels():
-        assert fn.signatures, fn  # compiled (or loaded from the cache)
+    kernels.warm_up()
+    compiled = {fn.py_func.__name__: fn.signatures for fn in kernels._kernels()}
+    assert all(compiled.values()), compiled  # every kernel compiled (or loaded from cache)
+    # the kernels builds call with float32 and float64 depth have both variants
+    for name in ("_backproject_kernel", "_visible_kernel", "_free_kernel"):
+        assert len(compiled[name]) >= 2, (name, compiled[name])
     # on disk now: a build's main process finds the cache and loads nothing
     assert kernels.cached()
     assert kernels.ensure_compiled() == 0.0

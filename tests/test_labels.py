@@ -149,15 +149,15 @@ def test_own_labels_from_the_colouring_visibility_equal_label_pair(synth_root, p
     # Own pairs start from the visibility the colouring computed (no border); the labels
     # must be exactly those label_pair computes from scratch.
 
-    from p2data.stages.build import chunks, readers
+    from p2data.stages.pairs import chunks, context
 
     c = BuildPairsConfig.from_preset(preset, root=synth_root, scene="synth",
                                      out_dir=synth_root / "unused", split="all",
                                      frames_per_fragment=4, frames_per_shard=8)
-    scene = readers.open_for_build(c)
-    idx = scene.frame_indices("seq-01")[:4]
-    frames = chunks.read_chunk(scene, "seq-01", idx, c, chunks.new_dropped(), [])
-    frag = chunks.fuse_fragment(frames, c)
+    ctx = context.open_build(c)
+    idx = ctx.scene.frame_indices("seq-01")[:4]
+    frames = chunks.read_chunk(ctx, "seq-01", idx, chunks.new_dropped(), [])
+    frag = chunks.fuse_fragment(frames, ctx)
     rules = LabelRules.from_config(c)
     for k, fr in enumerate(frames):
         own = label_own(frag.seen[k], frag.points, frag.T_world_fragment, fr, rules)

@@ -271,7 +271,7 @@ def test_training_on_two_sources_reports_each(synth_pairs, tmp_path):
     from pathlib import Path
 
     from p2data.config import BuildPairsConfig
-    from p2data.stages.build_pairs import build_pairs
+    from p2data.stages.pairs import build_pairs
     from p2net.train import train
     from p2net.train.config import TrainConfig
     from p2net.train.run_dir import read_metrics

@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.geometry.camera import intrinsics_matrix
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data_cli.p2net import eval_main, train_main
 from p2net.eval.matching import mutual_nn

@@ -8,7 +8,7 @@ import pytest
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 
 
 def _cfg(root, out, **kw) -> BuildPairsConfig:

@@ -14,8 +14,8 @@ from click.testing import CliRunner
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
-from p2data.stages.build_pairs import build_pairs
-from p2data.stages.report import FIGURE_PX, Counts, write_card
+from p2data.stages.dataset_card import FIGURE_PX, Counts, write_card
+from p2data.stages.pairs import build_pairs
 from p2data_cli.main import main
 
 SECTIONS = ("## Scene `synth`", "### Distributions", "### Where the labels are",

@@ -29,8 +29,8 @@ from p2data.geometry.transforms import (
     quaternion_to_rotation,
     rotation_to_quaternion,
 )
-from p2data.stages.build_pairs import build_pairs
 from p2data.stages.check_dataset import check_dataset, format_report
+from p2data.stages.pairs import build_pairs
 from p2data_cli.main import main
 from tests.conftest import RGBDSCENES as SCENE
 from tests.label_truth import judge_shard

@@ -18,14 +18,14 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from p2data import schema
 from p2data.config import BuildPairsConfig, CheckDatasetConfig, SynthConfig
-from p2data.datasets.facts import load_manifest
 from p2data.datasets.registry import open_scene
 from p2data.errors import DatasetError
-from p2data.stages.build_pairs import build_pairs
 from p2data.stages.check_dataset import check_dataset
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data_cli.main import main
 from tests.label_truth import judge_shard
+from tests.scenes import folder_scene
 
 TUM_ROOT = Path(__file__).parent / "data/real_tum"
 TUM = "rgbd_dataset_freiburg1_xyz"
@@ -283,58 +283,8 @@ def test_scannet_inf_pose_is_a_recorded_skip(scannet_roots, tmp_path):
 # Any folder, described by scene.toml
 # ---------------------------------------------------------------------------------------
 
-SCENE_TOML = """
-sequences = ["seq-01", "seq-02"]
-
-[splits]
-train = ["seq-01"]
-test = ["seq-02"]
-
-[files]
-color = "frame-{{index:06d}}.color.png"
-depth = "frame-{{index:06d}}.depth.png"
-pose = "frame-{{index:06d}}.pose.txt"
-
-[depth]
-scale = {scale}
-invalid = [0, 65535]
-
-[color_camera]
-width = 640
-height = 480
-fx = 525.0
-fy = 525.0
-cx = 320.0
-cy = 240.0
-
-[depth_camera]
-width = 640
-height = 480
-fx = 585.0
-fy = 585.0
-cx = 320.0
-cy = 240.0
-
-[pose]
-convention = "camera_to_world"
-camera = "depth"
-"""
-
-
-def _folder_scene(synth_root: Path, dst: Path, scale: float = 1000.0) -> Path:
-    """The synthetic 7-Scenes-layout scene described by a scene.toml instead."""
-    shutil.copytree(synth_root / "synth", dst / "capture")
-    T = load_manifest().calibration("registered").T_color_depth
-    # Top-level keys come before the first table.
-    (dst / "capture" / "scene.toml").write_text(
-        f"T_color_depth = {json.dumps(T.tolist())}\n" + SCENE_TOML.format(scale=scale))
-    for f in ("TrainSplit.txt", "TestSplit.txt"):
-        (dst / "capture" / f).unlink()
-    return dst
-
-
 def test_folder_scene_labels_like_7scenes(synth_root, tmp_path):
-    root = _folder_scene(synth_root, tmp_path / "own")
+    root = folder_scene(synth_root, tmp_path / "own")
     shards = _build(tmp_path / "o", "folder", root, "capture")
     assert [s.name for s in shards] == ["seq-01.h5", "seq-02.h5"]
     ref = _build(tmp_path / "ref", "7scenes", synth_root, "synth")
@@ -347,7 +297,7 @@ def test_folder_scene_labels_like_7scenes(synth_root, tmp_path):
 
 
 def test_folder_scene_errors_name_the_key(synth_root, tmp_path):
-    root = _folder_scene(synth_root, tmp_path / "own", scale=1.0)
+    root = folder_scene(synth_root, tmp_path / "own", scale=1.0)
     with pytest.raises(DatasetError, match=r"scene.toml: depth.scale: 1 makes the median "
                                            r"depth .* probably wrong"):
         _build(tmp_path / "o", "folder", root, "capture")

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from p2data import schema
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.errors import InputError
-from p2data.stages.build_pairs import build_pairs
+from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data.synth.variety import SensorParams, TextureParams, build_room, draw_params
 from p2data.synth.variety_render import _motion_kernel, exposure_walk, sensor_depth, texture_value

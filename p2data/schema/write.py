@@ -147,7 +147,9 @@ class ShardWriter:
                  image: np.ndarray, depth: np.ndarray, overlap: float, pixel: np.ndarray,
                  point: np.ndarray, depth_residual: np.ndarray, image_name: str = "",
                  timestamp_s: float = float("nan"), image_encoded: bytes | None = None,
-                 depth_units: np.ndarray | None = None) -> int:
+                 depth_units: np.ndarray | None = None,
+                 pixel_units_per_px: float | None = None,
+                 residual_units_per_m: float | None = None) -> int:
         """Append one pair with its correspondences; returns its row.
 
         Args:
@@ -155,9 +157,10 @@ class ShardWriter:
                 bytes, which must decode to ``image``) when given, else as lossless PNG.
             depth: (H, W) float32 metres, 0 = invalid; stored in ``depth_units_per_m`` units
                 (depths beyond the uint16 range are stored as invalid).
-            pixel: (M, 2) float (u, v), or uint16 in the shard's pixel units already
-                (:meth:`pixel_units`); depth_residual: (M,) float metres, or int16 units
-                (:meth:`residual_units`).
+            pixel: (M, 2) float (u, v), or uint16 quantised with ``pixel_units_per_px``
+                (which must be this shard's: :meth:`pixel_units`); depth_residual: (M,)
+                float metres, or int16 quantised with ``residual_units_per_m`` (the
+                format's; :meth:`residual_units`).
             depth_units: ``depth_to_units(depth, depth_units_per_m)`` when the caller has it
                 (then ``depth`` is not used).
         """
@@ -182,26 +185,37 @@ class ShardWriter:
         self._append("pairs/overlap", np.array([overlap], np.float32))
         self._append("pairs/image_name", np.array([image_name], dtype=object))
         self._append("pairs/timestamp", np.array([timestamp_s], np.float64))
-        self._append("corr/pixel_units", self.pixel_units(pixel))
+        self._append("corr/pixel_units", self.pixel_units(pixel, pixel_units_per_px))
         self._append("corr/point", np.asarray(point, np.int32))
-        self._append("corr/depth_residual_units", self.residual_units(depth_residual))
+        self._append("corr/depth_residual_units",
+                     self.residual_units(depth_residual, residual_units_per_m))
         self.n_corr += m
         self._append("pairs/corr_offsets", np.array([self.n_corr], np.int64))
         self.n_pairs += 1
         return self.n_pairs - 1
 
-    def pixel_units(self, pixel: np.ndarray) -> np.ndarray:
-        """(M, 2) pixels in this shard's stored units (uint16 passes as it is)."""
-        if pixel.dtype == np.uint16:
-            return pixel
-        return pixel_to_units(pixel, self.pixel_units_per_px)
+    def pixel_units(self, pixel: np.ndarray, units_per_px: float | None = None) -> np.ndarray:
+        """(M, 2) pixels in this shard's stored units: float pixels quantised, uint16 ones
+        (quantised by a caller, ``units_per_px`` said) passed on when their step is this
+        shard's (the one :func:`pixel_units_per_px` gives its image size)."""
+        if pixel.dtype != np.uint16:
+            return pixel_to_units(pixel, self.pixel_units_per_px)
+        if units_per_px != self.pixel_units_per_px:
+            raise ValueError(f"pixels quantised at {units_per_px} units a pixel; this shard "
+                             f"stores {self.pixel_units_per_px} (its {self.image_hw} images)")
+        return pixel
 
     @staticmethod
-    def residual_units(residual_m: np.ndarray) -> np.ndarray:
-        """(M,) depth residuals in the stored units (int16 passes as it is)."""
-        if residual_m.dtype == np.int16:
-            return residual_m
-        return residual_to_units(residual_m, DEPTH_RESIDUAL_UNITS_PER_M)
+    def residual_units(residual_m: np.ndarray, units_per_m: float | None = None
+                       ) -> np.ndarray:
+        """(M,) depth residuals in the stored units: float metres quantised, int16 ones
+        (``units_per_m`` said) passed on when their step is the format's."""
+        if residual_m.dtype != np.int16:
+            return residual_to_units(residual_m, DEPTH_RESIDUAL_UNITS_PER_M)
+        if units_per_m != DEPTH_RESIDUAL_UNITS_PER_M:
+            raise ValueError(f"depth residuals quantised at {units_per_m} units a metre; the "
+                             f"format stores {DEPTH_RESIDUAL_UNITS_PER_M}")
+        return residual_m
 
     def set_attr(self, name: str, value) -> None:
         """Set a root attribute; the JSON ones (config, calibration, dropped) are encoded."""

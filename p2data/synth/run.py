@@ -156,7 +156,7 @@ def synth_scene(cfg: SynthConfig) -> list[Path]:
 def _record(cfg: SynthConfig) -> dict:
     """What a scene's synth.json records of its config (what its files depend on)."""
     record = {k: v for k, v in cfg.to_dict().items()
-              if k not in ("out_dir", "overwrite", "workers", "scenes")}
+              if k not in ("out_dir", "overwrite", "workers")}
     if not cfg.variety:  # scenes written before variety existed keep their record
         del record["variety"], record["exact_depth"]
     if not cfg.photo_textures:  # ... and those before photo textures

@@ -35,7 +35,7 @@ from p2data.geometry.kernels.camera import (
     splat_min,
     visible,
 )
-from p2data.geometry.kernels.jit import MODE, enabled, numba_version
+from p2data.geometry.kernels.jit import enabled, mode, numba_version
 from p2data.geometry.kernels.voxel import (
     _fuse_kernel,
     _voxel_kernel,
@@ -43,8 +43,8 @@ from p2data.geometry.kernels.voxel import (
     voxel_downsample,
 )
 
-__all__ = ["MODE", "backproject", "cached", "enabled", "ensure_compiled", "free_rays",
-           "fuse_voxels", "numba_version", "splat_min", "visible", "voxel_downsample",
+__all__ = ["backproject", "cached", "enabled", "ensure_compiled", "free_rays",
+           "fuse_voxels", "mode", "numba_version", "splat_min", "visible", "voxel_downsample",
            "warm_up"]
 
 # --- compile once --------------------------------------------------------------------------

@@ -3,22 +3,25 @@
 
 from __future__ import annotations
 
-import os
+from p2data.settings import env_choice
 
 try:
     import numba
 except ImportError:  # numba is a dependency; this keeps a broken install usable
     numba = None
 
-#: "numba" (default) or "numpy" (the reference code), from the environment.
-MODE = os.environ.get("P2DATA_KERNELS", "numba").strip().lower()
-if MODE not in ("numba", "numpy"):
-    raise ValueError(f"P2DATA_KERNELS must be numba or numpy, got {MODE!r}")
+#: The modes of ``P2DATA_KERNELS``: the compiled kernels (default) or the numpy reference.
+MODES = ("numba", "numpy")
+
+
+def mode() -> str:
+    """``P2DATA_KERNELS``: ``numba`` (default) or ``numpy`` (the reference code)."""
+    return env_choice("P2DATA_KERNELS", "numba", MODES)
 
 
 def enabled() -> bool:
     """Whether the compiled kernels run (numba importable and not switched off)."""
-    return numba is not None and MODE == "numba"
+    return numba is not None and mode() == "numba"
 
 
 def numba_version() -> str | None:

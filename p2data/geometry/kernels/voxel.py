@@ -13,6 +13,26 @@ _KEY_BITS = 21
 
 
 @jit
+def _frame_transform(R, t, f):
+    """Frame f's rotation and translation as 12 scalars, hoisted out of its points' loop."""
+    return (R[f, 0, 0], R[f, 0, 1], R[f, 0, 2], R[f, 1, 0], R[f, 1, 1], R[f, 1, 2],
+            R[f, 2, 0], R[f, 2, 1], R[f, 2, 2], t[f, 0], t[f, 1], t[f, 2])
+
+
+@jit
+def _transform_point(m, x, y, z):
+    """A point by a :func:`_frame_transform`, in apply_linear's order:
+    ((x*m0 + y*m1) + z*m2) + offset (the numpy reference's floats)."""
+    px = x * m[0] + y * m[1] + z * m[2]
+    px += m[9]
+    py = x * m[3] + y * m[4] + z * m[5]
+    py += m[10]
+    pz = x * m[6] + y * m[7] + z * m[8]
+    pz += m[11]
+    return px, py, pz
+
+
+@jit
 def _hash3(a, b, c, mask):
     h = (a * 73856093) ^ (b * 19349663) ^ (c * 83492791)
     return h & mask
@@ -80,23 +100,14 @@ def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
     i = -1
     for f in range(len(clouds)):
         points = clouds[f]
-        r00, r01, r02 = R[f, 0, 0], R[f, 0, 1], R[f, 0, 2]
-        r10, r11, r12 = R[f, 1, 0], R[f, 1, 1], R[f, 1, 2]
-        r20, r21, r22 = R[f, 2, 0], R[f, 2, 1], R[f, 2, 2]
-        t0, t1, t2 = t[f, 0], t[f, 1], t[f, 2]
+        m = _frame_transform(R, t, f)
         for row in range(points.shape[0]):
             i += 1
             x, y, z = points[row, 0], points[row, 1], points[row, 2]
             if not z <= depth_max:
                 continue
             if transform:
-                # apply_linear's order: ((x*m0 + y*m1) + z*m2) + offset
-                px = x * r00 + y * r01 + z * r02
-                px += t0
-                py = x * r10 + y * r11 + z * r12
-                py += t1
-                pz = x * r20 + y * r21 + z * r22
-                pz += t2
+                px, py, pz = _transform_point(m, x, y, z)
             else:
                 px, py, pz = x, y, z
             a = np.int64(math.floor(px / voxel))
@@ -164,21 +175,12 @@ def _fuse_kernel(clouds, R, t, depth_max, voxel):
     lo, hi = -_OFFSET, _OFFSET
     for f in range(len(clouds)):
         points = clouds[f]
-        r00, r01, r02 = R[f, 0, 0], R[f, 0, 1], R[f, 0, 2]
-        r10, r11, r12 = R[f, 1, 0], R[f, 1, 1], R[f, 1, 2]
-        r20, r21, r22 = R[f, 2, 0], R[f, 2, 1], R[f, 2, 2]
-        t0, t1, t2 = t[f, 0], t[f, 1], t[f, 2]
+        m = _frame_transform(R, t, f)
         for row in range(points.shape[0]):
             x, y, z = points[row, 0], points[row, 1], points[row, 2]
             if not z <= depth_max:
                 continue
-            # apply_linear's order: ((x*m0 + y*m1) + z*m2) + offset
-            px = x * r00 + y * r01 + z * r02
-            px += t0
-            py = x * r10 + y * r11 + z * r12
-            py += t1
-            pz = x * r20 + y * r21 + z * r22
-            pz += t2
+            px, py, pz = _transform_point(m, x, y, z)
             fa, fb, fc = math.floor(px / voxel), math.floor(py / voxel), math.floor(pz / voxel)
             if not (fa >= lo and fa < hi and fb >= lo and fb < hi and fc >= lo and fc < hi):
                 return keys[:0], acc[:0], False

@@ -6,48 +6,42 @@ may need, in a first parallel pass), so the output does not depend on ``workers`
 shard is written under a temporary name and renamed when complete; a re-run keeps shards
 that validate and were made with the same config, so an interrupted build resumes.
 
-This module composes the step; the jobs are in :mod:`p2data.stages.build`: ``plan``
-(units and chunks), ``chunks`` (fusion and labels of a chunk; the rules themselves are
-:mod:`p2data.labels`), ``run`` (in process, a local pool or Ray), ``write`` (shards and
-resume) and ``report`` (the manifest's entry).
+This module composes the step; the rest of :mod:`p2data.stages.pairs` does the jobs:
+``context`` (what a process's steps share: the config, the scene reader, the rules),
+``plan`` (units and chunks), ``chunks`` (fusion and labels of a chunk; the rules themselves
+are :mod:`p2data.labels`), ``run`` (in process, a local pool or Ray), ``write`` (a shard),
+``keep`` (which complete shards a re-run keeps) and ``manifest_entry`` (the build manifest's
+entry).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from p2data import atomic, schema
+from p2data import atomic
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
-from p2data.errors import DatasetError, InputError
+from p2data.errors import DatasetError
 from p2data.geometry import kernels
-from p2data.stages.build import inputs
-from p2data.stages.build.chunks import Fragment, fragments_of_sequence_part, new_dropped
-from p2data.stages.build.plan import Unit, frame_counts, plan_units
-from p2data.stages.build.readers import open_for_build
-from p2data.stages.build.report import write_manifest
-from p2data.stages.build.run import (
+from p2data.stages.locks import output_lock
+from p2data.stages.pairs.chunks import Fragment, fragments_of_sequence_part, new_dropped
+from p2data.stages.pairs.context import BuildContext, open_build, open_scene_of
+from p2data.stages.pairs.keep import inputs_changed, kept_shards, pool_digest, pool_of
+from p2data.stages.pairs.manifest_entry import write_manifest
+from p2data.stages.pairs.plan import Unit, frame_counts, plan_units
+from p2data.stages.pairs.run import (
     build_by_chunks,
     by_chunks,
     report_unit,
     run_jobs,
     worker_pool,
 )
-from p2data.stages.build.write import (
-    UnitResult,
-    existing_result,
-    inputs_changed,
-    other_build,
-    run_unit,
-    skipped_frames,
-)
-from p2data.stages.locks import output_lock
+from p2data.stages.pairs.write import UnitResult, run_unit
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +61,10 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
     t0 = time.time()
     # A build reads the scene afresh (split files, frames): a reader of an earlier build
     # may be stale.
-    scene = open_for_build(cfg)
+    scene = open_scene_of(cfg)
     if cfg.split is None:
         cfg = replace(cfg, split=default_split(scene))
+    ctx = open_build(cfg, scene)
     log.info("build-pairs config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     if cfg.across_sequences and not scene.shared_world:
         raise DatasetError(scene.describe(), "no_shared_world",
@@ -78,13 +73,13 @@ def build_pairs(cfg: BuildPairsConfig) -> list[Path]:
                            "pass --within-sequence, as the cross preset pairs across sequences")
     chosen = selected_sequences(scene, cfg.split, cfg.sequences)
     counts = frame_counts(scene, chosen)  # warns about incomplete sequences before the work
-    units = plan_units(scene, cfg, chosen)
+    units = plan_units(ctx, chosen)
     out_scene = Path(cfg.out_dir) / cfg.scene
     out_scene.mkdir(parents=True, exist_ok=True)
     # One build per output scene at a time: a second one would delete the first's
     # temporary shards as "left by a killed run".
     with output_lock(out_scene):
-        return _build_locked(cfg, scene, counts, units, out_scene, t0)
+        return _build_locked(ctx, counts, units, out_scene, t0)
 
 
 def default_split(scene: Scene) -> str:
@@ -92,64 +87,12 @@ def default_split(scene: Scene) -> str:
     return "train" if "train" in scene.split_names else "all"
 
 
-def _kept_shards(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path
-                 ) -> tuple[dict[Unit, UnitResult], dict[Unit, list[bytes]]]:
-    """The complete shards a re-run keeps (same config, split, source root and inputs;
-    ``cross`` shards are checked against their pool later) and the current digest lines of
-    their units. Says which it rebuilds and why."""
-    if cfg.overwrite:
-        return {}, {}
-    roots = inputs.recorded_roots(cfg)
-    kept: dict[Unit, UnitResult] = {}
-    lines: dict[Unit, list[bytes]] = {}
-    t = time.perf_counter()
-    _refuse_other_builds(cfg, units, out_scene, roots)
-    for u in units:
-        path = out_scene / u.filename
-        r, why = existing_result(path, cfg, u,
-                                 roots.get(os.path.relpath(path, cfg.out_dir)))
-        if r is None:
-            if why != "missing":
-                log.warning("rebuilding %s: %s", path, why)
-            continue
-        now = inputs.current_lines(cfg, u, skipped_frames(r))
-        why = inputs_changed(r, now, None) if cfg.pairs == "own" else \
-            (now if isinstance(now, str) else None)
-        if why is not None:
-            log.warning("rebuilding %s: %s", path, why)
-            continue
-        kept[u], lines[u] = r, now
-    if kept:
-        log.info("checked the inputs of %d complete shards in %.1f s", len(kept),
-                 time.perf_counter() - t)
-    return kept, lines
-
-
-def _refuse_other_builds(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
-                         roots: dict) -> None:
-    """Refuse to replace the shards of another build (another config or source root) in
-    ``--out`` without ``--overwrite``, as synth and p2net-train refuse; incomplete shards
-    (a killed run) and shards whose source changed (frames, split files) are rebuilt."""
-    others = []
-    for u in units:
-        path = out_scene / u.filename
-        if path.exists() and not schema.validate(path, full=False):
-            why = other_build(path, cfg, roots.get(os.path.relpath(path, cfg.out_dir)))
-            if why is not None:
-                others.append(f"{path}: {why}")
-    if others:
-        raise InputError(
-            f"{len(others)} shard(s) in {out_scene} belong to another build: {others[0]}"
-            + (f" (and {len(others) - 1} more)" if len(others) > 1 else "")
-            + "; build into another --out (each preset's default is its own folder), or "
-              "pass --overwrite to replace them")
-
-
-def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units: list[Unit],
-                  out_scene: Path, t0: float) -> list[Path]:
+def _build_locked(ctx: BuildContext, counts: list[dict], units: list[Unit], out_scene: Path,
+                  t0: float) -> list[Path]:
+    cfg = ctx.cfg
     for stale in out_scene.glob(f".*{atomic.SUFFIX}"):
         stale.unlink()  # left by a killed run
-    results, lines = _kept_shards(cfg, units, out_scene)
+    results, lines = kept_shards(ctx, units, out_scene)
     if len(results) < len(units):
         # Compiled once per machine (on-disk cache), here before any worker starts: the
         # workers then load the cache instead of each compiling the same code.
@@ -158,23 +101,25 @@ def _build_locked(cfg: BuildPairsConfig, scene: Scene, counts: list[dict], units
             log.info("compiled the geometry kernels in %.1f s (cached for later builds)",
                      took)
     with worker_pool(cfg) as pool:
-        built, cross_drops = _build_units(cfg, units, out_scene, results, lines, pool)
+        built, cross_drops = _build_units(ctx, units, out_scene, results, lines, pool)
     ordered = [built[u] for u in units]
     # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
     with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
-        manifest = write_manifest(cfg, scene, ordered, cross_drops, counts, time.time() - t0)
+        manifest = write_manifest(cfg, ctx.scene, ordered, cross_drops, counts,
+                                  time.time() - t0)
     log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
     return [Path(r.path) for r in ordered] + [manifest]
 
 
-def _build_units(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
+def _build_units(ctx: BuildContext, units: list[Unit], out_scene: Path,
                  results: dict[Unit, UnitResult], lines: dict[Unit, list[bytes]],
                  pool) -> tuple[dict[Unit, UnitResult], dict]:
     """Build every unit not in ``results`` (the kept shards) on one pool: the cross pairs'
     fragments first, then the shards. Returns every unit's result and the fragments the
     cross pass dropped."""
+    cfg = ctx.cfg
     fused: dict[Unit, tuple[list[Fragment], dict]] = {}
     pools: dict[Unit, str] = {}
     while cfg.pairs == "cross":
@@ -191,8 +136,8 @@ def _build_units(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
                            pool=pool)
             for u, (frags, drops, read) in zip(need, out, strict=True):
                 fused[u], lines[u] = (frags, drops), read
-        pools = {u: inputs.pool_digest([lines[v] for v in inputs.pool_of(cfg, u, units)])
-                 for u in units if all(v in lines for v in inputs.pool_of(cfg, u, units))}
+        pools = {u: pool_digest([lines[v] for v in pool_of(cfg, u, units)])
+                 for u in units if all(v in lines for v in pool_of(cfg, u, units))}
         changed = {u: why for u in results
                    if (why := inputs_changed(results[u], lines[u], pools[u])) is not None}
         for u, why in changed.items():
@@ -218,7 +163,7 @@ def _build_units(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
 
     if pool is not None and cfg.pairs == "own" and by_chunks(len(todo), cfg.workers):
         # Fewer shards than workers: chunks are the units of work, this process writes.
-        built = build_by_chunks(cfg, todo, out_scene, pool)
+        built = build_by_chunks(ctx, todo, out_scene, pool)
     else:  # each worker builds and writes whole shards
         built = run_jobs(cfg, run_unit, [(cfg, u, out_scene, candidates(u), pools.get(u))
                                          for u in todo], "shards", report=report_unit,

@@ -7,12 +7,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.errors import DatasetError
 from p2data.names import relative_name_problem
 from p2data.schema.layout import shard_filename
-from p2data.stages.build.readers import scene_of
+from p2data.stages.pairs.context import BuildContext
 
 log = logging.getLogger(__name__)
 
@@ -47,9 +46,9 @@ def frame_counts(scene: Scene, chosen: list[tuple[str, str]]) -> list[dict]:
     return out
 
 
-def plan_units(scene: Scene, cfg: BuildPairsConfig, chosen: list[tuple[str, str]]
-               ) -> list[Unit]:
+def plan_units(ctx: BuildContext, chosen: list[tuple[str, str]]) -> list[Unit]:
     """Split every chosen (sequence, split) into shard-sized units."""
+    scene, cfg = ctx.scene, ctx.cfg
     units = []
     for seq, split in chosen:
         problem = relative_name_problem(seq)
@@ -80,7 +79,7 @@ def chunks_in(scene: Scene, seq: str, start: int, stop: int, step: int):
             yield a, idx
 
 
-def unit_chunks(cfg: BuildPairsConfig, unit: Unit) -> list[tuple[int, list[int]]]:
+def unit_chunks(ctx: BuildContext, unit: Unit) -> list[tuple[int, list[int]]]:
     """(first frame, frame indices) of every chunk of a unit."""
-    return list(chunks_in(scene_of(cfg), unit.sequence, unit.start, unit.stop,
-                        cfg.frames_per_fragment))
+    return list(chunks_in(ctx.scene, unit.sequence, unit.start, unit.stop,
+                          ctx.cfg.frames_per_fragment))

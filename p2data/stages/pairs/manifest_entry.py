@@ -20,7 +20,7 @@ from p2data import build_manifest, schema
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.geometry import kernels
-from p2data.stages.build.write import UnitResult
+from p2data.stages.pairs.write import UnitResult
 
 
 def _open3d_version() -> str:

@@ -17,9 +17,9 @@ from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, digest_line, read_frames
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
-from p2data.labels import LabelRules, Visible, label_own, label_pair, visible_in
-from p2data.stages.build.plan import chunks_in
-from p2data.stages.build.readers import scene_of
+from p2data.labels import Visible, label_own, label_pair, visible_in
+from p2data.stages.pairs.context import BuildContext, context
+from p2data.stages.pairs.plan import chunks_in
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +59,9 @@ def point_colors(seen: list[Visible], frames: list[Frame], n_points: int) -> np.
     return out
 
 
-def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
+def fuse_fragment(frames: list[Frame], ctx: BuildContext) -> Fragment:
     """Fuse a chunk of frames into a fragment in the first frame's depth camera."""
+    cfg = ctx.cfg
     T_world_fragment = frames[0].T_world_depth
     T_fragment_world = invert_rigid(T_world_fragment)
     T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
@@ -79,18 +80,18 @@ def fuse_fragment(frames: list[Frame], cfg: BuildPairsConfig) -> Fragment:
                                                        normals)], axis=1)
     points = points.astype(np.float32)
     p64 = points.astype(np.float64)
-    rules = LabelRules.from_config(cfg)
     seen = [visible_in(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0,
-                       rules) for f in frames]
+                       ctx.rules) for f in frames]
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
                     T_world_fragment, points, point_colors(seen, frames, len(points)),
                     tuple(f.frame_index for f in frames), normals, tuple(seen))
 
 
-def read_chunk(scene, seq, idx, cfg, dropped, lines: list[bytes]) -> list[Frame]:
+def read_chunk(ctx: BuildContext, seq: str, idx: list[int], dropped: dict,
+               lines: list[bytes]) -> list[Frame]:
     """The chunk's frames (bad ones recorded in ``dropped``); their digest lines are
     appended to ``lines``."""
-    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
+    frames, skipped = read_frames(ctx.scene, seq, idx, ctx.cfg.on_error, log)
     for s in skipped:
         dropped["frames"].append(s.to_dict())
     lines += [digest_line(f.id, f.source_sha256) for f in frames]
@@ -103,40 +104,42 @@ def new_dropped() -> dict:
 
 def fragments_of_sequence_part(cfg: BuildPairsConfig, seq: str, start: int, stop: int
                                ) -> tuple[list[Fragment], dict, list[bytes]]:
-    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass):
-    (fragments, what was dropped, the digest lines of the frames read)."""
-    scene = scene_of(cfg)
+    """Fuse the fragments of frames [start, stop) of a sequence (the cross-pairs pass, a
+    job): (fragments, what was dropped, the digest lines of the frames read)."""
+    ctx = context(cfg)
     dropped = new_dropped()
     out: list[Fragment] = []
     lines: list[bytes] = []
-    for a, idx in chunks_in(scene, seq, start, stop, cfg.frames_per_fragment):
-        frames = read_chunk(scene, seq, idx, cfg, dropped, lines)
-        frag = fragment_or_drop(frames, seq, a, cfg, dropped)
+    for a, idx in chunks_in(ctx.scene, seq, start, stop, cfg.frames_per_fragment):
+        frames = read_chunk(ctx, seq, idx, dropped, lines)
+        frag = fragment_or_drop(frames, seq, a, ctx, dropped)
         if frag is not None:
             frag.seen = None  # sent to other processes; their frames are others
             out.append(frag)
     return out, dropped, lines
 
 
-def fragment_or_drop(frames, seq, a, cfg, dropped) -> Fragment | None:
+def fragment_or_drop(frames: list[Frame], seq: str, a: int, ctx: BuildContext,
+                     dropped: dict) -> Fragment | None:
+    """The chunk's fragment, or None with the reason recorded in ``dropped``."""
     if not frames:
         dropped["fragments"].append({"sequence": seq, "first_frame": a,
                                      "reason": "no_readable_frames"})
         return None
-    frag = fuse_fragment(frames, cfg)
-    if len(frag.points) < cfg.min_fragment_points:
+    frag = fuse_fragment(frames, ctx)
+    if len(frag.points) < ctx.cfg.min_fragment_points:
         dropped["fragments"].append({"sequence": seq, "first_frame": a,
                                      "reason": "too_few_points", "points": len(frag.points)})
         return None
     return frag
 
 
-def cheap_overlap(frag: Fragment, frame: Frame, cfg: BuildPairsConfig) -> float:
+def cheap_overlap(frag: Fragment, frame: Frame, ctx: BuildContext) -> float:
     """Overlap estimated on at most 512 evenly spaced points (to skip hopeless pairs)."""
     step = max(1, len(frag.points) // 512)
     sub = frag.points[::step].astype(np.float64)
     normals = None if frag.normals is None else frag.normals[::step]
-    return len(label_pair(sub, frag.T_world_fragment, frame, LabelRules.from_config(cfg),
+    return len(label_pair(sub, frag.T_world_fragment, frame, ctx.rules,
                           normals)) / max(1, len(sub))
 
 
@@ -151,12 +154,15 @@ class PairRecord:
     image: np.ndarray
     depth: np.ndarray
     overlap: float
-    pixel: np.ndarray  # uint16 in the shard's units (schema.pixel_units_per_px)
+    pixel: np.ndarray  # uint16, pixel_units_per_px a pixel
     point: np.ndarray
-    depth_residual: np.ndarray  # int16 in the shard's units
+    depth_residual: np.ndarray  # int16, residual_units_per_m a metre
     image_name: str
     timestamp_s: float
     image_encoded: bytes | None
+    #: the steps the labels were quantised with (the writer checks them against its own)
+    pixel_units_per_px: float
+    residual_units_per_m: float
 
 
 @dataclass
@@ -172,67 +178,67 @@ class ChunkResult:
     cpu_seconds: float = 0.0
     peak_rss_mb: float = 0.0
 
-    def add(self, frame: Frame, frag: Fragment, vis: Visible, cfg: BuildPairsConfig,
-            units_per_m: float) -> None:
-        """Keep a pair (unless it has too few labels), its labels in the shard's units
-        already: what a worker sends the writer is half the bytes."""
-        if len(vis) < cfg.min_correspondences:
+    def add(self, frame: Frame, frag: Fragment, vis: Visible, ctx: BuildContext) -> None:
+        """Keep a pair (unless it has too few labels), its labels and depth in the shard's
+        units: what a worker sends the writer is half the bytes."""
+        if len(vis) < ctx.cfg.min_correspondences:
             self.pair_drops["too_few_correspondences"] += 1
             return
         key = (frag.sequence, frag.source_frames[0])
         self.fragments.setdefault(key, frag)
+        px_step = schema.pixel_units_per_px(frame.color.shape[:2])
         self.pairs.append(PairRecord(
             key, frame.frame_index, frame.K_color, frame.T_world_color,
             # the decoded image only where there are no source bytes to store
             frame.color if frame.color_encoded is None else None,
-            # in the shard's units already: half the bytes a worker sends the writer
-            schema.depth_to_units(frame.depth_color_m, units_per_m),
+            schema.depth_to_units(frame.depth_color_m, ctx.depth_units_per_m),
             len(vis) / len(frag.points),
-            schema.pixel_to_units(vis.pixel, schema.pixel_units_per_px(frame.color.shape[:2])),
+            schema.pixel_to_units(vis.pixel, px_step),
             vis.index.astype(np.int32),
             schema.residual_to_units(vis.depth_residual, schema.DEPTH_RESIDUAL_UNITS_PER_M),
-            frame.image_name, frame.timestamp_s, frame.color_encoded))
+            frame.image_name, frame.timestamp_s, frame.color_encoded,
+            px_step, schema.DEPTH_RESIDUAL_UNITS_PER_M))
 
 
 def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
                 foreign: list[Fragment] | None = None) -> ChunkResult:
-    """Read, fuse and label one chunk of frames: ``own`` pairs with the chunk's fragment,
-    or ``cross`` pairs with the candidate fragments ``foreign``."""
+    """Read, fuse and label one chunk of frames (a job): ``own`` pairs with the chunk's
+    fragment, or ``cross`` pairs with the candidate fragments ``foreign``."""
     t_wall, t_cpu = time.perf_counter(), time.process_time()
-    scene = scene_of(cfg)
-    units = float(scene.depth_units_per_m)
+    ctx = context(cfg)
     out = ChunkResult()
-    frames, skipped = read_frames(scene, seq, idx, cfg.on_error, log)
+    frames, skipped = read_frames(ctx.scene, seq, idx, cfg.on_error, log)
     out.dropped["frames"] = [s.to_dict() for s in skipped]
     out.digest_lines = [digest_line(f.id, f.source_sha256) for f in frames]
     if cfg.pairs == "own":
-        frag = fragment_or_drop(frames, seq, a, cfg, out.dropped)
+        frag = fragment_or_drop(frames, seq, a, ctx, out.dropped)
         if frag is None:
             out.pair_drops["fragment_dropped"] += len(frames)
         else:
             for k, fr in enumerate(frames):
                 out.add(fr, frag, label_own(frag.seen[k], frag.points, frag.T_world_fragment,
-                                            fr, LabelRules.from_config(cfg)), cfg, units)
+                                            fr, ctx.rules), ctx)
             frag.seen = None
     else:
         for fr in frames:
-            cross_pairs(fr, foreign or [], cfg, out, units)
+            cross_pairs(fr, foreign or [], ctx, out)
     out.seconds = time.perf_counter() - t_wall
     out.cpu_seconds = time.process_time() - t_cpu
     out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
 
-def cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
-                out: ChunkResult, units_per_m: float) -> None:
+def cross_pairs(fr: Frame, foreign: list[Fragment], ctx: BuildContext,
+                out: ChunkResult) -> None:
+    """The ``cross`` pairs of one frame: the candidate fragments that overlap it most."""
+    cfg = ctx.cfg
     scored = []
     for k, frag in enumerate(foreign):
         if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
             continue  # never with a fragment that contains the frame
-        if cheap_overlap(frag, fr, cfg) < 0.5 * cfg.min_overlap:
+        if cheap_overlap(frag, fr, ctx) < 0.5 * cfg.min_overlap:
             continue
-        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
-                         LabelRules.from_config(cfg),
+        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, ctx.rules,
                          frag.normals)
         overlap = len(vis) / len(frag.points)
         if overlap < cfg.min_overlap:
@@ -244,4 +250,4 @@ def cross_pairs(fr: Frame, foreign: list[Fragment], cfg: BuildPairsConfig,
     if not scored:
         out.pair_drops["no_fragment_overlaps"] += 1
     for _, k, vis in scored[: cfg.max_pairs_per_frame]:
-        out.add(fr, foreign[k], vis, cfg, units_per_m)
+        out.add(fr, foreign[k], vis, ctx)

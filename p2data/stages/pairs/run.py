@@ -4,7 +4,7 @@ the number of workers.
 
 The local pool starts once per build (:func:`worker_pool`): its workers are forked from a
 forkserver that imported the build's modules and loaded the compiled kernels once
-(:mod:`p2data.stages.build.preload`), so a worker starts in milliseconds, not seconds. With
+(:mod:`p2data.stages.pairs.preload`), so a worker starts in milliseconds, not seconds. With
 at least as many shards to build as workers, every worker builds and writes whole shards
 itself (temporary name, renamed when complete) and this process only collects their
 summaries; with fewer, chunks are the units of work and this process writes the shards
@@ -14,7 +14,6 @@ summaries; with fewer, chunks are the units of work and this process writes the 
 from __future__ import annotations
 
 import logging
-import os
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -27,28 +26,33 @@ from pathlib import Path
 from p2data.config import BuildPairsConfig
 from p2data.errors import WorkerLost
 from p2data.progress import Progress, progress
-from p2data.stages.build.chunks import label_chunk
-from p2data.stages.build.plan import Unit, unit_chunks
-from p2data.stages.build.readers import init_worker
-from p2data.stages.build.write import UnitResult, write_shard
+from p2data.settings import env_choice
+from p2data.stages.pairs.chunks import label_chunk
+from p2data.stages.pairs.context import BuildContext, init_worker
+from p2data.stages.pairs.plan import Unit, unit_chunks
+from p2data.stages.pairs.write import UnitResult, write_shard
 from p2data.stages.ray_executor import ray_results
 from p2data.stages.workers import pin_threads
 
 log = logging.getLogger(__name__)
 
 #: What the forkserver imports before it forks the workers.
-PRELOAD = "p2data.stages.build.preload"
+PRELOAD = "p2data.stages.pairs.preload"
 
-#: How the workers start (bench/build_pairs.py measures both): ``forkserver`` (default) or
-#: ``spawn`` (each worker imports the modules and loads the kernels itself). Neither
-#: changes the output.
-START = os.environ.get("P2DATA_WORKER_START", "forkserver")
-#: What the workers of an ``own`` build get: ``auto`` (whole shards when there are at least
-#: as many as workers, else chunks), ``shards`` or ``chunks``. Does not change the output.
-UNITS = os.environ.get("P2DATA_BUILD_UNITS", "auto")
-if START not in ("forkserver", "spawn") or UNITS not in ("auto", "shards", "chunks"):
-    raise ValueError(f"P2DATA_WORKER_START must be forkserver or spawn and "
-                     f"P2DATA_BUILD_UNITS auto, shards or chunks; got {START!r}, {UNITS!r}")
+
+
+def worker_start() -> str:
+    """How the workers start, ``P2DATA_WORKER_START`` (bench/build_pairs.py measures both):
+    ``forkserver`` (default) or ``spawn`` (each worker imports the modules and loads the
+    kernels itself). Neither changes the output."""
+    return env_choice("P2DATA_WORKER_START", "forkserver", ("forkserver", "spawn"))
+
+
+def build_units() -> str:
+    """What the workers of an ``own`` build get, ``P2DATA_BUILD_UNITS``: ``auto`` (whole
+    shards when there are at least as many as workers, else chunks), ``shards`` or
+    ``chunks``. Does not change the output."""
+    return env_choice("P2DATA_BUILD_UNITS", "auto", ("auto", "shards", "chunks"))
 
 
 def process_pool(workers: int, cfg: BuildPairsConfig | None = None) -> ProcessPoolExecutor:
@@ -56,20 +60,22 @@ def process_pool(workers: int, cfg: BuildPairsConfig | None = None) -> ProcessPo
     threads) forked from a forkserver with the build's modules and kernels loaded. Not
     plain fork: this process may hold open3d's and OpenMP's threads, which do not survive
     fork; the forkserver is a fresh process that never imports open3d."""
-    ctx = get_context(START)
-    if START == "forkserver":
-        ctx.set_forkserver_preload([PRELOAD])
+    start = worker_start()
+    mp = get_context(start)
+    if start == "forkserver":
+        mp.set_forkserver_preload([PRELOAD])
     if cfg is None:
-        return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=pin_threads)
-    # Each worker opens the build's scene reader once, as it starts.
-    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker,
+        return ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=pin_threads)
+    # Each worker makes the build's context (its scene reader) once, as it starts.
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=init_worker,
                                initargs=(cfg,))
 
 
 def by_chunks(n_shards: int, workers: int) -> bool:
     """Whether a local ``own`` build's workers label chunks (and this process writes the
     shards) rather than build whole shards: when there are fewer shards than workers."""
-    return UNITS == "chunks" or (UNITS == "auto" and n_shards < workers)
+    units = build_units()
+    return units == "chunks" or (units == "auto" and n_shards < workers)
 
 
 @contextmanager
@@ -117,20 +123,21 @@ def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=Non
     return out
 
 
-def build_by_chunks(cfg: BuildPairsConfig, todo: list[Unit], out_scene: Path,
+def build_by_chunks(ctx: BuildContext, todo: list[Unit], out_scene: Path,
                     pool: Executor) -> list[UnitResult]:
     """``own`` units on a local pool, with chunks (``frames_per_fragment`` frames) as the
     units of work: the workers label chunks, this process writes each shard as its chunks
     arrive, in order. For builds with fewer shards than workers: 2 workers stay busy on a
     single 100-frame shard. Same shards as :func:`run_unit`."""
-    chunks_of = [unit_chunks(cfg, u) for u in todo]
+    cfg = ctx.cfg
+    chunks_of = [unit_chunks(ctx, u) for u in todo]
     jobs = [(todo[k].sequence, a, idx) for k, cs in enumerate(chunks_of) for a, idx in cs]
     bar = Progress(len(jobs), "chunks", unit="chunk", every=max(1, len(jobs) // 10))
     try:
         stream = ordered_chunks(pool, cfg, jobs, window=4 * cfg.workers, bar=bar)
         out = []
         for k, u in enumerate(todo):
-            out.append(write_shard(cfg, u, out_scene,
+            out.append(write_shard(ctx, u, out_scene,
                                    (next(stream) for _ in range(len(chunks_of[k])))))
             log.info("%s (%d/%d)", report_unit(out[-1]), k + 1, len(todo))
         return out

@@ -4,6 +4,7 @@ keeps."""
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import resource
 import time
@@ -18,12 +19,26 @@ import p2data
 from p2data import atomic, schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import WriteError
-from p2data.stages.build.chunks import ChunkResult, Fragment, label_chunk, new_dropped
-from p2data.stages.build.inputs import shard_digest
-from p2data.stages.build.plan import Unit, unit_chunks
-from p2data.stages.build.readers import scene_of
+from p2data.stages.pairs.chunks import ChunkResult, Fragment, label_chunk, new_dropped
+from p2data.stages.pairs.context import BuildContext, context
+from p2data.stages.pairs.plan import Unit, unit_chunks
 
 log = logging.getLogger(__name__)
+
+#: Separates a cross shard's own lines from its pool's digest.
+POOL = b"candidate fragments:"
+
+
+def shard_digest(own_lines: list[bytes], pool: str | None) -> str:
+    """A shard's ``input_digest``: sha256 over its frames' lines, then (``cross`` pairs) the
+    digest of the candidate fragments' frames (:func:`pool_digest`)."""
+    h = hashlib.sha256()
+    for line in own_lines:
+        h.update(line)
+    if pool is not None:
+        h.update(POOL + pool.encode())
+    return h.hexdigest()
+
 
 @dataclass
 class UnitResult:
@@ -46,17 +61,18 @@ class UnitResult:
 
 def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
              foreign: list[Fragment] | None = None, pool: str | None = None) -> UnitResult:
-    """Build one shard in this process. ``foreign``: candidate fragments for ``cross``;
-    ``pool``: the digest of their frames (:func:`~p2data.stages.build.inputs.pool_digest`)."""
+    """Build one shard in this process (a job). ``foreign``: candidate fragments for
+    ``cross``; ``pool``: the digest of their frames (p2data.stages.pairs.keep.pool_digest)."""
+    ctx = context(cfg)
     chunks = (label_chunk(cfg, unit.sequence, a, idx, foreign)
-              for a, idx in unit_chunks(cfg, unit))
-    return write_shard(cfg, unit, out_scene, chunks, pool)
+              for a, idx in unit_chunks(ctx, unit))
+    return write_shard(ctx, unit, out_scene, chunks, pool)
 
 
-def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
+def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
                 chunks: Iterable[ChunkResult], pool: str | None = None) -> UnitResult:
     """Write a unit's shard from its chunks' results (in chunk order), atomically."""
-    scene = scene_of(cfg)
+    scene, cfg = ctx.scene, ctx.cfg
     final = out_scene / unit.filename
     tmp = atomic.temporary_path(final)
     dropped = new_dropped()
@@ -92,7 +108,8 @@ def write_shard(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
                 writer.add_pair(p.frame_index, rows[p.fragment], p.K, p.T_world_camera, p.image,
                                 None, p.overlap, p.pixel, p.point, p.depth_residual,
                                 p.image_name, p.timestamp_s, p.image_encoded,
-                                depth_units=p.depth)
+                                depth_units=p.depth, pixel_units_per_px=p.pixel_units_per_px,
+                                residual_units_per_m=p.residual_units_per_m)
             work["seconds"] += c.seconds + time.perf_counter() - t0
             work["cpu_seconds"] += c.cpu_seconds + time.process_time() - c0
             work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
@@ -127,80 +144,3 @@ def _discard(writer, tmp: Path) -> None:
     except Exception:  # noqa: BLE001 - the original error is what the user must see
         log.debug("closing %s failed", tmp, exc_info=True)
     tmp.unlink(missing_ok=True)
-
-
-def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,
-                    root: str | None = None) -> tuple[UnitResult | None, str]:
-    """The summary of a complete shard made with this config and split from a source root
-    that is this build's (``root``: the one the manifest records for it, if any), else
-    None; and what was found (the reason to rebuild, or why it is kept).
-
-    Its inputs are not compared here: :func:`inputs_changed` does that.
-    """
-    if not path.exists():
-        return None, "missing"
-    problems = schema.validate(path, full=False)
-    if problems:
-        return None, f"incomplete or invalid ({problems[0]})"
-    why = other_build(path, cfg, root) or source_changed(path, unit)
-    if why is not None:
-        return None, why
-    with schema.ShardReader(path) as r:
-        a, n = r.attrs, r.sizes()
-    return UnitResult(str(path), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
-                      n["fragments"], n["pairs"], n["correspondences"], a["input_digest"],
-                      a["dropped"], skipped_existing=True), "complete"
-
-
-def other_build(path: Path, cfg: BuildPairsConfig, root: str | None = None) -> str | None:
-    """How a complete shard's build differs from this one (another config's content
-    fields, or another source root), or None. A shard of another build is never replaced
-    without ``--overwrite``; a change of the source itself (its frames, its split files)
-    is rebuilt, and said."""
-    with schema.ShardReader(path) as r:
-        a = r.attrs
-    stored, want = a.get("config") or {}, cfg.content_dict()
-    changed = sorted(k for k in want if stored.get(k) != want[k])
-    if changed:
-        return "made with another config (" + ", ".join(
-            f"{k}: {stored.get(k)!r} there, {want[k]!r} now" for k in changed[:4]) + \
-            (", ..." if len(changed) > 4 else "") + ")"
-    here = str(Path(cfg.root).resolve())
-    if root is not None and root != here:
-        return f"made from another source root ({root}, this build reads {here})"
-    return None
-
-
-def source_changed(path: Path, unit: Unit) -> str | None:
-    """Why a complete shard of this build no longer fits its unit: the source's frames or
-    split changed since (None: it fits)."""
-    with schema.ShardReader(path) as r:
-        a = r.attrs
-    if list(a.get("frame_range", [])) != [unit.start, unit.stop]:
-        return (f"made for frames {a.get('frame_range')}, the source now gives this shard "
-                f"[{unit.start}, {unit.stop}]")
-    if a.get("split") != unit.split:
-        return f"made as split {a.get('split')}, the source now says {unit.split}"
-    return None
-
-
-def skipped_frames(result: UnitResult) -> set[int]:
-    """Frames a shard records as left out."""
-    return {int(f["frame_index"]) for f in result.dropped.get("frames", [])}
-
-
-def inputs_changed(result: UnitResult, lines: list[bytes] | str, pool: str | None
-                   ) -> str | None:
-    """Why a kept shard's inputs differ from what it records (None: they do not).
-
-    Args:
-        lines: :func:`~p2data.stages.build.inputs.current_lines` of its unit.
-        pool: the digest of its candidate fragments' frames now (``cross`` pairs).
-    """
-    if isinstance(lines, str):
-        return lines
-    if shard_digest(lines, pool) != result.input_digest:
-        what = "its frames' files or its candidate fragments' frames" if pool is not None \
-            else "its frames' files"
-        return f"{what} changed since it was built (input digest differs)"
-    return None

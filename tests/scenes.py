@@ -1,0 +1,60 @@
+"""Scenes the tests build from the session's synthetic scene, shared by several test
+modules (a test module never imports another)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from p2data.datasets.facts import load_manifest
+
+SCENE_TOML = """
+sequences = ["seq-01", "seq-02"]
+
+[splits]
+train = ["seq-01"]
+test = ["seq-02"]
+
+[files]
+color = "frame-{{index:06d}}.color.png"
+depth = "frame-{{index:06d}}.depth.png"
+pose = "frame-{{index:06d}}.pose.txt"
+
+[depth]
+scale = {scale}
+invalid = [0, 65535]
+
+[color_camera]
+width = 640
+height = 480
+fx = 525.0
+fy = 525.0
+cx = 320.0
+cy = 240.0
+
+[depth_camera]
+width = 640
+height = 480
+fx = 585.0
+fy = 585.0
+cx = 320.0
+cy = 240.0
+
+[pose]
+convention = "camera_to_world"
+camera = "depth"
+"""
+
+
+
+def folder_scene(synth_root: Path, dst: Path, scale: float = 1000.0) -> Path:
+    """The synthetic 7-Scenes-layout scene described by a scene.toml instead."""
+    shutil.copytree(synth_root / "synth", dst / "capture")
+    T = load_manifest().calibration("registered").T_color_depth
+    # Top-level keys come before the first table.
+    (dst / "capture" / "scene.toml").write_text(
+        f"T_color_depth = {json.dumps(T.tolist())}\n" + SCENE_TOML.format(scale=scale))
+    for f in ("TrainSplit.txt", "TestSplit.txt"):
+        (dst / "capture" / f).unlink()
+    return dst
