@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One script, two verbs (the README's quick start):
 #   bash scripts/dev.sh demo   synth -> check-dataset -> build-pairs -> inspect -> train -> eval
-#   bash scripts/dev.sh test   lint and run the test suite
+#   bash scripts/dev.sh test   lint and run the test suite (test -m "not slow": the fast tier)
 # Both first bootstrap, idempotently: a venv in .venv, torch==2.13.0 when no torch is
 # installed (a CPU wheel; a bare "torch" would pull a multi-GB CUDA build), this package
 # with its test extra, and Debian's libusb-1.0-0 when open3d cannot import without it.
@@ -59,7 +59,7 @@ demo() {
   # More trajectories, not more steps, are what lifted held-out matching (docs/benchmarks-history.md,
   # "The demo's comparison on validation sequences").
   "$bin/p2data" synth --out "$out/7scenes" --scene synth --num-sequences 5 \
-    --frames-per-sequence 60 --seed 0 --num-clutter 150 --overwrite
+    --frames-per-sequence "${P2_DEMO_FRAMES:-60}" --seed 0 --num-clutter 150 --overwrite
   "$bin/p2data" check-dataset --root "$out/7scenes" --scene synth
   # The cpu preset: 2.5 cm fragments, what `p2net-train --preset cpu` trains on as it is
   # (the p2net preset's 1.5 cm would triple the point branch's work).
@@ -89,7 +89,14 @@ demo() {
 
 run_tests() {
   "$VENV/bin/ruff" check p2data p2net cli tests bench
-  "$PY" -m pytest -q "$@"
+  # Two test processes (P2_TEST_WORKERS; 0: one, in this process), each on one math thread
+  # (tests/conftest.py); the scenes and shards many tests read are built once per process.
+  local workers="${P2_TEST_WORKERS:-2}"
+  if [ "$workers" = 0 ]; then
+    "$PY" -m pytest -q "$@"
+  else
+    "$PY" -m pytest -q -n "$workers" --dist loadgroup "$@"
+  fi
 }
 
 case "${1:-}" in

@@ -1,7 +1,10 @@
-"""Shared fixtures: the real 7-Scenes sample and small synthetic scenes built in code."""
+"""Shared fixtures: the real 7-Scenes sample and small synthetic scenes built in code, each
+built once per test run (per worker with pytest-xdist) and read-only; and the ``slow``
+marker (``bash scripts/dev.sh test -m "not slow"``: the fast tier)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import zipfile
 from pathlib import Path
@@ -13,6 +16,33 @@ from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 
 DATA = Path(__file__).parent / "data"
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The doc blocks first, then the other slow tests, each part in file order: with two
+    test processes the longest work starts first and the short tests fill in at the end."""
+    def rank(item) -> int:
+        group = item.get_closest_marker("xdist_group")
+        if group is not None and group.args == ("doc-blocks",):
+            return 0
+        return 1 if item.get_closest_marker("slow") is not None else 2
+
+    items.sort(key=rank)  # stable: file order kept within each part
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "slow: builds scenes, trains or runs a documented "
+                                       "command (left out of the fast tier)")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # Several test processes share the cores: one math thread each (two OpenMP threads
+        # per process on 2 cores stall each other), in the subprocesses they start too.
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[var] = "1"
+        try:
+            import torch
+        except ImportError:  # p2data alone
+            return
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

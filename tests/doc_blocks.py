@@ -13,7 +13,7 @@ treats it (they do not render):
 
 A block runs in a fresh workspace whose ``data/7scenes/chess`` is a synthetic scene shaped
 like the real one (see tests/test_docs.py). Commands run as written but for the training
-steps and evaluated pairs, which :func:`shorten` cuts.
+steps and evaluated pairs, which :func:`shorten` cuts (and the demo's frames per sequence).
 """
 
 from __future__ import annotations
@@ -112,11 +112,12 @@ def shorten(command: str) -> tuple[str, dict[str, str]]:
     words = shlex.split(command)
     env: dict[str, str] = {}
     if words[0] in ("p2net-train", "torchrun"):
-        command += " --steps 2 --val-pairs 2"
+        command += " --steps 1 --val-pairs 1"
     elif words[0] == "p2net-eval":
         command += " --max-queries 2" if "--localize" in words else " --max-pairs 2"
     elif words[:3] == ["bash", "scripts/dev.sh", "demo"]:
-        env = {"P2_DEMO_STEPS": "2", "P2_DEMO_EVAL_PAIRS": "2"}
+        # the chain as written, on 10-frame sequences (two 5-frame fragments each)
+        env = {"P2_DEMO_STEPS": "1", "P2_DEMO_EVAL_PAIRS": "2", "P2_DEMO_FRAMES": "10"}
     elif words[:2] == ["bash", "bench/synthetic_recipe.sh"]:
         env = {"SCENES": "2", "FRAMES": "12", "STEPS": "2"}
     return command, env

@@ -113,6 +113,7 @@ def test_progress_is_logged_per_shard(synth_root, tmp_path, caplog):
     assert "seq-02-part001.h5: 3 pairs" in lines[-1]
 
 
+@pytest.mark.slow
 def test_a_real_write_failure_exits_with_the_error_not_a_crash(synth_root, tmp_path):
     # A real failing filesystem for the shard: the process may write at most 3 MB per file
     # (RLIMIT_FSIZE, as a nearly full disk), so HDF5's writes and its close fail. HDF5

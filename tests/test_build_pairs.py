@@ -99,6 +99,7 @@ def test_no_point_twice_and_pixels_inside_border(synth_pairs):
         assert np.abs(p.depth_residual).max() <= 0.03 + 1e-6
 
 
+@pytest.mark.slow
 def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
     build_pairs(cfg(synth_root, tmp_path, preset="tsdf", frames_per_fragment=4,
                     frames_per_shard=8))
@@ -118,6 +119,7 @@ def test_tsdf_fragments_are_not_empty_and_on_the_surface(synth_root, tmp_path):
     assert (loose["dist_m"] < 0.01).mean() < 0.995
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed, frames, preset, without", [
     # Seed 1: TSDF labels with the TSDF gradient alone as the normal miss the bar.
     (1, 10, "tsdf", {"plane_normal_radius_m": 0.0}),
@@ -233,6 +235,7 @@ def test_real_sample_own_pairs_build_and_verify(real_root, tmp_path):
                                  ("seq-01", 3, 500, False)]
 
 
+@pytest.mark.slow
 def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
     # 4 shards for 2 workers: each worker builds and writes whole shards.
     a = build_pairs(cfg(synth_root, tmp_path / "w1", split="all", frames_per_shard=5))
@@ -249,6 +252,7 @@ def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
     assert schema.content_hash(one[0]) == schema.content_hash(two[0])
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_shard_leaves_no_partial_shard(synth_root, tmp_path):
     """SIGKILL to the worker that is writing a shard: the build stops with a clear error, no
     file under a final name is incomplete, and a re-run resumes to the clean build."""
@@ -329,6 +333,7 @@ def test_rerun_rebuilds_a_shard_whose_split_changed(synth_root, tmp_path):
         assert schema.read_attrs(f)["split"] == "train"
 
 
+@pytest.mark.slow
 def test_resume_after_kill_equals_clean_build(synth_root, tmp_path):
     clean = build_pairs(cfg(synth_root, tmp_path / "clean", split="all", frames_per_shard=5))
     out = tmp_path / "killed"

@@ -64,6 +64,7 @@ def _steps_once(run: Path, total: int) -> list[dict]:
     return rows
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
     shard = str(synth_pairs / "synth/seq-01.h5")
     total = 20
@@ -91,6 +92,7 @@ def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
         [r["loss"] for r in _steps_once(tmp_path / "ref", total)]
 
 
+@pytest.mark.slow
 def test_killed_gloo_run_resumes_on_every_rank(synth_pairs, tmp_path):
     shard = str(synth_pairs / "synth/seq-01.h5")
     total = 8  # 2 ranks x batch 1: 4 global steps per epoch
@@ -113,6 +115,7 @@ def test_killed_gloo_run_resumes_on_every_rank(synth_pairs, tmp_path):
     _steps_once(run, total)
 
 
+@pytest.mark.slow
 def test_resume_without_a_checkpoint_says_what_is_there(synth_pairs, tmp_path):
     cfg = TrainConfig.from_preset("cpu", shards=(str(synth_pairs / "synth/seq-01.h5"),),
                                   out_dir=tmp_path, steps=2, **{

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from p2net.data.sampling import EpochSampler
@@ -55,6 +56,7 @@ def _moment(ck: dict) -> torch.Tensor:
     return torch.cat([ck["optimizer"]["state"][k]["exp_avg"].flatten() for k in range(n)])
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_root, tmp_path):
     from p2data.config import BuildPairsConfig
     from p2data.stages.pairs import build_pairs

@@ -3,13 +3,20 @@ shortened: tests/doc_blocks.py) on a synthetic scene shaped like real 7-Scenes c
 name, the 7-Scenes layout, six sequences longer than one shard (105 frames against 100 per
 shard: every sequence is two parts) and chess's real split files (train: sequences 1, 2, 4,
 6; test: 3, 5). A block that cannot run here is marked parse-only with its reason, and its
-commands are checked to parse. A doc that drifts from the code fails here."""
+commands are checked to parse. A doc that drifts from the code fails here.
+
+A ``p2data build-pairs`` command whose build (every option but its --out and how it runs)
+was already made by an earlier block of this test run finds that build's shards in its
+--out (hard links) and runs as written: it checks them and keeps them, as a re-run over a
+complete build does (tests/test_build_pairs.py proves the kept shards are what a fresh
+build writes). Each build is made from scratch once per run."""
 
 from __future__ import annotations
 
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -73,11 +80,53 @@ def _env(extra: dict[str, str]) -> dict[str, str]:
     return {**env, **extra}
 
 
+#: build key -> (the workspace of the block that made it, its --out relative to it)
+_BUILDS: dict[tuple, tuple[Path, str]] = {}
+#: build-pairs options that say where and how a build runs, not what it makes
+_HOW = ("out_dir", "workers", "executor", "ray_address", "verbose", "quiet")
+
+
+def _build_key(cmd: str, cwd: Path) -> tuple[tuple, str] | None:
+    """(what a ``p2data build-pairs`` command builds, its --out), or None for another
+    command; the split it builds when none is given is the source's default."""
+    words = shlex.split(cmd)
+    if words[:2] != ["p2data", "build-pairs"]:
+        return None
+    from p2data.datasets.registry import open_scene
+    from p2data.stages.pairs import default_split
+    from p2data_cli.main import default_pairs_out, main, resolve_root
+
+    params = dict(main.commands["build-pairs"].make_context("build-pairs", words[2:]).params)
+    out = params.get("out_dir") or default_pairs_out(params.get("preset") or "p2net")
+    if params.get("split") is None and len(params.get("scenes") or ()) == 1:
+        root = cwd / resolve_root(params.get("root"), params.get("dataset") or "7scenes")
+        params["split"] = default_split(open_scene(params.get("dataset") or "7scenes", root,
+                                                   params["scenes"][0]))
+    return tuple(sorted((k, str(v)) for k, v in params.items() if k not in _HOW)), str(out)
+
+
+def _reuse_build(cmd: str, cwd: Path) -> None:
+    """Link the shards and manifest of an earlier identical build into this --out."""
+    key = _build_key(cmd, cwd)
+    if key is None or key[0] not in _BUILDS or (cwd / key[1]).exists():
+        return
+    ws, out = _BUILDS[key[0]]
+    shutil.copytree(ws / out, cwd / key[1], copy_function=os.link)
+
+
+def _remember_build(cmd: str, cwd: Path) -> None:
+    key = _build_key(cmd, cwd)
+    if key is not None and key[0] not in _BUILDS:
+        _BUILDS[key[0]] = (cwd, key[1])
+
+
 def _run(cmd: str, cwd: Path, env: dict[str, str], what: str) -> None:
+    _reuse_build(cmd, cwd)
     r = subprocess.run(["bash", "-c", cmd], cwd=cwd, env=_env(env), capture_output=True,
                        text=True, timeout=900)
     assert r.returncode == 0, (f"{what}: `{cmd}` exited {r.returncode}\n"
                                f"{r.stdout[-3000:]}\n{r.stderr[-5000:]}")
+    _remember_build(cmd, cwd)
 
 
 def _make_file(spec: list[str], cwd: Path) -> None:
@@ -127,7 +176,12 @@ def _parses(cmd: str, block: Block) -> None:
         assert (ROOT / words[1]).is_file(), f"{block.name}: {words[1]} does not exist"
 
 
-@pytest.mark.parametrize("block", BLOCKS, ids=[b.name for b in BLOCKS])
+# One test process runs every block (pytest-xdist's loadgroup): the chess scene is made
+# once and each build once.
+@pytest.mark.xdist_group("doc-blocks")
+@pytest.mark.parametrize("block", [
+    pytest.param(b, marks=() if b.parse_only is not None else pytest.mark.slow)
+    for b in BLOCKS], ids=[b.name for b in BLOCKS])
 def test_doc_block(block: Block, chess_workspace: Path, tmp_path: Path) -> None:
     assert block.commands, f"{block.name}: an empty command block"
     if block.parse_only is not None:
@@ -146,6 +200,7 @@ def test_doc_block(block: Block, chess_workspace: Path, tmp_path: Path) -> None:
         _run(short, cwd, {**env, "P2_DEMO_OUT": str(cwd / "out/demo")}, block.name)
 
 
+@pytest.mark.xdist_group("doc-blocks")
 def test_every_doc_block_is_found_and_the_fixture_is_shaped_like_chess(chess_workspace):
     names = {b.path.name for b in BLOCKS}
     assert {"README.md", "p2net.md", "export.md", "scale.md", "sources.md"} <= names

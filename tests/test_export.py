@@ -155,6 +155,7 @@ def test_2d3dmatr_val_sequences_and_cross_pairs(cross_pairs, shards, tmp_path):
 
 # ---------------------------------------------------------------- official P2-Net
 
+@pytest.mark.slow
 def test_p2net_layout_and_labels(shards, tmp_path):
     out = tmp_path / "p2n"
     doc = json.loads(export(ExportConfig("p2net", tuple(map(str, shards)), out)).read_text())
@@ -249,6 +250,7 @@ def test_round_labels_hand_case():
     assert rows.shape == (0, 3) and rows.dtype == np.float32 and not kept.any()
 
 
+@pytest.mark.slow
 def test_jpeg_sources_12scenes(tmp_path):
     """12-Scenes stores JPEG colour (1296x968): 2d3dmatr keeps the bytes as .jpg, p2net
     re-encodes the same pixels as PNG (counted), kapture keeps the bytes."""

@@ -24,6 +24,7 @@ def _load(path: Path):
         return pickle.load(fh)
 
 
+@pytest.mark.slow
 def test_export_for_vision3d_rgbdscenes_class(rgbdscenes_pairs, tmp_path):
     pairs = rgbdscenes_pairs
     out = tmp_path / "matr"

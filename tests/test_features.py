@@ -111,6 +111,7 @@ def test_random_features_score_at_chance(synth_pairs, tmp_path):
     assert res["summary"]["random (features file)"]["all"]["feature_matching_recall"] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("resize", [1.0, 0.5])
 def test_export_then_score_gives_the_direct_numbers(synth_pairs, tmp_path, resize):
     # At 0.5 the network sees half-resolution images: keypoints go to the file (and to the
@@ -274,6 +275,7 @@ def test_retrieval_list_naming_an_image_the_shards_lack(synth_pairs, tmp_path):
     assert r.exit_code == 2 and "expected 'query database'" in r.output
 
 
+@pytest.mark.slow
 def test_cli_localize_and_features(synth_pairs, checkpoint, tmp_path):
     train, test = synth_pairs / "synth/seq-01.h5", synth_pairs / "synth/seq-02.h5"
     r = CliRunner().invoke(eval_main, [

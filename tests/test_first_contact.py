@@ -51,6 +51,7 @@ def test_a_sequence_name_selects_its_parts(parts):
         schema.resolve_shards([parts / "synth/seq-07.h5"])
 
 
+@pytest.mark.slow
 def test_unquoted_shell_globs_after_shards_train(parts, tmp_path):
     files = sorted(str(p) for p in (parts / "synth").glob("seq-01-*.h5"))
     val = sorted(str(p) for p in (parts / "synth").glob("seq-02-*.h5"))
@@ -66,6 +67,7 @@ def test_unquoted_shell_globs_after_shards_train(parts, tmp_path):
     assert r.exit_code == 2
 
 
+@pytest.mark.slow
 def test_defaults_compose_build_pairs_then_p2net_train(synth_root, tmp_path, monkeypatch):
     """`p2data build-pairs --scene S` (1.5 cm shards into out/pairs) then `p2net-train
     --shards out/pairs`: a CPU recipe that fits the shards, said in the log."""
@@ -162,6 +164,7 @@ def test_one_way_to_give_roots_and_scenes(synth_root, tmp_path, monkeypatch):
     assert r.exit_code == 2 and "data/7scenes" in r.output
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quiet", [False, True])
 def test_progress_without_a_terminal_and_silent_with_q(synth_root, synth_pairs, tmp_path,
                                                        quiet):
@@ -245,6 +248,7 @@ def test_help_lists_every_field_of_every_config():
         assert not missing, (name, missing)
 
 
+@pytest.mark.slow
 def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp_path):
     """Two runs of one seed, each in a process of its own (its own heap layout and
     thread start-up), end with bit-identical weights on one machine."""

@@ -148,6 +148,7 @@ def _reencode_images(shard: Path, level: int, flip_pixel: bool = False) -> None:
             f.create_dataset(name, data=data, maxshape=(None,), **kw)
 
 
+@pytest.mark.slow
 def test_the_content_hash_does_not_depend_on_the_png_encoder(tmp_path):
     """TUM's colour is undistorted and re-encoded by p2data (image_origin 1): the same
     pixels from another encoder give other file bytes but the same content hash."""

@@ -129,6 +129,7 @@ def test_a_checkpoint_records_what_it_trained_on(run, stairs):
     assert ck["trained_on"]["validation_shards"][0].endswith("seq-03.h5")
 
 
+@pytest.mark.slow
 def test_evaluation_counts_pairs_seen_in_training(run, stairs, tmp_path, caplog):
     out = tmp_path / "seen.json"
     caplog.set_level(logging.WARNING, logger="p2net.eval.evaluate")
@@ -315,6 +316,7 @@ def test_resume_on_other_shards_is_refused(run, stairs, tmp_path):
     assert r.exit_code == 2 and "other shards than the 1 given now" in r.output
 
 
+@pytest.mark.slow
 def test_file_digests_equal_the_frames_source_sha256(real_root, synth_root, tmp_path):
     """The re-run's check reads the files' bytes without decoding them: the same digest as
     reading the frame, for every reader that offers it (7-Scenes folder and zip, folder,

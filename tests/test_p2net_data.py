@@ -161,6 +161,7 @@ def test_photometric_jitter_by_hand():
     np.testing.assert_allclose(out, np.clip(x, 0, 1), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_batches(synth_pairs):
     ds = ShardPairDataset([synth_pairs / "synth"], DataConfig(crop_px=96))
     def batches(workers):
@@ -264,6 +265,7 @@ def test_weighted_order_draws_sources_by_weight_and_cycles_each_source():
         weighted_order(sources, {"tum": 0.0, "synthetic": 0.0}, np.random.default_rng(2))
 
 
+@pytest.mark.slow
 def test_training_on_two_sources_reports_each(synth_pairs, tmp_path):
     """Shards of two sources (the synthetic scene and the real TUM sample): each step names
     its source; the weights set how often each comes; validation reports a loss per

@@ -185,6 +185,7 @@ def test_decoder_widths_and_head_at_every_width():
     assert old.head_in_channels == 8  # the layout this issue replaced
 
 
+@pytest.mark.slow
 def test_point_descriptors_have_high_rank_at_init():
     """At the paper's width the head sees 384 channels: descriptors of a random cloud span
     far more than the 64 dimensions of the earlier decoder (rank by a brute-force SVD)."""

@@ -168,6 +168,7 @@ def test_detector_health_logs():
     assert not torch.allclose(near["margin"], near["margin_far"])
 
 
+@pytest.mark.slow
 def test_descriptor_only_warm_up(synth_pairs, tmp_path):
     shard = synth_pairs / "synth" / "seq-01.h5"
     n = len(ShardPairDataset([shard], DataConfig()))

@@ -44,6 +44,7 @@ def one_pair(tmp_path_factory) -> Path:
     return root / "pairs/one/seq-01.h5"
 
 
+@pytest.mark.slow
 def test_overfit_one_pair(one_pair, tmp_path):
     # A 64 px crop of one pair with its fragment cut to the crop; uniform samples (128
     # spaced ones do not fit in 64 px).
@@ -70,6 +71,7 @@ def test_overfit_one_pair(one_pair, tmp_path):
         train(cfg)
 
 
+@pytest.mark.slow
 def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
     base = {"shards": (str(synth_pairs / "synth/seq-01.h5"),), "epochs": 2,
             "data.crop_px": 64, "data.crop_points": True, "lr": 1e-3, "lr_decay_steps": 10,
@@ -88,6 +90,7 @@ def test_resume_reproduces_the_loss_curve(synth_pairs, tmp_path):
         assert torch.equal(wa[k], wb[k]), k
 
 
+@pytest.mark.slow
 def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp_path):
     """Two runs of the same command, each a new process (its own allocator, thread pool and
     library initialisation): the same losses and the same weights, bit for bit."""
@@ -112,6 +115,7 @@ def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp
         assert torch.equal(wa[k], wb[k]), k
 
 
+@pytest.mark.slow
 def test_validation_and_best_checkpoint(synth_pairs, tmp_path):
     # seq-02 is the fixture's test sequence: validating on it needs the flag.
     train(config(shards=(str(synth_pairs / "synth/seq-01.h5"),),
@@ -216,6 +220,7 @@ def test_detect_3d_leaves_out_the_fragment_cut():
     assert (count[inner] >= 0.9 * count.float().median()).all()
 
 
+@pytest.mark.slow
 def test_cli_train_then_eval(synth_pairs, tmp_path):
     run = tmp_path / "run"
     r = CliRunner().invoke(train_main, [
@@ -295,6 +300,7 @@ def test_eval_progress_is_logged_when_not_on_a_terminal(caplog):
     assert "pairs/min" in lines[0] and "s left" in lines[0]
 
 
+@pytest.mark.slow
 def test_tensorboard_writes_the_metrics_as_scalars(synth_pairs, tmp_path):
     pytest.importorskip("tensorboard", reason="the tensorboard extra is not installed "
                         "(pip install 'p2data[tensorboard]')")

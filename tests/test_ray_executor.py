@@ -16,6 +16,7 @@ def _cfg(root, out, **kw) -> BuildPairsConfig:
                                         split="all", frames_per_shard=5, **kw)
 
 
+@pytest.mark.slow
 def test_ray_gives_the_shards_of_the_local_executor(synth_root, tmp_path):
     pytest.importorskip("ray")  # in the test extra, so CI runs this
     local = build_pairs(_cfg(synth_root, tmp_path / "local", workers=1))

@@ -188,6 +188,7 @@ def test_bad_input_is_named_with_its_file(root, tmp_path):
         open_scene("rgbdscenes", real, "nowhere")
 
 
+@pytest.mark.slow
 def test_check_against_the_scene_cloud(root, tmp_path):
     rep = check_dataset(CheckDatasetConfig(root=root, dataset="rgbdscenes"))
     assert rep.ok, format_report(rep)

@@ -154,6 +154,7 @@ def twelve_root(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_12scenes_layout_and_labels(twelve_root, tmp_path):
     room = twelve_root / "room"
     assert (room / "data/frame-000009.color.jpg").is_file()
@@ -224,6 +225,7 @@ def scannet_roots(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["scannet", "scannet-sens"])
 def test_scannet_layouts_and_labels(scannet_roots, layout, tmp_path):
     root = scannet_roots[layout]

@@ -27,6 +27,7 @@ def _files(root: Path) -> dict[str, bytes]:
             if p.is_file()}
 
 
+@pytest.mark.slow
 def test_two_seeds_differ_and_one_seed_gives_the_same_bytes(tmp_path):
     args = ["-q", "synth", "--scene", "room", "--num-scenes", "2", "--variety", "--layout",
             "folder", "--num-sequences", "1", "--frames-per-sequence", "3", "--seed", "7"]
@@ -70,6 +71,7 @@ def test_every_choice_is_recorded_and_the_folder_reader_reads_the_cameras(tmp_pa
         SynthConfig(out_dir=tmp_path, variety=True, layout="scannet")
 
 
+@pytest.mark.slow
 def test_labels_meet_the_bar_on_a_varied_scene(tmp_path):
     # Exact depth (the holes, cameras, lights, exposure and blur of the scene stay): the
     # bar of the label checks, 99.9 % within 1 cm of the true surface, <= 0.1 % occluded.

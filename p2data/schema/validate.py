@@ -179,8 +179,9 @@ def _check_indices(a: dict[str, np.ndarray], sizes: dict[str, int],
         problems.append("corr/point: index outside its pair's fragment")
     pair_of = np.repeat(np.arange(len(counts)), counts)
     if len(pt):
-        key = pair_of.astype(np.int64) * (int(limit.max()) + 1) + pt
-        if len(np.unique(key)) != len(key):
+        key = np.sort(pair_of.astype(np.int64) * (int(limit.max()) + 1) + pt)
+        # (a sort and a look at neighbours: np.unique's hashing took ~1 s a 100-pair shard)
+        if np.any(key[1:] == key[:-1]):
             problems.append("corr/point: a point appears twice in one pair")
     px = a["corr/pixel"]
     if len(px):

@@ -109,11 +109,14 @@ def kept_shards(ctx: BuildContext, units: list[Unit], out_scene: Path
     kept: dict[Unit, UnitResult] = {}
     lines: dict[Unit, list[bytes]] = {}
     t = time.perf_counter()
-    refuse_other_builds(cfg, units, out_scene, roots)
+    # each existing shard validated once, for both checks
+    problems = {u: schema.validate(out_scene / u.filename, full=False) for u in units
+                if (out_scene / u.filename).exists()}
+    refuse_other_builds(cfg, units, out_scene, roots, problems)
     for u in units:
         path = out_scene / u.filename
-        r, why = existing_result(path, cfg, u,
-                                 roots.get(os.path.relpath(path, cfg.out_dir)))
+        r, why = existing_result(path, cfg, u, roots.get(os.path.relpath(path, cfg.out_dir)),
+                                 problems.get(u))
         if r is None:
             if why != "missing":
                 log.warning("rebuilding %s: %s", path, why)
@@ -132,14 +135,19 @@ def kept_shards(ctx: BuildContext, units: list[Unit], out_scene: Path
 
 
 def refuse_other_builds(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path,
-                        roots: dict) -> None:
+                        roots: dict, problems: dict[Unit, list[str]] | None = None) -> None:
     """Refuse to replace the shards of another build (another config or source root) in
     ``--out`` without ``--overwrite``, as synth and p2net-train refuse; incomplete shards
-    (a killed run) and shards whose source changed (frames, split files) are rebuilt."""
+    (a killed run) and shards whose source changed (frames, split files) are rebuilt.
+    ``problems``: the existing shards' quick validation, when the caller has it."""
     others = []
     for u in units:
         path = out_scene / u.filename
-        if path.exists() and not schema.validate(path, full=False):
+        if not path.exists():
+            continue
+        found = problems[u] if problems is not None and u in problems else \
+            schema.validate(path, full=False)
+        if not found:
             why = other_build(path, cfg, roots.get(os.path.relpath(path, cfg.out_dir)))
             if why is not None:
                 others.append(f"{path}: {why}")
@@ -152,16 +160,19 @@ def refuse_other_builds(cfg: BuildPairsConfig, units: list[Unit], out_scene: Pat
 
 
 def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,
-                    root: str | None = None) -> tuple[UnitResult | None, str]:
+                    root: str | None = None, problems: list[str] | None = None
+                    ) -> tuple[UnitResult | None, str]:
     """The summary of a complete shard made with this config and split from a source root
     that is this build's (``root``: the one the manifest records for it, if any), else
-    None; and what was found (the reason to rebuild, or why it is kept).
+    None; and what was found (the reason to rebuild, or why it is kept). ``problems``: its
+    quick validation, when the caller has it.
 
     Its inputs are not compared here: :func:`inputs_changed` does that.
     """
     if not path.exists():
         return None, "missing"
-    problems = schema.validate(path, full=False)
+    if problems is None:
+        problems = schema.validate(path, full=False)
     if problems:
         return None, f"incomplete or invalid ({problems[0]})"
     why = other_build(path, cfg, root) or source_changed(path, unit)
