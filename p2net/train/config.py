@@ -28,7 +28,7 @@ _CPU_NETWORK = {"model.pixel_bias": "all", "model.point_layout": "slim",
 #: The cpu preset's values (the transfer preset is the same network and regime).
 _CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
         "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-        "lr_decay_steps": 2000, "steps": 2200, "val_every": 500, **_CPU_NETWORK}
+        "lr_decay_steps": 2000, "steps": 5000, "val_every": 500, **_CPU_NETWORK}
 
 #: Named recipes of `p2net-train`: every field they set is printed in config.json and any
 #: flag overrides it. Dotted keys set fields of the composed configs.
@@ -49,13 +49,15 @@ TRAIN_PRESETS: dict[str, dict] = {
     # views far from the training ones (docs/benchmarks-history.md, "Test views far from the
     # training views"): quarter-resolution images (K scaled), a 2.5 cm pyramid (shards built
     # with --voxel-size 0.025), whole fragments, narrow branches, a larger learning rate,
-    # 2200 steps of ~0.54 s.
+    # 5000 steps of ~0.25 s (what 20 idle minutes on 2 cores hold since issue 43's faster
+    # step; bench/learn_bench.py --calibrate; docs/benchmarks.md, "Learning on views far from
+    # the training views", for what it reaches).
     "cpu": _CPU,
     # The synthetic-only transfer recipe (bench/synthetic_recipe.sh; docs/benchmarks-history.md,
     # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
     # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
     # that scores best per CPU hour on a source the run never saw.
-    "transfer": {**_CPU, "val_every": 550, "keep_every": 550},
+    "transfer": {**_CPU, "steps": 2200, "val_every": 550, "keep_every": 550},
     # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
@@ -65,10 +67,12 @@ TRAIN_PRESETS: dict[str, dict] = {
 
 
 #: Seconds a step of each preset takes on 2 CPU cores (docs/benchmarks.md, "Trainer"), for
-#: the time a run on a CPU is expected to take. `paper` was measured (5 steps, median 23.9 s)
-#: on a machine about 2x slower than the one that measured the others, so its estimate errs
-#: long, not short.
-CPU_SECONDS_PER_STEP = {"paper": 24.0, "cpu": 0.54, "transfer": 0.54, "cpu-half": 2.35}
+#: the time a run on a CPU is expected to take. `cpu` and `transfer`: bench/learn_bench.py
+#: --calibrate on real TUM shards, data loading included (0.249 s, 2 idle cores, issue 43).
+#: `paper` was measured (5 steps, median 23.9 s) and `cpu-half` (2.35 s) before issue 43's
+#: faster step, on a machine about 2x slower than the one that measured `cpu`, so their
+#: estimates err long, not short.
+CPU_SECONDS_PER_STEP = {"paper": 24.0, "cpu": 0.25, "transfer": 0.25, "cpu-half": 2.35}
 
 
 def choose_preset(shards: tuple[str, ...], device: str = "auto") -> tuple[str, str]:
