@@ -140,8 +140,10 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     from p2net.eval.config import Thresholds
 
     ev, loc = given(kw, EvalConfig), given(kw, LocalizeConfig)
-    if "thresholds" in ev:
-        ev["thresholds"] = loc["thresholds"] = Thresholds(**dict(ev["thresholds"]))
+    if "thresholds" in ev or "protocol" in ev:
+        # the protocol's threshold set, then each --threshold
+        ev["thresholds"] = loc["thresholds"] = Thresholds.of(
+            ev.get("protocol", "p2net"), **dict(ev.get("thresholds", ())))
     map_only = {k: v for k, v in loc.items() if k not in ev}
     if localize:
         from p2net.eval.localize import localize as run
@@ -163,5 +165,6 @@ def eval_main(verbose: int, quiet: int, as_json: bool, localize: bool, **kw) -> 
     from p2net.eval.tables import format_table
 
     res = evaluate(EvalConfig(**ev))
-    click.echo(json.dumps({k: res[k] for k in ("summary", "training_overlap")}, indent=1)
+    click.echo(json.dumps({k: res[k] for k in ("summary", "training_overlap", "protocol",
+                                                "published") if k in res}, indent=1)
                if as_json else format_table(res))

@@ -12,9 +12,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
+from oracle import oracle_pairs
 
 from p2data import features as ff
-from p2data import schema
 from p2data.geometry.transforms import invert_rigid
 from p2data_cli.p2net import eval_main
 from p2net.eval import retrieval
@@ -45,27 +45,6 @@ def narrow_checkpoint(path: Path, resize: float) -> Path:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     return narrow_checkpoint(tmp_path_factory.mktemp("ck") / "init.pt", 1.0)
-
-
-def oracle_pairs(shard: Path, out: Path, n: int = 400, seed: int = 0) -> Path:
-    """Per-pair groups whose descriptors are the true 3D positions (fragment frame): n
-    labelled pixels, back-projected with the registered depth and the true pose, and their
-    labelled points as xyz."""
-    rng = np.random.default_rng(seed)
-    data = EvalPairs([shard])
-    reader = schema.ShardReader(shard)
-    with ff.FeaturesWriter(out, "oracle") as w:
-        for i in range(len(data)):
-            it = data[i]
-            pixel, point, _ = reader.labels(it["pair"])
-            pick = rng.choice(len(pixel), min(n, len(pixel)), replace=False)
-            uv = pixel[pick].astype(np.float64)
-            X = backproject_pixels(uv, it["depth"], it["K"], invert_rigid(it["T_camera_fragment"]))
-            P = it["points"][point[pick]]
-            w.write_pair(it["pair_key"], ff.ImageFeatures(uv, X),
-                         ff.FragmentFeatures(P, xyz=P))
-    reader.close()
-    return out
 
 
 def test_oracle_features_score_near_perfect(synth_pairs, tmp_path):

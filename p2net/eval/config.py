@@ -14,6 +14,27 @@ from p2net.model.config import BORDER_PX, DEFAULT_KEYPOINT_SHARE, RULES_3D, SHAD
 
 #: The score that ranks keypoints in evaluation (Thresholds.eval_score).
 EVAL_SCORES = ("official", "scaled")
+#: PnP minimal solvers of the registration (Thresholds.pnp_solver): OpenCV's flags.
+PNP_SOLVERS = ("epnp", "p3p")
+#: The points whose RMSE between the estimated and true poses decides a registration
+#: (Thresholds.rmse_points): the pair's labelled points, or the whole fragment.
+RMSE_POINTS = ("labelled", "fragment")
+#: Named threshold sets of `p2net-eval --protocol` (overrides of Thresholds' defaults, which
+#: are P2-Net's own, the "p2net" protocol). "matr": the protocol of 2D3D-MATR (Li et al.,
+#: ICCV 2023) that later 2D-3D papers report on 7-Scenes and RGB-D Scenes v2, from
+#: minhaolee/2D3DMATR's experiments/*/config.py (eval.acceptance_radius 0.05,
+#: inlier_ratio_threshold 0.1, rmse_threshold 0.1; ransac.distance_tolerance 8.0,
+#: num_iterations 50000) and its eval.py (FMR counts IR >= the threshold; registration by
+#: vision3d's registration_with_pnp_ransac: OpenCV's P3P RANSAC at its default confidence,
+#: no refinement, at least 4 matches; RMSE over the cloud's points; each metric averaged
+#: per scene, then over scenes).
+PROTOCOLS: dict[str, dict] = {
+    "p2net": {},
+    "matr": {"inlier_m": 0.05, "fmr_inlier_ratio": 0.1, "fmr_at_least": True,
+             "registration_rmse_m": 0.1, "pnp_reprojection_px": 8.0,
+             "pnp_iterations": 50000, "pnp_solver": "p3p", "pnp_confidence": 0.99,
+             "pnp_refine": False, "pnp_min_matches": 4, "rmse_points": "fragment"},
+}
 #: Precision of the network's inference.
 PRECISIONS = ("fp32", "bf16")
 #: Devices a command may run on.
@@ -26,12 +47,24 @@ class Thresholds:
 
     inlier_m: float = content_field(0.045, help="a match is correct within this (m)")
     fmr_inlier_ratio: float = content_field(0.5, help="FMR counts pairs above this IR")
+    fmr_at_least: bool = content_field(
+        False, help="FMR counts pairs whose IR is at least (not above) fmr_inlier_ratio")
     repeatability_m: float = content_field(0.02, help="keypoint repeatability distance (m)")
     registration_rmse_m: float = content_field(0.05, help="RR: pose RMSE below this (m)")
     localization_m: float = content_field(0.05, help="localisation: centre within (m)")
     localization_deg: float = content_field(5.0, help="localisation: rotation within (deg)")
     pnp_reprojection_px: float = content_field(8.0, help="PnP-RANSAC inlier distance (px)")
     pnp_iterations: int = content_field(2000, help="PnP-RANSAC iterations")
+    pnp_solver: str = content_field(
+        "epnp", choices=PNP_SOLVERS, help="PnP-RANSAC's minimal solver (OpenCV's flag)")
+    pnp_confidence: float = content_field(0.999, help="PnP-RANSAC's confidence")
+    pnp_refine: bool = content_field(
+        True, help="refine the RANSAC pose by Levenberg-Marquardt on its inliers")
+    pnp_min_matches: int = content_field(
+        6, help="pairs with fewer matches are not registered (a failure)")
+    rmse_points: str = content_field(
+        "labelled", choices=RMSE_POINTS,
+        help="the RMSE of RR over the pair's labelled points or the whole fragment")
     edge_ratio: float = content_field(10.0, help="r of the 2D edge test")
     min_neighbor_fraction: float = content_field(
         0.0, help="3D candidates need >= this fraction of the cloud's median radius-neighbour "
@@ -56,13 +89,31 @@ class Thresholds:
              "maps) or scaled (the training score: each map divided by its maximum)")
 
     def __post_init__(self) -> None:
-        for name in ("rule_3d", "shadow_3d", "eval_score"):
+        for name in ("rule_3d", "shadow_3d", "eval_score", "pnp_solver", "rmse_points"):
             allowed = type(self).__dataclass_fields__[name].metadata["choices"]
             if getattr(self, name) not in allowed:
                 raise InputError(f"{name} must be one of {', '.join(allowed)}, got "
                                  f"{getattr(self, name)!r}")
         if self.border_px < 0:
             raise InputError(f"border_px must be >= 0, got {self.border_px}")
+        if self.pnp_min_matches < 4 or self.pnp_iterations < 1:
+            raise InputError(f"pnp_min_matches must be >= 4 (a minimal PnP) and "
+                             f"pnp_iterations >= 1, got {self.pnp_min_matches}, "
+                             f"{self.pnp_iterations}")
+
+    @classmethod
+    def of(cls, protocol: str = "p2net", **overrides) -> Thresholds:
+        """A protocol's thresholds (:data:`PROTOCOLS`), then ``overrides``."""
+        if protocol not in PROTOCOLS:
+            raise InputError(f"unknown protocol {protocol!r}; choose one of "
+                             f"{', '.join(PROTOCOLS)}")
+        return cls(**{**PROTOCOLS[protocol], **overrides})
+
+    def departs_from(self, protocol: str) -> list[str]:
+        """The fields whose values are not the protocol's."""
+        want = Thresholds.of(protocol)
+        return [f for f in type(self).__dataclass_fields__
+                if getattr(self, f) != getattr(want, f)]
 
 
 _THRESHOLDS_HELP = "Set a threshold of the metrics (repeatable)."
@@ -107,11 +158,36 @@ class EvalConfig:
     precision: str = content_field(
         "fp32", choices=PRECISIONS,
         help="Network inference precision (bf16: autocast, all but the last convolution).")
+    protocol: str = content_field(
+        "p2net", choices=tuple(PROTOCOLS),
+        help="The metrics' threshold set: p2net (P2-Net's own: IR within 4.5 cm, FMR above "
+             "0.5, RR below 5 cm) or matr (2D3D-MATR's, what 7-Scenes and RGB-D Scenes v2 "
+             "papers report since 2023: IR within 5 cm, FMR at IR >= 0.1, RR below 10 cm "
+             "after P3P-RANSAC of 50000 iterations at 8 px; docs/benchmark.md); --threshold "
+             "overrides one value.")
     thresholds: Thresholds = content_field(
         default_factory=Thresholds, cli="assign", flag="--threshold", metavar="NAME=VALUE",
         help=_THRESHOLDS_HELP)
+    export_matches: Path | None = run_field(
+        None, help="Write each pair's matches and what scoring them needs (HDF5: "
+                   "bench/peers/matr_protocol.py reads it) [default: none].")
+    published: bool = run_field(
+        False, cli="flag",
+        help="With --protocol matr: print the published per-scene rows (2D3D-MATR and its "
+             "re-run of P2-Net) beside ours, and store them in --results.")
+    chart: Path | None = run_field(
+        None, help="With --protocol matr: draw ours beside the published rows as a PNG bar "
+                   "chart (needs matplotlib) [default: none].")
 
     def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise InputError(f"protocol must be one of {', '.join(PROTOCOLS)}, got "
+                             f"{self.protocol!r}")
+        if self.protocol != "p2net" and self.thresholds == Thresholds():
+            object.__setattr__(self, "thresholds", Thresholds.of(self.protocol))
+        if (self.published or self.chart is not None) and self.protocol != "matr":
+            raise InputError("--published and --chart compare with the published 7-Scenes "
+                             "and RGB-D Scenes v2 tables, which use --protocol matr: pass it")
         if self.checkpoint is None and self.features is None:
             raise InputError("give a --checkpoint, a --features file, or both")
         if self.checkpoint is None and (self.export_features or self.compare_untrained):

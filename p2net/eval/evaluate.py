@@ -40,6 +40,7 @@ from p2net.eval.config import EvalConfig
 from p2net.eval.extract import first_keypoints, load_models
 from p2net.eval.metrics import score_features
 from p2net.eval.pairs import EvalPairs, NetworkInput
+from p2net.eval.published import draw_chart, published_beside
 from p2net.eval.tables import summarize
 from p2net.model.config import keypoint_budget
 from p2net.model.p2net import ModelConfig
@@ -71,6 +72,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     writer = (ff.FeaturesWriter(cfg.export_features, f"p2net {cfg.checkpoint}")
               if cfg.export_features else None)
     rows: dict[str, list[dict]] = defaultdict(list)
+    matches = MatchesWriter(cfg.export_matches) if cfg.export_matches else None
     missing: list[str] = []
     rng = np.random.default_rng(cfg.seed)
     written: set[str] = set()
@@ -86,10 +88,16 @@ def evaluate(cfg: EvalConfig) -> dict:
                     # (its best by score): repeatability and recall grow with the count.
                     im, fr = first_keypoints(im, budget[0]), first_keypoints(fr, budget[1])
                 k = mf.budget(item)
-                rows[name].append(score_features(im, fr, item, cfg.thresholds, k))
+                sink = {} if matches else None
+                rows[name].append(score_features(im, fr, item, cfg.thresholds, k, sink))
+                if matches:
+                    matches.add(name, item, rows[name][-1], sink)
                 rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rng)
-                rows[f"{name} (random keypoints)"].append(
-                    score_features(rim, rfr, item, cfg.thresholds, k))
+                rname = f"{name} (random keypoints)"
+                sink = {} if matches else None
+                rows[rname].append(score_features(rim, rfr, item, cfg.thresholds, k, sink))
+                if matches:
+                    matches.add(rname, item, rows[rname][-1], sink)
                 if writer is not None and name == "trained":
                     for key, write, f in ((item["image_key"], writer.write_image, im),
                                           (item["fragment_key"], writer.write_fragment, fr)):
@@ -104,12 +112,19 @@ def evaluate(cfg: EvalConfig) -> dict:
                 else:
                     k = keypoint_budget(cfg.keypoints, cfg.keypoint_share,
                                         *item["depth"].shape)
-                    rows[fname].append(score_features(*got, item, cfg.thresholds, k))
+                    sink = {} if matches else None
+                    rows[fname].append(score_features(*got, item, cfg.thresholds, k, sink))
+                    if matches:
+                        matches.add(fname, item, rows[fname][-1], sink)
         if writer is not None:
             writer.close()
+        if matches is not None:
+            matches.close(cfg)
     except BaseException:
         if writer is not None:
             writer.__exit__(RuntimeError, None, None)
+        if matches is not None:
+            matches.abort()
         raise
     finally:
         if reader is not None:
@@ -123,14 +138,83 @@ def evaluate(cfg: EvalConfig) -> dict:
         "image_norm": inputs.image_norm, "precision": cfg.precision,
         "shards": [str(p) for p in data.paths], "keypoints": cfg.keypoints,
         "keypoint_share": cfg.keypoint_share,
+        "protocol": {"name": cfg.protocol,
+                     "departs": cfg.thresholds.departs_from(cfg.protocol)},
         "thresholds": asdict(cfg.thresholds),
+        "budget": _budget_of(ck) if models else None,
         "missing_pairs": missing,
         "summary": {k: summarize(v) for k, v in rows.items()},
         "pairs": dict(rows),
     }
+    if cfg.published or cfg.chart is not None:
+        results["published"] = published_beside(results)
+    if cfg.chart is not None:
+        results["chart"] = str(draw_chart(results, cfg.chart))
     if cfg.out is not None:
         atomic.write_json(cfg.out, results)
     return results
+
+
+def _budget_of(ck: dict) -> str:
+    """What the checkpoint's training cost, as far as it records it."""
+    conf = ck.get("config") or {}
+    state = ck.get("state") or {}
+    parts = [f"{state.get('step', '?')} steps"]
+    if conf.get("preset"):
+        parts.append(f"of --preset {conf['preset']}")
+    trained = (ck.get("trained_on") or {}).get("shards")
+    if trained:
+        parts.append(f"on {len(trained)} shard(s)")
+    return " ".join(parts) + " (this checkpoint)"
+
+
+class MatchesWriter:
+    """``--export-matches``: every scored pair's matches and what scoring them needs, in one
+    HDF5 file (written whole or not at all): ``/METHOD/N`` (the N-th pair of that method)
+    holds ``img_corr_pixels`` (M, 2) (u, v), ``img_corr_points`` (M, 3) camera frame,
+    ``pcd_corr_points`` (M, 3) fragment frame and attributes scene, sequence, pair_key and
+    our per-pair IR, FMR and RR (with the RMSE); ``/fragments/KEY`` the fragment's points
+    and ``/transforms/N`` nothing but attributes: K (3, 3), T_camera_fragment (4, 4) and the
+    fragment's key. The root's attributes: the protocol and its thresholds (JSON)."""
+
+    def __init__(self, path: Path) -> None:
+        import h5py
+
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".tmp")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.h5 = h5py.File(self.tmp, "w")
+        self.count: dict[str, int] = defaultdict(int)
+
+    def add(self, method: str, item: dict, row: dict, sink: dict) -> None:
+        g = self.h5.require_group(method.replace("/", "_")).create_group(
+            str(self.count[method]))
+        self.count[method] += 1
+        for k, v in sink.items():
+            g.create_dataset(k, data=v)
+        fkey = item["fragment_key"]
+        frags = self.h5.require_group("fragments")
+        if fkey.replace("/", "|") not in frags:
+            frags.create_dataset(fkey.replace("/", "|"), data=item["points"])
+        g.attrs.update(scene=item["scene"], sequence=str(item.get("sequence")),
+                       pair_key=item["pair_key"], fragment=fkey.replace("/", "|"),
+                       K=item["K"], T_camera_fragment=item["T_camera_fragment"],
+                       inlier_ratio=row["inlier_ratio"],
+                       feature_matching_recall=row["feature_matching_recall"],
+                       registration_recall=row["registration_recall"],
+                       rmse_m=np.nan if row.get("rmse_m") is None else row["rmse_m"])
+
+    def close(self, cfg: EvalConfig) -> None:
+        import json
+
+        self.h5.attrs["protocol"] = cfg.protocol
+        self.h5.attrs["thresholds"] = json.dumps(asdict(cfg.thresholds))
+        self.h5.close()
+        self.tmp.replace(self.path)
+
+    def abort(self) -> None:
+        self.h5.close()
+        self.tmp.unlink(missing_ok=True)
 
 
 def _training_overlap(ck: dict, paths: list[Path], n: int) -> dict | None:

@@ -3,16 +3,19 @@ of arrays: what evaluation and localisation both use.
 - matching: mutual nearest neighbours in Euclidean descriptor distance (for unit
   descriptors: the largest cosine).
 - metrics (thresholds are arguments and are written with the results):
-  inlier ratio (a match is correct when the pixel, back-projected with the registered depth
-  and the true pose, lies within 4.5 cm of the matched point); feature matching recall
-  (pairs with inlier ratio > 0.5); keypoint repeatability (2 cm: image keypoints in the
-  overlap that have a point keypoint within 2 cm, and point keypoints labelled visible that
-  have an image keypoint within 2 cm, averaged); recall (correct matches over the image
-  keypoints that have a point keypoint within 4.5 cm); registration recall (pose from
-  OpenCV's solvePnPRansac on the matches, refined by Levenberg-Marquardt on its inliers;
-  success when the RMSE of the pair's ground-truth points between estimated and true
-  camera frames is < 5 cm) and localisation accuracy (camera centre within 5 cm and
-  rotation within 5 degrees).
+  inlier ratio (a match is correct when the pixel, back-projected with the registered
+  depth and the true pose, lies within 4.5 cm of the matched point); feature matching
+  recall (pairs with inlier ratio > 0.5; ``fmr_at_least``: >=); keypoint repeatability
+  (2 cm: image keypoints in the overlap that have a point keypoint within 2 cm, and point
+  keypoints labelled visible that have an image keypoint within 2 cm, averaged); recall
+  (correct matches over the image keypoints that have a point keypoint within 4.5 cm);
+  registration recall (pose from OpenCV's solvePnPRansac on the matches, refined by
+  Levenberg-Marquardt on its inliers; success when the RMSE of the pair's ground-truth
+  points, or with ``rmse_points fragment`` of all the fragment's points, between estimated
+  and true camera frames is < 5 cm) and localisation accuracy (camera centre within 5 cm
+  and rotation within 5 degrees).
+The thresholds above are the ``p2net`` protocol's; ``Thresholds.of("matr")`` gives
+2D3D-MATR's (p2net.eval.config.PROTOCOLS).
 """
 
 from __future__ import annotations
@@ -77,7 +80,9 @@ def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: n
     else:
         correct = np.zeros(0, bool)
     out["inlier_ratio"] = float(correct.mean()) if len(correct) else 0.0
-    out["feature_matching_recall"] = float(out["inlier_ratio"] > th.fmr_inlier_ratio)
+    ir = out["inlier_ratio"]
+    out["feature_matching_recall"] = float(ir >= th.fmr_inlier_ratio if th.fmr_at_least
+                                           else ir > th.fmr_inlier_ratio)
     # Repeatability, both ways, restricted to the overlap.
     reps = []
     if len(kp2) and len(kp3):
@@ -94,25 +99,38 @@ def pair_metrics(kp2: np.ndarray, kp3: np.ndarray, matches: np.ndarray, depth: n
     else:
         possible = 0
     out["recall"] = float(correct.sum() / possible) if possible else 0.0
-    out.update(_registration(X2, P3, kp2, matches, K, T_camera_fragment, points[gt_points], th))
+    rmse_pts = points if th.rmse_points == "fragment" else points[gt_points]
+    out.update(_registration(X2, P3, kp2, matches, K, T_camera_fragment, rmse_pts, th))
     return out
+
+
+#: OpenCV's flag of each Thresholds.pnp_solver.
+_SOLVERS = {"epnp": cv2.SOLVEPNP_EPNP, "p3p": cv2.SOLVEPNP_P3P}
 
 
 def pnp_pose(obj: np.ndarray, img: np.ndarray, K: np.ndarray, th: Thresholds
              ) -> np.ndarray | None:
-    """T_camera_obj (4, 4) from (M, 3) points and their (M, 2) pixels by OpenCV's
-    PnP-RANSAC (EPnP minimal solver, the thresholds' reprojection error and iterations),
-    then Levenberg-Marquardt on the inliers; None with fewer than 6 matches or when RANSAC
-    fails."""
-    if len(obj) < 6:
+    """T_camera_obj (4, 4) from (M, 3) points and their (M, 2) pixels (u, v) by OpenCV's
+    PnP-RANSAC (the thresholds' minimal solver, reprojection error, iterations and
+    confidence), then, with ``pnp_refine``, Levenberg-Marquardt on the inliers; None with
+    fewer than ``pnp_min_matches`` matches or when RANSAC fails.
+
+    OpenCV's RANSAC seeds its own generator with a constant on every call, so a pose is a
+    function of its inputs: the same matches give the same pose here and in vision3d's
+    registration_with_pnp_ransac, which the matr protocol calls as this does (P3P, zero
+    distortion, confidence 0.99, no refinement)."""
+    if len(obj) < th.pnp_min_matches:
         return None
     obj, img = obj.astype(np.float64), img.astype(np.float64)
+    dist = np.zeros((4, 1)) if th.pnp_solver == "p3p" else None
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        obj, img, K, None, iterationsCount=th.pnp_iterations,
-        reprojectionError=th.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        obj, img, K.astype(np.float64), dist, iterationsCount=th.pnp_iterations,
+        reprojectionError=th.pnp_reprojection_px, confidence=th.pnp_confidence,
+        flags=_SOLVERS[th.pnp_solver])
     if not ok:
         return None
-    if inliers is not None and len(inliers) >= 6:  # least squares on the inliers
+    if th.pnp_refine and inliers is not None and len(inliers) >= 6:
+        # least squares on the inliers
         inl = inliers[:, 0]
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
     T = np.eye(4)
@@ -155,13 +173,16 @@ def top_keypoints(n: int, scores: np.ndarray | None, k: int) -> np.ndarray:
 
 
 def score_features(im: ff.ImageFeatures, fr: ff.FragmentFeatures, item: dict,
-                   th: Thresholds, k: int) -> dict:
+                   th: Thresholds, k: int, sink: dict | None = None) -> dict:
     """Metrics of one pair from any method's keypoints and descriptors.
 
     At most ``k`` keypoints per side (by score, else the first). Image keypoints whose
     nearest pixel has no valid registered depth cannot be judged and are left out before
     matching (counted in ``keypoints_2d_without_depth``), as our detector never proposes
-    them. Matching: mutual nearest neighbours (Euclidean).
+    them. Matching: mutual nearest neighbours (Euclidean). ``sink``, when given, receives
+    the matches as scored: ``img_corr_pixels`` (M, 2) (u, v), ``img_corr_points`` (M, 3)
+    the pixels back-projected with the registered depth in the camera frame,
+    ``pcd_corr_points`` (M, 3) the matched points in the fragment frame.
     """
     depth = item["depth"]
     keep2 = top_keypoints(len(im.keypoints), im.scores, k)
@@ -178,5 +199,14 @@ def score_features(im: ff.ImageFeatures, fr: ff.FragmentFeatures, item: dict,
                        item["points"], item["gt_points"], th)
     row["keypoints_2d_without_depth"] = int((~has_depth).sum())
     row["keypoint_budget"] = int(k)
-    row.update(scene=item["scene"], shard=item["shard"], pair=item["pair"])
+    row.update(scene=item["scene"], sequence=item.get("sequence"),
+               dataset=item.get("dataset"), shard=item["shard"], pair=item["pair"])
+    if sink is not None:
+        pix = uv[m[:, 0]] if len(m) else np.zeros((0, 2))
+        p3 = (item["points"][kp3[m[:, 1]]] if kp3.ndim == 1 else kp3[m[:, 1]]) if len(m) \
+            else np.zeros((0, 3))
+        sink.update(img_corr_pixels=np.asarray(pix, np.float64),
+                    img_corr_points=backproject_pixels(pix, depth, item["K"], np.eye(4))
+                    if len(m) else np.zeros((0, 3)),
+                    pcd_corr_points=np.asarray(p3, np.float64))
     return row

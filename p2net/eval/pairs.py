@@ -86,7 +86,8 @@ class EvalPairs(Dataset):
         """One pair.
 
         Returns:
-            scene, shard (path str), pair (index in the shard), image_key, fragment_key,
+            scene, sequence, dataset (the shard's source), shard (path str), pair (index
+            in the shard), image_key, fragment_key,
             pair_key (p2data.features keys); depth (H, W) float32 m and K (3, 3) at the
             shard's resolution; T_camera_fragment, T_world_camera, T_world_fragment (4, 4)
             true poses; points (N, 3) float64
@@ -106,7 +107,9 @@ class EvalPairs(Dataset):
         points, colors = r.fragment_points(frag)
         depth = r.depth(j)
         item = {
-            "scene": scene, "shard": str(self.paths[s]), "pair": j, "image_key": ikey,
+            "scene": scene, "sequence": str(t["sequence"]),
+            "dataset": str(r.attrs.get("dataset")), "shard": str(self.paths[s]), "pair": j,
+            "image_key": ikey,
             "fragment_key": fkey, "pair_key": ff.pair_key(ikey, fkey),
             "depth": depth.astype(np.float32), "K": K.astype(np.float64),
             "T_camera_fragment": invert_rigid(T_world_camera) @ T_world_fragment,

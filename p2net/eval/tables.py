@@ -11,16 +11,24 @@ from p2net.data.provenance import overlap_warning
 from p2net.eval.metrics import METRICS, Thresholds
 from p2net.eval.retrieval import ORACLE
 
+#: The summary's row of the per-scene means averaged over scenes (as 2D3D-MATR's eval.py
+#: and the papers since report them); "all" is the mean over all pairs.
+SCENE_MEAN = "mean of scenes"
+
 
 def summarize(rows: list[dict]) -> dict[str, dict]:
-    """Metric means per scene and over all pairs."""
+    """Metric means per scene, over all pairs (``all``) and of the scenes' means
+    (:data:`SCENE_MEAN`, each scene counting once)."""
     by_scene: dict[str, list[dict]] = defaultdict(list)
     for r in rows:
         by_scene[r["scene"]].append(r)
     out = {sc: {m: float(np.mean([r[m] for r in rs])) for m in METRICS} | {"pairs": len(rs)}
            for sc, rs in sorted(by_scene.items())}
+    scenes = list(out.values())
     out["all"] = {m: float(np.mean([r[m] for r in rows])) if rows else 0.0 for m in METRICS} | {
         "pairs": len(rows)}
+    out[SCENE_MEAN] = {m: float(np.mean([v[m] for v in scenes])) if scenes else 0.0
+                       for m in METRICS} | {"pairs": len(rows), "scenes": len(scenes)}
     return out
 
 
@@ -40,20 +48,31 @@ def format_table(results: dict) -> str:
              "keypoint_repeatability": "KRep", "recall": "Recall",
              "registration_recall": "RR", "localization_accuracy": "Loc"}
     width = max([34] + [len(m) for m in results["summary"]])
-    head = f"{'model':<{width}} {'scene':<12} {'pairs':>5} " + " ".join(
+    sw = max([12] + [len(sc) for scenes in results["summary"].values() for sc in scenes])
+    head = f"{'model':<{width}} {'scene':<{sw}} {'pairs':>5} " + " ".join(
         f"{short[m]:>7}" for m in METRICS)
     lines = [head, "-" * len(head)]
     for model, scenes in results["summary"].items():
         for sc, vals in scenes.items():
-            lines.append(f"{model:<{width}} {sc:<12} {vals['pairs']:>5} "
+            lines.append(f"{model:<{width}} {sc:<{sw}} {vals['pairs']:>5} "
                          + " ".join(f"{vals[m]:>7.3f}" for m in METRICS))
     th = results["thresholds"]
+    proto = results.get("protocol") or {}
+    name = f"protocol {proto['name']}" + (
+        f" (but {', '.join(proto['departs'])})" if proto.get("departs") else "") + "; " \
+        if proto else ""
     lines.append(
-        f"thresholds: inlier {th['inlier_m'] * 100:.1f} cm, FMR inlier ratio > "
-        f"{th['fmr_inlier_ratio']}, repeatability {th['repeatability_m'] * 100:.0f} cm, "
-        f"RR RMSE < {th['registration_rmse_m'] * 100:.0f} cm (PnP-RANSAC "
-        f"{th['pnp_reprojection_px']} px), localisation {th['localization_m'] * 100:.0f} cm / "
-        f"{th['localization_deg']:.0f} deg; keypoints per side: {_budget(results)}")
+        f"{name}thresholds: inlier {th['inlier_m'] * 100:.1f} cm, FMR inlier ratio "
+        f"{'>=' if th.get('fmr_at_least') else '>'} {th['fmr_inlier_ratio']}, repeatability "
+        f"{th['repeatability_m'] * 100:.0f} cm, RR RMSE < "
+        f"{th['registration_rmse_m'] * 100:.0f} cm (PnP-RANSAC "
+        f"{th.get('pnp_solver', 'epnp').upper()}, {th['pnp_reprojection_px']} px, "
+        f"{th['pnp_iterations']} iterations), localisation {th['localization_m'] * 100:.0f} "
+        f"cm / {th['localization_deg']:.0f} deg; keypoints per side: {_budget(results)}")
+    if "published" in results:
+        from p2net.eval.published import format_published
+
+        lines.append(format_published(results))
     warn = overlap_warning(results.get("training_overlap")) if results.get("checkpoint") else None
     if warn:
         lines.append(warn)
