@@ -228,6 +228,21 @@ def build_pairs(root: Path | None, dataset: str, scenes: tuple[str, ...], **kw) 
         paths = run(cfg)
         click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
                    f"{paths[-1]}")
+        click.echo(pair_counts(paths[-1], cfg.scene, cfg.split))
+
+
+def pair_counts(manifest: Path, scene: str, split: str | None = None) -> str:
+    """``scene: N pairs (split S; seq-01 a, seq-02 b)`` from the build's manifest entry
+    (every split's when ``split`` is None)."""
+    doc = json.loads(Path(manifest).read_text())
+    parts = []
+    for name, entry in sorted(doc["scenes"].get(scene, {}).items()):
+        if split is not None and name != split:
+            continue
+        totals = entry.get("totals", {})
+        seqs = ", ".join(f"{k} {v}" for k, v in totals.get("pairs_by_sequence", {}).items())
+        parts.append(f"{scene}: {totals.get('pairs', 0)} pairs (split {name}; {seqs})")
+    return "\n".join(parts)
 
 
 @main.command()

@@ -10,8 +10,9 @@ from pathlib import Path
 
 from p2data.catalog import EXPORTERS, READERS
 from p2data.errors import InputError
-from p2data.fields import content_field, names_with, record_field, run_field
+from p2data.fields import content_field, names_with, record_field, run_field, stored_values
 from p2data.names import relative_name_problem
+from p2data.presets import BUILD_PAIRS_PRESETS, OVERLAPS
 
 #: The sources ``--dataset`` names (p2data.catalog.READERS; 7scenes is the default).
 DATASETS = tuple(READERS)
@@ -166,27 +167,6 @@ class CheckDatasetConfig:
         return _to_jsonable(asdict(self))
 
 
-#: Named presets of `p2data build-pairs`; flags given on the command line override them.
-BUILD_PAIRS_PRESETS: dict[str, dict] = {
-    # The data P2-Net trained on: 5-frame back-projected fragments, each image with the
-    # fragment of its own chunk.
-    "p2net": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "own"},
-    # Localisation-like: images against fragments of other chunks (and other sequences).
-    "cross": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "cross",
-              "across_sequences": True, "min_overlap": 0.3},
-    # 3DMatch-style TSDF fragments of 50 frames. Extracted surfaces lie a few mm off the
-    # depth, so the depth test is tighter (1 cm), and points must face the camera
-    # (min_view_cos, by the TSDF gradient and the local plane's normal): on five synthetic
-    # scenes 99.93-99.98 % of labels within 1 cm (docs/benchmarks-history.md, "TSDF labels").
-    "tsdf": {"fragments": "tsdf", "frames_per_fragment": 50, "pairs": "own",
-             "depth_tolerance_m": 0.01},
-    # The p2net preset at 2.5 cm voxels: what `p2net-train --preset cpu` trains on as it is
-    # (its first pyramid voxel is 2.5 cm; docs/p2net.md).
-    "cpu": {"fragments": "backproject", "frames_per_fragment": 5, "pairs": "own",
-            "voxel_size_m": 0.025},
-}
-
-
 #: Largest depth_tolerance_m: a shard's residual steps (p2data.schema's
 #: MAX_DEPTH_RESIDUAL_M, 3.2767 m) hold every residual of a visible point.
 MAX_DEPTH_TOLERANCE_M = 3.0
@@ -259,9 +239,26 @@ class BuildPairsConfig:
         help="cross: also pair with fragments of the split's other sequences (never across "
              "train/test).")
     min_overlap: float = content_field(
-        0.3, help="cross: least labelled points / fragment points of a pair.")
+        0.3, help="cross: least overlap of a pair (--overlap says what it counts).")
     max_pairs_per_frame: int = content_field(
         3, help="cross: fragments kept per image, highest overlap first.")
+    overlap: str = content_field(
+        "labels", choices=OVERLAPS, stored_if_set=True,
+        help="cross: a pair's overlap: labels (labelled points / fragment points) or image "
+             "(the share of the image's depth points, back-projected and voxelised at "
+             "--voxel-size, with a fragment point within --overlap-radius: the likeliest "
+             "reading of 2D3D-MATR's; docs/benchmark.md).")
+    overlap_radius_m: float = content_field(
+        0.0375, flag="--overlap-radius", stored_if_set=True,
+        help="--overlap image: the distance that counts as covered (vision3d's matching "
+             "radius), metres.")
+    pair_own_fragment: bool = content_field(
+        False, cli="switch", flag="--pair-own-fragment/--no-own-fragment", stored_if_set=True,
+        help="cross: also pair an image with the fragment fused from its own chunk.")
+    image_stride: int = content_field(
+        1, stored_if_set=True,
+        help="Pair only the images of frames whose index is a multiple of this (1: every "
+             "frame); fragments still fuse every frame.")
     calibration: str = content_field(
         "registered", choices=("registered", "raw"),
         help="registered: colour camera by the published extrinsics, depth registered into "
@@ -303,6 +300,7 @@ class BuildPairsConfig:
                    "on_error": ("fail", "skip"),
                    "fragments": ("backproject", "tsdf"), "pairs": ("own", "cross"),
                    "calibration": ("registered", "raw"), "preset": tuple(BUILD_PAIRS_PRESETS),
+                   "overlap": OVERLAPS,
                    "dataset": DATASETS, "executor": ("local", "ray")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -311,7 +309,8 @@ class BuildPairsConfig:
                                  f"got {getattr(self, name)!r}")
         positive = ("workers", "frames_per_fragment", "voxel_size_m", "tsdf_voxel_size_m",
                     "tsdf_trunc_voxels", "depth_max_m", "max_pairs_per_frame",
-                    "depth_tolerance_m", "safe_radius_px", "safe_radius_m", "frames_per_shard")
+                    "depth_tolerance_m", "safe_radius_px", "safe_radius_m", "frames_per_shard",
+                    "image_stride", "overlap_radius_m")
         fpf = self.frames_per_fragment
         if self.frames_per_shard is None and isinstance(fpf, int) and fpf > 0:
             object.__setattr__(self, "frames_per_shard", max(fpf, SHARD_FRAMES // fpf * fpf))
@@ -342,6 +341,9 @@ class BuildPairsConfig:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.across_sequences and self.pairs != "cross":
             raise InputError("across_sequences needs pairs='cross'")
+        if self.pairs != "cross" and (self.overlap != "labels" or self.pair_own_fragment):
+            raise InputError("--overlap image and --pair-own-fragment are cross pairs' "
+                             "options: pass --pairs cross (or --preset matr)")
         problem = relative_name_problem(self.scene, nested=True)
         if problem:
             raise InputError(f"--scene {self.scene!r}: {problem}; a scene is a folder (or "
@@ -362,14 +364,14 @@ class BuildPairsConfig:
 
     def data_dict(self) -> dict:
         """The ``content`` and ``record`` fields: the config every shard stores."""
-        keep = names_with(type(self), "content", "record")
+        keep = stored_values(self, names_with(type(self), "content", "record"))
         return {k: v for k, v in self.to_dict().items() if k in keep}
 
     def content_dict(self) -> dict:
         """The ``content`` fields: what a re-run compares with a shard's stored config
         (``preset`` is only recorded: another preset name with the same values keeps the
         shards)."""
-        keep = names_with(type(self), "content")
+        keep = stored_values(self, names_with(type(self), "content"))
         return {k: v for k, v in self.to_dict().items() if k in keep}
 
     def run_dict(self) -> dict:

@@ -40,10 +40,10 @@ CLI_FORMS = ("option", "flag", "switch", "list", "ints", "pairs", "assign", "der
 
 
 def _field(role: str, default, help: str, cli: str, flag: str | None, choices, metavar,
-           **kw):
+           extra: dict | None = None, **kw):
     if cli not in CLI_FORMS:
         raise ValueError(f"cli must be one of {', '.join(CLI_FORMS)}, got {cli!r}")
-    meta = {"role": role, "help": help, "cli": cli}
+    meta = {"role": role, "help": help, "cli": cli, **(extra or {})}
     for k, v in (("flag", flag), ("choices", choices), ("metavar", metavar)):
         if v is not None:
             meta[k] = tuple(v) if k == "choices" else v
@@ -51,9 +51,28 @@ def _field(role: str, default, help: str, cli: str, flag: str | None, choices, m
 
 
 def content_field(default=MISSING, *, help: str = "", cli: str = "option",
-                  flag: str | None = None, choices=None, metavar: str | None = None, **kw):
-    """A config field that makes the outputs (see :data:`ROLES`)."""
-    return _field("content", default, help, cli, flag, choices, metavar, **kw)
+                  flag: str | None = None, choices=None, metavar: str | None = None,
+                  stored_if_set: bool = False, **kw):
+    """A config field that makes the outputs (see :data:`ROLES`). ``stored_if_set``: a
+    field added after outputs were made, stored and compared only when it is not its
+    default (which computes what those outputs were made with), so they stay valid and
+    their bytes what they were (:func:`stored_values`)."""
+    return _field("content", default, help, cli, flag, choices, metavar,
+                  {"stored_if_set": True} if stored_if_set else None, **kw)
+
+
+def stored_values(obj, names: tuple[str, ...]) -> dict:
+    """``{name: value}`` of ``obj``'s fields ``names`` but the ``stored_if_set`` fields at
+    their default."""
+    out = {}
+    for f in fields(obj):
+        if f.name not in names:
+            continue
+        value = getattr(obj, f.name)
+        if f.metadata.get("stored_if_set") and value == f.default:
+            continue
+        out[f.name] = value
+    return out
 
 
 def record_field(default=MISSING, *, help: str = "", cli: str = "option",

@@ -132,13 +132,14 @@ def test_cli_matr_protocol_published_chart_and_matches(real_root, synth_pairs, t
     from p2data.config import BuildPairsConfig
     from p2data.stages.pairs import build_pairs
 
-    # synthetic shards are a look-alike source: no published row stands beside them
+    # synthetic shards are a look-alike source: the rows are shown, and ours called what
+    # they are
     synth = synth_pairs / "synth/seq-02.h5"
     fs = oracle_pairs(synth, tmp_path / "oracle-synth.h5", n=60)
     out = CliRunner().invoke(eval_main, ["--shards", str(synth), "--features", str(fs),
                                          "--protocol", "matr", "--published"])
     assert out.exit_code == 0, out.output
-    assert "published rows: none for these pairs' dataset" in out.output
+    assert "ours: SYNTHETIC pairs in 7scenes's layout" in out.output
     # the real stairs sample: 7-Scenes' own source
     shard = build_pairs(BuildPairsConfig.from_preset(
         "p2net", root=real_root, scene="stairs", out_dir=tmp_path / "pairs", split="test",
@@ -155,6 +156,7 @@ def test_cli_matr_protocol_published_chart_and_matches(real_root, synth_pairs, t
     assert res["protocol"] == {"name": "matr", "departs": []}
     assert res["thresholds"]["pnp_iterations"] == 50000
     assert res["published"]["benchmark"] == "7scenes" and png.stat().st_size > 10_000
+    assert res["published"]["look_alike"] is False
     assert set(res["published"]["ours"]["oracle (features file)"]["inlier_ratio"]) == {
         "stairs", "mean"}
     assert "Stairs" in out.output and "not evaluated here: chess" in out.output

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from p2data import schema
 from p2data.errors import InputError
 
 #: The metrics the published tables give, in their order, and their short names.
@@ -26,13 +27,16 @@ def published_tables() -> dict:
     return json.loads(text)
 
 
-def benchmark_of(rows: list[dict]) -> str | None:
-    """The published benchmark whose dataset the evaluated pairs come from (None: none)."""
-    datasets = {r.get("dataset") for r in rows}
+def benchmark_of(rows: list[dict]) -> tuple[str | None, bool]:
+    """The published benchmark whose source the evaluated pairs come from (None: none),
+    and whether they are a look-alike of it (a synthetic scene in its layout) rather than
+    its own frames."""
+    datasets = {str(r.get("dataset")) for r in rows}
+    sources = {schema.source_of(d) for d in datasets}
     for name, bench in published_tables()["benchmarks"].items():
-        if bench["dataset"] in datasets:
-            return name
-    return None
+        if bench["dataset"] in sources:
+            return name, bench["dataset"] not in datasets
+    return None, False
 
 
 def ours_by_group(rows: list[dict], group_by: str, units: list[str]) -> dict[str, dict]:
@@ -54,7 +58,7 @@ def published_beside(results: dict) -> dict | None:
     """The published rows and ours (every evaluated model) on the same units; None when the
     pairs are of no published benchmark's dataset."""
     rows_any = [r for rows in results["pairs"].values() for r in rows]
-    name = benchmark_of(rows_any)
+    name, look_alike = benchmark_of(rows_any)
     if name is None:
         return None
     bench = published_tables()["benchmarks"][name]
@@ -65,6 +69,7 @@ def published_beside(results: dict) -> dict | None:
     return {"benchmark": name, "source": bench["source"], "columns": bench["columns"],
             "group_by": bench["group_by"], "published": bench["methods"], "ours": ours,
             "ours_budget": results.get("budget"), "units_not_evaluated": missing,
+            "look_alike": look_alike,
             "note": "ours: the mean over the units evaluated here; the published mean is over "
                     "all of them" if missing else "ours: the mean over the same units"}
 
@@ -92,6 +97,9 @@ def format_published(results: dict) -> str:
     for method, vals in pub["published"].items():
         lines.append(f"budget of {method}: {vals['budget']}")
     lines.append(f"budget of ours: {pub.get('ours_budget') or 'not recorded'}")
+    if pub.get("look_alike"):
+        lines.append(f"ours: SYNTHETIC pairs in {pub['benchmark']}'s layout, not its frames: "
+                     "a check of the chain, not a result beside the published rows")
     if pub["units_not_evaluated"]:
         lines.append(f"not evaluated here: {', '.join(pub['units_not_evaluated'])} ({pub['note']})")
     lines.append(f"source: {pub['source']}")
@@ -103,7 +111,7 @@ def draw_chart(results: dict, path: Path) -> Path:
     pub = results.get("published")
     if not pub:
         raise InputError(f"--chart {path}: these pairs are of no published benchmark's "
-                         "dataset (7-Scenes, RGB-D Scenes v2): nothing to draw beside")
+                         "source (7-Scenes, RGB-D Scenes v2): nothing to draw beside")
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -126,7 +134,9 @@ def draw_chart(results: dict, path: Path) -> Path:
         ax.set_ylim(0, 100)
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize=7, ncol=2)
-    axes[0].set_title(f"{pub['benchmark']}, protocol matr (2D3D-MATR's)")
+    axes[0].set_title(f"{pub['benchmark']}, protocol matr (2D3D-MATR's)"
+                      + (" - ours on SYNTHETIC look-alike pairs" if pub.get("look_alike")
+                         else ""))
     axes[-1].set_xticks(x, labels)
     fig.tight_layout()
     path = Path(path)

@@ -11,6 +11,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from p2data import schema
 from p2data.config import BuildPairsConfig
@@ -178,9 +179,11 @@ class ChunkResult:
     cpu_seconds: float = 0.0
     peak_rss_mb: float = 0.0
 
-    def add(self, frame: Frame, frag: Fragment, vis: Visible, ctx: BuildContext) -> None:
+    def add(self, frame: Frame, frag: Fragment, vis: Visible, ctx: BuildContext,
+            overlap: float | None = None) -> None:
         """Keep a pair (unless it has too few labels), its labels and depth in the shard's
-        units: what a worker sends the writer is half the bytes."""
+        units: what a worker sends the writer is half the bytes. ``overlap``: the pair's
+        (default: labelled points / fragment points)."""
         if len(vis) < ctx.cfg.min_correspondences:
             self.pair_drops["too_few_correspondences"] += 1
             return
@@ -192,7 +195,7 @@ class ChunkResult:
             # the decoded image only where there are no source bytes to store
             frame.color if frame.color_encoded is None else None,
             schema.depth_to_units(frame.depth_color_m, ctx.depth_units_per_m),
-            len(vis) / len(frag.points),
+            len(vis) / len(frag.points) if overlap is None else overlap,
             schema.pixel_to_units(vis.pixel, px_step),
             vis.index.astype(np.int32),
             schema.residual_to_units(vis.depth_residual, schema.DEPTH_RESIDUAL_UNITS_PER_M),
@@ -216,38 +219,89 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
             out.pair_drops["fragment_dropped"] += len(frames)
         else:
             for k, fr in enumerate(frames):
+                if fr.frame_index % cfg.image_stride:
+                    continue
                 out.add(fr, frag, label_own(frag.seen[k], frag.points, frag.T_world_fragment,
                                             fr, ctx.rules), ctx)
             frag.seen = None
     else:
+        trees: dict[int, cKDTree] = {}
         for fr in frames:
-            cross_pairs(fr, foreign or [], ctx, out)
+            if fr.frame_index % cfg.image_stride == 0:
+                cross_pairs(fr, foreign or [], ctx, out, trees)
     out.seconds = time.perf_counter() - t_wall
     out.cpu_seconds = time.process_time() - t_cpu
     out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
 
+def image_points(frame: Frame, voxel_m: float, units_per_m: float) -> np.ndarray:
+    """The image's depth points: every pixel with registered depth (as the shard stores
+    it: ``units_per_m`` steps, read back as ShardReader.depth does, so the overlap can be
+    recomputed from the shard) back-projected into the colour camera, then one point per
+    voxel of ``voxel_m`` (the centroid of its pixels' points), in voxel order: (P, 3)
+    float64, camera frame."""
+    units = schema.depth_to_units(frame.depth_color_m, units_per_m)
+    d = units.astype(np.float32) / np.float32(units_per_m)
+    v, u = np.nonzero(d > 0)
+    z = d[v, u].astype(np.float64)
+    K = np.asarray(frame.K_color, np.float64)
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    if not len(pts):
+        return pts
+    keys = np.floor(pts / voxel_m).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.reshape(-1), pts)
+    return sums / counts[:, None]
+
+
+def image_overlap(frag: Fragment, frame: Frame, pts_cam: np.ndarray, tree: cKDTree,
+                  radius_m: float) -> float:
+    """``--overlap image``: the share of the image's depth points (:func:`image_points`)
+    with a fragment point within ``radius_m`` (0 for an image without depth)."""
+    if not len(pts_cam):
+        return 0.0
+    T = invert_rigid(frag.T_world_fragment) @ frame.T_world_color  # camera -> fragment
+    p = pts_cam @ T[:3, :3].T + T[:3, 3]
+    return float(np.mean(tree.query(p, distance_upper_bound=radius_m)[0] <= radius_m))
+
+
 def cross_pairs(fr: Frame, foreign: list[Fragment], ctx: BuildContext,
-                out: ChunkResult) -> None:
-    """The ``cross`` pairs of one frame: the candidate fragments that overlap it most."""
+                out: ChunkResult, trees: dict[int, cKDTree] | None = None) -> None:
+    """The ``cross`` pairs of one frame: the candidate fragments that overlap it most
+    (``trees``: the fragments' KD-trees for ``--overlap image``, filled as they are made)."""
     cfg = ctx.cfg
+    trees = {} if trees is None else trees
+    pts_cam = image_points(fr, cfg.voxel_size_m, ctx.depth_units_per_m) \
+        if cfg.overlap == "image" else None
     scored = []
     for k, frag in enumerate(foreign):
-        if frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices:
+        own = frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices
+        if own and not cfg.pair_own_fragment:
             continue  # never with a fragment that contains the frame
-        if cheap_overlap(frag, fr, ctx) < 0.5 * cfg.min_overlap:
-            continue
-        vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, ctx.rules,
-                         frag.normals)
-        overlap = len(vis) / len(frag.points)
-        if overlap < cfg.min_overlap:
-            out.pair_drops["low_overlap"] += 1
-            continue
+        if cfg.overlap == "image":
+            if k not in trees:
+                trees[k] = cKDTree(frag.points.astype(np.float64))
+            overlap = image_overlap(frag, fr, pts_cam, trees[k], cfg.overlap_radius_m)
+            if overlap < cfg.min_overlap:
+                out.pair_drops["low_overlap"] += 1
+                continue
+            vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
+                             ctx.rules, frag.normals)
+        else:
+            if cheap_overlap(frag, fr, ctx) < 0.5 * cfg.min_overlap:
+                continue
+            vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
+                             ctx.rules, frag.normals)
+            overlap = len(vis) / len(frag.points)
+            if overlap < cfg.min_overlap:
+                out.pair_drops["low_overlap"] += 1
+                continue
         scored.append((-overlap, k, vis))
     scored.sort(key=lambda s: (s[0], s[1]))
     out.pair_drops["over_max_pairs_per_frame"] += max(0, len(scored) - cfg.max_pairs_per_frame)
     if not scored:
         out.pair_drops["no_fragment_overlaps"] += 1
-    for _, k, vis in scored[: cfg.max_pairs_per_frame]:
-        out.add(fr, foreign[k], vis, ctx)
+    for neg, k, vis in scored[: cfg.max_pairs_per_frame]:
+        out.add(fr, foreign[k], vis, ctx, overlap=-neg)

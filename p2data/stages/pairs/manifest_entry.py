@@ -81,6 +81,7 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
         "shards": shards,
         "totals": {"shards": len(shards), "fragments": sum(s["fragments"] for s in shards),
                    "pairs": sum(s["pairs"] for s in shards),
+                   "pairs_by_sequence": _by_sequence(shards),
                    "correspondences": sum(s["correspondences"] for s in shards)},
         "dropped_counts": dict(sorted(dropped_counts.items())),
         "dropped": items,
@@ -91,3 +92,12 @@ def write_manifest(cfg: BuildPairsConfig, scene: Scene, results: list[UnitResult
               "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "versions": _versions()}
     return build_manifest.write(out, cfg.scene, cfg.split, entry, header)
+
+
+def _by_sequence(shards: list[dict]) -> dict[str, int]:
+    """Pairs per sequence (RGB-D Scenes v2's benchmark reports each of its test sequences
+    as a scene)."""
+    out: dict[str, int] = {}
+    for s in shards:
+        out[s["sequence"]] = out.get(s["sequence"], 0) + s["pairs"]
+    return dict(sorted(out.items()))
