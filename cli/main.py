@@ -228,7 +228,8 @@ def build_pairs(root: Path | None, dataset: str, scenes: tuple[str, ...], **kw) 
         paths = run(cfg)
         click.echo(f"{len(paths) - 1} shards in {Path(cfg.out_dir) / cfg.scene}, manifest "
                    f"{paths[-1]}")
-        click.echo(pair_counts(paths[-1], cfg.scene, cfg.split))
+        if Path(paths[-1]).is_file():
+            click.echo(pair_counts(paths[-1], cfg.scene, cfg.split))
 
 
 def pair_counts(manifest: Path, scene: str, split: str | None = None) -> str:

@@ -10,6 +10,7 @@ import resource
 import time
 from collections import Counter
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import p2data
 from p2data import atomic, schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import WriteError
+from p2data.settings import env_choice
 from p2data.stages.pairs.chunks import ChunkResult, Fragment, label_chunk, new_dropped
 from p2data.stages.pairs.context import BuildContext, context
 from p2data.stages.pairs.plan import Unit, unit_chunks
@@ -90,16 +92,18 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
         "depth_units_per_m": float(scene.depth_units_per_m),
     }
     writer = None
+    # Chunk n is written in a thread while chunk n+1 is labelled (h5py's filters run
+    # without the GIL); the bytes are those of one thread: chunks are written in order, one
+    # at a time. P2DATA_WRITER_THREAD=0 writes in the labelling thread.
+    threaded = env_choice("P2DATA_WRITER_THREAD", "1", ("1", "0")) == "1"
+    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if threaded else None
     try:
         writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
         rows: dict[tuple[str, int], int] = {}
-        for c in chunks:
+
+        def write(c: ChunkResult) -> None:
             # Only the writing is timed here: the chunk's own work is in its result.
-            t0, c0 = time.perf_counter(), time.process_time()
-            lines += c.digest_lines
-            for k in ("frames", "fragments"):
-                dropped[k].extend(c.dropped[k])
-            pair_drops.update(c.pair_drops)
+            t0, c0 = time.perf_counter(), time.thread_time()
             for p in c.pairs:
                 if p.fragment not in rows:
                     f = c.fragments[p.fragment]
@@ -110,9 +114,23 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
                                 p.image_name, p.timestamp_s, p.image_encoded,
                                 depth_units=p.depth, pixel_units_per_px=p.pixel_units_per_px,
                                 residual_units_per_m=p.residual_units_per_m)
-            work["seconds"] += c.seconds + time.perf_counter() - t0
-            work["cpu_seconds"] += c.cpu_seconds + time.process_time() - c0
+            work["seconds"] += time.perf_counter() - t0
+            work["cpu_seconds"] += time.thread_time() - c0
+
+        pending = None
+        for c in chunks:  # the next chunk is labelled while this one is written
+            lines += c.digest_lines
+            for k in ("frames", "fragments"):
+                dropped[k].extend(c.dropped[k])
+            pair_drops.update(c.pair_drops)
+            work["seconds"] += c.seconds
+            work["cpu_seconds"] += c.cpu_seconds
             work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
+            if pending is not None:
+                pending.result()  # in chunk order, one chunk in flight
+            pending = thread.submit(write, c) if thread is not None else write(c)
+        if pending is not None:
+            pending.result()
         dropped["pairs"] = [{"reason": r, "count": c} for r, c in sorted(pair_drops.items())
                             if c]
         writer.set_attr("dropped", dropped)
@@ -123,17 +141,28 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
         atomic.commit(tmp, final)
     except OSError as e:
         # h5py's errors (disk full, quota, read-only) do not say which file: name it.
+        _stop(thread)  # the write in flight ends before the file is closed
         _discard(writer, tmp)
         raise WriteError(e.errno, f"{final}: the shard could not be written ({e}); the "
                          "complete shards are kept and a re-run resumes from them") from e
     except BaseException:
+        _stop(thread)
         _discard(writer, tmp)
         raise
+    finally:
+        _stop(thread)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     build = {"seconds": round(work["seconds"], 3), "cpu_seconds": round(work["cpu_seconds"], 3),
              "peak_rss_mb": round(max(work["peak_rss_mb"], rss), 1)}
     return UnitResult(str(final), unit.sequence, unit.split, unit.part, (unit.start, unit.stop),
                       *n, input_digest, dropped, build=build)
+
+
+def _stop(thread: ThreadPoolExecutor | None) -> None:
+    """Wait for the writer thread's chunk in flight (its error, if any, was raised by
+    ``result()`` or is moot beside the one being raised)."""
+    if thread is not None:
+        thread.shutdown(wait=True)
 
 
 def _discard(writer, tmp: Path) -> None:
