@@ -8,6 +8,7 @@ import logging
 import resource
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -204,13 +205,17 @@ class ChunkResult:
 
 
 def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
-                foreign: list[Fragment] | None = None) -> ChunkResult:
+                foreign: list[Fragment] | None = None,
+                read: tuple[list[Frame], list] | None = None) -> ChunkResult:
     """Read, fuse and label one chunk of frames (a job): ``own`` pairs with the chunk's
-    fragment, or ``cross`` pairs with the candidate fragments ``foreign``."""
-    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    fragment, or ``cross`` pairs with the candidate fragments ``foreign``. ``read``: the
+    chunk's frames as :func:`read_frames` returns them, when already read."""
+    # this thread's CPU: the shard's writer thread may be compressing the chunk before
+    t_wall, t_cpu = time.perf_counter(), time.thread_time()
     ctx = context(cfg)
     out = ChunkResult()
-    frames, skipped = read_frames(ctx.scene, seq, idx, cfg.on_error, log)
+    frames, skipped = read if read is not None else read_frames(ctx.scene, seq, idx,
+                                                                cfg.on_error, log)
     out.dropped["frames"] = [s.to_dict() for s in skipped]
     out.digest_lines = [digest_line(f.id, f.source_sha256) for f in frames]
     if cfg.pairs == "own":
@@ -230,7 +235,7 @@ def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
             if fr.frame_index % cfg.image_stride == 0:
                 cross_pairs(fr, foreign or [], ctx, out, trees)
     out.seconds = time.perf_counter() - t_wall
-    out.cpu_seconds = time.process_time() - t_cpu
+    out.cpu_seconds = time.thread_time() - t_cpu
     out.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
@@ -265,6 +270,29 @@ def image_overlap(frag: Fragment, frame: Frame, pts_cam: np.ndarray, tree: cKDTr
     T = invert_rigid(frag.T_world_fragment) @ frame.T_world_color  # camera -> fragment
     p = pts_cam @ T[:3, :3].T + T[:3, 3]
     return float(np.mean(tree.query(p, distance_upper_bound=radius_m)[0] <= radius_m))
+
+
+def labelled_chunks(ctx: BuildContext, seq: str, todo: list[tuple[int, list[int]]],
+                    foreign: list[Fragment] | None = None, threaded: bool = True):
+    """:func:`label_chunk` over a unit's chunks, in order; with ``threaded`` the next
+    chunk's frames are read (decoded, registered: OpenCV and the kernels run without the
+    GIL) in a thread while this one is labelled. The frames are the same either way: only
+    that thread reads the scene while the unit is built."""
+    cfg = ctx.cfg
+    if not threaded:
+        for a, idx in todo:
+            yield label_chunk(cfg, seq, a, idx, foreign)
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="frame-reader") as reader:
+        def read(k: int):
+            return reader.submit(read_frames, ctx.scene, seq, todo[k][1], cfg.on_error, log) \
+                if k < len(todo) else None
+
+        nxt = read(0)
+        for k, (a, idx) in enumerate(todo):
+            frames = nxt.result()
+            nxt = read(k + 1)
+            yield label_chunk(cfg, seq, a, idx, foreign, frames)
 
 
 def cross_pairs(fr: Frame, foreign: list[Fragment], ctx: BuildContext,

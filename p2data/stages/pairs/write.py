@@ -21,7 +21,7 @@ from p2data import atomic, schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import WriteError
 from p2data.settings import env_choice
-from p2data.stages.pairs.chunks import ChunkResult, Fragment, label_chunk, new_dropped
+from p2data.stages.pairs.chunks import ChunkResult, Fragment, labelled_chunks, new_dropped
 from p2data.stages.pairs.context import BuildContext, context
 from p2data.stages.pairs.plan import Unit, unit_chunks
 
@@ -66,9 +66,16 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     """Build one shard in this process (a job). ``foreign``: candidate fragments for
     ``cross``; ``pool``: the digest of their frames (p2data.stages.pairs.keep.pool_digest)."""
     ctx = context(cfg)
-    chunks = (label_chunk(cfg, unit.sequence, a, idx, foreign)
-              for a, idx in unit_chunks(ctx, unit))
+    chunks = labelled_chunks(ctx, unit.sequence, unit_chunks(ctx, unit), foreign,
+                             threaded=build_threads())
     return write_shard(ctx, unit, out_scene, chunks, pool)
+
+
+def build_threads() -> bool:
+    """P2DATA_BUILD_THREADS: 1 (default) reads the next chunk's frames and writes the last
+    chunk's pairs in threads beside the labelling; 0 does all in one thread (the bytes are
+    the same)."""
+    return env_choice("P2DATA_BUILD_THREADS", "1", ("1", "0")) == "1"
 
 
 def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
@@ -94,9 +101,9 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
     writer = None
     # Chunk n is written in a thread while chunk n+1 is labelled (h5py's filters run
     # without the GIL); the bytes are those of one thread: chunks are written in order, one
-    # at a time. P2DATA_WRITER_THREAD=0 writes in the labelling thread.
-    threaded = env_choice("P2DATA_WRITER_THREAD", "1", ("1", "0")) == "1"
-    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if threaded else None
+    # at a time (P2DATA_BUILD_THREADS=0: in the labelling thread).
+    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if build_threads() \
+        else None
     try:
         writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
         rows: dict[tuple[str, int], int] = {}
