@@ -38,6 +38,8 @@ def table(paths: list[Path], metrics: list[str]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for path in paths:
         record = json.loads(path.read_text())
+        if "results" not in record:  # not a queue job's file (e.g. a p2net-eval results file)
+            continue
         for label, p in points(record):
             minutes = p.get("train_wall_s")
             for view, rows in sorted(p["views"].items()):
