@@ -3,6 +3,7 @@ resume after kill -9, bad input reported in the manifest."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -250,6 +251,27 @@ def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
     two = build_pairs(cfg(synth_root, tmp_path / "c2", split="all", sequences=("seq-01",),
                           workers=2))
     assert schema.content_hash(one[0]) == schema.content_hash(two[0])
+
+
+def test_reading_and_writing_threads_change_no_byte(synth_root, tmp_path, monkeypatch):
+    from p2data.errors import InputError
+    from p2data.stages.pairs.write import build_threads
+
+    out = {}
+    for how in ("0", "1"):
+        monkeypatch.setenv("P2DATA_BUILD_THREADS", how)
+        out[how] = build_pairs(cfg(synth_root, tmp_path / how, split="all",
+                                   frames_per_shard=5))
+    for a, b in zip(out["0"][:-1], out["1"][:-1], strict=True):
+        assert schema.content_hash(a) == schema.content_hash(b)
+    # auto: threads when the machine has cores beyond the build's workers
+    monkeypatch.setenv("P2DATA_BUILD_THREADS", "auto")
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    c = cfg(synth_root, tmp_path / "x", split="all")
+    assert build_threads(c) and not build_threads(dataclasses.replace(c, workers=2))
+    monkeypatch.setenv("P2DATA_BUILD_THREADS", "yes")
+    with pytest.raises(InputError, match="P2DATA_BUILD_THREADS"):
+        build_threads(c)
 
 
 @pytest.mark.slow

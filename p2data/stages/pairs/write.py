@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import resource
 import time
 from collections import Counter
@@ -67,15 +68,18 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     ``cross``; ``pool``: the digest of their frames (p2data.stages.pairs.keep.pool_digest)."""
     ctx = context(cfg)
     chunks = labelled_chunks(ctx, unit.sequence, unit_chunks(ctx, unit), foreign,
-                             threaded=build_threads())
+                             threaded=build_threads(cfg))
     return write_shard(ctx, unit, out_scene, chunks, pool)
 
 
-def build_threads() -> bool:
-    """P2DATA_BUILD_THREADS: 1 (default) reads the next chunk's frames and writes the last
-    chunk's pairs in threads beside the labelling; 0 does all in one thread (the bytes are
-    the same)."""
-    return env_choice("P2DATA_BUILD_THREADS", "1", ("1", "0")) == "1"
+def build_threads(cfg: BuildPairsConfig) -> bool:
+    """Whether a worker reads the next chunk's frames and writes the last chunk's pairs in
+    threads beside the labelling (the bytes are the same either way). P2DATA_BUILD_THREADS:
+    auto (default) when the machine has more cores than the build has workers (measured on
+    2 cores: one worker 1.55x faster with them, two workers 8 % slower; docs/benchmarks.md),
+    1 always, 0 never."""
+    how = env_choice("P2DATA_BUILD_THREADS", "auto", ("auto", "1", "0"))
+    return how == "1" or (how == "auto" and (os.cpu_count() or 1) > cfg.workers)
 
 
 def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
@@ -101,8 +105,8 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
     writer = None
     # Chunk n is written in a thread while chunk n+1 is labelled (h5py's filters run
     # without the GIL); the bytes are those of one thread: chunks are written in order, one
-    # at a time (P2DATA_BUILD_THREADS=0: in the labelling thread).
-    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if build_threads() \
+    # at a time (build_threads: when there are spare cores).
+    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if build_threads(cfg) \
         else None
     try:
         writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
