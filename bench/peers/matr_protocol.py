@@ -64,18 +64,10 @@ def import_vision3d(root: Path):
     """vision3d's metric functions from ``root`` (stand-ins: see the module docstring)."""
     if not hasattr(np, "float"):
         np.float = float  # vision3d.utils.opencv: corr_points.astype(np.float)
-    ext = types.ModuleType("vision3d.ext")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from peer_loaders import _stub_vision3d_ext  # the stand-in the loader bench registers
 
-    def __getattr__(name):  # noqa: N807  (a module-level __getattr__, PEP 562)
-        if name.startswith("__"):
-            raise AttributeError(name)
-
-        def missing(*args, **kwargs):
-            raise RuntimeError(f"vision3d.ext.{name} is not built (bench stand-in)")
-        return missing
-
-    ext.__getattr__ = __getattr__
-    sys.modules["vision3d.ext"] = ext
+    _stub_vision3d_ext()
     sys.path.insert(0, str(root))
     from vision3d.array_ops import evaluate_correspondences, registration_rmse
     from vision3d.utils.opencv import registration_with_pnp_ransac

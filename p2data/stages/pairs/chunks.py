@@ -295,6 +295,12 @@ def labelled_chunks(ctx: BuildContext, seq: str, todo: list[tuple[int, list[int]
             yield label_chunk(cfg, seq, a, idx, foreign, frames)
 
 
+def label_frag(frag: Fragment, fr: Frame, ctx: BuildContext) -> Visible:
+    """The labels of a (fragment, frame) cross pair."""
+    return label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr, ctx.rules,
+                      frag.normals)
+
+
 def cross_pairs(fr: Frame, foreign: list[Fragment], ctx: BuildContext,
                 out: ChunkResult, trees: dict[int, cKDTree] | None = None) -> None:
     """The ``cross`` pairs of one frame: the candidate fragments that overlap it most
@@ -308,28 +314,24 @@ def cross_pairs(fr: Frame, foreign: list[Fragment], ctx: BuildContext,
         own = frag.sequence == fr.sequence and fr.frame_index in frag.frame_indices
         if own and not cfg.pair_own_fragment:
             continue  # never with a fragment that contains the frame
-        if cfg.overlap == "image":
+        vis = None
+        if cfg.overlap == "image":  # known before labelling: only the pairs kept are labelled
             if k not in trees:
                 trees[k] = cKDTree(frag.points.astype(np.float64))
             overlap = image_overlap(frag, fr, pts_cam, trees[k], cfg.overlap_radius_m)
-            if overlap < cfg.min_overlap:
-                out.pair_drops["low_overlap"] += 1
-                continue
-            vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
-                             ctx.rules, frag.normals)
+        elif cheap_overlap(frag, fr, ctx) < 0.5 * cfg.min_overlap:
+            continue
         else:
-            if cheap_overlap(frag, fr, ctx) < 0.5 * cfg.min_overlap:
-                continue
-            vis = label_pair(frag.points.astype(np.float64), frag.T_world_fragment, fr,
-                             ctx.rules, frag.normals)
+            vis = label_frag(frag, fr, ctx)
             overlap = len(vis) / len(frag.points)
-            if overlap < cfg.min_overlap:
-                out.pair_drops["low_overlap"] += 1
-                continue
+        if overlap < cfg.min_overlap:
+            out.pair_drops["low_overlap"] += 1
+            continue
         scored.append((-overlap, k, vis))
     scored.sort(key=lambda s: (s[0], s[1]))
     out.pair_drops["over_max_pairs_per_frame"] += max(0, len(scored) - cfg.max_pairs_per_frame)
     if not scored:
         out.pair_drops["no_fragment_overlaps"] += 1
     for neg, k, vis in scored[: cfg.max_pairs_per_frame]:
+        vis = vis if vis is not None else label_frag(foreign[k], fr, ctx)
         out.add(fr, foreign[k], vis, ctx, overlap=-neg)
