@@ -1,6 +1,7 @@
 """The KPConv point branch and its input pyramid against the official P2-Net code
-(BingCS/P2-Net), run side by side on the same clouds (../shared/judges/official_parity.py
-compares the other pieces; the point branch needs the official C++ extension).
+(BingCS/P2-Net), run side by side on the same clouds (the workspace's official-parity judge,
+judges/official_parity.py outside this repository, compares the other pieces; the point
+branch needs the official C++ extension).
 
     python bench/official_point_branch.py --official-git P2NET_CLONE --official-ext DIR
         [--width 128] [--shard SHARD.h5 ...] [--json OUT]
@@ -236,7 +237,8 @@ def compare_network(ref, pts: np.ndarray, width: int, label: str) -> bool:
     cwd = os.getcwd()
     os.chdir(ref.dest)  # load_kernels writes its dispositions under networks/libs/kernels
     try:
-        np.random.seed(0)
+        # The official code draws its kernel dispositions from numpy's global generator;
+        # they are copied into ours below, so the comparison does not depend on the draw.
         torch.manual_seed(0)
         official = ref.d3f.KPFCNN(opt)
     finally:

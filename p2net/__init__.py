@@ -6,4 +6,4 @@ field roles, geometry and progress; nothing of p2data imports it.
 
 The modules at this level (augment, losses, matching, metrics, pyramid, train_config) are
 the earlier import paths of pieces that moved into the rooms, kept because the official
-parity judge (../shared/judges/official_parity.py) and scripts import them."""
+parity judge (judges/official_parity.py, kept outside this repository) and scripts import them."""

@@ -1,7 +1,7 @@
 """The official P2-Net computations our ``paper`` preset and evaluation reproduce, pinned on
-inputs small enough to check by hand (../shared/judges/official_parity.py runs the official
-code itself beside ours; this suite must not need its clone). Each test names the official
-line it follows (BingCS/P2-Net) and the clean form kept as a choice."""
+inputs small enough to check by hand (the official-parity judge outside this repository
+runs the official code itself beside ours; this suite must not need its clone). Each test
+names the official line it follows (BingCS/P2-Net) and the clean form kept as a choice."""
 
 from __future__ import annotations
 
