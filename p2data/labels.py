@@ -27,7 +27,7 @@ import numpy as np
 from p2data.datasets.base import Frame
 from p2data.geometry import kernels
 from p2data.geometry.camera import project_points
-from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.transforms import apply_linear, invert_rigid, transform_points
 
 
 @dataclass(frozen=True)
@@ -181,9 +181,11 @@ def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: 
     depth = np.asarray(depth_m)
     h, w = depth.shape
     z = X[:, 2]
-    # A sample at distance s along the ray r = X / z: homogeneous depth pixel s*A + B.
-    M_ = np.asarray(K_depth, np.float64) @ np.asarray(T_depth_color, np.float64)[:3]
-    A = (X / z[:, None]) @ M_[:, :3].T
+    # A sample at distance s along the ray r = X / z: homogeneous depth pixel s*A + B
+    # (written out, as the fused kernel computes it: BLAS's matmul rounds differently on
+    # CPUs with and without fused multiply-add).
+    M_ = ray_matrix(T_depth_color, K_depth)
+    A = apply_linear(M_[:, :3], X / z[:, None])
     B = M_[:, 3]
     q_far = 1.0 / np.maximum(z - tolerance_m, near_m)  # inverse depth, far end
     q_near = 1.0 / near_m
@@ -215,6 +217,12 @@ def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: 
         k += 1
         active = active[seen & (k < count)]
     return ok
+
+
+def ray_matrix(T_depth_color: np.ndarray, K_depth: np.ndarray) -> np.ndarray:
+    """(3, 4) ``K_depth @ T_depth_color[:3]``: a colour-camera point to homogeneous depth
+    pixels (rule 4's rays)."""
+    return np.asarray(K_depth, np.float64) @ np.asarray(T_depth_color, np.float64)[:3]
 
 
 def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
@@ -289,9 +297,16 @@ def line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarra
     depth was registered from another camera and ``free_space_near_m`` > 0)."""
     if not (frame.registered and rules.free_space_near_m > 0 and len(vis)):
         return vis
+    T_depth_color = invert_rigid(frame.T_color_depth)
+    if kernels.enabled() and np.ndim(points) == 2 and np.shape(points)[1] == 3:
+        # one pass over the labelled rows: no float64 copy, no intermediate arrays
+        seen = kernels.sight(points, vis.index, T_camera_fragment,
+                             ray_matrix(T_depth_color, frame.K_depth), frame.depth_m,
+                             rules.free_space_near_m, rules.depth_tolerance_m)
+        return vis.take(np.flatnonzero(seen))
     # Only the labelled points, as float64 (not a float64 copy of the whole fragment).
     pts = np.asarray(points[vis.index], np.float64)
-    seen = observed_free(transform_points(T_camera_fragment, pts),
-                         invert_rigid(frame.T_color_depth), frame.K_depth, frame.depth_m,
-                         rules.free_space_near_m, rules.depth_tolerance_m)
+    seen = observed_free(transform_points(T_camera_fragment, pts), T_depth_color,
+                         frame.K_depth, frame.depth_m, rules.free_space_near_m,
+                         rules.depth_tolerance_m)
     return vis.take(seen)

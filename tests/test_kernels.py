@@ -10,9 +10,10 @@ from p2data.geometry import kernels
 from p2data.geometry.camera import backproject_depth, intrinsics_matrix
 from p2data.geometry.fusion import backproject_fuse
 from p2data.geometry.registration import register_depth
-from p2data.geometry.transforms import look_at
+from p2data.geometry.transforms import invert_rigid, look_at, transform_points
 from p2data.geometry.voxel import voxel_downsample
-from p2data.labels import observed_free, visible_points
+from p2data.labels import observed_free, ray_matrix, visible_points
+from p2data.stages.pairs.chunks import point_colors
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="P2DATA_KERNELS=numpy")
 
@@ -159,12 +160,65 @@ def test_visible_points_and_observed_free_equal_reference(monkeypatch):
     same(*both(monkeypatch, observed_free, np.zeros((0, 3)), T_dc, K, depth, 0.4, 0.02))
 
 
+def test_fused_line_of_sight_equals_reference(monkeypatch):
+    """kernels.sight (rule 4 in one pass over the labelled rows of float32 or float64
+    points) equals moving those rows with transform_points and observed_free's numpy
+    reference: a wall seen past a box by an offset colour camera (rays refuted midway,
+    where the samples' positions matter), points everywhere (behind the camera, rays
+    leaving the depth image), nearer than near_m, depth with holes, no rows."""
+    rng = np.random.default_rng(6)
+    K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)
+    depth = (3.0 + rng.normal(scale=0.003, size=(480, 640))).astype(np.float32)
+    depth[150:330, 250:400] = 1.2  # a box in front of the wall
+    depth[rng.random(depth.shape) < 0.002] = 0
+    T_dc = np.eye(4)  # colour -> depth camera
+    T_dc[:3, 3] = [-0.052, 0.001, 0.004]
+    T_cd = invert_rigid(T_dc)
+    wall = backproject_depth(np.where(depth > 2, depth, 0).astype(np.float32), K)[0][::7]
+    cloud = np.concatenate([transform_points(T_cd, wall),  # in the colour camera
+                            rng.uniform(-3, 3, size=(3000, 3)),
+                            rng.uniform(0.1, 0.45, size=(200, 3))])
+    T_cf = np.eye(4)  # a fragment a little off the colour camera
+    c, s_ = np.cos(0.02), np.sin(0.02)
+    T_cf[:3, :3] = [[c, 0, s_], [0, 1, 0], [-s_, 0, c]]
+    T_cf[:3, 3] = [0.01, -0.004, 0.02]
+    M = ray_matrix(T_dc, K)
+    for T in (np.eye(4), T_cf):
+        for points in (cloud.astype(np.float32), cloud):
+            for index in (np.arange(len(points)), np.sort(rng.choice(len(points), 500, False)),
+                          np.zeros(0, np.int64)):
+                fast = kernels.sight(points, index, T, M, depth, 0.4, 0.02)
+                with monkeypatch.context() as m:
+                    m.setattr(kernels, "enabled", lambda: False)
+                    X = transform_points(T, np.asarray(points[index], np.float64))
+                    ref = observed_free(X, T_dc, K, depth, 0.4, 0.02)
+                same(fast, ref)
+                if len(index) > 1000:  # the case has both outcomes
+                    assert 0.1 * len(fast) < fast.sum() < 0.9 * len(fast)
+
+
+def test_point_colors_equal_reference(monkeypatch):
+    rng = np.random.default_rng(7)
+    K = intrinsics_matrix(525.0, 525.0, 319.5, 239.5)
+    frames, seen = [], []
+    pts = rng.uniform(-1, 1, size=(4000, 3)) + [0, 0, 2.5]
+    for k in range(3):
+        depth = np.full((480, 640), 2.5, np.float32)
+        vis = visible_points(pts, rigid(rng, 0.05) if k else np.eye(4), K, depth, 0.0, 2.0)
+        color = rng.integers(0, 256, size=(480, 640, 3), dtype=np.uint8)
+        frames.append(type("F", (), {"color": color[..., ::-1] if k == 1 else color})())
+        seen.append(vis)  # the second frame's colours a strided view (BGR to RGB)
+    assert all(len(v) for v in seen) and len(seen[0]) < len(pts)
+    same(*both(monkeypatch, point_colors, seen, frames, len(pts)))
+    same(*both(monkeypatch, point_colors, [], [], 0))
+
+
 def test_warm_up_compiles_every_kernel_once_per_machine():
     kernels.warm_up()
     compiled = {fn.py_func.__name__: fn.signatures for fn in kernels._kernels()}
     assert all(compiled.values()), compiled  # every kernel compiled (or loaded from cache)
     # the kernels builds call with float32 and float64 depth have both variants
-    for name in ("_backproject_kernel", "_visible_kernel", "_free_kernel"):
+    for name in ("_backproject_kernel", "_visible_kernel", "_free_kernel", "_sight_kernel"):
         assert len(compiled[name]) >= 2, (name, compiled[name])
     # on disk now: a build's main process finds the cache and loads nothing
     assert kernels.cached()

@@ -11,7 +11,10 @@ one pass over the points and with the same floating-point operations in the same
 - :func:`splat_min`: the z-buffered splat that registers depth into the colour camera;
 - :func:`visible`: rules 1-3 of the labels (inside the image, depth agrees, no occluder);
 - :func:`free_rays`: rule 4's line-of-sight samples (each ray stops at its first unseen
-  sample).
+  sample); :func:`sight`: rule 4 fused whole (each labelled point moved into the colour
+  camera, its ray set up and sampled in one pass, without copies of the points);
+- :func:`color_sums`: a frame's colours added to the points it sees (the fragment's
+  colours).
 
 The numpy versions stay the reference: ``P2DATA_KERNELS=numpy`` runs them (tests compare
 both on random and edge-case input). Compiled code is cached on disk (numba's
@@ -27,11 +30,15 @@ import numpy as np
 
 from p2data.geometry.kernels.camera import (
     _backproject_kernel,
+    _color_sums_kernel,
     _free_kernel,
+    _sight_kernel,
     _splat_kernel,
     _visible_kernel,
     backproject,
+    color_sums,
     free_rays,
+    sight,
     splat_min,
     visible,
 )
@@ -43,16 +50,16 @@ from p2data.geometry.kernels.voxel import (
     voxel_downsample,
 )
 
-__all__ = ["backproject", "cached", "enabled", "ensure_compiled", "free_rays",
-           "fuse_voxels", "mode", "numba_version", "splat_min", "visible", "voxel_downsample",
-           "warm_up"]
+__all__ = ["backproject", "cached", "color_sums", "enabled", "ensure_compiled", "free_rays",
+           "fuse_voxels", "mode", "numba_version", "sight", "splat_min", "visible",
+           "voxel_downsample", "warm_up"]
 
 # --- compile once --------------------------------------------------------------------------
 
 def _kernels():
     """The kernels called from Python (their helpers compile into them)."""
     return (_voxel_kernel, _fuse_kernel, _backproject_kernel, _splat_kernel, _visible_kernel,
-            _free_kernel)
+            _free_kernel, _sight_kernel, _color_sums_kernel)
 
 
 def cached() -> bool:
@@ -90,7 +97,11 @@ def warm_up() -> float:
         visible(pts, T, K, depth, 0.0, 0.01)
         free_rays(np.ones((1, 3)), np.ones(3), np.ones(1), 1.0, np.ones(1, np.int64), depth,
                   0.01)
+        for points in (pts, pts.astype(np.float32)):  # own pairs: float32 fragment points
+            sight(points, np.arange(len(pts)), T, np.eye(3, 4), depth, 0.1, 0.01)
     splat_min(pts, T, K, (4, 4), 1, 0.6, np.full(16, np.inf))
+    color_sums(np.arange(len(pts)), np.ones((len(pts), 2)), np.zeros((4, 4, 3), np.uint8),
+               np.zeros((len(pts), 3)), np.zeros(len(pts)))
     voxel_downsample(pts, 0.1, None)
     voxel_downsample(pts, 0.1, np.ones((len(pts), 3)))
     fuse_voxels([pts], [T], 10.0, 0.1)

@@ -174,3 +174,84 @@ def free_rays(A: np.ndarray, B: np.ndarray, q_far: np.ndarray, q_near: float, n:
                         np.ascontiguousarray(q_far), float(q_near),
                         np.ascontiguousarray(n, np.int64),
                         np.ascontiguousarray(depth).ravel(), h, w, float(tolerance_m))
+
+
+@jit
+def _sight_kernel(points, index, R, t, M, flat, h, w, near, tol):
+    """Rule 4 on the visible rows ``index`` of a fragment's points in one pass: each point
+    moved into the colour camera (``R, t``), its ray's set-up (``M``: depth intrinsics @
+    colour-to-depth) and its samples, with :func:`p2data.labels.observed_free`'s operations
+    in its order."""
+    m = index.shape[0]
+    ok = np.ones(m, np.bool_)
+    q_near = 1.0 / near
+    b0, b1, b2 = M[0, 3], M[1, 3], M[2, 3]
+    for j in range(m):
+        px, py, z = _rigid(points, index[j], R, t)
+        rx, ry, rz = px / z, py / z, z / z
+        a0 = rx * M[0, 0] + ry * M[0, 1] + rz * M[0, 2]
+        a1 = rx * M[1, 0] + ry * M[1, 1] + rz * M[1, 2]
+        a2 = rx * M[2, 0] + ry * M[2, 1] + rz * M[2, 2]
+        far = z - tol
+        if far < near:  # np.maximum: NaN stays NaN
+            far = near
+        q_far = 1.0 / far
+        if not z - tol > near:
+            continue  # nothing nearer than near_m to check
+        hz = a2 + q_near * b2
+        u_n, v_n = (a0 + q_near * b0) / hz, (a1 + q_near * b1) / hz
+        hz = a2 + q_far * b2
+        du = u_n - (a0 + q_far * b0) / hz
+        dv = v_n - (a1 + q_far * b1) / hz
+        length = np.sqrt(du * du + dv * dv)
+        if not math.isfinite(length):
+            continue  # the reference's count is negative there: no sample
+        count = np.int64(np.ceil(length)) + 1
+        for k in range(count):
+            q = q_far + k / max(count - 1, 1) * (q_near - q_far)
+            hz = a2 + q * b2
+            col = np.rint((a0 + q * b0) / hz)
+            row = np.rint((a1 + q * b1) / hz)
+            seen = False
+            if hz > 0 and col >= 0 and col < w and row >= 0 and row < h:
+                d = np.float64(flat[int(row * w + col)])
+                seen = d > 0 and d >= hz / q - tol
+            if not seen:
+                ok[j] = False
+                break
+    return ok
+
+
+def sight(points: np.ndarray, index: np.ndarray, T_camera_points: np.ndarray, M: np.ndarray,
+          depth: np.ndarray, near_m: float, tolerance_m: float) -> np.ndarray:
+    """:func:`p2data.labels.line_of_sight`'s test on checked input, fused: rows ``index`` of
+    ``points`` (float32 or float64, not copied), moved by ``T_camera_points`` into the
+    colour camera, seen free by the depth camera (``M`` = K_depth @ T_depth_color[:3],
+    ``depth`` its depth map)? (M,) bool in ``index`` order."""
+    T = np.asarray(T_camera_points, np.float64)
+    h, w = depth.shape
+    return _sight_kernel(np.ascontiguousarray(points), np.ascontiguousarray(index, np.int64),
+                         np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                         np.ascontiguousarray(M, np.float64),
+                         np.ascontiguousarray(depth).ravel(), h, w, float(near_m),
+                         float(tolerance_m))
+
+
+@jit
+def _color_sums_kernel(index, pixel, color, sums, counts):
+    for j in range(index.shape[0]):
+        i = index[j]
+        col = int(np.rint(pixel[j, 0]))
+        row = int(np.rint(pixel[j, 1]))
+        for c in range(3):
+            sums[i, c] += np.float64(color[row, col, c])
+        counts[i] += 1.0
+
+
+def color_sums(index: np.ndarray, pixel: np.ndarray, color: np.ndarray, sums: np.ndarray,
+               counts: np.ndarray) -> None:
+    """Add each visible point's colour at its nearest pixel to ``sums`` (N, 3) and 1 to
+    ``counts`` (N,): one frame of :func:`p2data.stages.pairs.chunks.point_colors`."""
+    _color_sums_kernel(np.ascontiguousarray(index, np.int64),
+                       np.ascontiguousarray(pixel, np.float64), np.ascontiguousarray(color),
+                       sums, counts)

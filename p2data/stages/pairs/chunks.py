@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from p2data import schema
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, digest_line, read_frames
+from p2data.geometry import kernels
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
 from p2data.geometry.transforms import invert_rigid
 from p2data.labels import Visible, label_own, label_pair, visible_in
@@ -52,6 +53,9 @@ def point_colors(seen: list[Visible], frames: list[Frame], n_points: int) -> np.
     sums = np.zeros((n_points, 3))
     counts = np.zeros(n_points)
     for fr, vis in zip(frames, seen, strict=True):
+        if kernels.enabled():
+            kernels.color_sums(vis.index, vis.pixel, fr.color, sums, counts)
+            continue
         col = np.rint(vis.pixel).astype(np.int64)
         sums[vis.index] += fr.color[col[:, 1], col[:, 0]]
         counts[vis.index] += 1
