@@ -93,9 +93,9 @@ def test_backproject_fuse_equals_reference(monkeypatch):
 
 
 def test_fuse_packed_keys_grow_and_fall_back_far_from_the_origin(monkeypatch):
-    """fuse_voxels' packed-key kernel: a table that grows (300k voxels), points on voxel
-    edges, and clouds beyond +-2^20 voxels of the origin, where the general kernel takes
-    over (and keeps the span limit)."""
+    """fuse_voxels' packed-key kernel: voxels, bricks and the bricks' table that grow (300k
+    voxels), points on voxel edges, and clouds beyond +-2^20 voxels of the origin, where
+    the general kernel takes over (and keeps the span limit)."""
     rng = np.random.default_rng(5)
     T = [np.eye(4), rigid(rng)]
     many = [rng.uniform(-3, 3, size=(150000, 3)) + [0, 0, 3.5] for _ in range(2)]
@@ -107,6 +107,12 @@ def test_fuse_packed_keys_grow_and_fall_back_far_from_the_origin(monkeypatch):
     far = [rng.normal(scale=0.5, size=(2000, 3)) + [0, 0, 2.0]]
     same(*both(monkeypatch, backproject_fuse, far, [off], 0.015, 3.0))
     assert len(backproject_fuse(far, [off], 0.015, 3.0)) > 100
+    # in range for a whole cloud (bricks and voxels grown), then past it: the general kernel
+    same(*both(monkeypatch, backproject_fuse, many[:1] + far, [np.eye(4), off], 0.01, 6.0))
+    # bricks on both sides of every axis' zero (negative cells floor to their brick)
+    grid = np.stack(np.meshgrid(*[np.arange(-9, 9) * 0.005 + 0.0025] * 3), -1).reshape(-1, 3)
+    same(*both(monkeypatch, backproject_fuse, [grid, grid[::-1]], [np.eye(4), T[1]], 0.015,
+               3.0))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

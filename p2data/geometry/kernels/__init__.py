@@ -6,7 +6,8 @@ one pass over the points and with the same floating-point operations in the same
 
 - :func:`voxel_downsample` / :func:`fuse_voxels`: voxel grouping with a hash of voxel keys
   instead of a sort (sums in input order, as ``np.bincount``; only the occupied voxels are
-  sorted), fused with the depth cut and the rigid transform of every frame;
+  sorted), fused with the depth cut and the rigid transform of every frame (fuse_voxels:
+  through a hash of 4 x 4 x 4 bricks of voxels, which neighbouring points share);
 - :func:`backproject`: valid depth pixels to camera points;
 - :func:`splat_min`: the z-buffered splat that registers depth into the colour camera;
 - :func:`visible`: rules 1-3 of the labels (inside the image, depth agrees, no occluder);

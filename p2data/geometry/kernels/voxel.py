@@ -152,75 +152,144 @@ _OFFSET = 1 << (_KEY_BITS - 1)
 _FIB = np.uint64(0x9E3779B97F4A7C15)
 
 
+#: Bricks of _fuse_kernel: 4 x 4 x 4 voxels, a brick key of _KEY_BITS - 2 bits per axis.
+_BRICK_BITS = _KEY_BITS - 2
+_BRICK_OFFSET = 1 << (_BRICK_BITS - 1)
+
+
+@jit
+def _brick_slot(key, bits):
+    """Fibonacci hashing of a brick key into a table of 2^bits slots."""
+    return np.int64((np.uint64(key) * _FIB) >> np.uint64(64 - bits))
+
+
+@jit
+def _brick_table(bkeys, nb, bits):
+    """A table of 2^bits (brick key, brick number) slots holding bricks 0 .. nb - 1."""
+    cap = 1 << bits
+    table = np.full((cap, 2), -1, np.int64)
+    for j in range(nb):
+        s = _brick_slot(bkeys[j], bits)
+        while table[s, 0] >= 0:
+            s = (s + 1) & (cap - 1)
+        table[s, 0] = bkeys[j]
+        table[s, 1] = j
+    return table
+
+
+@jit
+def _fuse_rows(points, row, m, depth_max, voxel, keys, acc, table, bits, bricks, bkeys, st):
+    """The points of one cloud from ``row`` on into the voxels (``st``: voxels, bricks, the
+    last brick's key and number, updated). Returns the row to resume at once the arrays
+    have grown (all full ones: the table at half), the cloud's length when done, or -1 when
+    a cell is outside the key's range. The arrays are never reassigned here: the loop
+    keeps them in registers (growing inside it made it 4x slower)."""
+    nv, nb, last_bkey, bn = st[0], st[1], st[2], st[3]
+    room, brick_room, cap = keys.shape[0], bricks.shape[0], table.shape[0]
+    lo, hi = -_OFFSET, _OFFSET
+    n = points.shape[0]
+    while row < n:
+        x, y, z = points[row, 0], points[row, 1], points[row, 2]
+        if not z <= depth_max:
+            row += 1
+            continue
+        px, py, pz = _transform_point(m, x, y, z)
+        fa, fb, fc = math.floor(px / voxel), math.floor(py / voxel), math.floor(pz / voxel)
+        if not (fa >= lo and fa < hi and fb >= lo and fb < hi and fc >= lo and fc < hi):
+            return -1
+        a, b, c = np.int64(fa), np.int64(fb), np.int64(fc)
+        bkey = ((((a >> 2) + _BRICK_OFFSET) << (2 * _BRICK_BITS))
+                | (((b >> 2) + _BRICK_OFFSET) << _BRICK_BITS) | ((c >> 2) + _BRICK_OFFSET))
+        if bkey != last_bkey:  # neighbouring points mostly share a brick: no probe
+            s = _brick_slot(bkey, bits)
+            while True:
+                if table[s, 0] == bkey:
+                    bn = table[s, 1]
+                    break
+                if table[s, 0] < 0:  # a new brick
+                    if nb == brick_room or 2 * (nb + 1) > cap:
+                        st[0], st[1], st[2], st[3] = nv, nb, last_bkey, bn
+                        return row
+                    table[s, 0] = bkey
+                    table[s, 1] = nb
+                    bkeys[nb] = bkey
+                    bn = nb
+                    nb += 1
+                    break
+                s = (s + 1) & (cap - 1)
+            last_bkey = bkey
+        local = ((a & 3) << 4) | ((b & 3) << 2) | (c & 3)
+        k = bricks[bn, local]
+        if k < 0:  # a new voxel
+            if nv == room:
+                st[0], st[1], st[2], st[3] = nv, nb, last_bkey, bn
+                return row
+            k = nv
+            bricks[bn, local] = k
+            keys[k] = (((a + _OFFSET) << (2 * _KEY_BITS)) | ((b + _OFFSET) << _KEY_BITS)
+                       | (c + _OFFSET))
+            nv += 1
+        acc[k, 0] += px
+        acc[k, 1] += py
+        acc[k, 2] += pz
+        acc[k, 3] += 1.0
+        row += 1
+    st[0], st[1], st[2], st[3] = nv, nb, last_bkey, bn
+    return n
+
+
 @jit
 def _fuse_kernel(clouds, R, t, depth_max, voxel):
-    """``_voxel_kernel``'s grouping with a transform and no values, faster: each voxel is
-    one packed int64 key (cells within +-2^20 voxels of the origin), the table holds keys
-    and voxel numbers side by side (one cache line a probe) and a voxel's point sums and
-    count sit in one row. Same floating-point operations in the same order, so the same
-    sums. Returns the occupied voxels' keys (V,) and [sum x, sum y, sum z, count] (V, 4),
-    or ``ok`` False when a cell is outside the key's range (the caller falls back)."""
+    """``_voxel_kernel``'s grouping with a transform and no values, faster: voxels are
+    found through bricks of 4 x 4 x 4 (a hash of bricks, each a dense block of 64 voxel
+    numbers), so neighbouring points, which mostly fall in one brick, touch the same few
+    cache lines; a voxel's point sums and count sit in one row. Voxels are numbered in the
+    order first seen and summed in input order, as in ``_voxel_kernel``: the same sums.
+    Returns the occupied voxels' packed keys (V,) (cell + 2^20 on each axis, 21 bits each)
+    and [sum x, sum y, sum z, count] (V, 4), or ``ok`` False when a cell is outside the
+    key's range (the caller falls back)."""
     n = 0
     for f in range(len(clouds)):
         n += clouds[f].shape[0]
-    bits = 10
-    while (1 << bits) < 2 * min(n, 1 << 17):
-        bits += 1
-    cap = 1 << bits
-    table = np.full((cap, 2), -1, np.int64)
-    room = cap // 2
+    room = 1024
+    while room < min(n, 1 << 17):
+        room *= 2
     keys = np.empty(room, np.int64)
     acc = np.zeros((room, 4))
-    nv = 0
-    lo, hi = -_OFFSET, _OFFSET
+    bits = 12
+    table = np.full((1 << bits, 2), -1, np.int64)
+    bricks = np.full((1024, 64), -1, np.int32)
+    bkeys = np.empty(1024, np.int64)
+    st = np.array([0, 0, -1, 0], np.int64)  # voxels, bricks, last brick key, its number
     for f in range(len(clouds)):
-        points = clouds[f]
         m = _frame_transform(R, t, f)
-        for row in range(points.shape[0]):
-            x, y, z = points[row, 0], points[row, 1], points[row, 2]
-            if not z <= depth_max:
-                continue
-            px, py, pz = _transform_point(m, x, y, z)
-            fa, fb, fc = math.floor(px / voxel), math.floor(py / voxel), math.floor(pz / voxel)
-            if not (fa >= lo and fa < hi and fb >= lo and fb < hi and fc >= lo and fc < hi):
+        row = 0
+        while True:
+            row = _fuse_rows(clouds[f], row, m, depth_max, voxel, keys, acc, table, bits,
+                             bricks, bkeys, st)
+            if row < 0:
                 return keys[:0], acc[:0], False
-            key = (((np.int64(fa) + _OFFSET) << (2 * _KEY_BITS))
-                   | ((np.int64(fb) + _OFFSET) << _KEY_BITS) | (np.int64(fc) + _OFFSET))
-            s = np.int64((np.uint64(key) * _FIB) >> np.uint64(64 - bits))
-            while True:
-                if table[s, 0] == key:
-                    k = table[s, 1]
-                    break
-                if table[s, 0] < 0:
-                    if nv == room:  # full: twice the slots, rehashed
-                        bits += 1
-                        cap *= 2
-                        room = cap // 2
-                        table = np.full((cap, 2), -1, np.int64)
-                        grown_keys = np.empty(room, np.int64)
-                        grown_keys[:nv] = keys[:nv]
-                        grown_acc = np.zeros((room, 4))
-                        grown_acc[:nv] = acc[:nv]
-                        keys, acc = grown_keys, grown_acc
-                        for j in range(nv + 1):
-                            kj = key if j == nv else keys[j]
-                            sj = np.int64((np.uint64(kj) * _FIB) >> np.uint64(64 - bits))
-                            while table[sj, 0] >= 0:
-                                sj = (sj + 1) & (cap - 1)
-                            table[sj, 0] = kj
-                            table[sj, 1] = j
-                    else:
-                        table[s, 0] = key
-                        table[s, 1] = nv
-                    k = nv
-                    keys[k] = key
-                    nv += 1
-                    break
-                s = (s + 1) & (cap - 1)
-            acc[k, 0] += px
-            acc[k, 1] += py
-            acc[k, 2] += pz
-            acc[k, 3] += 1.0
+            if row == clouds[f].shape[0]:
+                break
+            nv, nb = st[0], st[1]  # full: twice the room
+            if nv == keys.shape[0]:
+                grown_keys = np.empty(2 * nv, np.int64)
+                grown_keys[:nv] = keys[:nv]
+                keys = grown_keys
+                grown_acc = np.zeros((2 * nv, 4))
+                grown_acc[:nv] = acc[:nv]
+                acc = grown_acc
+            if nb == bricks.shape[0]:
+                grown_bricks = np.full((2 * nb, 64), -1, np.int32)
+                grown_bricks[:nb] = bricks[:nb]
+                bricks = grown_bricks
+                grown_bkeys = np.empty(2 * nb, np.int64)
+                grown_bkeys[:nb] = bkeys[:nb]
+                bkeys = grown_bkeys
+            if 2 * (nb + 1) > table.shape[0]:
+                bits += 1
+                table = _brick_table(bkeys, nb, bits)
+    nv = st[0]
     return keys[:nv], acc[:nv], True
 
 
