@@ -258,12 +258,25 @@ def test_reading_and_writing_threads_change_no_byte(synth_root, tmp_path, monkey
     from p2data.stages.pairs.write import build_threads
 
     out = {}
-    for how in ("0", "1"):
+    for how in ("0", "1"):  # 4 chunks a shard: frames read ahead, chunks queued for writing
         monkeypatch.setenv("P2DATA_BUILD_THREADS", how)
         out[how] = build_pairs(cfg(synth_root, tmp_path / how, split="all",
-                                   frames_per_shard=5))
+                                   frames_per_fragment=2))
     for a, b in zip(out["0"][:-1], out["1"][:-1], strict=True):
         assert schema.content_hash(a) == schema.content_hash(b)
+        assert h5py.File(a)["fragments/offsets"].shape[0] == 4 + 1
+    # a registration that fails in the reading thread fails the build as it does without
+    import p2data.datasets.base as base
+
+    def broken(*a, **k):
+        raise RuntimeError("registration failed")
+
+    monkeypatch.setattr(base, "register_depth", broken)
+    for how in ("0", "1"):
+        monkeypatch.setenv("P2DATA_BUILD_THREADS", how)
+        with pytest.raises(RuntimeError, match="registration failed"):
+            build_pairs(cfg(synth_root, tmp_path / f"broken{how}", split="all",
+                            frames_per_fragment=2))
     # auto: threads when the machine has cores beyond the build's workers
     monkeypatch.setenv("P2DATA_BUILD_THREADS", "auto")
     monkeypatch.setattr("os.cpu_count", lambda: 2)

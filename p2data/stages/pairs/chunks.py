@@ -276,10 +276,15 @@ def image_overlap(frag: Fragment, frame: Frame, pts_cam: np.ndarray, tree: cKDTr
     return float(np.mean(tree.query(p, distance_upper_bound=radius_m)[0] <= radius_m))
 
 
+#: Chunks read (decoded, back-projected, registered) ahead of the one being labelled: two
+#: even out chunks that take the reader longer (a 5-frame 640x480 chunk holds ~50 MB).
+READ_AHEAD = 2
+
+
 def labelled_chunks(ctx: BuildContext, seq: str, todo: list[tuple[int, list[int]]],
                     foreign: list[Fragment] | None = None, threaded: bool = True):
     """:func:`label_chunk` over a unit's chunks, in order; with ``threaded`` the next
-    chunk's frames are read (decoded, registered: OpenCV and the kernels run without the
+    chunks' frames are read (decoded, registered: OpenCV and the kernels run without the
     GIL) in a thread while this one is labelled. The frames are the same either way: only
     that thread reads the scene while the unit is built."""
     cfg = ctx.cfg
@@ -289,14 +294,30 @@ def labelled_chunks(ctx: BuildContext, seq: str, todo: list[tuple[int, list[int]
         return
     with ThreadPoolExecutor(1, thread_name_prefix="frame-reader") as reader:
         def read(k: int):
-            return reader.submit(read_frames, ctx.scene, seq, todo[k][1], cfg.on_error, log) \
+            return reader.submit(read_registered, ctx, seq, todo[k][1]) \
                 if k < len(todo) else None
 
-        nxt = read(0)
+        ahead = [read(k) for k in range(READ_AHEAD)]
         for k, (a, idx) in enumerate(todo):
-            frames = nxt.result()
-            nxt = read(k + 1)
+            frames = ahead.pop(0).result()
+            ahead.append(read(k + READ_AHEAD))
             yield label_chunk(cfg, seq, a, idx, foreign, frames)
+
+
+def read_registered(ctx: BuildContext, seq: str, idx: list[int]) -> tuple[list[Frame], list]:
+    """:func:`read_frames`, then each frame's back-projection and registered depth made
+    (the lazy properties the labelling reads first), off the labelling thread. A frame
+    whose registration fails is left to fail where it always has: in the labelling."""
+    frames, skipped = read_frames(ctx.scene, seq, idx, ctx.cfg.on_error, log)
+    fused = ctx.cfg.pairs == "own" and ctx.cfg.fragments == "backproject"
+    for f in frames:
+        try:
+            if fused:
+                f.points_depth  # noqa: B018 - cached on the frame
+            f.depth_color_m  # noqa: B018 - cached on the frame
+        except Exception:  # noqa: BLE001 - recomputed (and raised) by the labelling
+            log.debug("registering frame %s ahead failed", f.id, exc_info=True)
+    return frames, skipped
 
 
 def label_frag(frag: Fragment, fr: Frame, ctx: BuildContext) -> Visible:

@@ -82,6 +82,12 @@ def build_threads(cfg: BuildPairsConfig) -> bool:
     return how == "1" or (how == "auto" and (os.cpu_count() or 1) > cfg.workers)
 
 
+#: Chunks labelled and waiting for the writer thread at most: a queue evens out chunks
+#: that take the writer longer than the labelling (measured: 1000 real frames, 1 worker,
+#: 21.3 -> 20.4 s against one; docs/benchmarks.md).
+WRITES_QUEUED = 3
+
+
 def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
                 chunks: Iterable[ChunkResult], pool: str | None = None) -> UnitResult:
     """Write a unit's shard from its chunks' results (in chunk order), atomically."""
@@ -103,9 +109,9 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
         "depth_units_per_m": float(scene.depth_units_per_m),
     }
     writer = None
-    # Chunk n is written in a thread while chunk n+1 is labelled (h5py's filters run
-    # without the GIL); the bytes are those of one thread: chunks are written in order, one
-    # at a time (build_threads: when there are spare cores).
+    # Chunks are written in a thread while the next ones are labelled (h5py's filters run
+    # without the GIL), up to WRITES_QUEUED waiting; the bytes are those of one thread:
+    # chunks are written in order, one at a time (build_threads: when there are spare cores).
     thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if build_threads(cfg) \
         else None
     try:
@@ -128,8 +134,8 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
             work["seconds"] += time.perf_counter() - t0
             work["cpu_seconds"] += time.thread_time() - c0
 
-        pending = None
-        for c in chunks:  # the next chunk is labelled while this one is written
+        pending: list = []
+        for c in chunks:  # the next chunks are labelled while these are written
             lines += c.digest_lines
             for k in ("frames", "fragments"):
                 dropped[k].extend(c.dropped[k])
@@ -137,11 +143,14 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
             work["seconds"] += c.seconds
             work["cpu_seconds"] += c.cpu_seconds
             work["peak_rss_mb"] = max(work["peak_rss_mb"], c.peak_rss_mb)
-            if pending is not None:
-                pending.result()  # in chunk order, one chunk in flight
-            pending = thread.submit(write, c) if thread is not None else write(c)
-        if pending is not None:
-            pending.result()
+            if thread is None:
+                write(c)
+                continue
+            while len(pending) >= WRITES_QUEUED:
+                pending.pop(0).result()
+            pending.append(thread.submit(write, c))  # one thread: written in chunk order
+        for p in pending:
+            p.result()
         dropped["pairs"] = [{"reason": r, "count": c} for r, c in sorted(pair_drops.items())
                             if c]
         writer.set_attr("dropped", dropped)
