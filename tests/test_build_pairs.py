@@ -265,18 +265,27 @@ def test_reading_and_writing_threads_change_no_byte(synth_root, tmp_path, monkey
     for a, b in zip(out["0"][:-1], out["1"][:-1], strict=True):
         assert schema.content_hash(a) == schema.content_hash(b)
         assert h5py.File(a)["fragments/offsets"].shape[0] == 4 + 1
-    # a registration that fails in the reading thread fails the build as it does without
+    # A registration that fails in the reading thread (the second sequence's frames)
+    # fails the build as it does without threads: the first shard complete, no other file.
     import p2data.datasets.base as base
 
+    real, calls = base.register_depth, {"n": 0}
+
     def broken(*a, **k):
-        raise RuntimeError("registration failed")
+        calls["n"] += 1
+        if calls["n"] > 8:  # seq-01 has 8 frames, each registered once
+            raise RuntimeError("registration failed")
+        return real(*a, **k)
 
     monkeypatch.setattr(base, "register_depth", broken)
     for how in ("0", "1"):
         monkeypatch.setenv("P2DATA_BUILD_THREADS", how)
+        calls["n"] = 0
+        out_dir = tmp_path / f"broken{how}"
         with pytest.raises(RuntimeError, match="registration failed"):
-            build_pairs(cfg(synth_root, tmp_path / f"broken{how}", split="all",
-                            frames_per_fragment=2))
+            build_pairs(cfg(synth_root, out_dir, split="all", frames_per_fragment=2))
+        assert sorted(p.name for p in (out_dir / "synth").iterdir()) == ["seq-01.h5"]
+        assert schema.validate(out_dir / "synth/seq-01.h5") == []
     # auto: threads when the machine has cores beyond the build's workers
     monkeypatch.setenv("P2DATA_BUILD_THREADS", "auto")
     monkeypatch.setattr("os.cpu_count", lambda: 2)

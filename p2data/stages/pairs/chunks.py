@@ -283,22 +283,29 @@ READ_AHEAD = 2
 
 def labelled_chunks(ctx: BuildContext, seq: str, todo: list[tuple[int, list[int]]],
                     foreign: list[Fragment] | None = None, threaded: bool = True):
-    """:func:`label_chunk` over a unit's chunks, in order; with ``threaded`` the next
-    chunks' frames are read (decoded, registered: OpenCV and the kernels run without the
-    GIL) in a thread while this one is labelled. The frames are the same either way: only
-    that thread reads the scene while the unit is built."""
+    """:func:`label_chunk` over a unit's chunks, in order (:func:`labelled_items`)."""
+    return labelled_items(ctx, [(seq, a, idx, foreign) for a, idx in todo], threaded)
+
+
+def labelled_items(ctx: BuildContext, items: list[tuple[str, int, list[int], list | None]],
+                   threaded: bool = True):
+    """:func:`label_chunk` over chunks ``(sequence, first frame, frame indices, foreign)``,
+    in order (of one unit or of several); with ``threaded`` the next chunks' frames are
+    read (decoded, registered: OpenCV and the kernels run without the GIL) in a thread
+    while this one is labelled, across units too. The frames are the same either way:
+    only that thread reads the scene while the chunks are labelled."""
     cfg = ctx.cfg
     if not threaded:
-        for a, idx in todo:
+        for seq, a, idx, foreign in items:
             yield label_chunk(cfg, seq, a, idx, foreign)
         return
     with ThreadPoolExecutor(1, thread_name_prefix="frame-reader") as reader:
         def read(k: int):
-            return reader.submit(read_registered, ctx, seq, todo[k][1]) \
-                if k < len(todo) else None
+            return reader.submit(read_registered, ctx, items[k][0], items[k][2]) \
+                if k < len(items) else None
 
         ahead = [read(k) for k in range(READ_AHEAD)]
-        for k, (a, idx) in enumerate(todo):
+        for k, (seq, a, idx, foreign) in enumerate(items):
             frames = ahead.pop(0).result()
             ahead.append(read(k + READ_AHEAD))
             yield label_chunk(cfg, seq, a, idx, foreign, frames)

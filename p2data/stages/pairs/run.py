@@ -98,9 +98,10 @@ def worker_pool(cfg: BuildPairsConfig) -> Iterator[Executor | None]:
 
 
 def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=None,
-             pool: Executor | None = None) -> list:
+             pool: Executor | None = None, in_process=None) -> list:
     """Run ``fn(*job)`` for every job, in order of jobs: on ``pool`` when given, as Ray
-    tasks with the Ray executor, else in this process.
+    tasks with the Ray executor, else in this process (``in_process(jobs)``, when given:
+    an iterator of the same results, in order, e.g. the jobs as one pipeline).
 
     ``report(result)``, if given, is a line logged as each job finishes (a shard's counts);
     the jobs' progress goes through p2data.progress.
@@ -111,7 +112,7 @@ def run_jobs(cfg: BuildPairsConfig, fn, jobs: list[tuple], desc: str, report=Non
     if cfg.executor == "ray":
         results = ray_results(cfg, fn, jobs)
     elif pool is None or len(jobs) == 1:
-        results = (fn(*j) for j in jobs)
+        results = in_process(jobs) if in_process is not None else (fn(*j) for j in jobs)
     else:
         results = (f.result() for f in [pool.submit(fn, *j) for j in jobs])
     # with a report line per job, the log's rate line comes once, at the end

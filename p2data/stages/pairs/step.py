@@ -41,7 +41,7 @@ from p2data.stages.pairs.run import (
     run_jobs,
     worker_pool,
 )
-from p2data.stages.pairs.write import UnitResult, run_unit
+from p2data.stages.pairs.write import UnitResult, run_unit, run_units
 
 log = logging.getLogger(__name__)
 
@@ -167,5 +167,5 @@ def _build_units(ctx: BuildContext, units: list[Unit], out_scene: Path,
     else:  # each worker builds and writes whole shards
         built = run_jobs(cfg, run_unit, [(cfg, u, out_scene, candidates(u), pools.get(u))
                                          for u in todo], "shards", report=report_unit,
-                         pool=pool)
+                         pool=pool, in_process=run_units)
     return {**results, **dict(zip(todo, built, strict=True))}, cross_drops

@@ -7,11 +7,12 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import queue
 import resource
 import time
-from collections import Counter
-from collections.abc import Iterable
-from concurrent.futures import ThreadPoolExecutor
+from collections import Counter, deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,13 @@ from p2data import atomic, schema
 from p2data.config import BuildPairsConfig
 from p2data.errors import WriteError
 from p2data.settings import env_choice
-from p2data.stages.pairs.chunks import ChunkResult, Fragment, labelled_chunks, new_dropped
+from p2data.stages.pairs.chunks import (
+    ChunkResult,
+    Fragment,
+    labelled_chunks,
+    labelled_items,
+    new_dropped,
+)
 from p2data.stages.pairs.context import BuildContext, context
 from p2data.stages.pairs.plan import Unit, unit_chunks
 
@@ -72,6 +79,96 @@ def run_unit(cfg: BuildPairsConfig, unit: Unit, out_scene: Path,
     return write_shard(ctx, unit, out_scene, chunks, pool)
 
 
+def run_units(jobs: list[tuple]) -> Iterator[UnitResult]:
+    """:func:`run_unit` of each job in this process, in order. With build threads
+    (:func:`build_threads`) the units are one pipeline: a thread reads frames ahead (across
+    units), this thread labels, and one writing thread writes each shard, closes and
+    renames it while the next unit is labelled (closing a shard and starting the next
+    were 1.2 s of a 10-shard 1000-frame build: docs/benchmarks.md). The shards are those
+    of :func:`run_unit`."""
+    if not jobs:
+        return
+    cfg = jobs[0][0]
+    if not build_threads(cfg):
+        for job in jobs:
+            yield run_unit(*job)
+        return
+    ctx = context(cfg)
+    plans = [unit_chunks(ctx, unit) for _, unit, _, _, _ in jobs]
+    items = [(unit.sequence, a, idx, foreign)
+             for (_, unit, _, foreign, _), plan in zip(jobs, plans, strict=True)
+             for a, idx in plan]
+    chunks = labelled_items(ctx, items, threaded=True)
+    done: deque = deque()
+    with ThreadPoolExecutor(1, thread_name_prefix="shard-writer") as shards:
+        try:
+            for (_, unit, out_scene, _, pool), plan in zip(jobs, plans, strict=True):
+                feed = _Feed(WRITES_QUEUED)
+                done.append(shards.submit(write_shard, ctx, unit, out_scene, feed, pool,
+                                          threaded=False))
+                for _ in plan:
+                    feed.put(next(chunks), done)
+                feed.put(_Feed.END, done)
+                while done and done[0].done():
+                    yield done.popleft().result()
+        except BaseException as e:
+            if done:
+                feed.fail(e)  # the shard being written is discarded, then this is raised
+            chunks.close()
+            raise
+        while done:
+            yield done.popleft().result()
+
+
+class _Feed:
+    """Chunk results handed to :func:`write_shard` in another thread: a bounded queue that
+    ends with END, or raises the error the labelling raised (the shard is discarded)."""
+
+    END = object()
+
+    def __init__(self, size: int) -> None:
+        self.q: queue.Queue = queue.Queue(size)
+
+    def put(self, item, writers: Iterable[Future]) -> None:
+        """Queue ``item``; if a shard's writing failed meanwhile (this one's or the one
+        before, still closing), raise its error here."""
+        while True:
+            for w in writers:
+                if w.done() and w.exception() is not None:
+                    w.result()  # raises the writer's error
+            try:
+                self.q.put(item, timeout=0.5)
+                return
+            except queue.Full:
+                continue
+
+    def fail(self, error: BaseException) -> None:
+        # never blocks: the writer either takes the queue's items or has stopped
+        while True:
+            try:
+                self.q.put_nowait(_Failed(error))
+                return
+            except queue.Full:
+                try:
+                    self.q.get_nowait()
+                except queue.Empty:
+                    pass
+
+    def __iter__(self):
+        while True:
+            item = self.q.get()
+            if item is self.END:
+                return
+            if isinstance(item, _Failed):
+                raise item.error
+            yield item
+
+
+@dataclass
+class _Failed:
+    error: BaseException
+
+
 def build_threads(cfg: BuildPairsConfig) -> bool:
     """Whether a worker reads the next chunk's frames and writes the last chunk's pairs in
     threads beside the labelling (the bytes are the same either way). P2DATA_BUILD_THREADS:
@@ -89,8 +186,11 @@ WRITES_QUEUED = 3
 
 
 def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
-                chunks: Iterable[ChunkResult], pool: str | None = None) -> UnitResult:
-    """Write a unit's shard from its chunks' results (in chunk order), atomically."""
+                chunks: Iterable[ChunkResult], pool: str | None = None,
+                threaded: bool | None = None) -> UnitResult:
+    """Write a unit's shard from its chunks' results (in chunk order), atomically.
+    ``threaded``: write each chunk in a thread while the next ones are labelled (default:
+    :func:`build_threads`); False where this already runs beside the labelling."""
     scene, cfg = ctx.scene, ctx.cfg
     final = out_scene / unit.filename
     tmp = atomic.temporary_path(final)
@@ -112,8 +212,8 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
     # Chunks are written in a thread while the next ones are labelled (h5py's filters run
     # without the GIL), up to WRITES_QUEUED waiting; the bytes are those of one thread:
     # chunks are written in order, one at a time (build_threads: when there are spare cores).
-    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if build_threads(cfg) \
-        else None
+    threaded = build_threads(cfg) if threaded is None else threaded
+    thread = ThreadPoolExecutor(1, thread_name_prefix="shard-writer") if threaded else None
     try:
         writer = schema.ShardWriter(tmp, attrs, (scene.height, scene.width))
         rows: dict[tuple[str, int], int] = {}
