@@ -286,27 +286,30 @@ def label_own(seen: Visible, points_fragment: np.ndarray, T_world_fragment: np.n
     """:func:`label_pair` for a frame fused into the fragment, from the visibility its
     colouring computed already (``seen``: :func:`visible_in` with no border): the same
     labels, without moving and projecting every fragment point again."""
-    vis = seen.take(inside_image(seen.pixel, frame.depth_color_m.shape, rules.border_px))
+    inside = np.flatnonzero(inside_image(seen.pixel, frame.depth_color_m.shape,
+                                         rules.border_px))
     T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
-    return line_of_sight(vis, points_fragment, T_camera_fragment, frame, rules)
+    return line_of_sight(seen, points_fragment, T_camera_fragment, frame, rules, inside)
 
 
 def line_of_sight(vis: Visible, points: np.ndarray, T_camera_fragment: np.ndarray,
-                  frame: Frame, rules: LabelRules) -> Visible:
-    """Rule 4 on visible points: those whose line of sight the depth camera saw free (where
-    depth was registered from another camera and ``free_space_near_m`` > 0)."""
+                  frame: Frame, rules: LabelRules, rows: np.ndarray | None = None) -> Visible:
+    """Rule 4 on visible points (``rows`` of ``vis`` only, ascending, when given: taken
+    once with rule 4's verdict): those whose line of sight the depth camera saw free
+    (where depth was registered from another camera and ``free_space_near_m`` > 0)."""
     if not (frame.registered and rules.free_space_near_m > 0 and len(vis)):
-        return vis
+        return vis if rows is None else vis.take(rows)
+    rows = np.arange(len(vis)) if rows is None else rows
     T_depth_color = invert_rigid(frame.T_color_depth)
     if kernels.enabled() and np.ndim(points) == 2 and np.shape(points)[1] == 3:
         # one pass over the labelled rows: no float64 copy, no intermediate arrays
-        seen = kernels.sight(points, vis.index, T_camera_fragment,
+        seen = kernels.sight(points, vis.index[rows], T_camera_fragment,
                              ray_matrix(T_depth_color, frame.K_depth), frame.depth_m,
                              rules.free_space_near_m, rules.depth_tolerance_m)
-        return vis.take(np.flatnonzero(seen))
+        return vis.take(rows[seen])
     # Only the labelled points, as float64 (not a float64 copy of the whole fragment).
-    pts = np.asarray(points[vis.index], np.float64)
+    pts = np.asarray(points[vis.index[rows]], np.float64)
     seen = observed_free(transform_points(T_camera_fragment, pts), T_depth_color,
                          frame.K_depth, frame.depth_m, rules.free_space_near_m,
                          rules.depth_tolerance_m)
-    return vis.take(seen)
+    return vis.take(rows[seen])

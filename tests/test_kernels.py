@@ -115,6 +115,28 @@ def test_fuse_packed_keys_grow_and_fall_back_far_from_the_origin(monkeypatch):
                3.0))
 
 
+def test_depth_metres_equals_reference(monkeypatch, real_root):
+    """7-Scenes' depth in metres (kernels.depth_metres) equals numpy's where/astype/divide
+    bit for bit: random raw values with 0 and 65535 (invalid), and the real stairs frames
+    read both ways."""
+    rng = np.random.default_rng(8)
+    raw = rng.integers(0, 65536, size=(48, 64), dtype=np.uint16)
+    raw[rng.random(raw.shape) < 0.2] = 0
+    raw[rng.random(raw.shape) < 0.1] = 65535
+    valid = (raw != 0) & (raw != 65535)
+    out, n = kernels.depth_metres(raw, 65535, 1000.0)
+    same(out, np.where(valid, raw.astype(np.float32) / 1000.0, np.float32(0.0)))
+    assert n == valid.sum() and kernels.depth_metres(np.zeros((2, 2), np.uint16), 65535,
+                                                    1000.0)[1] == 0
+    from p2data.datasets.sevenscenes import open_scene
+
+    scene = open_scene(real_root, "stairs")
+    for i in scene.frame_indices("seq-02"):
+        fast, ref = both(monkeypatch, scene.read_frame, "seq-02", i)
+        same(fast.depth_m, ref.depth_m)
+        assert fast.depth_m.min() == 0 < fast.depth_m.max()
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_backproject_depth_equals_reference(monkeypatch, dtype):
     rng = np.random.default_rng(3)

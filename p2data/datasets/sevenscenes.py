@@ -33,6 +33,7 @@ from p2data.datasets.facts import (
 from p2data.datasets.files import FolderFiles, SceneFiles, ZipFiles, parse_frame_name
 from p2data.datasets.images import decode_png
 from p2data.errors import DatasetError
+from p2data.geometry import kernels
 from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
 
 log = logging.getLogger(__name__)
@@ -315,13 +316,17 @@ class SevenScenesScene(Scene):
                 f"{raw.shape}", "re-download the frame",
             )
         self._check_size(raw.shape, depth_path)
-        valid = (raw != 0) & (raw != 65535)
-        if not valid.any():
+        if kernels.enabled():  # one pass instead of five (1 ms a frame)
+            depth_m, n_valid = kernels.depth_metres(raw, 65535, 1000.0)
+        else:
+            valid = (raw != 0) & (raw != 65535)
+            n_valid = int(valid.any())
+            depth_m = np.where(valid, raw.astype(np.float32) / 1000.0, np.float32(0.0))
+        if not n_valid:
             raise DatasetError(
                 depth_path, "all_invalid_depth", "depth has no valid pixel (all 0 or 65535)",
                 "drop this frame",
             )
-        depth_m = np.where(valid, raw.astype(np.float32) / 1000.0, np.float32(0.0))
 
         color_path = self.source.path_of(sequence, f"{name}.color.png")
         color_bytes = self.source.read(sequence, f"{name}.color.png")

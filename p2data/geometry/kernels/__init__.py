@@ -8,6 +8,7 @@ one pass over the points and with the same floating-point operations in the same
   instead of a sort (sums in input order, as ``np.bincount``; only the occupied voxels are
   sorted), fused with the depth cut and the rigid transform of every frame (fuse_voxels:
   through a hash of 4 x 4 x 4 bricks of voxels, which neighbouring points share);
+- :func:`depth_metres`: a raw uint16 depth image to float32 metres (7-Scenes' reader);
 - :func:`backproject`: valid depth pixels to camera points;
 - :func:`splat_min`: the z-buffered splat that registers depth into the colour camera;
 - :func:`visible`: rules 1-3 of the labels (inside the image, depth agrees, no occluder);
@@ -32,12 +33,14 @@ import numpy as np
 from p2data.geometry.kernels.camera import (
     _backproject_kernel,
     _color_sums_kernel,
+    _depth_metres_kernel,
     _free_kernel,
     _sight_kernel,
     _splat_kernel,
     _visible_kernel,
     backproject,
     color_sums,
+    depth_metres,
     free_rays,
     sight,
     splat_min,
@@ -51,7 +54,8 @@ from p2data.geometry.kernels.voxel import (
     voxel_downsample,
 )
 
-__all__ = ["backproject", "cached", "color_sums", "enabled", "ensure_compiled", "free_rays",
+__all__ = ["backproject", "cached", "color_sums", "depth_metres", "enabled", "ensure_compiled",
+           "free_rays",
            "fuse_voxels", "mode", "numba_version", "sight", "splat_min", "visible",
            "voxel_downsample", "warm_up"]
 
@@ -60,7 +64,7 @@ __all__ = ["backproject", "cached", "color_sums", "enabled", "ensure_compiled", 
 def _kernels():
     """The kernels called from Python (their helpers compile into them)."""
     return (_voxel_kernel, _fuse_kernel, _backproject_kernel, _splat_kernel, _visible_kernel,
-            _free_kernel, _sight_kernel, _color_sums_kernel)
+            _free_kernel, _sight_kernel, _color_sums_kernel, _depth_metres_kernel)
 
 
 def cached() -> bool:
@@ -101,6 +105,7 @@ def warm_up() -> float:
         for points in (pts, pts.astype(np.float32)):  # own pairs: float32 fragment points
             sight(points, np.arange(len(pts)), T, np.eye(3, 4), depth, 0.1, 0.01)
     splat_min(pts, T, K, (4, 4), 1, 0.6, np.full(16, np.inf))
+    depth_metres(np.ones((4, 4), np.uint16), 65535, 1000.0)
     color_sums(np.arange(len(pts)), np.ones((len(pts), 2)), np.zeros((4, 4, 3), np.uint8),
                np.zeros((len(pts), 3)), np.zeros(len(pts)))
     voxel_downsample(pts, 0.1, None)

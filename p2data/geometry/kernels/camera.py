@@ -42,6 +42,30 @@ def backproject(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 @jit
+def _depth_metres_kernel(raw, invalid, units_per_m):
+    h, w = raw.shape
+    out = np.empty((h, w), np.float32)
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            d = raw[v, u]
+            if d != 0 and d != invalid:
+                out[v, u] = np.float32(d) / units_per_m
+                n += 1
+            else:
+                out[v, u] = 0.0
+    return out, n
+
+
+def depth_metres(raw: np.ndarray, invalid: int, units_per_m: float) -> tuple[np.ndarray, int]:
+    """A uint16 depth image in float32 metres, 0 where the raw value is 0 or ``invalid``:
+    ``np.where(valid, raw.astype(np.float32) / np.float32(units_per_m), 0)`` in one pass,
+    with the number of valid pixels."""
+    return _depth_metres_kernel(np.ascontiguousarray(raw), np.uint16(invalid),
+                                np.float32(units_per_m))
+
+
+@jit
 def _rigid(points, i, R, t):
     """Row i of points moved by R, t in apply_linear's order: ((x*m0 + y*m1) + z*m2) + t."""
     x, y, z = points[i, 0], points[i, 1], points[i, 2]
