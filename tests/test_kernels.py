@@ -138,6 +138,22 @@ def test_depth_metres_equals_reference(monkeypatch, real_root):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_depth_units_equals_the_schema_codec(dtype):
+    """A pair's depth in the shard's units (kernels.depth_units) equals
+    schema.depth_to_units: random depths, 0, negative, NaN, inf, beyond 65.535 m, and
+    half-unit values (rounded half to even)."""
+    from p2data.schema import depth_to_units
+
+    rng = np.random.default_rng(9)
+    d = rng.uniform(-1, 70, size=(48, 64)).astype(dtype)
+    d.flat[:8] = [0, np.nan, np.inf, -np.inf, 65.535, 65.5355, 0.0005, 0.0015]
+    d[5] = (np.arange(64) + 0.5) / 1000  # half units
+    for units in (1000.0, 5000.0):
+        same(kernels.depth_units(d, units), depth_to_units(d, units))
+    assert (kernels.depth_units(d, 1000.0) == 0).sum() > 8
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_backproject_depth_equals_reference(monkeypatch, dtype):
     rng = np.random.default_rng(3)
     d = rng.uniform(0.3, 5, size=(30, 40)).astype(dtype)

@@ -8,7 +8,8 @@ one pass over the points and with the same floating-point operations in the same
   instead of a sort (sums in input order, as ``np.bincount``; only the occupied voxels are
   sorted), fused with the depth cut and the rigid transform of every frame (fuse_voxels:
   through a hash of 4 x 4 x 4 bricks of voxels, which neighbouring points share);
-- :func:`depth_metres`: a raw uint16 depth image to float32 metres (7-Scenes' reader);
+- :func:`depth_metres`: a raw uint16 depth image to float32 metres (7-Scenes' reader), and
+  :func:`depth_units`: float metres to a shard's uint16 units (each pair's depth);
 - :func:`backproject`: valid depth pixels to camera points;
 - :func:`splat_min`: the z-buffered splat that registers depth into the colour camera;
 - :func:`visible`: rules 1-3 of the labels (inside the image, depth agrees, no occluder);
@@ -34,6 +35,7 @@ from p2data.geometry.kernels.camera import (
     _backproject_kernel,
     _color_sums_kernel,
     _depth_metres_kernel,
+    _depth_units_kernel,
     _free_kernel,
     _sight_kernel,
     _splat_kernel,
@@ -41,6 +43,7 @@ from p2data.geometry.kernels.camera import (
     backproject,
     color_sums,
     depth_metres,
+    depth_units,
     free_rays,
     sight,
     splat_min,
@@ -54,8 +57,8 @@ from p2data.geometry.kernels.voxel import (
     voxel_downsample,
 )
 
-__all__ = ["backproject", "cached", "color_sums", "depth_metres", "enabled", "ensure_compiled",
-           "free_rays",
+__all__ = ["backproject", "cached", "color_sums", "depth_metres", "depth_units", "enabled",
+           "ensure_compiled", "free_rays",
            "fuse_voxels", "mode", "numba_version", "sight", "splat_min", "visible",
            "voxel_downsample", "warm_up"]
 
@@ -64,7 +67,8 @@ __all__ = ["backproject", "cached", "color_sums", "depth_metres", "enabled", "en
 def _kernels():
     """The kernels called from Python (their helpers compile into them)."""
     return (_voxel_kernel, _fuse_kernel, _backproject_kernel, _splat_kernel, _visible_kernel,
-            _free_kernel, _sight_kernel, _color_sums_kernel, _depth_metres_kernel)
+            _free_kernel, _sight_kernel, _color_sums_kernel, _depth_metres_kernel,
+            _depth_units_kernel)
 
 
 def cached() -> bool:
@@ -106,6 +110,8 @@ def warm_up() -> float:
             sight(points, np.arange(len(pts)), T, np.eye(3, 4), depth, 0.1, 0.01)
     splat_min(pts, T, K, (4, 4), 1, 0.6, np.full(16, np.inf))
     depth_metres(np.ones((4, 4), np.uint16), 65535, 1000.0)
+    for dtype in (np.float32, np.float64):
+        depth_units(np.ones((4, 4), dtype), 1000.0)
     color_sums(np.arange(len(pts)), np.ones((len(pts), 2)), np.zeros((4, 4, 3), np.uint8),
                np.zeros((len(pts), 3)), np.zeros(len(pts)))
     voxel_downsample(pts, 0.1, None)

@@ -66,6 +66,23 @@ def depth_metres(raw: np.ndarray, invalid: int, units_per_m: float) -> tuple[np.
 
 
 @jit
+def _depth_units_kernel(depth, units_per_m):
+    h, w = depth.shape
+    out = np.empty((h, w), np.uint16)
+    for v in range(h):
+        for u in range(w):
+            x = np.rint(np.float64(depth[v, u]) * units_per_m)
+            out[v, u] = np.uint16(x) if x > 0 and x <= 65535 else 0
+    return out
+
+
+def depth_units(depth_m: np.ndarray, units_per_m: float) -> np.ndarray:
+    """:func:`p2data.schema.depth_to_units` (float metres to the shard's uint16 units,
+    rounded; 0 and out of range invalid) in one pass."""
+    return _depth_units_kernel(np.ascontiguousarray(depth_m), float(units_per_m))
+
+
+@jit
 def _rigid(points, i, R, t):
     """Row i of points moved by R, t in apply_linear's order: ((x*m0 + y*m1) + z*m2) + t."""
     x, y, z = points[i, 0], points[i, 1], points[i, 2]

@@ -199,13 +199,21 @@ class ChunkResult:
             key, frame.frame_index, frame.K_color, frame.T_world_color,
             # the decoded image only where there are no source bytes to store
             frame.color if frame.color_encoded is None else None,
-            schema.depth_to_units(frame.depth_color_m, ctx.depth_units_per_m),
+            depth_units(frame.depth_color_m, ctx.depth_units_per_m),
             len(vis) / len(frag.points) if overlap is None else overlap,
             schema.pixel_to_units(vis.pixel, px_step),
             vis.index.astype(np.int32),
             schema.residual_to_units(vis.depth_residual, schema.DEPTH_RESIDUAL_UNITS_PER_M),
             frame.image_name, frame.timestamp_s, frame.color_encoded,
             px_step, schema.DEPTH_RESIDUAL_UNITS_PER_M))
+
+
+def depth_units(depth_m: np.ndarray, units_per_m: float) -> np.ndarray:
+    """A pair's depth in the shard's units (:func:`p2data.schema.depth_to_units`; 2 ms a
+    640x480 map in numpy, 0.04 ms in the kernel)."""
+    if kernels.enabled() and np.ndim(depth_m) == 2:
+        return kernels.depth_units(depth_m, units_per_m)
+    return schema.depth_to_units(depth_m, units_per_m)
 
 
 def label_chunk(cfg: BuildPairsConfig, seq: str, a: int, idx: list[int],
