@@ -246,11 +246,13 @@ def test_same_content_for_one_and_two_workers(synth_root, tmp_path):
     assert len(a) == 5  # two parts per sequence + manifest
     for pa, pb in zip(a[:-1], b[:-1], strict=True):
         assert schema.content_hash(pa) == schema.content_hash(pb)
+        assert pa.read_bytes() == pb.read_bytes()
     # 1 shard for 2 workers: they label its chunks, this process writes it.
     one = build_pairs(cfg(synth_root, tmp_path / "c1", split="all", sequences=("seq-01",)))
     two = build_pairs(cfg(synth_root, tmp_path / "c2", split="all", sequences=("seq-01",),
                           workers=2))
     assert schema.content_hash(one[0]) == schema.content_hash(two[0])
+    assert one[0].read_bytes() == two[0].read_bytes()
 
 
 def test_reading_and_writing_threads_change_no_byte(synth_root, tmp_path, monkeypatch):
@@ -264,6 +266,7 @@ def test_reading_and_writing_threads_change_no_byte(synth_root, tmp_path, monkey
                                    frames_per_fragment=2))
     for a, b in zip(out["0"][:-1], out["1"][:-1], strict=True):
         assert schema.content_hash(a) == schema.content_hash(b)
+        assert a.read_bytes() == b.read_bytes()  # the files too (chunks zeroed when made)
         assert h5py.File(a)["fragments/offsets"].shape[0] == 4 + 1
     # A registration that fails in the reading thread (the second sequence's frames)
     # fails the build as it does without threads: the first shard complete, no other file.

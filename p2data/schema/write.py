@@ -88,9 +88,14 @@ class ShardWriter:
         for fld in WRITTEN:
             tail = _tail_shape(fld, image_hw)
             rows = 1 if fld.shape[0].endswith("+1") else 0
+            # fill_time "alloc": a chunk is zeroed when allocated, so the rows of a last,
+            # partly filled chunk past the dataset's end are zeros, not whatever memory
+            # HDF5's chunk buffer held (which gzip then compressed: the same shard came out
+            # in up to 3 byte-different files in 6 builds, its content the same).
             self.f.create_dataset(
                 fld.name, shape=(rows, *tail), maxshape=(None, *tail), dtype=_dtype(fld),
-                chunks=_chunks(fld, tail), track_times=False, **_FILTERS[fld.store],
+                chunks=_chunks(fld, tail), track_times=False, fill_time="alloc",
+                **_FILTERS[fld.store],
             )
         self.n_fragments = 0
         self.n_points = 0
