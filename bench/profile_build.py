@@ -33,11 +33,16 @@ PARTS = (
     ("shard writing (ShardWriter: h5py, compression, checksums)", ("ShardWriter",
                                                                   "schema/write.py")),
     ("labels' rule 4 (line_of_sight) and Visible.take", ("line_of_sight", "Visible.take")),
-    ("free-space kernel (free_rays)", ("free_rays",)),
+    ("rule 4's sampling kernel (free_rays; since issue 46 sight, rule 4 whole)",
+     ("free_rays", "sight (p2data/geometry")),
     ("registration splat (splat_min)", ("splat_min",)),
     ("point colours", ("point_colors",)),
     ("back-projection", ("backproject ",)),
     ("visibility kernel (visible)", ("visible ",)),
+    # (before issue 46's kernels: numpy lines 318 and 324 of the 7-Scenes reader)
+    ("depth to metres (7-Scenes reader) and to the shard's units",
+     ("depth_metres", "depth_units", "depth_to_units", "sevenscenes.py:318)",
+      "sevenscenes.py:324)")),
     ("the manifest's sha256 of each shard", ("file_sha256",)),
 )
 
