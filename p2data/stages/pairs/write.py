@@ -9,6 +9,7 @@ import logging
 import os
 import queue
 import resource
+import threading
 import time
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator
@@ -100,24 +101,44 @@ def run_units(jobs: list[tuple]) -> Iterator[UnitResult]:
              for a, idx in plan]
     chunks = labelled_items(ctx, items, threaded=True)
     done: deque = deque()
+    stop = threading.Event()  # a shard failed: write no later one
     with ThreadPoolExecutor(1, thread_name_prefix="shard-writer") as shards:
         try:
             for (_, unit, out_scene, _, pool), plan in zip(jobs, plans, strict=True):
                 feed = _Feed(WRITES_QUEUED)
-                done.append(shards.submit(write_shard, ctx, unit, out_scene, feed, pool,
-                                          threaded=False))
+                done.append(shards.submit(_write_in_turn, stop, ctx, unit, out_scene, feed,
+                                          pool))
                 for _ in plan:
                     feed.put(next(chunks), done)
                 feed.put(_Feed.END, done)
                 while done and done[0].done():
                     yield done.popleft().result()
         except BaseException as e:
+            stop.set()
             if done:
                 feed.fail(e)  # the shard being written is discarded, then this is raised
             chunks.close()
             raise
         while done:
             yield done.popleft().result()
+
+
+def _write_in_turn(stop: threading.Event, ctx: BuildContext, unit: Unit, out_scene: Path,
+                   feed, pool: str | None) -> UnitResult:
+    """:func:`write_shard` of :func:`run_units`' writing thread, unless a shard before it
+    failed (then its chunks are not waited for: the build is ending with that error)."""
+    if stop.is_set():
+        raise _Skipped(f"{out_scene / unit.filename}: not written, a shard before it failed")
+    try:
+        return write_shard(ctx, unit, out_scene, feed, pool, threaded=False)
+    except BaseException:
+        stop.set()
+        raise
+
+
+class _Skipped(Exception):
+    """A shard :func:`run_units` did not write because one before it failed (the build
+    raises that one's error)."""
 
 
 class _Feed:
