@@ -186,24 +186,30 @@ def visible(points: np.ndarray, T: np.ndarray, K: np.ndarray, depth_m: np.ndarra
 
 
 @jit
+def _ray_seen(a0, a1, a2, b0, b1, b2, q_far, q_near, count, flat, h, w, tol):
+    """Rule 4's samples of one ray (homogeneous depth pixel a + q b at inverse depth q,
+    ``count`` of them from q_far to q_near): each must land inside the depth image on a
+    valid depth no nearer than its own minus ``tol``; stops at the first that does not."""
+    for k in range(count):
+        q = q_far + k / max(count - 1, 1) * (q_near - q_far)
+        hz = a2 + q * b2
+        col = np.rint((a0 + q * b0) / hz)
+        row = np.rint((a1 + q * b1) / hz)
+        if not (hz > 0 and col >= 0 and col < w and row >= 0 and row < h):
+            return False
+        d = np.float64(flat[int(row * w + col)])
+        if not (d > 0 and d >= hz / q - tol):
+            return False
+    return True
+
+
+@jit
 def _free_kernel(A, B, q_far, q_near, n, flat, h, w, tol):
     m = A.shape[0]
     ok = np.ones(m, np.bool_)
     for i in range(m):
-        count = n[i]
-        a0, a1, a2 = A[i, 0], A[i, 1], A[i, 2]
-        for k in range(count):
-            q = q_far[i] + k / max(count - 1, 1) * (q_near - q_far[i])
-            hz = a2 + q * B[2]
-            col = np.rint((a0 + q * B[0]) / hz)
-            row = np.rint((a1 + q * B[1]) / hz)
-            seen = False
-            if hz > 0 and col >= 0 and col < w and row >= 0 and row < h:
-                d = np.float64(flat[int(row * w + col)])
-                seen = d > 0 and d >= hz / q - tol
-            if not seen:
-                ok[i] = False
-                break
+        ok[i] = _ray_seen(A[i, 0], A[i, 1], A[i, 2], B[0], B[1], B[2], q_far[i], q_near,
+                          n[i], flat, h, w, tol)
     return ok
 
 
@@ -248,18 +254,7 @@ def _sight_kernel(points, index, R, t, M, flat, h, w, near, tol):
         if not math.isfinite(length):
             continue  # the reference's count is negative there: no sample
         count = np.int64(np.ceil(length)) + 1
-        for k in range(count):
-            q = q_far + k / max(count - 1, 1) * (q_near - q_far)
-            hz = a2 + q * b2
-            col = np.rint((a0 + q * b0) / hz)
-            row = np.rint((a1 + q * b1) / hz)
-            seen = False
-            if hz > 0 and col >= 0 and col < w and row >= 0 and row < h:
-                d = np.float64(flat[int(row * w + col)])
-                seen = d > 0 and d >= hz / q - tol
-            if not seen:
-                ok[j] = False
-                break
+        ok[j] = _ray_seen(a0, a1, a2, b0, b1, b2, q_far, q_near, count, flat, h, w, tol)
     return ok
 
 
