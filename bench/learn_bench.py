@@ -39,6 +39,7 @@ import json
 import shutil
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,7 @@ from p2net.eval.evaluate import EvalConfig, evaluate
 from p2net.eval.localize import LocalizeConfig, localize
 from p2net.eval.metrics import Thresholds
 from p2net.train import train
+from p2net.train.checkpoints import load_checkpoint
 from p2net.train.config import TrainConfig
 from p2net.train.run_dir import read_metrics
 
@@ -142,39 +144,102 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int | None, untrained
 def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | None,
                 keypoints: int | None, untrained: bool, curve: bool, tag: str = "",
                 seed: int = 0) -> dict:
+    """Train one variant to each mark (the last, or 1/8, 1/4, 1/2 and 1 of the steps with
+    ``curve``) and score every view there. A run folder left by an earlier, interrupted
+    process of the same command is continued, not restarted: a mark whose step-N.pt exists
+    is scored without training, and training resumes from last.pt (exact) when its
+    config.json is this run's."""
     run = work / f"run-{name}{tag}" if seed == 0 else work / f"run-{name}{tag}-seed{seed}"
     over = dict(VARIANTS[name])
     over.setdefault("seed", seed)
     if "weights" in setup:
         over.setdefault("source_weights", tuple(setup["weights"].items()))
     train_s = select(shards, setup["train"])
+    # epochs lifted: --steps means that many steps whatever the training set's size
     base = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
-                                   **over)
+                                   epochs=10_000, **over)
     total = steps if steps is not None else base.steps
     marks = [total // 8, total // 4, total // 2, total] if curve else [total]
     points, wall, cpu = [], 0.0, 0.0
-    for k, mark in enumerate(marks):
-        # epochs lifted: --steps means that many steps whatever the training set's size
-        cfg = TrainConfig.from_preset("cpu", shards=tuple(map(str, train_s)), out_dir=run,
-                                      steps=mark, epochs=10_000, resume=k > 0,
-                                      overwrite=k == 0, **over)
-        t, c = time.perf_counter(), time.process_time()
-        train(cfg)
-        wall += time.perf_counter() - t
-        cpu += time.process_time() - c
-        done = read_metrics(run)[-1]["step"]
-        ck = run / f"step-{done}.pt"
-        shutil.copy(run / "last.pt", ck)
+    if not same_run(run, base):  # another command's run, or none: start afresh
+        for old in [*run.glob("step-*.pt"), *run.glob("eval-*"), run / "last.pt"]:
+            if old.is_dir():
+                shutil.rmtree(old)
+            else:
+                old.unlink(missing_ok=True)
+    for mark in marks:
+        cfg = replace(base, steps=mark)
+        ck = run / f"step-{mark}.pt"
+        if not ck.exists():
+            # last.pt past this mark (its step-N.pt lost) cannot go back: start again
+            resume = (run / "last.pt").exists() and \
+                load_checkpoint(run / "last.pt")["state"]["step"] <= mark
+            cfg = replace(cfg, resume=resume, overwrite=not resume)
+            if resume:
+                print(f"[learn_bench] {run}: resuming from last.pt", flush=True)
+            t, c = time.perf_counter(), time.process_time()
+            train(cfg)
+            wall += time.perf_counter() - t
+            cpu += time.process_time() - c
+            done = read_metrics(run)[-1]["step"]
+            ck = run / f"step-{done}.pt"
+            shutil.copy(run / "last.pt", ck)
+        rows = [r for r in read_metrics(run) if "step_s" in r and r["step"] <= mark]
         views = {}
         for key, view in setup["views"].items():
             # The untrained network is the same at every point: scored at the first.
-            views[key] = score(ck, view, shards, keypoints, untrained and k == 0,
-                               run / f"eval-{done}-{key}")
-        points.append({"step": done, "train_wall_s": wall, "train_cpu_s": cpu, "views": views})
+            views[key] = score(ck, view, shards, keypoints, untrained and not points,
+                               run / f"eval-{mark}-{key}")
+        points.append({"step": mark, "train_wall_s": wall, "train_cpu_s": cpu,
+                       # the steps' own seconds from metrics.jsonl: the same across resumes
+                       "train_step_s": sum(r["step_s"] + r["data_s"] for r in rows),
+                       "views": views})
         print(table(name, points[-1:], setup), flush=True)
+    with_pairs = 0
+    for p in train_s:
+        with schema.ShardReader(p) as r:
+            with_pairs += len(r)
     return {"variant": name, "seed": over["seed"],
             "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in over.items()},
-            "train_pairs": len(train_s), "points": points}
+            "train_shards": len(train_s), "train_pairs": with_pairs,
+            "log": health_log(read_metrics(run)), "points": points}
+
+
+def same_run(run: Path, cfg: TrainConfig) -> bool:
+    """Whether ``run`` holds a run of ``cfg`` (an interrupted one, or an earlier mark of
+    the same curve): its config.json equal to cfg's but for the run's own fields (steps,
+    resume, overwrite)."""
+    if not (run / "config.json").exists():
+        return False
+    old = json.loads((run / "config.json").read_text())
+    new = json.loads(json.dumps(cfg.to_dict()))
+    skip = {"steps", "resume", "overwrite", "out_dir", "world_size", "trained_on"}
+    return all(old.get(k) == v for k, v in new.items() if k not in skip)
+
+
+#: Steps per row of a result's training log (the mean of each logged value over them).
+LOG_WINDOW = 100
+
+
+def health_log(rows: list[dict]) -> list[dict]:
+    """metrics.jsonl in windows of LOG_WINDOW steps: the mean of every number the trainer
+    logs (the loss parts, d_pos / d_neg, accuracy, the detector's margin and the score
+    spread), and the validation rows as they are, so that runs can be read side by side
+    after their folders are gone."""
+    out, window = [], []
+    for r in rows:
+        if "step_s" not in r:
+            out.append({"step": r["step"], **{k: v for k, v in r.items() if k != "step"}})
+            continue
+        window.append(r)
+        if r["step"] % LOG_WINDOW == 0:
+            keys = [k for k, v in window[0].items() if isinstance(v, (int, float))
+                    and k not in ("step", "epoch")]
+            out.append({"step": r["step"], **{k: float(np.nanmean([w.get(k, np.nan)
+                                                                  for w in window]))
+                                               for k in keys}})
+            window = []
+    return out
 
 
 MODELS = ("trained", "trained (random keypoints)", "untrained")
@@ -210,7 +275,7 @@ def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
     keys = [k for k in setup["views"] if k != "a"] or list(setup["views"])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for r in results:
-        x = [p["train_wall_s"] / 60 for p in r["points"]]
+        x = [p.get("train_step_s", p["train_wall_s"]) / 60 for p in r["points"]]
         for key in keys:
             style = "-" if key == "b" else "--"
             for ax, metric in ((axes[0], "inlier_ratio"), (axes[1], "keypoint_repeatability"),
@@ -239,8 +304,6 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
     """Score given checkpoints (e.g. bench/synthetic_recipe.sh's step-N.pt) on the views of
     a setup, without training: one table, and with several a curve (its time axis: the sum
     of the run's step times up to each checkpoint, from its metrics.jsonl)."""
-    from p2net.train.checkpoints import load_checkpoint
-
     cks = sorted(args.evaluate, key=lambda p: load_checkpoint(p)["state"]["step"])
     voxel = float(load_checkpoint(cks[0])["model_config"]["first_voxel_m"])
     shards = build_all(args.data, work, voxel)

@@ -31,6 +31,10 @@ VARIANTS: dict[str, dict] = {
     # the cpu preset for 60 minutes (6600 steps): its decay stretched by the same 3x, so the
     # learning rate ends where the 20-minute recipe's does (x0.1 per 6000 steps, not 2000)
     "cpu-60": {"lr_decay_steps": 6000},
+    # Issue 51's long curve: the cpu preset for 8x its steps (40,000), its decay stretched by
+    # the same 8x so the learning rate ends where the 5000-step recipe's does (x0.1 per
+    # 16,000 steps, not 2000: at 2000 the rate is 1e-8 by step 10,000 and nothing moves)
+    "cpu-x8": {"lr_decay_steps": 16000},
     # the cpu preset before it: half-resolution images on 1.5 cm shards
     "half": {"data.resize": 0.5, "model.first_voxel_m": 0.015},
     "batch": {"model.norm": "batch"},
