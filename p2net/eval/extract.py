@@ -111,6 +111,7 @@ class ModelFeatures:
             to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
             desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
         self._image = ((item["image_key"], need_depth), (feats, desc, valid))
+        self._score_2d = score.cpu()
         return self._image[1]
 
     @torch.inference_mode()
@@ -136,7 +137,15 @@ class ModelFeatures:
         feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
                                     scores=score[kp].cpu().numpy())
         self._fragment = (item["fragment_key"], (feats, desc.cpu()))
+        self._score_3d = score.cpu()
         return self._fragment[1]
+
+    def dense_scores(self, item: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The detection scores that rank the keypoints, everywhere: (h, w) of the pair's
+        image (network pixels) and (N,) of its fragment's points."""
+        self.image(item)
+        self.fragment(item)
+        return self._score_2d, self._score_3d
 
     def random(self, item: dict, n2: int, n3: int, rng: np.random.Generator
                ) -> tuple[ff.ImageFeatures, ff.FragmentFeatures]:
