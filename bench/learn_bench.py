@@ -404,7 +404,7 @@ def main() -> None:
                     help="Hard detection and ranking score: the official evaluation's "
                          "(p2net-eval's default) or this project's before it followed it.")
     ap.add_argument("--threshold", action="append", default=[], metavar="NAME=VALUE",
-                    help="An evaluation threshold (p2net.metrics.Thresholds), repeated.")
+                    help="An evaluation threshold (p2net.eval.config.Thresholds), repeated.")
     ap.add_argument("--evaluate", type=Path, nargs="+", default=None, metavar="CKPT",
                     help="Only score these checkpoints (e.g. bench/synthetic_recipe.sh's "
                          "OUT/run/step-*.pt) on the views of --train, beside the untrained "

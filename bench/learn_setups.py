@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from p2net.model.pyramid import OFFICIAL_NEIGHBOR_LIMITS, SLIM_NEIGHBOR_LIMITS
 
-#: The official values of the choices the cpu preset makes otherwise (p2net.train_config).
+#: The official values of the choices the cpu preset makes otherwise (p2net.train.config).
 OFFICIAL: dict = {
     "loss.desc_divide_by_zeta": True, "loss.masked_negatives": "official",
     "loss.det_hardest": "mean", "det_warmup_epochs": 1.0, "data.image_norm": "per-image",

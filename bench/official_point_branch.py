@@ -15,7 +15,7 @@ utils.base_tools (open3d) are stubbed when they do not import, as the parity jud
 
 Compared, each with its max relative difference or its set agreement:
   1. pyramid: the official ``batch_grid_subsampling`` (``random_grid_orient=False``) against
-     ours (p2net.pyramid.build_pyramid) level by level (the same points, matched by
+     ours (p2net.model.pyramid.build_pyramid) level by level (the same points, matched by
      position); the official ``batch_neighbors`` cropped to its neighbour limits
      (PointCloudDataset.neighborhood_limits, 51, 42, 35, 31, 30) against ours at the same
      limits, for the convolution, pooling and upsampling lists (the same neighbours, nearest

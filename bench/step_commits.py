@@ -42,7 +42,10 @@ try:
 except ImportError:  # a commit before build-pairs was one package
     from p2data.stages.build_pairs import build_pairs
 from p2net.train import train
-from p2net.train_config import TrainConfig  # the path every commit has
+try:
+    from p2net.train.config import TrainConfig
+except ImportError:  # a commit before p2net's rooms (1c60896)
+    from p2net.train_config import TrainConfig
 scene, out, preset, steps, _, profile = (Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3],
                                          int(sys.argv[4]), sys.argv[5], int(sys.argv[6]))
 over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(sys.argv[7]).items()}

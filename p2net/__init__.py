@@ -2,8 +2,4 @@
 model (the network, its input pyramid, the soft and hard detection), data (the training
 items), train (recipes, loss, loop, checkpoints) and eval (features, metrics, p2net-eval,
 localisation). It reads shards through p2data.schema and uses p2data's errors, config
-field roles, geometry and progress; nothing of p2data imports it.
-
-The modules at this level (augment, losses, matching, metrics, pyramid, train_config) are
-the earlier import paths of pieces that moved into the rooms, kept because the official
-parity judge (judges/official_parity.py, kept outside this repository) and scripts import them."""
+field roles, geometry and progress; nothing of p2data imports it."""

@@ -1,4 +1,4 @@
-"""A torch Dataset over p2data shards (its items' augmentation: p2net.augment; sampling:
+"""A torch Dataset over p2data shards (its items' augmentation: p2net.data.augment; sampling:
 p2net.sampling; batching: p2net.collate), the KPConv pyramid built in the workers.
 
 Shards are read only through :mod:`p2data.schema`. HDF5 files are opened lazily in each
@@ -85,7 +85,7 @@ class ShardPairDataset(Dataset):
             (cropped/resized) image; point_index: (C,) int64 into ``points``; points:
             (N, 3) float32 fragment points (fragment frame, jittered if asked); features:
             (N, F) float32 input features of the point branch;
-            pyramid: KPConv input (see :func:`p2net.pyramid.build_pyramid`); K: (3, 3);
+            pyramid: KPConv input (see :func:`p2net.model.pyramid.build_pyramid`); K: (3, 3);
             T_world_camera, T_world_fragment: (4, 4); depth: (H, W) float32;
             safe_radius_px (scaled by ``resize``), safe_radius_m: the shard's safe radii;
             index: int.

@@ -18,7 +18,7 @@ metric is computed at the shard's own resolution):
   point branch once per fragment (pairs that share them reuse the result).
 - keypoints (a features file): as written, the top K by score (else the first K); image
   keypoints without valid depth are left out and counted.
-- matching and metrics: those of :mod:`p2net.metrics` (its docstring lists them and their
+- matching and metrics: those of :mod:`p2net.eval.metrics` (its docstring lists them and their
   thresholds, which are arguments and are written with the results).
 """
 from __future__ import annotations

@@ -32,7 +32,7 @@ class NetworkInput:
     Attributes:
         resize: scale of the input image (1: the shard's resolution).
         point_features: ``ones`` or ``ones+rgb`` (the point branch's input).
-        image_norm: ``imagenet`` or ``per-image`` (p2net.augment.normalise_image).
+        image_norm: ``imagenet`` or ``per-image`` (p2net.data.augment.normalise_image).
     """
 
     resize: float = 1.0

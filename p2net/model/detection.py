@@ -11,7 +11,7 @@ Neighbourhood: the 3x3 pixels in 2D, reflect-padded at the image border (the off
 ``Ops.peakiness_score``: ``F.pad(..., mode='reflect')``), the first-level radius neighbours in
 3D. The official code scales only in training (``isTrain``); its test-time score is the same
 function of the unscaled map (``by_max=False``), which evaluation uses by default
-(p2net.metrics.Thresholds.eval_score).
+(p2net.eval.config.Thresholds.eval_score).
 """
 
 from __future__ import annotations

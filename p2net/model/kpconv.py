@@ -6,7 +6,7 @@ where the K = 15 kernel points p_k lie inside the neighbourhood ball of radius r
 voxels and sigma = 2 voxels is the kernel point extent. P2-Net's KPConv (networks/libs/
 kpconv_lib.py) returns that sum; the later KPConv-PyTorch divides it by the number of
 neighbours with non-zero features (``divide``: this project's ``slim`` layout). Neighbour
-lists use the shadow-index convention of :mod:`p2net.pyramid`.
+lists use the shadow-index convention of :mod:`p2net.model.pyramid`.
 """
 
 from __future__ import annotations

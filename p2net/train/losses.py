@@ -72,7 +72,7 @@ def circle_loss(sim: torch.Tensor, neg_mask: torch.Tensor, zeta: float, m: float
 
 
 #: Negatives nearer than this (m) to the anchor's point are left out of ``margin_far``:
-#: evaluation counts such a match as correct (p2net.metrics.Thresholds.inlier_m).
+#: evaluation counts such a match as correct (p2net.eval.config.Thresholds.inlier_m).
 FAR_M = 0.045
 
 
