@@ -12,6 +12,8 @@ frame number; shards of 10 frames):
   (a) adjacent: frames 500-529, the 30 frames right after the training ones;
   (b) far: frames 650-797, at least 150 frames from every training frame;
   (c) other source: 7-Scenes redkitchen frames 8-57 and the stairs sample (59 pairs).
+``--train rooms``: TUM fr1_xyz 0-499, the whole fr1_rpy sequence and the 100 SUN3D frames
+  (bench/get_real_data.sh); views (b) and (c) as ``tum`` (fr1_rpy films (b)'s desk too).
 ``--train 7scenes``: 7-Scenes redkitchen frames 8-39 (the earlier benchmark's training set).
   (a) adjacent: redkitchen frames 40-57 (the earlier benchmark's "held-out" frames);
   (b) far: none: the 50 public frames are too few;

@@ -81,7 +81,11 @@ TUM = "rgbd_dataset_freiburg1_xyz"
 
 #: source -> (dataset, root under DATA, scene)
 SOURCES = {"tum": ("tum", "tum", TUM), "redkitchen": ("7scenes", "7scenes", "redkitchen"),
-           "stairs": ("7scenes", "7scenes", "stairs")}
+           "stairs": ("7scenes", "7scenes", "stairs"),
+           # issue 51's second and third rooms: the whole fr1_rpy sequence (the same desk
+           # as fr1_xyz, turned about three axes) and 100 frames of a SUN3D scene
+           "rpy": ("tum", "tum", "rgbd_dataset_freiburg1_rpy"),
+           "sun3d": ("folder", "sun3d", "sun3d-sample")}
 #: (source, first frame, last frame + 1)
 Range = tuple[str, int, int]
 #: The kinds of test views the synthetic mixes share.
@@ -121,6 +125,13 @@ SETUPS: dict[str, dict] = {
                   "pairs": [("stairs", 0, 100)]},
         },
     },
+    # More than one room (issue 51): TUM fr1_xyz 0-499 as in ``tum``, the whole fr1_rpy
+    # sequence and the SUN3D sample, a third of the steps from SUN3D (weights by source:
+    # tum 2, folder 1). (c) is still a source none of them is; (b) is no longer far from
+    # every training view (fr1_rpy films the same desk), so read (c).
+    "rooms": {"train": [("tum", 0, 500), ("rpy", 0, 10**9), ("sun3d", 0, 10**9)],
+              "weights": {"tum": 2.0, "folder": 1.0},
+              "views": {"b": FAR_TUM, "c": SEVEN_SCENES}},
     "7scenes": {
         "train": [("redkitchen", 0, 40)],
         "views": {
