@@ -51,6 +51,17 @@ def test_every_section_and_the_counts_of_the_shards(card, synth_pairs):
     assert "Pairs are `own`" in text and "Calibration `registered`" in text
 
 
+def test_the_source_is_shown_relative_to_the_build(card, synth_pairs, synth_root):
+    """A card names no folder of the machine it was built on: the source that the manifest
+    records as an absolute path is shown relative to the build's folder."""
+    text = card.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("Source: "))
+    assert str(Path(synth_root).resolve()) not in text and str(synth_root) not in line
+    rel = Path(line.removeprefix("Source: ").split(" (relative to the build's folder)")[0])
+    assert not rel.is_absolute()
+    assert (synth_pairs / rel).resolve() == (Path(synth_root) / "synth").resolve()
+
+
 def test_figures_exist_at_the_stated_size(card):
     text = card.read_text()
     assert f"Figures are {FIGURE_PX[0]} x {FIGURE_PX[1]} px" in text

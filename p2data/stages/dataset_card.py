@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -294,18 +295,28 @@ def write_card(build: str | Path, report_dir: str | Path | None = None,
              f"are {FIGURE_PX[0]} x {FIGURE_PX[1]} px; rendered pairs are the image and the "
              "projected fragment side by side.", ""]
     for st in scenes:
-        lines += _scene_section(st, out)
+        lines += _scene_section(st, out, path.parent)
     text = "\n".join(lines) + "\n"
     card = atomic.write_text(out / "README.md", text)
     log.info("%s: dataset card of %d scenes", card, len(scenes))
     return card
 
 
-def _scene_section(st: SceneStats, out: Path) -> list[str]:
+def shown_source(source: str, build: Path) -> str:
+    """The scene's source as a card shows it: an absolute path (what the manifest records)
+    relative to the build's folder, so that a card names no folder of the machine it was
+    built on; anything else (a zip member, a description) as it is."""
+    if not os.path.isabs(source):
+        return source
+    return os.path.relpath(source, os.path.abspath(build)) + " (relative to the build's folder)"
+
+
+def _scene_section(st: SceneStats, out: Path, build: Path) -> list[str]:
     e, a = st.entry, st.attrs
     cfg = e.get("config", {})
     dataset = a.get("dataset") or e.get("dataset", "?")  # shards say "-layout" for synth
-    lines = [f"## Scene `{st.scene}`", "", f"Source: {e.get('source', '?')}; builds "
+    source = shown_source(e["source"], build) if "source" in e else "?"
+    lines = [f"## Scene `{st.scene}`", "", f"Source: {source}; builds "
              f"(--split): {', '.join(e.get('splits', [])) or '?'}", "",
              "| sequence | split | frames found | frames expected | pairs | fragments | "
              "correspondences |", "|---|---|---|---|---|---|---|"]

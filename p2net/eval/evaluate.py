@@ -172,10 +172,11 @@ class MatchesWriter:
     """``--export-matches``: every scored pair's matches and what scoring them needs, in one
     HDF5 file (written whole or not at all): ``/METHOD/N`` (the N-th pair of that method)
     holds ``img_corr_pixels`` (M, 2) (u, v), ``img_corr_points`` (M, 3) camera frame,
-    ``pcd_corr_points`` (M, 3) fragment frame and attributes scene, sequence, pair_key and
-    our per-pair IR, FMR and RR (with the RMSE); ``/fragments/KEY`` the fragment's points
-    and ``/transforms/N`` nothing but attributes: K (3, 3), T_camera_fragment (4, 4) and the
-    fragment's key. The root's attributes: the protocol and its thresholds (JSON)."""
+    ``pcd_corr_points`` (M, 3) fragment frame and attributes scene, sequence, pair_key, the
+    fragment's key (``fragment``, its ``/`` written ``|``), K (3, 3), T_camera_fragment
+    (4, 4) and our per-pair IR, FMR and RR (with the RMSE); ``/fragments/KEY`` the
+    fragment's points (N, 3). The root's attributes: the protocol and its thresholds
+    (JSON)."""
 
     def __init__(self, path: Path) -> None:
         import h5py

@@ -1,0 +1,93 @@
+"""A learning curve from committed results: IR, keypoint repeatability and registration
+recall against training steps, the learned detector beside random keypoints on the same
+descriptors, one line per kind of test view.
+
+    python bench/curve_plot.py bench/results/i51-cpu-x8-curve.json [MORE.json ...] \\
+        --png docs/img/cpu-x8-curve.png
+
+Each file is a bench/run_queue.py result of bench/learn_bench.py (``--curve``: several
+points) or a list of such variant results. Prints the numbers it plots as a markdown
+table, with the detector's margin over random keypoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+METRICS = (("inlier_ratio", "IR"), ("keypoint_repeatability", "KRep"),
+           ("registration_recall", "RR"))
+VIEWS = {"b": "(b) far TUM", "c": "(c) 7-Scenes"}
+
+
+def load(paths: list[Path]) -> list[dict]:
+    """The variant results (each with its points) of the files."""
+    out = []
+    for p in paths:
+        data = json.loads(p.read_text())
+        data = data.get("results", data) if isinstance(data, dict) else data
+        for r in data:
+            out.append({**r, "file": p.name})
+    return out
+
+
+def table(runs: list[dict]) -> str:
+    rows = ["| run | steps | view | IR det / random | KRep det / random | RR det / random |",
+            "|---|---|---|---|---|---|"]
+    for r in runs:
+        for p in r["points"]:
+            for key, view in p["views"].items():
+                det, rnd = view["trained"], view["trained (random keypoints)"]
+                cells = [f"{det[m]:.3f} / {rnd[m]:.3f} ({det[m] - rnd[m]:+.3f})"
+                         for m, _ in METRICS]
+                rows.append(f"| {r['variant']} s{r['seed']} | {p['step']} | "
+                            f"{VIEWS.get(key, key)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def plot(runs: list[dict], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for r in runs:
+        steps = [p["step"] for p in r["points"]]
+        for key in r["points"][0]["views"]:
+            for ax, (m, name) in zip(axes, METRICS, strict=True):
+                det = [p["views"][key]["trained"][m] for p in r["points"]]
+                rnd = [p["views"][key]["trained (random keypoints)"][m] for p in r["points"]]
+                style = "-" if key == "b" else "--"
+                ax.plot(steps, det, style, marker="o",
+                        label=f"{r['variant']} s{r['seed']} {VIEWS.get(key, key)}: detector")
+                ax.plot(steps, rnd, style, marker="x", color="grey", alpha=0.7,
+                        label=f"{VIEWS.get(key, key)}: random keypoints")
+                ax.set_title(name)
+    for ax in axes:
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("training steps (log scale)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("The learned detector beside random keypoints on views it never saw",
+                 fontsize=10)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("results", type=Path, nargs="+")
+    ap.add_argument("--png", type=Path, default=None)
+    args = ap.parse_args()
+    runs = load(args.results)
+    print(table(runs))
+    if args.png is not None:
+        plot(runs, args.png)
+        print(f"plot: {args.png}")
+
+
+if __name__ == "__main__":
+    main()
