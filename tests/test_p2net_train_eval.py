@@ -61,6 +61,9 @@ def test_overfit_one_pair(one_pair, tmp_path):
     # reached 0.45 and 0.19 here, so these bars fail for it.
     assert np.mean(loss[-10:]) <= 0.4 * loss[0]
     assert np.mean([r["accuracy"] for r in rows[-10:]]) >= 0.5
+    # a run that learns gets no health warning (p2net.train.health)
+    assert not any("health" in r for r in rows)
+    assert "health" not in load_checkpoint(tmp_path / "last.pt")["state"]
     assert {"d_pos", "d_neg", "det_loss", "desc_loss", "lr"} <= set(rows[0])
     for name in ("init.pt", "last.pt", "config.json", "metrics.jsonl"):
         assert (tmp_path / name).exists()

@@ -132,6 +132,8 @@ def evaluate(cfg: EvalConfig) -> dict:
             reader.close()
     results = {
         "training_overlap": _training_overlap(ck, data.paths, n) if models else None,
+        # the trainer's health verdict (p2net.train.health), when the run ended stalled
+        "training_health": ck.get("state", {}).get("health") if models else None,
         "checkpoint": None if cfg.checkpoint is None else str(cfg.checkpoint),
         "features": None if cfg.features is None else str(cfg.features),
         "step": ck.get("state", {}).get("step"), "resize": inputs.resize,

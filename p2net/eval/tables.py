@@ -76,6 +76,9 @@ def format_table(results: dict) -> str:
     warn = overlap_warning(results.get("training_overlap")) if results.get("checkpoint") else None
     if warn:
         lines.append(warn)
+    if results.get("training_health"):
+        lines.append(f"WARNING: the checkpoint's training ended stalled: "
+                     f"{results['training_health']}")
     if results.get("missing_pairs"):
         lines.append(f"features file: no features for {len(results['missing_pairs'])} pairs "
                      f"(e.g. {results['missing_pairs'][0]})")

@@ -18,6 +18,9 @@ MASKED_NEGATIVES = ("dropped", "official")
 DET_HARDEST = ("max", "mean")
 
 CPU_PIXEL_CHANNELS = (16, 16, 32, 32, 64, 64, 64, 64, 128)
+#: The training accuracy below which a finished run is said to have stalled
+#: (p2net.train.health; docs/p2net.md, "A run that stalls").
+HEALTH_MIN_ACCURACY = 0.5
 
 #: The cpu preset's network where it is not the official one (docs/p2net.md, "Where this
 #: differs from the official code"): every pixel convolution with a bias, the slim point
@@ -237,6 +240,11 @@ class TrainConfig:
     fixed_samples: bool = content_field(
         False, cli="flag",
         help="Reuse epoch 0's crops and samples every epoch (an overfitting check).")
+    health_min_accuracy: float = run_field(
+        HEALTH_MIN_ACCURACY, metavar="A",
+        help="Warn at the end when the descriptors' training accuracy (mean of the last 5 % "
+             "of steps) is below A: a run that stalled (docs/p2net.md, \"A run that "
+             "stalls\"); 0: never.")
 
     def __post_init__(self) -> None:
         if not self.shards:

@@ -39,7 +39,7 @@ from p2net.model.keypoints import (
     keypoint_budget,
 )
 from p2net.model.p2net import P2Net
-from p2net.train import run_dir
+from p2net.train import health, run_dir
 from p2net.train.checkpoints import build_model, pick_device, save_checkpoint, to_device
 from p2net.train.config import CPU_SECONDS_PER_STEP, TrainConfig
 from p2net.train.losses import LossConfig, p2_loss
@@ -106,6 +106,8 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "skipped_steps": 0,
                       "best_val": math.inf, "metric_rows": 0}
+        # the training accuracy of the steps seen, for the health check (p2net.train.health)
+        self.accuracy: list[float] = []
         self._start()
         self.recent: dict[str, list[float]] = {}  # the last losses of each source, for the log
         self.last_saved = time.monotonic()
@@ -161,6 +163,9 @@ class Trainer:
                 torch.set_rng_state(ck["rng"])
             if self.dist.main and counted:
                 run_dir.truncate_metrics(out / "metrics.jsonl", self.state["metric_rows"])
+            if (out / "metrics.jsonl").exists():  # the health check's history
+                self.accuracy = [r["accuracy"] for r in run_dir.read_metrics(out)
+                                 if "step_s" in r and "accuracy" in r]
             log.info("resumed from %s at step %d (epoch %d, batch %d)", out / "last.pt",
                      self.state["step"], self.state["epoch"], self.state["batch_in_epoch"])
         elif self.dist.main:
@@ -269,6 +274,8 @@ class Trainer:
         if state["step"] % cfg.log_every == 0:
             self._write_row(row, "train", skip=("step", "epoch", "source"))
         last_step = cfg.steps is not None and state["step"] >= cfg.steps
+        self.accuracy.append(float(row["accuracy"]))
+        self.check_health(final=state["step"] >= self.total)
         if last_step or (cfg.val_every and state["step"] % cfg.val_every == 0):
             self.validation()
         if not last_step and self.checkpoint_due():
@@ -281,6 +288,28 @@ class Trainer:
         per = {f"loss {k}": f"{np.mean(v):.3f}" for k, v in sorted(self.recent.items())} \
             if len(self.recent) > 1 else {}
         self.bar.update(1, loss=f"{row['loss']:.3f}", accuracy=f"{row['accuracy']:.2f}", **per)
+
+    def check_health(self, final: bool) -> None:
+        """The health check (p2net.train.health) once early in the run and at its end: a
+        failed verdict is a warning in the log, a row of metrics.jsonl and ``state
+        ["health"]`` (every later checkpoint carries it; p2net-eval repeats it)."""
+        state = self.state
+        early = state["step"] == math.ceil(health.EARLY_SHARE * self.total)
+        if not (early or final) or state.get("health_checked") == state["step"]:
+            return
+        state["health_checked"] = state["step"]
+        v = health.check(self.accuracy, state["step"], self.total,
+                         self.cfg.data.num_correspondences, self.cfg.health_min_accuracy,
+                         final)
+        if v is None or v.ok:
+            return
+        log.warning("%s", v.message)
+        state["health"] = v.message
+        self.metrics.write(json.dumps({"step": state["step"], "epoch": state["epoch"],
+                                       "health": v.message, "health_accuracy": v.accuracy})
+                           + "\n")
+        self.metrics.flush()
+        state["metric_rows"] += 1
 
     def _write_row(self, row: dict, board: str, skip: tuple[str, ...] = ()) -> None:
         self.metrics.write(json.dumps(row) + "\n")
