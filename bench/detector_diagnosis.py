@@ -253,6 +253,15 @@ def main() -> None:
     ap.add_argument("--max-pairs", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0, help="of the random keypoints")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--threshold", action="append", default=[], metavar="NAME=VALUE",
+                    help="A detection or metric threshold (p2net.eval.config.Thresholds), "
+                         "repeated.")
+    ap.add_argument("--nms-2d-px", default="-1",
+                    help="Spread radii of image keypoints to compare, e.g. 0,2 (-1: the "
+                         "checkpoint's)")
+    ap.add_argument("--nms-3d-m", default="-1",
+                    help="Spread radii of fragment keypoints to compare, e.g. 0,0.05,0.075 "
+                         "(-1: the checkpoint's)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     shards = args.shards
@@ -268,12 +277,22 @@ def main() -> None:
         shards = select(build_all(args.data, args.work, voxel),
                         SETUPS["tum"]["views"][args.view]["pairs"])
     shares = [float(x) for x in args.shares.split(",")]
+    kinds = {k: type(v) for k, v in vars(Thresholds()).items()}
+    over = {}
+    for item in args.threshold:
+        k, _, v = item.partition("=")
+        if k not in kinds:
+            raise SystemExit(f"--threshold {item!r}: NAME is one of {', '.join(kinds)}")
+        over[k] = (v.lower() in ("1", "true", "yes")) if kinds[k] is bool else kinds[k](v)
     out, t = [], time.perf_counter()
     for ck in args.checkpoint:
-        res = diagnose(ck, shards, shares, Thresholds(), args.seed, args.max_pairs)
-        res["view"] = args.view
-        out.append(res)
-        print(table(res) + "\n", flush=True)
+        for r2 in (float(x) for x in args.nms_2d_px.split(",")):
+            for r3 in (float(x) for x in args.nms_3d_m.split(",")):
+                th = Thresholds(**{**over, "nms_2d_px": r2, "nms_3d_m": r3})
+                res = diagnose(ck, shards, shares, th, args.seed, args.max_pairs)
+                res["view"] = args.view
+                out.append(res)
+                print(f"nms_2d_px {r2:g}, nms_3d_m {r3:g}\n" + table(res) + "\n", flush=True)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"runs": out, "seconds": time.perf_counter() - t},

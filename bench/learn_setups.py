@@ -101,6 +101,9 @@ SETUPS: dict[str, dict] = {
                   "map": [("tum", 0, 500)]},
             "b": {"name": "far (TUM 650-797)", "pairs": [("tum", 650, 800)],
                   "map": [("tum", 0, 500)]},
+            # for choosing evaluation-time settings (issue 51's keypoint spread): frames
+            # neither trained on nor scored as (b), 30 to 150 frames after training
+            "v": {"name": "validation (TUM 530-649)", "pairs": [("tum", 530, 650)]},
             "c": {"name": "other source (7-Scenes)",
                   "pairs": [("redkitchen", 0, 100), ("stairs", 0, 100)],
                   "queries": [("redkitchen", 40, 100)], "map": [("redkitchen", 0, 40)]},

@@ -83,6 +83,13 @@ class Thresholds:
     fill_3d: bool = content_field(
         True, help="fill K point keypoints with points that are not detections when fewer "
                    "are detected (the official argsort does)")
+    nms_2d_px: float = content_field(
+        -1.0, help="image keypoints: no two within this radius (px of the network input) "
+                   "before the rest (-1: the checkpoint's model.nms_2d_px; 0: none, the "
+                   "official)")
+    nms_3d_m: float = content_field(
+        -1.0, help="fragment keypoints: no two within this radius (m) before the rest (-1: "
+                   "the checkpoint's model.nms_3d_m; 0: none, the official)")
     eval_score: str = content_field(
         "official", choices=EVAL_SCORES,
         help="the score ranking keypoints: official (the test-time score of the unscaled "

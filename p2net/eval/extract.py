@@ -56,6 +56,11 @@ class ModelFeatures:
         self.model.pixel.to(memory_format=torch.channels_last)
         self.device, self.th, self.precision = device, th, precision
         self.keypoints, self.share = keypoints, keypoint_share
+        # the keypoints' spread: the thresholds', else the checkpoint's model's
+        cfg = getattr(model, "cfg", None)
+        self.nms_2d = th.nms_2d_px if th.nms_2d_px >= 0 else \
+            float(getattr(cfg, "nms_2d_px", 0.0))
+        self.nms_3d = th.nms_3d_m if th.nms_3d_m >= 0 else float(getattr(cfg, "nms_3d_m", 0.0))
         self._image: tuple[str | None, tuple] = (None, ())
         self._fragment: tuple[str | None, tuple] = (None, ())
 
@@ -106,7 +111,7 @@ class ModelFeatures:
         else:
             valid = torch.ones((h, w), dtype=torch.bool)
         kp = detect_2d(feat, score, valid.to(self.device), self.budget(item),
-                       self.th.edge_ratio, self.th.border_px).cpu()
+                       self.th.edge_ratio, self.th.border_px, self.nms_2d).cpu()
         feats = ff.ImageFeatures(
             to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
             desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
@@ -133,7 +138,8 @@ class ModelFeatures:
         kp = detect_3d(f3, score, batch["neighbors"][0],
                        self.budget(item) if k is None else k,
                        self.th.min_neighbor_fraction, self.th.rule_3d,
-                       shadow=self.th.shadow_3d, fill=self.th.fill_3d)
+                       shadow=self.th.shadow_3d, fill=self.th.fill_3d,
+                       points=batch["points"][0], nms_m=self.nms_3d)
         feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
                                     scores=score[kp].cpu().numpy())
         self._fragment = (item["fragment_key"], (feats, desc.cpu()))

@@ -99,7 +99,21 @@ class ModelConfig:
              "level, KPConv divided by the neighbour count: checkpoints written before this "
              "field).")
 
+    nms_2d_px: float = content_field(
+        0.0, metavar="R",
+        help="Hard detection in an image keeps no two keypoints within R px of the network "
+             "input before the rest (greedy suppression by score; 0: the official ranking "
+             "by score alone). p2net-eval's default for this checkpoint.")
+    nms_3d_m: float = content_field(
+        0.0, metavar="R",
+        help="Hard detection in a fragment keeps no two keypoints within R m before the rest "
+             "(greedy suppression by score; 0: the official ranking by score alone). "
+             "p2net-eval's default for this checkpoint.")
+
     def __post_init__(self) -> None:
+        if self.nms_2d_px < 0 or self.nms_3d_m < 0:
+            raise InputError(f"nms_2d_px and nms_3d_m must be >= 0 (0: none), got "
+                             f"{self.nms_2d_px}, {self.nms_3d_m}")
         for name, allowed in (("point_layout", LAYOUTS), ("pixel_bias", BIASES),
                               ("norm", NORMS), ("decoder", DECODERS)):
             if getattr(self, name) not in allowed:

@@ -5,6 +5,7 @@ chunking."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from p2net.model.config import (  # noqa: F401 (K, with the rules, is detection's API)
@@ -17,7 +18,8 @@ from p2net.model.config import (  # noqa: F401 (K, with the rules, is detection'
 
 
 def detect_2d(feat: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: int,
-              edge_ratio: float = 10.0, border: int = BORDER_PX) -> torch.Tensor:
+              edge_ratio: float = 10.0, border: int = BORDER_PX, nms_px: float = 0.0
+              ) -> torch.Tensor:
     """Hard detection in an image (the paper's Sec. 3.2; the official ``pixel_hard_selection``).
 
     A pixel is a candidate when it lies ``border`` px or more from the image's edge, its
@@ -33,11 +35,45 @@ def detect_2d(feat: torch.Tensor, score: torch.Tensor, valid: torch.Tensor, k: i
         k: keypoints kept (top by score).
         edge_ratio: r of the edge test.
         border: frame of pixels left out (the official 5; 0: none).
+        nms_px: keypoints spread by :func:`spread` over this radius in pixels (0: the
+            official ranking by score alone).
 
     Returns:
-        (K', 2) int64 (u, v), K' <= k, by descending score.
+        (K', 2) int64 (u, v), K' <= k, by descending score (with ``nms_px``: the
+        keypoints that survive the suppression first).
     """
-    return _by_score(candidates_2d(feat, valid, edge_ratio, border), score, k)
+    v, u = candidates_2d(feat, valid, edge_ratio, border)
+    order = torch.argsort(score[v, u], descending=True, stable=True)
+    if nms_px > 0:
+        order = spread(torch.stack([u, v], 1)[order].double(), nms_px, order)
+    order = order[:k]
+    return torch.stack([u[order], v[order]], dim=1)
+
+
+def spread(xy: torch.Tensor, radius: float, order: torch.Tensor) -> torch.Tensor:
+    """Greedy non-maximum suppression: ``order`` (candidates by descending score, their
+    positions ``xy`` (M, 2 or 3) in that order) rearranged so that the candidates with no
+    better-scored survivor within ``radius`` come first, each group in score order.
+
+    The suppressed candidates follow, so K stays filled when fewer survive; the first
+    survivors are the keypoints a detector ranked by score alone would keep, but never two
+    within ``radius`` of each other: they spread over the image or the fragment instead of
+    crowding where the score is high (docs/p2net.md, "What the detector's score knows").
+    """
+    from scipy.spatial import cKDTree
+
+    pts = xy.detach().cpu().numpy()
+    if len(pts) == 0:
+        return order
+    near = cKDTree(pts).query_ball_point(pts, r=radius)
+    gone = np.zeros(len(pts), bool)
+    kept = np.zeros(len(pts), bool)
+    for i in range(len(pts)):  # in score order
+        if not gone[i]:
+            kept[i] = True
+            gone[near[i]] = True
+    rank = np.concatenate([np.nonzero(kept)[0], np.nonzero(~kept)[0]])
+    return order[torch.from_numpy(rank).to(order.device)]
 
 
 def candidates_2d(feat: torch.Tensor, valid: torch.Tensor, edge_ratio: float = 10.0,
@@ -79,16 +115,10 @@ def candidates_2d(feat: torch.Tensor, valid: torch.Tensor, edge_ratio: float = 1
     return torch.nonzero(keep, as_tuple=True)
 
 
-def _by_score(vu: tuple[torch.Tensor, torch.Tensor], score: torch.Tensor, k: int
-              ) -> torch.Tensor:
-    v, u = vu
-    order = torch.argsort(score[v, u], descending=True, stable=True)[:k]
-    return torch.stack([u[order], v[order]], dim=1)
-
-
 def detect_3d(feat: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, k: int,
               min_neighbor_fraction: float = 0.0, rule: str = "any-channel",
-              chunk: int = 2048, shadow: str = "zero", fill: bool = True) -> torch.Tensor:
+              chunk: int = 2048, shadow: str = "zero", fill: bool = True,
+              points: torch.Tensor | None = None, nms_m: float = 0.0) -> torch.Tensor:
     """Hard detection on a cloud, on the **raw** point features (before L2 normalisation).
 
     Rules (``rule``):
@@ -109,17 +139,31 @@ def detect_3d(feat: torch.Tensor, score: torch.Tensor, neighbors: torch.Tensor, 
         fill: with fewer than k candidates, fill k with other points as the official code
             does (its ``argsort`` of score x detected: the candidates by score, then points
             of score 0); False: return only the candidates.
+        points: (N, 3) positions, for ``nms_m``.
+        nms_m: the candidates spread by :func:`spread` over this radius in metres (0: the
+            official ranking by score alone).
 
     Returns:
-        (K',) int64 point indices, the candidates by descending score first.
+        (K',) int64 point indices, the candidates by descending score first (with
+        ``nms_m``: those that survive the suppression first).
     """
     idx = candidates_3d(feat, neighbors, min_neighbor_fraction, rule, chunk, shadow)
-    if fill and len(idx) < min(k, len(feat)):
+    if fill and len(idx) < min(k, len(feat)) and nms_m <= 0:
         masked = torch.zeros_like(score)
         masked[idx] = score[idx]
         return torch.argsort(masked, descending=True)[:k]
-    order = torch.argsort(score[idx], descending=True, stable=True)[:k]
-    return idx[order]
+    order = idx[torch.argsort(score[idx], descending=True, stable=True)]
+    if nms_m > 0:
+        if points is None:
+            raise ValueError("detect_3d: nms_m needs the points' positions (points)")
+        order = spread(points[order].double(), nms_m, order)
+    if fill and len(order) < min(k, len(feat)):  # then the other points, by score
+        rest = torch.ones(len(feat), dtype=torch.bool, device=feat.device)
+        rest[order] = False
+        others = torch.nonzero(rest)[:, 0]
+        order = torch.cat([order, others[torch.argsort(score[others], descending=True,
+                                                       stable=True)]])
+    return order[:k]
 
 
 def candidates_3d(feat: torch.Tensor, neighbors: torch.Tensor,
