@@ -56,7 +56,9 @@ CELL_PX = 16
 VOXEL_M = 0.05
 DECILES = 10
 SIDES = ("2d", "3d")
-KINDS = ("detector", "random")
+#: the learned detector; uniformly random keypoints (the paper's P2[Rand]); the detection
+#: rules (candidates, spread, cut, K) ranking by a random score instead of the learned one
+KINDS = ("detector", "random", "rules, random scores")
 
 
 def percentile_of(values: np.ndarray, among: np.ndarray) -> np.ndarray:
@@ -213,6 +215,12 @@ def diagnose(checkpoint: Path, shards: list[Path], shares: list[float], th: Thre
             facts[share, "random"].append(pair_facts(
                 rim.keypoints, rim.descriptors, s2map[net[:, 1], net[:, 0]], rfr.indices,
                 rfr.descriptors, s3all[rfr.indices], item, s2map, valid_np, s3all, th))
+            sim, sfr = mf.random_scores(item, rng)
+            sim, sfr = first_keypoints(sim, k), first_keypoints(sfr, k)
+            net = nearest_pixel((sim.keypoints + 0.5) * np.asarray(item["scale"]) - 0.5)
+            facts[share, KINDS[2]].append(pair_facts(
+                sim.keypoints, sim.descriptors, s2map[net[:, 1], net[:, 0]], sfr.indices,
+                sfr.descriptors, s3all[sfr.indices], item, s2map, valid_np, s3all, th))
     step = ck.get("state", {}).get("step")
     return {"checkpoint": str(checkpoint), "step": step, "variant": ck["config"].get("preset"),
             "seed": ck["config"].get("seed"), "shards": [str(p) for p in shards],

@@ -101,9 +101,11 @@ def test_the_3d_rules():
     assert candidates_3d(feat, nb, rule="argmax").tolist() == [1, 2]
     with pytest.raises(ValueError, match="rule must be one of"):
         candidates_3d(feat, nb, rule="max")
-    # the evaluation default is the official rule on every point
+    # the evaluation default is the official rule; every point unless the checkpoint's model
+    # asks for the cut (ModelConfig.min_neighbor_fraction: 0, the official, by default)
     th = Thresholds()
-    assert (th.rule_3d, th.min_neighbor_fraction) == ("any-channel", 0.0)
+    assert (th.rule_3d, th.min_neighbor_fraction) == ("any-channel", -1.0)
+    assert ModelConfig().min_neighbor_fraction == 0.0
     assert detect_3d(feat, torch.tensor([0.1, 0.2, 0.3]), nb, 2).tolist() == [2, 1]
 
 

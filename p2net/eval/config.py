@@ -67,8 +67,9 @@ class Thresholds:
         help="the RMSE of RR over the pair's labelled points or the whole fragment")
     edge_ratio: float = content_field(10.0, help="r of the 2D edge test")
     min_neighbor_fraction: float = content_field(
-        0.0, help="3D candidates need >= this fraction of the cloud's median radius-neighbour "
-                  "count (0: every point, as the official code)")
+        -1.0, help="3D candidates need >= this fraction of the cloud's median radius-neighbour "
+                   "count (-1: the checkpoint's model.min_neighbor_fraction; 0: every point, "
+                   "as the official code)")
     rule_3d: str = content_field(
         "any-channel", choices=RULES_3D,
         help="3D hard detection: any-channel (the official d3f.py) or argmax (the arg-max "

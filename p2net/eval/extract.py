@@ -61,6 +61,8 @@ class ModelFeatures:
         self.nms_2d = th.nms_2d_px if th.nms_2d_px >= 0 else \
             float(getattr(cfg, "nms_2d_px", 0.0))
         self.nms_3d = th.nms_3d_m if th.nms_3d_m >= 0 else float(getattr(cfg, "nms_3d_m", 0.0))
+        self.cut_3d = th.min_neighbor_fraction if th.min_neighbor_fraction >= 0 else \
+            float(getattr(cfg, "min_neighbor_fraction", 0.0))
         self._image: tuple[str | None, tuple] = (None, ())
         self._fragment: tuple[str | None, tuple] = (None, ())
 
@@ -117,6 +119,7 @@ class ModelFeatures:
             desc[:, kp[:, 1], kp[:, 0]].T.cpu().numpy(), score[kp[:, 1], kp[:, 0]].cpu().numpy())
         self._image = ((item["image_key"], need_depth), (feats, desc, valid))
         self._score_2d = score.cpu()
+        self._feat_2d = feat
         return self._image[1]
 
     @torch.inference_mode()
@@ -137,14 +140,35 @@ class ModelFeatures:
                  else score_3d(f3, batch["neighbors"][0], by_max=False))
         kp = detect_3d(f3, score, batch["neighbors"][0],
                        self.budget(item) if k is None else k,
-                       self.th.min_neighbor_fraction, self.th.rule_3d,
+                       self.cut_3d, self.th.rule_3d,
                        shadow=self.th.shadow_3d, fill=self.th.fill_3d,
                        points=batch["points"][0], nms_m=self.nms_3d)
         feats = ff.FragmentFeatures(desc[kp].cpu().numpy(), indices=kp.cpu().numpy(),
                                     scores=score[kp].cpu().numpy())
         self._fragment = (item["fragment_key"], (feats, desc.cpu()))
         self._score_3d = score.cpu()
+        self._feat_3d = (f3, batch["neighbors"][0], batch["points"][0])
         return self._fragment[1]
+
+    def random_scores(self, item: dict, rng: np.random.Generator
+                      ) -> tuple[ff.ImageFeatures, ff.FragmentFeatures]:
+        """The detection rules at random scores: the same candidates, spread and K as the
+        detector's, ranked by a uniform random score instead of the learned one; what the
+        rules give without the score (a control for the score, beside the uniformly random
+        keypoints of :meth:`random`)."""
+        _, dmap, valid = self.image(item)
+        _, d3 = self.fragment(item)
+        s2 = torch.from_numpy(rng.random(self._score_2d.shape)).float().to(self.device)
+        kp = detect_2d(self._feat_2d, s2, valid.to(self.device), self.budget(item),
+                       self.th.edge_ratio, self.th.border_px, self.nms_2d).cpu()
+        im = ff.ImageFeatures(to_shard_pixels(kp.numpy().astype(np.float64), item["scale"]),
+                              dmap[:, kp[:, 1], kp[:, 0]].T.cpu().numpy())
+        f3, nb, pts = self._feat_3d
+        s3 = torch.from_numpy(rng.random(len(f3))).float().to(self.device)
+        k3 = detect_3d(f3, s3, nb, self.budget(item), self.cut_3d, self.th.rule_3d,
+                       shadow=self.th.shadow_3d, fill=self.th.fill_3d, points=pts,
+                       nms_m=self.nms_3d).cpu()
+        return im, ff.FragmentFeatures(d3[k3].numpy(), indices=k3.numpy().astype(np.int64))
 
     def dense_scores(self, item: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """The detection scores that rank the keypoints, everywhere: (h, w) of the pair's

@@ -109,11 +109,18 @@ class ModelConfig:
         help="Hard detection in a fragment keeps no two keypoints within R m before the rest "
              "(greedy suppression by score; 0: the official ranking by score alone). "
              "p2net-eval's default for this checkpoint.")
+    min_neighbor_fraction: float = content_field(
+        0.0, metavar="F",
+        help="Hard detection in a fragment leaves out points with fewer radius neighbours "
+             "than F x the cloud's median count: the fragment's cut, where truncated "
+             "neighbourhoods give extreme features no other view repeats (0: every point, "
+             "the official code). p2net-eval's default for this checkpoint.")
 
     def __post_init__(self) -> None:
-        if self.nms_2d_px < 0 or self.nms_3d_m < 0:
-            raise InputError(f"nms_2d_px and nms_3d_m must be >= 0 (0: none), got "
-                             f"{self.nms_2d_px}, {self.nms_3d_m}")
+        if self.nms_2d_px < 0 or self.nms_3d_m < 0 or not 0 <= self.min_neighbor_fraction <= 1:
+            raise InputError(f"nms_2d_px and nms_3d_m must be >= 0 (0: none) and "
+                             f"min_neighbor_fraction in [0, 1], got {self.nms_2d_px}, "
+                             f"{self.nms_3d_m}, {self.min_neighbor_fraction}")
         for name, allowed in (("point_layout", LAYOUTS), ("pixel_bias", BIASES),
                               ("norm", NORMS), ("decoder", DECODERS)):
             if getattr(self, name) not in allowed:
