@@ -127,7 +127,8 @@ def score(ckpt: Path, view: dict, shards: dict, keypoints: int | None, untrained
     pairs = select(shards, view["pairs"])
     res = evaluate(EvalConfig(shards=tuple(map(str, pairs)), checkpoint=ckpt,
                               keypoints=keypoints, compare_untrained=untrained,
-                              out=out / "eval.json", thresholds=THRESHOLDS))
+                              compare_random_scores=True, out=out / "eval.json",
+                              thresholds=THRESHOLDS))
     rows = {k: v["all"] for k, v in res["summary"].items()}
     if "map" not in view or not LOCALIZE:  # no frames apart from the queries to map with
         return rows
@@ -244,7 +245,8 @@ def health_log(rows: list[dict]) -> list[dict]:
     return out
 
 
-MODELS = ("trained", "trained (random keypoints)", "untrained")
+MODELS = ("trained", "trained (random keypoints)", "trained (rules, random scores)",
+          "untrained")
 
 
 def table(name: str, points: list[dict], setup: dict) -> str:

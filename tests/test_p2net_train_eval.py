@@ -240,13 +240,18 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     r = CliRunner().invoke(eval_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-02.h5"), "--checkpoint",
         str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "1", "--results", str(out),
-        "--compare-untrained"])
+        "--compare-untrained", "--compare-random-scores"])
     assert r.exit_code == 0, r.output
     assert "FMR" in r.output and "untrained (random keypoints)" in r.output
     assert "inlier 4.5 cm" in r.output
     res = json.loads(out.read_text())
     assert set(res["summary"]) == {"trained", "trained (random keypoints)", "untrained",
-                                   "untrained (random keypoints)"}
+                                   "untrained (random keypoints)",
+                                   "trained (rules, random scores)"}
+    # the rules at random scores keep the detector's K, on other points than its own
+    det, ctl = res["pairs"]["trained"][0], res["pairs"]["trained (rules, random scores)"][0]
+    assert ctl["keypoint_budget"] == det["keypoint_budget"] == 500
+    assert 0 < ctl["keypoints_3d"] <= 500
     assert res["summary"]["trained"]["synth"]["pairs"] == 1
     for model in ("trained", "untrained"):  # the random baseline draws as many keypoints
         det, rnd = res["pairs"][model][0], res["pairs"][f"{model} (random keypoints)"][0]

@@ -157,6 +157,11 @@ class EvalConfig:
         False, cli="flag",
         help="Also evaluate the same network with its initial weights (keeping at most as "
              "many keypoints per side as the trained one kept in that pair).")
+    compare_random_scores: bool = content_field(
+        False, cli="flag",
+        help="Also score the trained network's detection rules (candidates, spread, cut, K) "
+             "ranking by a random score instead of the learned one: what the score adds "
+             "beyond the rules.")
     max_pairs: int | None = content_field(None, help="Evaluate at most N pairs [default: "
                                                      "all].")
     seed: int = content_field(0, help="Seed of the random-keypoint baseline.")

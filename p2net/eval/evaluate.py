@@ -75,6 +75,8 @@ def evaluate(cfg: EvalConfig) -> dict:
     matches = MatchesWriter(cfg.export_matches) if cfg.export_matches else None
     missing: list[str] = []
     rng = np.random.default_rng(cfg.seed)
+    # its own stream, so that the random keypoints are the same draws with and without it
+    rng_scores = np.random.default_rng([cfg.seed, 1])
     written: set[str] = set()
     try:
         for item in progress(loader, n, "eval"):
@@ -92,6 +94,10 @@ def evaluate(cfg: EvalConfig) -> dict:
                 rows[name].append(score_features(im, fr, item, cfg.thresholds, k, sink))
                 if matches:
                     matches.add(name, item, rows[name][-1], sink)
+                if cfg.compare_random_scores and name == "trained":
+                    sim, sfr = mf.random_scores(item, rng_scores)
+                    sname = f"{name} (rules, random scores)"
+                    rows[sname].append(score_features(sim, sfr, item, cfg.thresholds, k))
                 rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rng)
                 rname = f"{name} (random keypoints)"
                 sink = {} if matches else None
