@@ -27,7 +27,7 @@ import numpy as np
 from p2data.datasets.base import Frame
 from p2data.geometry import kernels
 from p2data.geometry.camera import project_points
-from p2data.geometry.transforms import apply_linear, invert_rigid, transform_points
+from p2data.geometry.transforms import apply_linear, compose, invert_rigid, transform_points
 
 
 @dataclass(frozen=True)
@@ -222,7 +222,7 @@ def observed_free(points_color: np.ndarray, T_depth_color: np.ndarray, K_depth: 
 def ray_matrix(T_depth_color: np.ndarray, K_depth: np.ndarray) -> np.ndarray:
     """(3, 4) ``K_depth @ T_depth_color[:3]``: a colour-camera point to homogeneous depth
     pixels (rule 4's rays)."""
-    return np.asarray(K_depth, np.float64) @ np.asarray(T_depth_color, np.float64)[:3]
+    return compose(K_depth, np.asarray(T_depth_color, np.float64)[:3])
 
 
 def facing(points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
@@ -255,7 +255,7 @@ def visible_in(points: np.ndarray, normals: np.ndarray | None, T_camera_fragment
         return vis
     R = T_camera_fragment[:3, :3]
     cos = facing(transform_points(T_camera_fragment, points[vis.index]),
-                 np.asarray(normals[vis.index], np.float64) @ R.T)
+                 apply_linear(R, np.asarray(normals[vis.index], np.float64)))
     return vis.take(cos >= rules.min_view_cos)
 
 
@@ -275,7 +275,7 @@ def label_pair(points_fragment: np.ndarray, T_world_fragment: np.ndarray, frame:
     (rule 4, :func:`observed_free`): registered depth cannot show an
     object whose depth is missing, and the background behind it would pass.
     """
-    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
+    T_camera_fragment = compose(invert_rigid(frame.T_world_color), T_world_fragment)
     vis = visible_in(points_fragment, normals_fragment, T_camera_fragment, frame,
                    rules.border_px, rules)
     return line_of_sight(vis, points_fragment, T_camera_fragment, frame, rules)
@@ -288,7 +288,7 @@ def label_own(seen: Visible, points_fragment: np.ndarray, T_world_fragment: np.n
     labels, without moving and projecting every fragment point again."""
     inside = np.flatnonzero(inside_image(seen.pixel, frame.depth_color_m.shape,
                                          rules.border_px))
-    T_camera_fragment = invert_rigid(frame.T_world_color) @ T_world_fragment
+    T_camera_fragment = compose(invert_rigid(frame.T_world_color), T_world_fragment)
     return line_of_sight(seen, points_fragment, T_camera_fragment, frame, rules, inside)
 
 

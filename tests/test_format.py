@@ -11,6 +11,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from p2data import schema
 from p2data.config import MAX_DEPTH_TOLERANCE_M, BuildPairsConfig
@@ -71,7 +72,7 @@ def new_shards(real_root, tmp_path_factory) -> Path:
 def test_the_same_build_in_format_3_verifies_and_keeps_every_label_within_its_step(
         new_shards, v2_shard):
     """The same command as the format-2 shard's: every label within half a step of the
-    format-2 float32 value, points, poses and image bytes unchanged."""
+    format-2 float32 value, poses to 1e-12, image bytes unchanged."""
     shard = new_shards / "stairs/seq-01.h5"
     assert schema.validate(shard) == []
     new, old = schema.ShardReader(shard), schema.ShardReader(v2_shard)
@@ -79,16 +80,24 @@ def test_the_same_build_in_format_3_verifies_and_keeps_every_label_within_its_st
     s = new.attrs["pixel_units_per_px"]
     assert s == 32.0 and new.attrs["depth_residual_units_per_m"] == 1e4
     assert len(new) == len(old) == 3
+    # The format-2 shard was built when poses went through BLAS's matmul and LAPACK's SVD;
+    # they are written out now (the same bits on every CPU, issue 53). A pose differs in its
+    # last bits, and 7-Scenes' millimetre depths put many samples exactly on a 5 cm voxel
+    # face, so some voxels gain or lose a sample: labels are compared point by point where
+    # the fragment point is the same (within 10 um), at least 90 % of them.
     for i in range(3):
         (pn, qn, rn), (po, qo, ro) = new.labels(i), old.labels(i)
-        np.testing.assert_array_equal(qn, qo)
-        assert np.abs(pn - po).max() <= 0.5 / s + 1e-4  # + float32 rounding of the old value
-        assert np.abs(rn - ro).max() <= 0.5e-4 + 1e-7
-        np.testing.assert_array_equal(new[i].T_world_camera, old[i].T_world_camera)
+        dist, j = cKDTree(old[i].points[qo]).query(new[i].points[qn])
+        same = dist < 1e-5
+        assert same.sum() >= 0.9 * len(qo)
+        assert np.abs(pn[same] - po[j[same]]).max() <= 0.5 / s + 1e-4  # + float32 rounding
+        assert np.abs(rn[same] - ro[j[same]]).max() <= 0.5e-4 + 1e-7
+        np.testing.assert_allclose(new[i].T_world_camera, old[i].T_world_camera, rtol=0,
+                                   atol=1e-12)
         assert new.image_origin(i) == 0  # 7-Scenes' own PNG bytes, stored as they are
         np.testing.assert_array_equal(new[i].image, old[i].image)
     with h5py.File(shard) as f, h5py.File(v2_shard) as g:
-        for name in ("pairs/image_bytes", "fragments/points", "pairs/frame"):
+        for name in ("pairs/image_bytes", "pairs/frame"):
             np.testing.assert_array_equal(f[name][()], g[name][()])
         assert f["corr/pixel_units"].compression == "gzip"
         assert f["corr/pixel_units"].dtype == np.uint16

@@ -42,7 +42,7 @@ from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.sevenscenes import parse_pose
 from p2data.errors import DatasetError
 from p2data.geometry.camera import intrinsics_matrix
-from p2data.geometry.transforms import invert_rigid, rotation_deviation
+from p2data.geometry.transforms import compose, invert_rigid, rotation_deviation
 from p2data.names import relative_name_problem
 
 FILES = ("scene.toml", "scene.json")
@@ -308,9 +308,9 @@ class FolderScene(Scene):
         if self.pose_convention == "world_to_camera":
             T = invert_rigid(T)
         if self.pose_camera == "color":
-            T_world_color, T_world_depth = T, T @ self.T_color_depth
+            T_world_color, T_world_depth = T, compose(T, self.T_color_depth)
         else:
-            T_world_depth, T_world_color = T, T @ invert_rigid(self.T_color_depth)
+            T_world_depth, T_world_color = T, compose(T, invert_rigid(self.T_color_depth))
         raw = decode_png(data["depth"], str(paths["depth"]), cv2.IMREAD_UNCHANGED)
         if raw.ndim != 2 or raw.shape != tuple(self.depth_hw):
             raise DatasetError(paths["depth"], "wrong_image_size", f"depth is {raw.shape}, the "

@@ -47,7 +47,12 @@ from p2data.datasets import one_calibration
 from p2data.datasets.base import SYNTH_INFO, Frame, Scene, missing_files
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.errors import DatasetError, UnusableFrame
-from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
+from p2data.geometry.transforms import (
+    compose,
+    invert_rigid,
+    orthonormalize_rotation,
+    rotation_deviation,
+)
 
 log = logging.getLogger(__name__)
 
@@ -276,7 +281,7 @@ class ScanNetScene(Scene):
         self.depth_units_per_m = float(self.depth_shift)
         # Extrinsics map a common frame into each camera (SensorData's world-to-camera);
         # identity in ScanNet.
-        self.T_color_depth = E_color @ invert_rigid(E_depth)
+        self.T_color_depth = compose(E_color, invert_rigid(E_depth))
 
     @cached_property
     def _exported_indices(self) -> list[int]:
@@ -386,7 +391,7 @@ class ScanNetScene(Scene):
             depth_m=raw.astype(np.float32) / np.float32(self.depth_shift),
             K_depth=self.K_depth.copy(), K_color=self.K_color.copy(),
             T_world_depth=T_world_depth,
-            T_world_color=T_world_depth @ invert_rigid(self.T_color_depth),
+            T_world_color=compose(T_world_depth, invert_rigid(self.T_color_depth)),
             T_color_depth=self.T_color_depth.copy(), calibration="scannet", registered=True,
             source_sha256=digest, image_name=name, timestamp_s=timestamp,
             color_encoded=encoded)

@@ -34,7 +34,12 @@ from p2data.datasets.files import FolderFiles, SceneFiles, ZipFiles, parse_frame
 from p2data.datasets.images import decode_png
 from p2data.errors import DatasetError
 from p2data.geometry import kernels
-from p2data.geometry.transforms import invert_rigid, orthonormalize_rotation, rotation_deviation
+from p2data.geometry.transforms import (
+    compose,
+    invert_rigid,
+    orthonormalize_rotation,
+    rotation_deviation,
+)
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +54,7 @@ def parse_pose(data: bytes, path: str, max_rotation_deviation: float) -> np.ndar
     """Parse a 7-Scenes pose file into a rigid camera-to-world 4x4.
 
     Tabs, spaces, trailing separators and CRLF are accepted. The rotation is projected onto
-    the nearest rotation (SVD) when it deviates by at most ``max_rotation_deviation``
+    the nearest rotation (its polar factor) when it deviates by at most ``max_rotation_deviation``
     (max |R^T R - I|); larger deviations, non-finite values or a bad bottom row are errors.
     """
     try:
@@ -344,7 +349,7 @@ class SevenScenesScene(Scene):
             K_depth=cal.K_depth.copy(),
             K_color=cal.K_color.copy(),
             T_world_depth=T_world_depth,
-            T_world_color=T_world_depth @ invert_rigid(cal.T_color_depth),
+            T_world_color=compose(T_world_depth, invert_rigid(cal.T_color_depth)),
             T_color_depth=cal.T_color_depth.copy(),
             calibration=cal.name,
             registered=cal.registered,

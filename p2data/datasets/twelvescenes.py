@@ -33,7 +33,7 @@ from p2data.datasets.facts import sequence_name
 from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.datasets.sevenscenes import parse_pose
 from p2data.errors import DatasetError, InputError, UnusableFrame
-from p2data.geometry.transforms import invert_rigid
+from p2data.geometry.transforms import compose, invert_rigid
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +186,7 @@ class TwelveScenesScene(Scene):
         # Extrinsics map a common frame into each camera (SensorData's world-to-camera).
         E_color = info_matrix(info, "m_calibrationColorExtrinsic", info_path)
         E_depth = info_matrix(info, "m_calibrationDepthExtrinsic", info_path)
-        self.T_color_depth = E_color @ invert_rigid(E_depth)
+        self.T_color_depth = compose(E_color, invert_rigid(E_depth))
         split_path = folder / "split.txt"
         if not split_path.is_file():
             raise DatasetError(split_path, "missing_split_file", "split file is missing",
@@ -315,7 +315,7 @@ class TwelveScenesScene(Scene):
             color=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth_m=depth_m,
             K_depth=self.K_depth.copy(), K_color=self.K_color.copy(),
             T_world_depth=T_world_depth,
-            T_world_color=T_world_depth @ invert_rigid(self.T_color_depth),
+            T_world_color=compose(T_world_depth, invert_rigid(self.T_color_depth)),
             T_color_depth=self.T_color_depth.copy(), calibration="12scenes-info",
             registered=True,
             source_sha256=hashlib.sha256(pose_bytes + depth_bytes + color_bytes).hexdigest(),

@@ -24,7 +24,7 @@ import p2data
 from p2data import atomic, schema
 from p2data.errors import InputError
 from p2data.features import fragment_key, image_key
-from p2data.geometry.transforms import invert_rigid
+from p2data.geometry.transforms import compose, invert_rigid
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ class PairRow:
 
     def T_camera_fragment(self) -> np.ndarray:
         """(4, 4) fragment frame -> colour camera."""
-        return invert_rigid(self.T_world_camera) @ self.fragment.T_world_fragment
+        return compose(invert_rigid(self.T_world_camera), self.fragment.T_world_fragment)
 
 
 def _scene_of(path: Path) -> str:

@@ -25,10 +25,17 @@ def rotation_deviation(R: np.ndarray) -> float:
 
 
 def orthonormalize_rotation(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrix (Frobenius norm) to ``R``, via SVD.
+    """Nearest rotation matrix (Frobenius norm) to ``R``: its polar factor, by Newton's
+    iteration ``R <- (R + R^-T) / 2`` with the inverse written out (cofactors over the
+    determinant).
+
+    Not through LAPACK's SVD: its result depends on the BLAS kernels of the CPU
+    (bench/faults.py measured other bits under OpenBLAS's Haswell and Prescott kernels),
+    and every 7-Scenes and ScanNet pose passes through here. Separate IEEE multiplies and
+    adds in a fixed order give the same bits on every CPU.
 
     Args:
-        R: (3, 3) matrix close to a rotation.
+        R: (3, 3) matrix close to a rotation (positive determinant).
 
     Returns:
         (3, 3) float64 with ``R^T R = I`` and ``det = +1``.
@@ -36,9 +43,57 @@ def orthonormalize_rotation(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"R must have shape (3, 3), got {R.shape}")
-    U, _, Vt = np.linalg.svd(R)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    if not np.all(np.isfinite(R)) or not _det3(R) > 0:
+        raise ValueError(f"R must be finite with a positive determinant, got {R.tolist()}")
+    for _ in range(POLAR_ITERATIONS):
+        nxt = 0.5 * (R + _cofactor3(R) / _det3(R))
+        if np.array_equal(nxt, R):
+            break
+        R = nxt
+    return R
+
+
+#: Newton steps of :func:`orthonormalize_rotation` at most (quadratic convergence: a matrix
+#: 1e-2 from a rotation reaches double precision in about five; the loop stops when a step
+#: changes nothing, or alternates in the last bit).
+POLAR_ITERATIONS = 12
+
+
+def _cofactor3(R: np.ndarray) -> np.ndarray:
+    """The cofactor matrix of a 3x3 matrix (= det(R) R^-T), written out."""
+    c = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            r0, r1 = (i + 1) % 3, (i + 2) % 3
+            c0, c1 = (j + 1) % 3, (j + 2) % 3
+            c[i, j] = R[r0, c0] * R[r1, c1] - R[r0, c1] * R[r1, c0]
+    return c
+
+
+def _det3(R: np.ndarray) -> float:
+    return float(R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+                 - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+                 + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+
+
+def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for (stacks of) small matrices, (..., n, k) @ (..., k, m) -> (..., n, m)
+    float64, summed term by term in a fixed order without BLAS.
+
+    Every pose and label of a shard is set up by products of 4x4 matrices. BLAS kernels
+    round those differently on CPUs with and without fused multiply-add (bench/faults.py
+    builds under OpenBLAS's Haswell and Prescott kernels: the content hashes differed);
+    separate IEEE multiplies and adds give the same bits on every CPU.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim < 2 or B.ndim < 2 or A.shape[-1] != B.shape[-2]:
+        raise ValueError(f"compose needs (..., n, k) and (..., k, m), got {A.shape} and "
+                         f"{B.shape}")
+    out = A[..., :, 0:1] * B[..., 0:1, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k:k + 1] * B[..., k:k + 1, :]
+    return out
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:
@@ -56,7 +111,7 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     out = np.zeros_like(T)
     Rt = np.swapaxes(R, -1, -2)
     out[..., :3, :3] = Rt
-    out[..., :3, 3:] = -Rt @ t
+    out[..., :3, 3:] = -compose(Rt, t)
     out[..., 3, 3] = 1.0
     return out
 

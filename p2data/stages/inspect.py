@@ -7,10 +7,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from p2data import atomic, build_manifest, schema
+from p2data import atomic, schema
 from p2data.errors import InputError, WriteError
 from p2data.geometry.camera import in_image, project_points
-from p2data.geometry.transforms import invert_rigid, transform_points
+from p2data.geometry.transforms import compose, invert_rigid, transform_points
 
 
 def _stats(x: np.ndarray) -> dict:
@@ -77,15 +77,7 @@ def format_summary(s: dict) -> str:
 
 def verify(path: Path) -> list[str]:
     """Every problem found: schema, dtypes, bounds, offsets, rigid poses, checksums."""
-    problems = schema.validate(path, full=True)
-    entry = build_manifest.find_entry(path)
-    if entry is not None:
-        manifest, s = entry
-        sha = schema.file_sha256(path)
-        if sha != s["sha256"]:
-            problems.append(f"sha256 {sha[:16]}... differs from {manifest} "
-                            f"({s['sha256'][:16]}...): the file changed after it was built")
-    return problems
+    return schema.validate(path, full=True) + schema.manifest_problems(path)
 
 
 def _colorize(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -107,7 +99,7 @@ def render_pair(path: Path, pair: int, out: Path, color_by: str = "depth") -> Pa
         p = r[pair]
     h, w = p.image.shape[:2]
     left = (p.image.astype(np.float32) * 0.5).astype(np.uint8)
-    pts_cam = transform_points(invert_rigid(p.T_world_camera) @ p.T_world_fragment,
+    pts_cam = transform_points(compose(invert_rigid(p.T_world_camera), p.T_world_fragment),
                                p.points.astype(np.float64))
     z_lab = pts_cam[p.point, 2]
     if color_by == "depth":

@@ -19,7 +19,7 @@ from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Frame, digest_line, read_frames
 from p2data.geometry import kernels
 from p2data.geometry.fusion import backproject_fuse, plane_normals, tsdf_fuse
-from p2data.geometry.transforms import invert_rigid
+from p2data.geometry.transforms import compose, invert_rigid
 from p2data.labels import Visible, label_own, label_pair, visible_in
 from p2data.stages.pairs import overlap
 from p2data.stages.pairs.context import BuildContext, context
@@ -71,7 +71,7 @@ def fuse_fragment(frames: list[Frame], ctx: BuildContext) -> Fragment:
     cfg = ctx.cfg
     T_world_fragment = frames[0].T_world_depth
     T_fragment_world = invert_rigid(T_world_fragment)
-    T_fd = [T_fragment_world @ f.T_world_depth for f in frames]
+    T_fd = [compose(T_fragment_world, f.T_world_depth) for f in frames]
     normals = None
     if cfg.fragments == "backproject":
         points = backproject_fuse([f.points_depth for f in frames], T_fd, cfg.voxel_size_m,
@@ -87,8 +87,8 @@ def fuse_fragment(frames: list[Frame], ctx: BuildContext) -> Fragment:
                                                        normals)], axis=1)
     points = points.astype(np.float32)
     p64 = points.astype(np.float64)
-    seen = [visible_in(p64, normals, invert_rigid(f.T_world_color) @ T_world_fragment, f, 0.0,
-                       ctx.rules) for f in frames]
+    seen = [visible_in(p64, normals, compose(invert_rigid(f.T_world_color), T_world_fragment),
+                       f, 0.0, ctx.rules) for f in frames]
     return Fragment(frames[0].sequence, (frames[0].frame_index, frames[-1].frame_index),
                     T_world_fragment, points, point_colors(seen, frames, len(points)),
                     tuple(f.frame_index for f in frames), normals, tuple(seen))

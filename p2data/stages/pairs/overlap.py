@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from p2data import schema
-from p2data.geometry.transforms import invert_rigid
+from p2data.geometry.transforms import apply_linear, compose, invert_rigid
 
 #: The definitions computed here (``labels`` is the fourth: p2data.presets.OVERLAPS).
 GEOMETRIC = ("image", "fragment", "min")
@@ -104,13 +104,13 @@ def shares(frag_points: np.ndarray, frag_tree: cKDTree, T_world_fragment: np.nda
     computed)."""
     if not len(img_points) or not len(frag_points):
         return Shares(0.0, 0.0)
-    T_frag_cam = invert_rigid(T_world_fragment) @ T_world_camera
-    p = img_points @ T_frag_cam[:3, :3].T + T_frag_cam[:3, 3]
+    T_frag_cam = compose(invert_rigid(T_world_fragment), T_world_camera)
+    p = apply_linear(T_frag_cam[:3, :3], img_points, T_frag_cam[:3, 3])
     image = float(np.mean(frag_tree.query(p, distance_upper_bound=radius_m)[0] <= radius_m))
     if not fragment_side:
         return Shares(image, 0.0)
     T_cam_frag = invert_rigid(T_frag_cam)
-    q = frag_points @ T_cam_frag[:3, :3].T + T_cam_frag[:3, 3]
+    q = apply_linear(T_cam_frag[:3, :3], frag_points, T_cam_frag[:3, 3])
     fragment = float(np.mean(img_tree.query(q, distance_upper_bound=radius_m)[0] <= radius_m))
     return Shares(image, fragment)
 
