@@ -249,8 +249,8 @@ def pair_counts(manifest: Path, scene: str, split: str | None = None) -> str:
 @main.command()
 @click.argument("shard", type=click.Path(path_type=Path, exists=True, dir_okay=False))
 @click.option("--verify", "do_verify", is_flag=True,
-              help="Check schema, dtypes, bounds, offsets, poses and checksums; exit 1 on "
-              "problems.")
+              help="Check schema, dtypes, bounds, offsets, poses and checksums; on problems "
+              "list them and exit 2.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--render", "render_pair", type=int, default=None, metavar="PAIR",
               help="Draw pair PAIR (its index in the shard) to --png [default: none].")
@@ -263,12 +263,24 @@ def pair_counts(manifest: Path, scene: str, split: str | None = None) -> str:
 def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None,
             out_png: Path | None, color_by: str) -> None:
     """Summarise a shard; optionally verify it and draw one pair."""
+    from p2data import schema
+    from p2data.errors import InputError
     from p2data.stages import inspect as ins
 
     if render_pair is not None and out_png is None:
         raise click.UsageError("--render needs --png FILE.png")
-    summary = ins.summarize(shard)
     problems = ins.verify(shard) if do_verify else None
+    if problems:
+        # A damaged shard has no trustworthy summary: its problems, then one error line.
+        if as_json:
+            click.echo(json.dumps({"path": str(shard), "problems": problems}, indent=1))
+        else:
+            click.echo("verify      PROBLEMS")
+            for p in problems:
+                click.echo(f"  ! {p}")
+        raise InputError(f"{shard}: {len(problems)} problem(s) found by --verify (first: "
+                         f"{problems[0]}); {schema.REBUILD}")
+    summary = ins.summarize(shard)
     if as_json:
         click.echo(json.dumps({**summary, "problems": problems}, indent=1))
     else:
@@ -279,8 +291,6 @@ def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None
                 click.echo(f"  ! {p}")
     if render_pair is not None:
         click.echo(f"rendered    {ins.render_pair(shard, render_pair, out_png, color_by)}")
-    if problems:
-        sys.exit(1)
 
 
 @main.command("export", cls=ListCommand)

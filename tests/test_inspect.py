@@ -65,8 +65,8 @@ def test_verify_catches_a_flipped_byte_in_a_dataset(built, tmp_path):
     data[offset + 100] ^= 0xFF
     shard.write_bytes(bytes(data))
     r = run(shard, "--verify", "--json")
-    assert r.exit_code == 1
-    problems = json.loads(r.output)["problems"]
+    assert r.exit_code == 2  # the problems on stdout, one error line naming the shard
+    problems = json.loads(r.output.split("\nerror:")[0])["problems"]
     assert any("corr/pixel_units" in p and "corrupt" in p for p in problems)
     assert any("sha256" in p for p in problems)
 

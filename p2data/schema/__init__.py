@@ -47,6 +47,7 @@ from p2data.schema.layout import (
 from p2data.schema.legacy import write_version_1
 from p2data.schema.read import (
     REBUILD,
+    DamagedShard,
     FormatVersionError,
     NotAShard,
     PairData,
@@ -57,16 +58,17 @@ from p2data.schema.read import (
     read_attrs,
     resolve_shards,
 )
-from p2data.schema.validate import validate
+from p2data.schema.validate import check_shard, manifest_problems, validate
 from p2data.schema.write import UNCLOSED, ShardWriter
 
 __all__ = [
-    "ATTRS", "Attr", "DEPTH_RESIDUAL_UNITS_PER_M", "FIELDS", "FIELD_BY_NAME", "FORMAT",
-    "FORMAT_MINOR", "FORMAT_VERSION", "MAX_DEPTH_RESIDUAL_M", "Field", "FormatVersionError",
-    "LOOK_ALIKE", "NotAShard", "PART_NAME", "PairData", "READS", "REBUILD", "ReaderCache",
-    "ShardReader", "ShardWriter", "UNCLOSED", "WRITTEN", "check_format", "content_hash",
-    "dataset_attr", "decode_image", "depth_to_units", "encode_png", "file_sha256", "is_look_alike",
-    "iter_content", "open_shard", "pixel_to_units", "pixel_units_per_px", "read_attrs",
-    "residual_to_units", "resolve_shards", "shard_filename", "source_of", "units_to_pixel",
-    "units_to_residual", "validate", "write_version_1"
+    "ATTRS", "Attr", "DEPTH_RESIDUAL_UNITS_PER_M", "DamagedShard", "FIELDS", "FIELD_BY_NAME",
+    "FORMAT", "FORMAT_MINOR", "FORMAT_VERSION", "MAX_DEPTH_RESIDUAL_M", "Field",
+    "FormatVersionError", "LOOK_ALIKE", "NotAShard", "PART_NAME", "PairData", "READS", "REBUILD",
+    "ReaderCache", "ShardReader", "ShardWriter", "UNCLOSED", "WRITTEN", "check_format",
+    "check_shard", "content_hash", "dataset_attr", "decode_image", "depth_to_units", "encode_png",
+    "file_sha256", "is_look_alike", "iter_content", "manifest_problems", "open_shard",
+    "pixel_to_units", "pixel_units_per_px", "read_attrs", "residual_to_units", "resolve_shards",
+    "shard_filename", "source_of", "units_to_pixel", "units_to_residual", "validate",
+    "write_version_1"
 ]

@@ -103,6 +103,9 @@ class ShardReader:
     @property
     def file(self) -> h5py.File:
         if self._f is None:
+            from p2data.schema.validate import check_shard  # validate reads through us
+
+            check_shard(self.path)
             self._f = open_shard(self.path)
         return self._f
 
@@ -295,6 +298,11 @@ class ReaderCache:
 
 class NotAShard(FormatVersionError):
     """A path given as a shard is something else (a manifest, not HDF5, truncated...)."""
+
+
+class DamagedShard(InputError):
+    """A shard that opens but fails the schema's checks (a dataset missing, a wrong dtype
+    or shape, labels out of range, corrupt stored data): refused wherever it is met."""
 
 
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"

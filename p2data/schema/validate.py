@@ -11,7 +11,39 @@ import numpy as np
 
 from p2data.schema.codecs import decode_image, units_to_pixel
 from p2data.schema.layout import ATTRS, FIELDS, _dtype
-from p2data.schema.read import FormatVersionError, open_shard, read_attrs
+from p2data.schema.read import REBUILD, DamagedShard, FormatVersionError, open_shard, read_attrs
+
+#: Files (path, size, mtime) that passed the structural checks in this process.
+_SOUND: set[tuple[str, int, int]] = set()
+
+
+def _key(path: str | Path) -> tuple[str, int, int] | None:
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return None
+    return str(Path(path).resolve()), st.st_size, st.st_mtime_ns
+
+
+def check_shard(path: str | Path) -> None:
+    """Refuse a damaged shard with one line: :func:`validate` without reading every image
+    (once per file version per process; what every reader of shards meets first).
+
+    Raises:
+        DamagedShard: the first problem found, how many more, and what to do.
+        FileNotFoundError, NotAShard, FormatVersionError: as :func:`open_shard`.
+    """
+    key = _key(path)
+    if key in _SOUND:
+        return
+    open_shard(path).close()  # what is not a shard at all says so in its own words
+    problems = validate(path, full=False) + manifest_problems(path)
+    if not problems and key is not None:
+        _SOUND.add(key)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise DamagedShard(f"{path}: damaged shard: {problems[0]}{more}; `p2data inspect "
+                           f"--verify` lists every problem; {REBUILD}")
 
 
 def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
@@ -22,6 +54,23 @@ def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
         np.linalg.det(R) > 0)
 
 
+def manifest_problems(path: str | Path) -> list[str]:
+    """The shard's bytes against the sha256 its build manifest records (beside it or one
+    folder up); empty where none lists it."""
+    from p2data.build_manifest import find_entry
+    from p2data.schema.content import file_sha256
+
+    entry = find_entry(path)
+    if entry is None:
+        return []
+    manifest, s = entry
+    sha = file_sha256(path)
+    if sha == s["sha256"]:
+        return []
+    return [f"sha256 {sha[:16]}... differs from {manifest} ({s['sha256'][:16]}...): the file "
+            "changed after it was built"]
+
+
 def validate(path: str | Path, full: bool = True) -> list[str]:
     """Check a shard against this schema; returns the problems found (empty = valid).
 
@@ -29,6 +78,10 @@ def validate(path: str | Path, full: bool = True) -> list[str]:
     monotone offsets, index bounds and rigid poses. With ``full`` every dataset is read
     completely, so HDF5's fletcher32 checksums catch flipped bytes in stored data.
     """
+    return _validate(path, full)
+
+
+def _validate(path: str | Path, full: bool) -> list[str]:
     problems: list[str] = []
     try:
         f = open_shard(path)

@@ -4,6 +4,7 @@ and checksummed as :mod:`p2data.schema.layout` says."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import h5py
@@ -74,6 +75,7 @@ class ShardWriter:
         if not self.depth_units_per_m > 0:
             raise ValueError(f"depth_units_per_m must be > 0, got {self.depth_units_per_m}")
         self.pixel_units_per_px = pixel_units_per_px(image_hw)
+        _quiet_h5py_finalisers()
         self.f = h5py.File(self.path, "w", track_order=True)
         self.f.attrs["format"] = FORMAT
         self.f.attrs["format_version"] = FORMAT_VERSION
@@ -253,3 +255,36 @@ class ShardWriter:
 
 #: HDF5 files whose close failed (see :meth:`ShardWriter.abandon`).
 UNCLOSED: list[h5py.File] = []
+
+
+def _quiet_h5py_finalisers() -> None:
+    """Quiet h5py's finalisers on a failing file. When a write fails (a full disk, a size
+    limit), every h5py object of the file that is freed afterwards fails to write too and
+    prints a traceback ("Exception ignored in: 'h5py._objects.ObjectID.__dealloc__'",
+    through ``sys.excepthook`` and then ``sys.unraisablehook``; dozens on a full disk),
+    though nothing is raised. The failure itself is raised by the next h5py call and
+    reported once, naming the shard. Through the interpreter's public hooks, those
+    finaliser reports are dropped; every other report still prints. Installed once."""
+    if getattr(sys.unraisablehook, "_p2data_quiet", False):
+        return
+    before_unraisable, before_except = sys.unraisablehook, sys.excepthook
+
+    def from_h5py_finaliser(exc: BaseException | None, tb) -> bool:
+        if not isinstance(exc, OSError | RuntimeError):
+            return False
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        code = tb.tb_frame.f_code if tb is not None else None
+        return code is not None and "h5py" in code.co_filename and "_dealloc" in code.co_name
+
+    def unraisable(u) -> None:
+        if "h5py._objects" in str(u.object) and isinstance(u.exc_value, OSError | RuntimeError):
+            return
+        before_unraisable(u)
+
+    def excepthook(kind, exc, tb) -> None:
+        if not from_h5py_finaliser(exc, tb):
+            before_except(kind, exc, tb)
+
+    unraisable._p2data_quiet = True
+    sys.unraisablehook, sys.excepthook = unraisable, excepthook

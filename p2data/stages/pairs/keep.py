@@ -172,7 +172,7 @@ def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,
     if not path.exists():
         return None, "missing"
     if problems is None:
-        problems = schema.validate(path, full=False)
+        problems = schema.validate(path, full=False) + schema.manifest_problems(path)
     if problems:
         return None, f"incomplete or invalid ({problems[0]})"
     why = other_build(path, cfg, root) or source_changed(path, unit)
