@@ -284,7 +284,8 @@ def write_shard(ctx: BuildContext, unit: Unit, out_scene: Path,
         # h5py's errors (disk full, quota, read-only) do not say which file: name it.
         _stop(thread)  # the write in flight ends before the file is closed
         _discard(writer, tmp)
-        raise WriteError(e.errno, f"{final}: the shard could not be written ({e}); the "
+        why = " ".join(str(e).split())  # HDF5's messages hold newlines: one line
+        raise WriteError(e.errno, f"{final}: the shard could not be written ({why}); the "
                          "complete shards are kept and a re-run resumes from them") from e
     except BaseException:
         _stop(thread)
