@@ -14,6 +14,7 @@ import os
 import re
 import struct
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Protocol
 
@@ -116,10 +117,15 @@ class _Window(io.RawIOBase):
         super().close()
 
 
+#: What reading a damaged archive raises: a bad CRC or header (BadZipFile), a corrupt deflate
+#: stream (zlib.error: bench/faults.py found it as a traceback), a cut file.
+ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, EOFError)
+
+
 def _open_zip(path_label: str, fileobj) -> zipfile.ZipFile:
     try:
         return zipfile.ZipFile(fileobj)
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
+    except ZIP_ERRORS as e:
         raise DatasetError(
             path_label,
             "bad_zip",
@@ -214,7 +220,11 @@ class ZipFiles:
             member = self._outer_member(name)
             if member is None:
                 raise DatasetError(label, "missing_file", "file is missing from the zip")
-            return self.outer.read(member)
+            try:
+                return self.outer.read(member)
+            except ZIP_ERRORS as e:
+                raise DatasetError(label, "unreadable_file", f"cannot be read from the zip: {e}",
+                                   "re-download the scene's zip") from None
         inner, by_name = self._inner_zip(sequence)
         if name not in by_name:
             raise DatasetError(
@@ -222,7 +232,7 @@ class ZipFiles:
             )
         try:
             return inner.read(by_name[name])
-        except (zipfile.BadZipFile, OSError, EOFError) as e:
+        except ZIP_ERRORS as e:
             raise DatasetError(
                 label, "unreadable_file", f"cannot be read from the zip: {e}"
             ) from None
