@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import zipfile
 from pathlib import Path
 
 import pytest
@@ -14,6 +13,7 @@ import pytest
 from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
+from p2data.synth.layouts import pack_7scenes_zip
 
 DATA = Path(__file__).parent / "data"
 
@@ -81,25 +81,8 @@ def synth_pairs(synth_root, tmp_path_factory) -> Path:
     return out
 
 
-def make_7scenes_zip(scene_dir: Path, out_zip: Path, outer_compression: int) -> Path:
-    """Pack a scene folder the way Microsoft ships it: scene.zip holding scene/seq-XX.zip.
-
-    Inner archives are deflated; the outer archive stores them with ``outer_compression``.
-    """
-    scene = scene_dir.name
-    tmp = out_zip.parent / f".{scene}-inner"
-    tmp.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(out_zip, "w", compression=outer_compression) as outer:
-        for seq in sorted(p for p in scene_dir.iterdir() if p.is_dir()):
-            inner_path = tmp / f"{seq.name}.zip"
-            with zipfile.ZipFile(inner_path, "w", compression=zipfile.ZIP_DEFLATED) as inner:
-                for f in sorted(seq.iterdir()):
-                    inner.write(f, f"{seq.name}/{f.name}")
-            outer.write(inner_path, f"{scene}/{seq.name}.zip")
-        for f in sorted(p for p in scene_dir.iterdir() if p.is_file()):
-            outer.write(f, f"{scene}/{f.name}")
-    shutil.rmtree(tmp)
-    return out_zip
+# The 7-Scenes zips as Microsoft ships them (p2data.synth.layouts.pack_7scenes_zip).
+make_7scenes_zip = pack_7scenes_zip
 
 
 #: The synthetic RGB-D Scenes v2 release folder of the fixtures below.

@@ -25,7 +25,9 @@ extrinsics are identity (one centre, two sizes and intrinsics).
 
 from __future__ import annotations
 
+import shutil
 import struct
+import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -335,3 +337,25 @@ def writer(tmp: Path, cfg: SynthConfig, cams: CameraPair) -> Writer:
     if cfg.layout == "12scenes":
         return TwelveScenes(tmp, cfg, cams)
     return ScanNet(tmp, cfg, cams, sens=cfg.layout == "scannet-sens")
+
+
+def pack_7scenes_zip(scene_dir: Path, out_zip: Path,
+                     outer_compression: int = zipfile.ZIP_STORED) -> Path:
+    """Pack a scene folder the way Microsoft ships it: scene.zip holding scene/seq-XX.zip.
+
+    Inner archives are deflated; the outer archive stores them with ``outer_compression``.
+    """
+    scene = scene_dir.name
+    tmp = out_zip.parent / f".{scene}-inner"
+    tmp.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(out_zip, "w", compression=outer_compression) as outer:
+        for seq in sorted(p for p in scene_dir.iterdir() if p.is_dir()):
+            inner_path = tmp / f"{seq.name}.zip"
+            with zipfile.ZipFile(inner_path, "w", compression=zipfile.ZIP_DEFLATED) as inner:
+                for f in sorted(seq.iterdir()):
+                    inner.write(f, f"{seq.name}/{f.name}")
+            outer.write(inner_path, f"{scene}/{seq.name}.zip")
+        for f in sorted(p for p in scene_dir.iterdir() if p.is_file()):
+            outer.write(f, f"{scene}/{f.name}")
+    shutil.rmtree(tmp)
+    return out_zip

@@ -1,0 +1,206 @@
+"""The failures bench/faults.py found (issue 53), each as a plain test: damaged shards given
+to every command that reads them, a disk that fills mid-build, the same bytes under other
+BLAS kernels; and CI's short, seeded run of the bench itself."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from p2data import schema
+from p2data.geometry.transforms import compose, invert_rigid, orthonormalize_rotation
+from p2data_cli.main import main
+
+REPO = Path(__file__).parents[1]
+
+
+@pytest.fixture()
+def build_copy(synth_pairs, tmp_path) -> Path:
+    """A writable copy of the synth build: synth/seq-01.h5 (train), seq-02.h5 (test)."""
+    shutil.copytree(synth_pairs, tmp_path / "b")
+    return tmp_path / "b"
+
+
+def _one_line(r, shard: Path) -> None:
+    """Exit 2, one ``error:`` line naming the shard, no traceback."""
+    assert r.exit_code == 2, r.output
+    errors = [line for line in r.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and shard.name in errors[0], r.output
+    assert "Traceback" not in r.output
+
+
+def test_an_export_refuses_a_shard_with_a_dataset_missing(build_copy, tmp_path):
+    # found: export --to 2d3dmatr on a shard without pairs/K raised KeyError (a traceback)
+    shard = build_copy / "synth/seq-01.h5"
+    with h5py.File(shard, "r+") as f:
+        del f["pairs/K"]
+    for to in ("2d3dmatr", "p2net"):
+        r = CliRunner().invoke(main, ["-q", "export", "--to", to, "--shards", str(shard),
+                                      "--out", str(tmp_path / to)])
+        _one_line(r, shard)
+        assert "damaged shard: missing dataset pairs/K" in r.output
+        assert not (tmp_path / to).exists() or not any((tmp_path / to).iterdir())
+
+
+def test_training_refuses_a_shard_whose_rows_disagree(build_copy, tmp_path):
+    # found: p2net-train trained on a shard whose fragments/colors had one row too few
+    pytest.importorskip("torch")
+    from p2data_cli.p2net import train_main
+
+    shard = build_copy / "synth/seq-01.h5"
+    with h5py.File(shard, "r+") as f:
+        colors = f["fragments/colors"][()]
+        del f["fragments/colors"]
+        f.create_dataset("fragments/colors", data=colors[:-1])
+    r = CliRunner().invoke(train_main, ["--shards", str(shard), "--steps", "1", "--out",
+                                        str(tmp_path / "run"), "--preset", "cpu", "-q"])
+    _one_line(r, shard)
+    assert "fragments/colors" in r.output and "inconsistent" in r.output
+
+
+def test_a_shard_that_changed_after_its_build_is_refused_where_it_is_read(build_copy,
+                                                                          tmp_path):
+    # found: an export read a shard whose bytes no longer matched its manifest's sha256
+    shard = build_copy / "synth/seq-01.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["dropped"] = 0  # structurally fine, but not the file the build wrote
+    r = CliRunner().invoke(main, ["-q", "export", "--to", "kapture", "--shards", str(shard),
+                                  "--out", str(tmp_path / "k")])
+    _one_line(r, shard)
+    assert "changed after it was built" in r.output
+    with pytest.raises(schema.DamagedShard, match="changed after it was built"):
+        len(schema.ShardReader(shard))
+
+
+def test_verify_exits_2_with_one_line_after_listing_the_problems(build_copy):
+    # found: inspect --verify exited 1, outside the rule "exit 0, or 2 with one line"
+    shard = build_copy / "synth/seq-02.h5"
+    with h5py.File(shard, "r+") as f:
+        K = f["pairs/K"][()]
+        K[0, 0, 0] = np.nan
+        f["pairs/K"][...] = K
+    r = CliRunner().invoke(main, ["-q", "inspect", "--verify", str(shard)])
+    _one_line(r, shard)
+    assert "verify      PROBLEMS" in r.output and "  ! " in r.output
+
+
+def _tmpfs(path: Path, size: int) -> bool:
+    path.mkdir(parents=True)
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+@pytest.mark.slow
+def test_a_disk_that_fills_mid_build_gives_one_line(synth_root, synth_pairs, tmp_path):
+    # found: on a full tmpfs, h5py's finalisers printed dozens of tracebacks ("Exception
+    # ignored in ... __dealloc__") before the error, whose HDF5 message held a newline
+    mnt = tmp_path / "disk"
+    size = (synth_pairs / "synth/seq-01.h5").stat().st_size + 300_000  # the 2nd shard fails
+    if not _tmpfs(mnt, size):
+        pytest.skip("cannot mount a tmpfs here (needs root): the disk-full case is not run")
+    try:
+        r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
+                            str(synth_root), "--scene", "synth", "--split", "all", "--out",
+                            str(mnt / "out"), "-q"], capture_output=True, text=True,
+                           timeout=600, cwd=REPO)
+        assert r.returncode == 2, r.stderr[-2000:]
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr[-3000:]
+        assert "No space left on device" in lines[0] and "re-run resumes" in lines[0]
+        assert not [p for p in (mnt / "out").rglob("*") if p.name.startswith(".")]
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_compose_and_the_nearest_rotation_need_no_blas():
+    rng = np.random.default_rng(3)
+    A, B = rng.normal(size=(5, 4, 4)), rng.normal(size=(5, 4, 4))
+    np.testing.assert_allclose(compose(A, B), A @ B, rtol=0, atol=1e-14)
+    assert compose(A[0], B[0, :, :1]).shape == (4, 1)
+    with pytest.raises(ValueError, match=r"\(4, 4\) and \(3, 4\)"):
+        compose(A[0], B[0, :3])
+    T = np.eye(4)
+    T[:3, 3] = [1, 2, 3]
+    np.testing.assert_array_equal(compose(T, invert_rigid(T)), np.eye(4))
+    R = np.array([[0.99, 0.01, 0.02], [-0.011, 1.001, 0.003], [0.0, 0.002, 0.998]])
+    U, _, Vt = np.linalg.svd(R)
+    Q = orthonormalize_rotation(R)
+    np.testing.assert_allclose(Q, U @ Vt, rtol=0, atol=1e-15)
+    assert np.abs(Q.T @ Q - np.eye(3)).max() < 1e-15
+    with pytest.raises(ValueError, match="positive determinant"):
+        orthonormalize_rotation(-np.eye(3))
+
+
+def _hashes(root: Path, out: Path, env: dict) -> dict[str, str]:
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
+                        str(root), "--scene", "stairs", "--split", "all", "--out", str(out),
+                        "-q"], capture_output=True, text=True, timeout=600, cwd=REPO,
+                       env={**os.environ, **env})
+    assert r.returncode == 0, r.stderr[-2000:]
+    return {p.name: schema.content_hash(p) for p in sorted(out.rglob("*.h5"))}
+
+
+@pytest.mark.slow
+def test_the_same_bytes_under_blas_kernels_with_and_without_fma(real_root, tmp_path):
+    # found: Prescott's kernel (no FMA) gave other poses and labels than Haswell's (FMA):
+    # the 4x4 products and the SVD of every pose went through BLAS
+    fma = _hashes(real_root, tmp_path / "fma", {"OPENBLAS_CORETYPE": "Haswell"})
+    assert fma == _hashes(real_root, tmp_path / "sse3", {"OPENBLAS_CORETYPE": "Prescott"})
+    assert fma == _hashes(real_root, tmp_path / "numpy", {"P2DATA_KERNELS": "numpy",
+                                                          "OPENBLAS_CORETYPE": "Prescott"})
+
+
+@pytest.mark.slow
+def test_the_short_fault_bench_finds_nothing(tmp_path):
+    """CI's version of bench/faults.py: a few seeded cases of every class, run as written."""
+    out = tmp_path / "faults.json"
+    r = subprocess.run([sys.executable, "bench/faults.py", "--work", str(tmp_path / "w"),
+                        "--out", str(out), "--short", "--seed", "0"], capture_output=True,
+                       text=True, timeout=1200, cwd=REPO)
+    doc = json.loads(out.read_text())
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    assert set(doc["classes"]) == {"inputs", "shards", "kills", "concurrent", "resources",
+                                   "bytes", "soak"}
+    assert sum(len(c["cases"]) for c in doc["classes"].values()) >= 40
+
+
+def test_a_corrupt_deflate_stream_in_a_7scenes_zip_is_one_line(real_root, tmp_path):
+    # found: a flipped byte in a deflated member of the scene's zip raised zlib.error
+    import io
+    import struct
+    import zipfile
+
+    from p2data.synth.layouts import pack_7scenes_zip
+
+    z = pack_7scenes_zip(real_root / "stairs", tmp_path / "root" / "stairs.zip")
+    raw = bytearray(z.read_bytes())
+
+    def data_start(buf: bytes, info: zipfile.ZipInfo) -> int:
+        name_len, extra_len = struct.unpack("<HH", buf[info.header_offset + 26:
+                                                      info.header_offset + 30])
+        return info.header_offset + 30 + name_len + extra_len
+
+    with zipfile.ZipFile(z) as outer:
+        seq = outer.getinfo("stairs/seq-01.zip")  # stored: its bytes lie in place
+        start = data_start(raw, seq)
+        inner_bytes = bytes(raw[start:start + seq.file_size])
+        with zipfile.ZipFile(io.BytesIO(inner_bytes)) as inner:
+            first = [m for m in inner.infolist() if m.filename.endswith("depth.png")][0]
+            assert first.compress_type == zipfile.ZIP_DEFLATED
+            pos = start + data_start(inner_bytes, first) + 2  # inside the deflate stream
+    raw[pos] ^= 0xFF
+    z.write_bytes(bytes(raw))
+    r = CliRunner().invoke(main, ["-q", "build-pairs", "--root", str(tmp_path / "root"),
+                                  "--scene", "stairs", "--split", "all", "--out",
+                                  str(tmp_path / "out")])
+    _one_line(r, z)
