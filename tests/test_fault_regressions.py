@@ -204,3 +204,37 @@ def test_a_corrupt_deflate_stream_in_a_7scenes_zip_is_one_line(real_root, tmp_pa
                                   "--scene", "stairs", "--split", "all", "--out",
                                   str(tmp_path / "out")])
     _one_line(r, z)
+
+
+def test_training_stops_with_one_line_on_a_corrupt_image_chunk(build_copy, tmp_path):
+    # found: with the first image reaching into a chunk that fails HDF5's checksum, the
+    # structural check itself raised (an OSError traceback from the trainer); and a pair
+    # read later in training meets the same: one line naming the shard
+    pytest.importorskip("torch")
+    from p2data_cli.p2net import train_main
+
+    shard = build_copy / "synth/seq-01.h5"
+    (build_copy / "manifest.json").unlink()  # no sha256 to compare: the checksum finds it
+    with h5py.File(shard) as f:
+        chunks = f["pairs/image_bytes"].id.get_num_chunks()
+        offsets = [f["pairs/image_bytes"].id.get_chunk_info(k).byte_offset
+                   for k in range(chunks)]
+    raw = bytearray(shard.read_bytes())
+    for off in offsets[1:]:  # every image reaches into a chunk after the first
+        raw[off + 50] ^= 0x01
+    shard.write_bytes(bytes(raw))
+    r = CliRunner().invoke(train_main, ["--shards", str(shard), "--steps", "1", "--out",
+                                        str(tmp_path / "run"), "--preset", "cpu", "-q"])
+    _one_line(r, shard)
+    assert "stored data is corrupt" in r.output
+    # Only the last chunk damaged: the check passes, reading the last pair's image fails
+    shutil.copy(build_copy / "synth/seq-02.h5", shard)
+    raw = bytearray(shard.read_bytes())
+    with h5py.File(shard) as f:
+        ds = f["pairs/image_bytes"]
+        raw[ds.id.get_chunk_info(ds.id.get_num_chunks() - 1).byte_offset + 50] ^= 0x01
+    shard.write_bytes(bytes(raw))
+    reader = schema.ShardReader(shard)
+    reader.image(0)
+    with pytest.raises(schema.DamagedShard, match=r"seq-01.h5: stored data is corrupt"):
+        reader.image(len(reader) - 1)

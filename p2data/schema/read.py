@@ -4,6 +4,7 @@ what every ``--shards`` option takes."""
 
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import re
@@ -14,7 +15,7 @@ import h5py
 import numpy as np
 
 from p2data import build_manifest
-from p2data.errors import InputError, MissingInput
+from p2data.errors import InputError, MissingInput, P2DataError
 from p2data.schema.codecs import (
     decode_image,
     depth_to_units,
@@ -64,6 +65,23 @@ class PairData:
     T_world_fragment: np.ndarray
     image_name: str = ""
     timestamp_s: float = float("nan")
+
+
+def _named_on_damage(method):
+    """A read of stored data that fails its checksum (h5py's OSError names no file) is a
+    DamagedShard naming the shard: met mid-training, not only by ``inspect --verify``."""
+
+    @functools.wraps(method)
+    def read(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except OSError as e:
+            if isinstance(e, P2DataError) or getattr(e, "filename", None):
+                raise
+            raise DamagedShard(f"{self.path}: stored data is corrupt ({' '.join(str(e).split())})"
+                               f"; {REBUILD}") from None
+
+    return read
 
 
 class ShardReader:
@@ -131,6 +149,7 @@ class ShardReader:
                 "pairs": int(f["pairs/frame"].shape[0]),
                 "correspondences": int(f["corr/point"].shape[0])}
 
+    @_named_on_damage
     def pair_table(self) -> dict:
         """Every pair's small fields, without images, depth or labels: ``frame``,
         ``fragment`` (N,) int64 (row in the fragment table); ``K`` (N, 3, 3);
@@ -160,6 +179,7 @@ class ShardReader:
                 "scene": str(self.attrs["scene"]), "sequence": str(self.attrs["sequence"])}
         return self._tables["pairs"]
 
+    @_named_on_damage
     def fragment_table(self) -> dict:
         """Every fragment's small fields: ``sequence`` list of str, ``source_frames``
         (F, 2) int64 (first, last frame fused), ``points`` (F,) int (point counts),
@@ -176,12 +196,14 @@ class ShardReader:
                 "T_world_fragment": f["fragments/T_world_fragment"][()]}
         return self._tables["fragments"]
 
+    @_named_on_damage
     def fragment_points(self, fragment: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (P, 3) float32 in the fragment frame, colours (P, 3) uint8)."""
         off = self.fragment_table()["offsets"]
         a, b = int(off[fragment]), int(off[fragment + 1])
         return self.file["fragments/points"][a:b], self.file["fragments/colors"][a:b]
 
+    @_named_on_damage
     def labels(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixel (M, 2) float32 (u, v), point (M,) int32, depth_residual (M,) float32) of
         pair i, without reading its image (version 3's stored steps decoded)."""
@@ -193,6 +215,7 @@ class ShardReader:
         return (units_to_pixel(f["corr/pixel_units"][a:b], self.attrs["pixel_units_per_px"]),
                 f["corr/point"][a:b], self._residual(f["corr/depth_residual_units"][a:b]))
 
+    @_named_on_damage
     def depth_residuals(self) -> np.ndarray:
         """(M,) float32 depth residual (m) of every correspondence of the shard: what a
         summary of its labels needs, without the pixels and points."""
@@ -210,6 +233,7 @@ class ShardReader:
             return -1
         return int(self.file["pairs/image_origin"][i])
 
+    @_named_on_damage
     def __getitem__(self, i: int) -> PairData:
         n = len(self)
         if not -n <= i < n:
@@ -226,6 +250,7 @@ class ShardReader:
             points=points, colors=colors, T_world_fragment=ft["T_world_fragment"][frag],
             image_name=t["image_name"][i], timestamp_s=float(t["timestamp"][i]))
 
+    @_named_on_damage
     def image(self, i: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of pair i (decoded from its stored file in version 2)."""
         f = self.file
@@ -235,6 +260,7 @@ class ShardReader:
         return decode_image(f["pairs/image_bytes"][int(off[i]):int(off[i + 1])],
                             f"{self.path} pair {i}")
 
+    @_named_on_damage
     def image_bytes(self, i: int) -> bytes:
         """The stored encoded file of pair i's image (version 2; PNG of it in version 1)."""
         f = self.file
@@ -243,6 +269,7 @@ class ShardReader:
         off = f["pairs/image_offsets"]
         return f["pairs/image_bytes"][int(off[i]):int(off[i + 1])].tobytes()
 
+    @_named_on_damage
     def depth_units(self, i: int) -> tuple[np.ndarray, float]:
         """(depth (H, W) uint16, units per metre) of pair i as stored: the source's units
         in version 2 (0 = invalid); version 1's float metres rounded to millimetres."""
@@ -250,6 +277,7 @@ class ShardReader:
             return depth_to_units(self.file["pairs/depth"][i], 1000.0), 1000.0
         return self.file["pairs/depth_units"][i], float(self.attrs["depth_units_per_m"])
 
+    @_named_on_damage
     def depth(self, i: int) -> np.ndarray:
         """(H, W) float32 metres of pair i's registered depth, 0 = invalid."""
         f = self.file

@@ -171,8 +171,11 @@ def _check_images(f: h5py.File, a: dict[str, np.ndarray], sizes: dict[str, int],
         return [f"pairs/image_offsets must rise strictly from 0 to {sizes['B']}"]
     data = a.get("pairs/image_bytes")
     for n in range(len(off) - 1 if full else min(1, len(off) - 1)):
-        blob = data[off[n]:off[n + 1]] if data is not None else \
-            f["pairs/image_bytes"][int(off[n]):int(off[n + 1])]
+        try:
+            blob = data[off[n]:off[n + 1]] if data is not None else \
+                f["pairs/image_bytes"][int(off[n]):int(off[n + 1])]
+        except OSError as e:  # the first image reaches into a chunk failing its checksum
+            return [f"pairs/image_bytes: stored data is corrupt ({e})"]
         try:
             shape = decode_image(blob, f"pair {n}").shape
         except ValueError as e:
