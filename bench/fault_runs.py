@@ -578,15 +578,17 @@ def _fsize_limit(limit: int):
 
 #: The kernels compared: OpenBLAS's own choice on this CPU, an FMA core, cores without FMA,
 #: and the numpy reference of our compiled kernels (on a core without FMA too).
-KERNEL_ENVS = {"default": {}, "Haswell (FMA)": {"OPENBLAS_CORETYPE": "Haswell"},
-               "SkylakeX (AVX-512)": {"OPENBLAS_CORETYPE": "SkylakeX"},
-               "Sandybridge (AVX, no FMA)": {"OPENBLAS_CORETYPE": "Sandybridge"},
-               "Prescott (SSE3)": {"OPENBLAS_CORETYPE": "Prescott"},
+KERNEL_ENVS = {"default (SkylakeX here)": {}, "Haswell (FMA)": {"OPENBLAS_CORETYPE": "Haswell"},
+               "Prescott (SSE3, no FMA)": {"OPENBLAS_CORETYPE": "Prescott"},
                "P2DATA_KERNELS=numpy": {"P2DATA_KERNELS": "numpy"},
                "numpy + Prescott": {"P2DATA_KERNELS": "numpy", "OPENBLAS_CORETYPE": "Prescott"},
                "an old CPU (numpy SIMD x86-64-v2 only, numba generic, Prescott)": {
                    "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL",
                    "NUMBA_CPU_NAME": "generic", "OPENBLAS_CORETYPE": "Prescott"}}
+#: The long run's (each a full bench/content_hashes.py set); the short one builds one scene.
+LONG_KERNELS = ("default (SkylakeX here)", "Haswell (FMA)", "Prescott (SSE3, no FMA)",
+                "numpy + Prescott",
+                "an old CPU (numpy SIMD x86-64-v2 only, numba generic, Prescott)")
 
 
 #: Prints the core OpenBLAS (numpy's scipy-openblas, DYNAMIC_ARCH) chose in this process.
@@ -604,9 +606,9 @@ CORENAME = ("import ctypes, glob, os, numpy\n"
 def bytes_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> dict:
     """bench/content_hashes.py's builds (long) or one build (short) under each kernel."""
     records, ref = [], None
-    envs = KERNEL_ENVS if not sizes.get("short_bytes") else {
-        k: KERNEL_ENVS[k] for k in ("default", "Prescott (SSE3)", "P2DATA_KERNELS=numpy",
-                                    "Haswell (FMA)")}
+    names = ("default (SkylakeX here)", "Prescott (SSE3, no FMA)", "P2DATA_KERNELS=numpy",
+             "Haswell (FMA)") if sizes.get("short_bytes") else LONG_KERNELS
+    envs = {k: KERNEL_ENVS[k] for k in names}
     for name, env in envs.items():
         d = work / "bytes" / slug(name)
         shutil.rmtree(d, ignore_errors=True)
