@@ -125,7 +125,10 @@ def shards_valid(out: Path) -> list[str]:
 
     v = []
     for p in sorted(out.rglob("*.h5")):
-        problems = schema.validate(p, full=True)
+        try:
+            problems = schema.validate(p, full=True)
+        except Exception as e:  # noqa: BLE001 - a validator that raises is a finding
+            problems = [f"the validator raised {type(e).__name__}: {e}"]
         if problems:
             v.append(f"invalid shard {p.relative_to(out)}: {problems[0][:160]}")
     return v

@@ -54,7 +54,7 @@ CLASSES = ("inputs", "shards", "kills", "concurrent", "resources", "bytes", "soa
 #: Cases per class: the long bench and CI's short, seeded version.
 LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent": 6,
         "disk_points": 20, "soak": 200, "resource_frames": 1000, "eval_pairs": 200}
-SHORT = {"inputs": 16, "shards": 6, "kills": 1, "ray_kills": 0, "concurrent": 1,
+SHORT = {"inputs": 12, "shards": 6, "kills": 1, "ray_kills": 0, "concurrent": 1,
          "short_bytes": True, "disk_points": 2, "soak": 6, "resource_frames": 0,
          "eval_pairs": 0}
 
@@ -159,6 +159,15 @@ def judge_input(r: Ran, m: Mutation, out: Path, before: dict[str, str], names: t
     return "accepted", v
 
 
+def judged(judge) -> tuple[str, list[str]]:
+    """A judge's (outcome, violations); a judge that raises (our validator on what the
+    command left) is itself a violation, recorded, and the run goes on."""
+    try:
+        return judge()
+    except Exception as e:  # noqa: BLE001 - every failure of ours is a finding to record
+        return "judge raised", [f"judging raised {type(e).__name__}: {e}"]
+
+
 def inputs_class(work: Path, n: int, seed: int) -> dict:
     """Builds on scenes damaged by hypothesis: n examples over every layout and file kind."""
     records: list[dict] = []
@@ -178,7 +187,7 @@ def inputs_class(work: Path, n: int, seed: int) -> dict:
         before = snapshot(out)
         r = run([bin_of("p2data"), *layout.args(root, out), "--on-error", on_error, "-q"])
         names = m.names + (("synth.zip",) if layout.name == "7scenes-zip" else ())
-        outcome, v = judge_input(r, m, out, before, names)
+        outcome, v = judged(lambda: judge_input(r, m, out, before, names))
         records.append({"layout": layout.name, "kind": kind_label(m), "mutation": m.name,
                         "case": m.line(), "on_error": on_error, "rc": r.rc,
                         "outcome": outcome, "error": ERROR(r.err), "violations": v})

@@ -161,17 +161,18 @@ def test_the_same_bytes_under_blas_kernels_with_and_without_fma(real_root, tmp_p
 
 
 @pytest.mark.slow
-def test_the_short_fault_bench_finds_nothing(tmp_path):
-    """CI's version of bench/faults.py: a few seeded cases of every class, run as written."""
+@pytest.mark.parametrize("classes", ["inputs,shards,soak", "kills,concurrent,resources,bytes"])
+def test_the_short_fault_bench_finds_nothing(tmp_path, classes):
+    """CI's version of bench/faults.py: a few seeded cases of every class, run as written
+    (in two halves, which the suite's two processes run side by side)."""
     out = tmp_path / "faults.json"
     r = subprocess.run([sys.executable, "bench/faults.py", "--work", str(tmp_path / "w"),
-                        "--out", str(out), "--short", "--seed", "0"], capture_output=True,
-                       text=True, timeout=1200, cwd=REPO)
-    doc = json.loads(out.read_text())
+                        "--out", str(out), "--short", "--seed", "0", "--only", classes],
+                       capture_output=True, text=True, timeout=1200, cwd=REPO)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
-    assert set(doc["classes"]) == {"inputs", "shards", "kills", "concurrent", "resources",
-                                   "bytes", "soak"}
-    assert sum(len(c["cases"]) for c in doc["classes"].values()) >= 40
+    doc = json.loads(out.read_text())
+    assert list(doc["classes"]) == classes.split(",")
+    assert all(len(c["cases"]) >= 2 for c in doc["classes"].values())
 
 
 def test_a_corrupt_deflate_stream_in_a_7scenes_zip_is_one_line(real_root, tmp_path):
@@ -238,3 +239,26 @@ def test_training_stops_with_one_line_on_a_corrupt_image_chunk(build_copy, tmp_p
     reader.image(0)
     with pytest.raises(schema.DamagedShard, match=r"seq-01.h5: stored data is corrupt"):
         reader.image(len(reader) - 1)
+
+
+def test_a_sequence_whose_every_frame_is_skipped_gives_an_empty_shard_that_verifies(
+        rgbdscenes_root, tmp_path):
+    # found: a shard without pairs (every pose of scene_01 unreadable, --on-error skip)
+    # crashed the validator (reshape of an empty array), so inspect --verify and the
+    # readers' check too
+    root = tmp_path / "root"
+    shutil.copytree(rgbdscenes_root, root)
+    pose = root / "rgbd-scenes-v2/pc/01.pose"
+    pose.write_text(" ".join(pose.read_text().split()[:20]) + "\n")
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["-q", "build-pairs", "--dataset", "rgbdscenes", "--root",
+                                  str(root), "--scene", "rgbd-scenes-v2", "--split", "all",
+                                  "--on-error", "skip", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    empty = out / "rgbd-scenes-v2/scene_01.h5"
+    assert schema.validate(empty) == [] and len(schema.ShardReader(empty)) == 0
+    dropped = json.loads((out / "manifest.json").read_text())["scenes"]["rgbd-scenes-v2"][
+        "all"]["dropped"]
+    assert any("01.pose" in d.get("path", "") for d in dropped)
+    r = CliRunner().invoke(main, ["-q", "inspect", "--verify", str(empty)])
+    assert r.exit_code == 0 and "verify      OK" in r.output

@@ -47,6 +47,9 @@ def check_shard(path: str | Path) -> None:
 
 
 def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
+    """(N,) True where T[i] is a rigid transform (N may be 0: a shard without pairs)."""
+    if len(T) == 0:
+        return np.zeros(0, bool)
     R = T[:, :3, :3]
     dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).reshape(len(T), -1).max(axis=1)
     bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
