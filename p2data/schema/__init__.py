@@ -2,8 +2,9 @@
 write and check shards: ``from p2data import schema``.
 
 Submodules: ``layout`` (fields, attributes, versions: the ONLY place that names HDF5 keys,
-dtypes, shapes, units), ``codecs``, ``write`` (ShardWriter), ``read`` (the one gateway that
-opens shards: open_shard, ShardReader, ReaderCache, resolve_shards), ``validate``,
+dtypes, shapes, units), ``codecs``, ``write`` (ShardWriter), ``opening`` (the one gateway
+that opens shards: open_shard, and the errors a foreign or damaged file gets), ``read``
+(ShardReader, ReaderCache, resolve_shards), ``validate``,
 ``legacy`` (1.x) and ``content`` (hashing). Their public names are these; import them from
 here.
 
@@ -45,19 +46,16 @@ from p2data.schema.layout import (
     source_of,
 )
 from p2data.schema.legacy import write_version_1
-from p2data.schema.read import (
+from p2data.schema.opening import (
     REBUILD,
     DamagedShard,
     FormatVersionError,
     NotAShard,
-    PairData,
-    ReaderCache,
-    ShardReader,
     check_format,
     open_shard,
     read_attrs,
-    resolve_shards,
 )
+from p2data.schema.read import PairData, ReaderCache, ShardReader, resolve_shards
 from p2data.schema.validate import check_shard, manifest_problems, validate
 from p2data.schema.write import UNCLOSED, ShardWriter
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from p2data.schema.codecs import decode_image
 from p2data.schema.layout import is_look_alike
-from p2data.schema.read import open_shard
+from p2data.schema.opening import open_shard
 
 #: Format 3 leaves these out of the content: the source files' digest (a synthetic scene's
 #: files are PNGs our encoder wrote) and the image bytes, whose pixels stand for them.

@@ -9,9 +9,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from p2data import build_manifest
 from p2data.schema.codecs import decode_image, units_to_pixel
+from p2data.schema.content import file_sha256
 from p2data.schema.layout import ATTRS, FIELDS, _dtype
-from p2data.schema.read import REBUILD, DamagedShard, FormatVersionError, open_shard, read_attrs
+from p2data.schema.opening import (
+    REBUILD,
+    DamagedShard,
+    FormatVersionError,
+    open_shard,
+    read_attrs,
+)
 
 #: Files (path, size, mtime) that passed the structural checks in this process.
 _SOUND: set[tuple[str, int, int]] = set()
@@ -60,10 +68,7 @@ def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
 def manifest_problems(path: str | Path) -> list[str]:
     """The shard's bytes against the sha256 its build manifest records (beside it or one
     folder up); empty where none lists it."""
-    from p2data.build_manifest import find_entry
-    from p2data.schema.content import file_sha256
-
-    entry = find_entry(path)
+    entry = build_manifest.find_entry(path)
     if entry is None:
         return []
     manifest, s = entry
