@@ -19,6 +19,7 @@ from p2data.config import (
     SYNTH_LAYOUTS,
     BuildPairsConfig,
     CheckDatasetConfig,
+    DownloadConfig,
     ExportConfig,
     SynthConfig,
 )
@@ -291,6 +292,59 @@ def inspect(shard: Path, do_verify: bool, as_json: bool, render_pair: int | None
                 click.echo(f"  ! {p}")
     if render_pair is not None:
         click.echo(f"rendered    {ins.render_pair(shard, render_pair, out_png, color_by)}")
+
+
+@main.command("download", cls=ListCommand)
+@click.argument("source", required=False)
+@list_option("--scene", "scenes", help="Archives to fetch: 7-Scenes scenes, TUM sequences, "
+             "12-Scenes apartments (apt1 ...), repeated or comma-separated [default: all "
+             "the source offers].")
+@click.option("--root", type=click.Path(path_type=Path), default=Path("data"),
+              show_default=True, help="Folder the source's folder goes under (7scenes: "
+              "ROOT/7scenes/chess.zip, where build-pairs --scene chess reads by default).")
+@click.option("--list", "list_only", is_flag=True,
+              help="Print what each source offers, its size and licence, and exit.")
+@click.option("--mirror", default=None, envvar="P2DATA_MIRROR",
+              help="Base URL of a mirror holding each archive under its own file name at "
+              "its root (`python -m http.server` in a folder of archives is one) "
+              "[default: $P2DATA_MIRROR, else the registry's URLs].")
+@click.option("--timeout", "timeout_s", type=float, default=60.0, show_default=True,
+              help="Seconds without data before a try fails.")
+@click.option("--retries", type=int, default=5, show_default=True,
+              help="Tries after the first (each resumes where the last stopped).")
+@click.option("--backoff", "backoff_s", type=float, default=1.0, show_default=True,
+              help="Seconds before the first retry, doubled at each.")
+@subcommand_verbosity
+@fail_cleanly
+def download(source: str | None, scenes: tuple[str, ...], root: Path, list_only: bool,
+             mirror: str | None, timeout_s: float, retries: int, backoff_s: float) -> None:
+    """Fetch a source's archives, resumable and verified, then check what arrived.
+
+    Each archive is fetched into a hidden part file (resumed by a range request), its size
+    and every member's CRC checked, its sha256 pinned in ROOT/downloads.lock on the first
+    download and compared on every later one, then renamed; TUM, RGB-D Scenes v2 and
+    12-Scenes are unpacked (7-Scenes stays zipped: build-pairs reads it in place).
+    check-dataset's verdict on what was fetched is printed last.
+    """
+    from p2data.stages import download as dl
+    from p2data.stages.check_dataset import check_dataset as check
+    from p2data.stages.check_dataset import format_report
+
+    if list_only:
+        click.echo(dl.format_list())
+        return
+    if source is None:
+        raise click.UsageError("name a SOURCE: 7scenes, tum, rgbdscenes, 12scenes, scannet "
+                               "(p2data download --list)")
+    cfg = DownloadConfig(source=source, root=root, scenes=scenes, mirror=mirror,
+                         timeout_s=timeout_s, retries=retries, backoff_s=backoff_s)
+    paths = dl.download(cfg)
+    folder = root / dl.registry()[source]["folder"]
+    click.echo(f"{len(paths)} archive(s) in {folder}, verified; sha256 in "
+               f"{root / dl.LOCK}")
+    report = check(CheckDatasetConfig(root=folder, dataset=source,
+                                      scenes=dl.check_scenes(source, paths)))
+    click.echo(format_report(report))
 
 
 @main.command("export", cls=ListCommand)

@@ -446,3 +446,33 @@ class ExportConfig:
         if self.to == "2d3dmatr":
             opts["val_sequences"] = self.val_sequences
         return opts
+
+
+@dataclass(frozen=True)
+class DownloadConfig:
+    """`p2data download`.
+
+    Attributes:
+        source: a source of data_manifests/downloads.json.
+        root: folder the source's own folder goes under (``root/7scenes/chess.zip``).
+        scenes: archives to fetch (registry names, or a release's scene); empty = all.
+        mirror: base URL holding each archive under its file name (None: the registry's).
+        timeout_s: seconds without data before a try fails.
+        retries: tries after the first; backoff_s: seconds before the first, doubled.
+    """
+
+    source: str = content_field()
+    root: Path = run_field(Path("data"))
+    scenes: tuple[str, ...] = content_field(())
+    mirror: str | None = run_field(None)
+    timeout_s: float = run_field(60.0)
+    retries: int = run_field(5)
+    backoff_s: float = run_field(1.0)
+
+    def __post_init__(self) -> None:
+        if not self.timeout_s > 0 or self.retries < 0 or self.backoff_s < 0:
+            raise InputError(f"download needs --timeout > 0, --retries >= 0, --backoff >= 0; "
+                             f"got {self.timeout_s}, {self.retries}, {self.backoff_s}")
+
+    def to_dict(self) -> dict:
+        return _to_jsonable(asdict(self))

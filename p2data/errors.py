@@ -104,3 +104,8 @@ class SkippedItem:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+class DownloadError(P2DataError):
+    """A download that failed (the network, the server, a size or digest that does not
+    match, a full disk): the message names the URL or file and says what to do."""

@@ -80,3 +80,50 @@ def progress(items: Iterable[T], total: int, desc: str, every: int = 10,
         for item in items:
             yield item
             bar.update()
+
+
+class ByteProgress:
+    """Bytes of one transfer (a download): a tqdm bar with the rate and the time left on a
+    terminal; elsewhere a log line every 10 s or 10 % of ``total``; nothing with ``-q``.
+
+    Args:
+        desc: what is transferred; total: its bytes (None: unknown); initial: bytes
+        already there (a resumed download).
+    """
+
+    def __init__(self, desc: str, total: int | None, initial: int = 0) -> None:
+        self.desc, self.total, self.done, self.start = desc, total, initial, initial
+        self.quiet = not log.isEnabledFor(logging.INFO)
+        self.bar = None if self.quiet or not sys.stderr.isatty() else tqdm(
+            total=total, initial=initial, desc=desc, unit="B", unit_scale=True,
+            unit_divisor=1024, leave=False)
+        self.t0 = self.t_last = time.perf_counter()
+        self.share_last = 0.0
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.update(n)
+            return
+        now = time.perf_counter()
+        share = self.done / self.total if self.total else 0.0
+        if now - self.t_last < 10 and share - self.share_last < 0.1:
+            return
+        self.t_last, self.share_last = now, share
+        rate = (self.done - self.start) / max(now - self.t0, 1e-9)
+        left = (self.total - self.done) / rate if self.total and rate > 0 else float("nan")
+        of = f" of {self.total / 1e6:.1f}" if self.total else ""
+        log.info("%s: %.1f%s MB, %.1f MB/s, %.0f s left", self.desc, self.done / 1e6, of,
+                 rate / 1e6, left)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def __enter__(self) -> ByteProgress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

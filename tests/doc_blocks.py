@@ -10,6 +10,10 @@ treats it (they do not render):
     <!-- doc-test: file: NAME pairs QUERIES MAP -->      test: a features file (the oracle's)
                                             or an hloc pairs file for those shards (QUERIES,
                                             MAP: comma-separated shard folders)
+    <!-- doc-test: mirror: SOURCE SCENE -->  `p2data download` runs against a mirror on the
+                                            loopback address (P2DATA_MIRROR) serving that
+                                            scene's archive, made by the test; the block's
+                                            data/ starts empty
 
 A block runs in a fresh workspace whose ``data/7scenes/chess`` is a synthetic scene shaped
 like the real one (see tests/test_docs.py). Commands run as written but for the training
@@ -37,6 +41,7 @@ class Block:
     parse_only: str | None = None
     setup: list[str] = field(default_factory=list)
     files: list[list[str]] = field(default_factory=list)
+    mirror: list[list[str]] = field(default_factory=list)
 
     @property
     def name(self) -> str:
@@ -100,6 +105,8 @@ def blocks() -> list[Block]:
                     b.setup.append(value)
                 elif kind == "file":
                     b.files.append(value.split())
+                elif kind == "mirror":
+                    b.mirror.append(value.split())
                 else:
                     raise ValueError(f"{b.name}: unknown doc-test marker {mark!r}")
             found.append(b)

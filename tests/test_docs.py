@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from tests.doc_blocks import ROOT, Block, blocks, shorten
+from tests.loopback import Mirror, source_archives
 
 BIN = Path(sys.executable).parent
 FRAMES, UNIQUE = 105, 15
@@ -64,10 +65,12 @@ def chess_workspace(tmp_path_factory) -> Path:
     return root
 
 
-def _workspace(base: Path, tmp: Path) -> Path:
-    """A fresh folder whose data/7scenes is the shared (read-only) chess scene."""
+def _workspace(base: Path, tmp: Path, with_data: bool = True) -> Path:
+    """A fresh folder whose data/7scenes is the shared (read-only) chess scene (an empty
+    data/ for a block that downloads)."""
     (tmp / "data").mkdir(parents=True)
-    (tmp / "data" / "7scenes").symlink_to(base / "data" / "7scenes")
+    if with_data:
+        (tmp / "data" / "7scenes").symlink_to(base / "data" / "7scenes")
     for name in ("scripts", "bench"):  # the repository's scripts, as a checkout has them
         (tmp / name).symlink_to(ROOT / name)
     return tmp
@@ -189,15 +192,26 @@ def test_doc_block(block: Block, chess_workspace: Path, tmp_path: Path) -> None:
         for cmd in block.commands:
             _parses(cmd, block)
         return
-    cwd = _workspace(chess_workspace, tmp_path / "ws")
+    cwd = _workspace(chess_workspace, tmp_path / "ws", with_data=not block.mirror)
     for cmd in block.setup:
         _run(cmd, cwd, {}, f"{block.name} (setup)")
     for spec in block.files:
         _make_file(spec, cwd)
-    for cmd in block.commands:
-        short, env = shorten(cmd)
-        # the demo writes under the workspace, not the checkout
-        _run(short, cwd, {**env, "P2_DEMO_OUT": str(cwd / "out/demo")}, block.name)
+    with Mirror(_mirror_files(block.mirror, tmp_path / "mirror")) as mirror:
+        for cmd in block.commands:
+            short, env = shorten(cmd)
+            # the demo writes under the workspace, not the checkout
+            _run(short, cwd, {**env, "P2_DEMO_OUT": str(cwd / "out/demo"),
+                              "P2DATA_MIRROR": mirror.url}, block.name)
+
+
+def _mirror_files(specs: list[list[str]], tmp: Path) -> dict[str, bytes]:
+    """The archives a doc block's mirror serves: small stand-ins, each packed as its source
+    ships it (tests/loopback.py)."""
+    files: dict[str, bytes] = {}
+    for source, scene in specs:
+        files.update(source_archives(source, scene, tmp))
+    return files
 
 
 @pytest.mark.xdist_group("doc-blocks")
