@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -65,15 +66,23 @@ def judge_exit(r: Ran, names: tuple[str, ...]) -> list[str]:
     if r.rc not in (0, 2):
         v.append(f"exit status {r.rc}")
     if r.rc == 2:
-        lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-        rest = r.err.split("error:", 1)[-1].strip().splitlines()[1:]
-        if len(lines) != 1:
-            v.append(f"{len(lines)} error lines")
-        elif rest:
-            v.append(f"the error spans {len(rest) + 1} lines: {rest[0][:120]}")
-        elif names and not any(n in lines[0] for n in names):
-            v.append(f"the error names none of {list(names)}: {lines[0][:200]}")
+        lines = [line for line in r.err.splitlines() if line.strip()]
+        errors = [line for line in lines if line.startswith("error:")]
+        # our own log lines may come before it (-q keeps warnings); anything else is not
+        # the one line (a library's print, a continuation of a broken line)
+        foreign = [line for line in lines if not line.startswith("error:") and
+                   not LOG_LINE.match(line)]
+        if len(errors) != 1:
+            v.append(f"{len(errors)} error lines")
+        elif foreign:
+            v.append(f"stderr holds {len(foreign)} other line(s): {foreign[0][:120]}")
+        elif names and not any(n in errors[0] for n in names):
+            v.append(f"the error names none of {list(names)}: {errors[0][:200]}")
     return v
+
+
+#: A line of our own logging (p2data's CLI: "HH:MM:SS LEVEL logger: message").
+LOG_LINE = re.compile(r"^\d\d:\d\d:\d\d (DEBUG|INFO|WARNING|ERROR) (p2data|p2net)[\w.]*: ")
 
 
 def stale_files(folder: Path) -> list[str]:

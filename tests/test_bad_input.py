@@ -48,7 +48,7 @@ def test_corrupt_png(real_copy):
     data = bytearray(p.read_bytes())
     data[100:400] = b"\x00" * 300  # destroy the image data, keep header and IEND
     p.write_bytes(bytes(data))
-    expect_error(real_copy, "corrupt_png", "frame-000001.color.png", "cannot be decoded")
+    expect_error(real_copy, "corrupt_png", "frame-000001.color.png", "fails its CRC")
 
 
 def test_not_a_png(real_copy):

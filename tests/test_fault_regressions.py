@@ -262,3 +262,43 @@ def test_a_sequence_whose_every_frame_is_skipped_gives_an_empty_shard_that_verif
     assert any("01.pose" in d.get("path", "") for d in dropped)
     r = CliRunner().invoke(main, ["-q", "inspect", "--verify", str(empty)])
     assert r.exit_code == 0 and "verify      OK" in r.output
+
+
+def test_a_folder_frame_without_its_colour_image_is_reported_not_dropped(tmp_path):
+    # found: --dataset folder listed frames by their colour files, so a frame whose colour
+    # image was deleted vanished from the build (exit 0, no skip recorded)
+    from p2data.config import SynthConfig
+    from p2data.synth import synth_scene
+
+    synth_scene(SynthConfig(out_dir=tmp_path / "root", scene="s", num_sequences=1,
+                            frames_per_sequence=4, seed=2, layout="folder"))
+    (tmp_path / "root/s/seq-01/frame-000001.color.png").unlink()
+    args = ["-q", "build-pairs", "--dataset", "folder", "--root", str(tmp_path / "root"),
+            "--scene", "s", "--split", "all"]
+    r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "frame-000001.color.png: file is missing" in r.output
+    r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "b"), "--on-error", "skip"])
+    assert r.exit_code == 0, r.output
+    entry = json.loads((tmp_path / "b/manifest.json").read_text())["scenes"]["s"]["all"]
+    assert entry["frame_counts"][0]["frames_found"] == 4
+    assert [d["frame_index"] for d in entry["dropped"]] == [1]
+
+
+def test_a_png_failing_its_crc_is_one_line_before_libpng_speaks(real_copy):
+    # found: a flipped byte in a PNG's image data made libpng print "libpng error: ..."
+    # on stderr beside our error line; every chunk's CRC is checked first now
+    import subprocess
+
+    p = real_copy / "stairs/seq-02/frame-000001.color.png"
+    raw = bytearray(p.read_bytes())
+    raw[85] ^= 0x93
+    p.write_bytes(bytes(raw))
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
+                        str(real_copy), "--scene", "stairs", "--split", "all", "--out",
+                        str(real_copy.parent / "out"), "-q"], capture_output=True, text=True,
+                       timeout=300, cwd=REPO)
+    assert r.returncode == 2
+    # our warnings (3 of the sample's 500 frames) and the error line: nothing from libpng
+    lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert "frame-000001.color.png: PNG chunk 'IDAT'" in r.stderr and "fails its CRC" in r.stderr

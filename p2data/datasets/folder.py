@@ -255,13 +255,17 @@ class FolderScene(Scene):
         return {}
 
     def frame_indices(self, sequence: str) -> list[int]:
+        """Every index that any of the frame's files has (a frame with its colour, depth or
+        pose missing is an incomplete frame, reported, never silently absent)."""
         if sequence not in self._index_cache:
-            pattern = self.patterns["color"]
-            d = self._seq_dir(sequence) / os.path.dirname(pattern)
-            rx = _regex_of(os.path.basename(pattern))
-            names = os.listdir(d) if d.is_dir() else []
-            self._index_cache[sequence] = sorted(int(m.group(1)) for n in names
-                                                 if (m := rx.match(n)))
+            found: set[int] = set()
+            for kind in ("color", "depth", "pose"):
+                pattern = self.patterns[kind]
+                d = self._seq_dir(sequence) / os.path.dirname(pattern)
+                rx = _regex_of(os.path.basename(pattern))
+                names = os.listdir(d) if d.is_dir() else []
+                found |= {int(m.group(1)) for n in names if (m := rx.match(n))}
+            self._index_cache[sequence] = sorted(found)
         return list(self._index_cache[sequence])
 
     def _path(self, sequence: str, kind: str, index: int) -> Path:
@@ -269,7 +273,8 @@ class FolderScene(Scene):
 
     def incomplete_frames(self, sequence: str) -> dict[int, list[str]]:
         return missing_files(self.frame_indices(sequence),
-                             lambda i: [self._path(sequence, k, i) for k in ("depth", "pose")])
+                             lambda i: [self._path(sequence, k, i)
+                                        for k in ("color", "depth", "pose")])
 
     def expected_frames(self, sequence: str) -> int | None:
         return None
