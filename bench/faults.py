@@ -159,6 +159,13 @@ def judge_input(r: Ran, m: Mutation, out: Path, before: dict[str, str], names: t
     return "accepted", v
 
 
+def report(record: dict) -> None:
+    """Each violation as it is found (a long run shows them before it ends)."""
+    for msg in record.get("violations", []):
+        print(f"[faults] VIOLATION {record.get('layout', '')} {record.get('on_error', '')} "
+              f"{record['case']}: {msg} | {record.get('error', '')[:300]}", flush=True)
+
+
 def judged(judge) -> tuple[str, list[str]]:
     """A judge's (outcome, violations); a judge that raises (our validator on what the
     command left) is itself a violation, recorded, and the run goes on."""
@@ -191,6 +198,7 @@ def inputs_class(work: Path, n: int, seed: int) -> dict:
         records.append({"layout": layout.name, "kind": kind_label(m), "mutation": m.name,
                         "case": m.line(), "on_error": on_error, "rc": r.rc,
                         "outcome": outcome, "error": ERROR(r.err), "violations": v})
+        report(records[-1])
 
     case()
     return {"cases": records}
@@ -324,6 +332,7 @@ def shards_class(work: Path, n: int, seed: int) -> dict:
         if r.rc == 2 and command.startswith("export") and (c / "export").exists() and \
                 any((c / "export").iterdir()):
             v.append("a refused export left files in --out")
+        report({"case": f"{command}: {how}", "violations": v})
         records.append({"command": command, "case": how, "rc": r.rc,
                         "outcome": "refused" if r.rc == 2 else ("accepted" if r.rc == 0 else
                                                                f"exit {r.rc}"),
@@ -395,6 +404,8 @@ def run_classes(args) -> dict:
             res = CLASSES_RUN[name](args.work, sizes, args.seed, LAYOUTS[0], make_scene)
         res["seconds"] = round(time.monotonic() - t0, 1)
         doc["classes"][name] = res
+        if args.out:  # what has run so far survives a later class's crash
+            args.out.write_text(json.dumps(doc, indent=1) + "\n")
         print(f"[faults] {name}: {len(res.get('cases', []))} cases, "
               f"{count_violations(res)} violations, {res['seconds']:.0f} s", flush=True)
     return doc
@@ -405,9 +416,11 @@ def merged(paths: list[Path]) -> dict:
     docs = [json.loads(p.read_text()) for p in paths]
     out = {**docs[0], "command": " ; ".join(d["command"] for d in docs), "classes": {}}
     for d in docs:
-        if d["commit"] != docs[0]["commit"] or d["seed"] != docs[0]["seed"]:
-            raise SystemExit(f"--from: runs of other commits or seeds: {[str(p) for p in paths]}")
-        out["classes"].update(d["classes"])
+        if d["seed"] != docs[0]["seed"]:
+            raise SystemExit(f"--from: runs of other seeds: {[str(p) for p in paths]}")
+        for name, res in d["classes"].items():  # each class keeps the commit it ran at
+            out["classes"][name] = {**res, "commit": d["commit"]}
+    out["commit"] = ", ".join(sorted({d["commit"] for d in docs}))
     return out
 
 
