@@ -139,25 +139,36 @@ def test_compose_and_the_nearest_rotation_need_no_blas():
         orthonormalize_rotation(-np.eye(3))
 
 
-def _hashes(root: Path, out: Path, env: dict) -> dict[str, str]:
+TUM = REPO / "tests/data/real_tum"
+
+
+def _hashes(out: Path, env: dict) -> dict[str, str]:
+    """Content hashes of the real stairs sample's build and the real TUM sample's."""
     import os
 
-    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
-                        str(root), "--scene", "stairs", "--split", "all", "--out", str(out),
-                        "-q"], capture_output=True, text=True, timeout=600, cwd=REPO,
-                       env={**os.environ, **env})
-    assert r.returncode == 0, r.stderr[-2000:]
-    return {p.name: schema.content_hash(p) for p in sorted(out.rglob("*.h5"))}
+    builds = [["--root", str(REPO / "tests/data/real_7scenes"), "--scene", "stairs"],
+              ["--dataset", "tum", "--root", str(TUM), "--scene", "rgbd_dataset_freiburg1_xyz",
+               "--frames-per-fragment", "1", "--frames-per-shard", "2"]]
+    for k, args in enumerate(builds):
+        r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", *args,
+                            "--split", "all", "--out", str(out / str(k)), "-q"],
+                           capture_output=True, text=True, timeout=600, cwd=REPO,
+                           env={**os.environ, **env})
+        assert r.returncode == 0, r.stderr[-2000:]
+    return {p.relative_to(out).as_posix(): schema.content_hash(p)
+            for p in sorted(out.rglob("*.h5"))}
 
 
 @pytest.mark.slow
-def test_the_same_bytes_under_blas_kernels_with_and_without_fma(real_root, tmp_path):
+def test_the_same_bytes_under_blas_kernels_with_and_without_fma(tmp_path):
     # found: Prescott's kernel (no FMA) gave other poses and labels than Haswell's (FMA):
-    # the 4x4 products and the SVD of every pose went through BLAS
-    fma = _hashes(real_root, tmp_path / "fma", {"OPENBLAS_CORETYPE": "Haswell"})
-    assert fma == _hashes(real_root, tmp_path / "sse3", {"OPENBLAS_CORETYPE": "Prescott"})
-    assert fma == _hashes(real_root, tmp_path / "numpy", {"P2DATA_KERNELS": "numpy",
-                                                          "OPENBLAS_CORETYPE": "Prescott"})
+    # the 4x4 products and the SVD of every pose went through BLAS, and TUM's slerp
+    # through BLAS's dot product
+    fma = _hashes(tmp_path / "fma", {"OPENBLAS_CORETYPE": "Haswell"})
+    assert len(fma) == 6  # stairs: 3 sequences; TUM: 3 shards of 2 frames
+    assert fma == _hashes(tmp_path / "sse3", {"OPENBLAS_CORETYPE": "Prescott"})
+    assert fma == _hashes(tmp_path / "numpy", {"P2DATA_KERNELS": "numpy",
+                                               "OPENBLAS_CORETYPE": "Prescott"})
 
 
 @pytest.mark.slow

@@ -226,20 +226,35 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
         q[j] = (R[j, i] + R[i, j]) / s
         q[m] = (R[m, i] + R[i, m]) / s
         q[3] = (R[m, j] - R[j, m]) / s
-    q = np.array(q) / np.linalg.norm(q)
+    q = np.array(q) / _norm(q)
     return -q if q[3] < 0 else q
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """The dot product of two short vectors, summed left to right (no BLAS)."""
+    a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    total = 0.0
+    for x, y in zip(a.tolist(), b.tolist(), strict=True):
+        total += x * y
+    return total
+
+
+def _norm(v: np.ndarray) -> float:
+    return float(np.sqrt(_dot(v, v)))
 
 
 def slerp(q0_xyzw: np.ndarray, q1_xyzw: np.ndarray, t: float) -> np.ndarray:
     """Spherical linear interpolation between two (4,) quaternions, t in [0, 1], along the
     shorter arc; returns a unit (4,) quaternion (x, y, z, w)."""
-    q0 = np.asarray(q0_xyzw, np.float64) / np.linalg.norm(q0_xyzw)
-    q1 = np.asarray(q1_xyzw, np.float64) / np.linalg.norm(q1_xyzw)
-    d = float(q0 @ q1)
+    # Dot products and norms written out, not numpy's (BLAS ddot rounds differently with
+    # and without FMA: TUM's interpolated poses differed under OpenBLAS's Prescott kernel).
+    q0 = np.asarray(q0_xyzw, np.float64) / _norm(q0_xyzw)
+    q1 = np.asarray(q1_xyzw, np.float64) / _norm(q1_xyzw)
+    d = _dot(q0, q1)
     if d < 0:  # q and -q are the same rotation: take the shorter way
         q1, d = -q1, -d
     if d > 0.9995:  # nearly parallel: linear, renormalised
         q = q0 + t * (q1 - q0)
-        return q / np.linalg.norm(q)
+        return q / _norm(q)
     theta = np.arccos(d)
     return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)
