@@ -39,23 +39,36 @@ def section(doc: dict, source: Path) -> list[str]:
     bad = sum(_violations(r.get("cases", [])) for r in c.values())
     lines += [f"**{total} cases, {bad} with a violation.**", ""]
     if "inputs" in c:
-        lines += _inputs(c["inputs"]["cases"])
+        lines += _inputs(c["inputs"]["cases"], _commit(c["inputs"]))
     if "shards" in c:
-        lines += _shards(c["shards"]["cases"])
+        lines += _shards(c["shards"]["cases"], _commit(c["shards"]))
     for name, title in (("kills", "Kills at random points"), ("concurrent", "Two at once"),
                         ("resources", "Resources"), ("bytes", "The same bytes on any "
                                                                "machine"), ("soak", "Soak")):
         if name in c:
-            lines += _plain(name, title, c[name]["cases"])
+            lines += _plain(name, title + _commit(c[name]), c[name]["cases"])
+    bad_cases = [(name, x) for name, r in c.items() for x in r.get("cases", [])
+                 if x.get("violations")]
+    if bad_cases:
+        lines += ["### The violations of this run", "",
+                  "Each fixed after the run, with a plain test in "
+                  "tests/test_fault_regressions.py (see the list above).", ""]
+        lines += [f"- {name}: {x.get('layout', x.get('command', ''))} {x['case']}: "
+                  f"{x['violations'][0][:160]}" for name, x in bad_cases]
+        lines.append("")
     return lines
 
 
-def _inputs(cases: list[dict]) -> list[str]:
+def _commit(res: dict) -> str:
+    return f" (at {res['commit']})" if res.get("commit") else ""
+
+
+def _inputs(cases: list[dict], at: str = "") -> list[str]:
     by = defaultdict(Counter)
     for x in cases:
         by[(x["layout"], x["kind"])][x["outcome"]] += 1
         by[(x["layout"], x["kind"])]["violations"] += bool(x["violations"])
-    rows = ["### Hostile inputs (hypothesis), per layout and file kind", "",
+    rows = [f"### Hostile inputs (hypothesis), per layout and file kind{at}", "",
             "| layout | file kind | inputs tried | refused (exit 2) | skipped, recorded | "
             "accepted (still valid) | violations |", "|---|---|---:|---:|---:|---:|---:|"]
     for (layout, kind), n in sorted(by.items()):
@@ -69,13 +82,13 @@ def _inputs(cases: list[dict]) -> list[str]:
     return rows
 
 
-def _shards(cases: list[dict]) -> list[str]:
+def _shards(cases: list[dict], at: str = "") -> list[str]:
     by = defaultdict(Counter)
     for x in cases:
         by[x["command"]][x["outcome"]] += 1
         by[x["command"]]["damaged"] += x["damaged"]
         by[x["command"]]["violations"] += bool(x["violations"])
-    rows = ["### Damaged shards, per command", "",
+    rows = [f"### Damaged shards, per command{at}", "",
             "| command | shards tried | damaged (verifier) | refused (exit 2) | accepted | "
             "violations |", "|---|---:|---:|---:|---:|---:|"]
     for cmd, n in sorted(by.items()):

@@ -123,13 +123,17 @@ def _remember_build(cmd: str, cwd: Path) -> None:
         _BUILDS[key[0]] = (cwd, key[1])
 
 
-def _run(cmd: str, cwd: Path, env: dict[str, str], what: str) -> None:
-    _reuse_build(cmd, cwd)
+def _run(cmd: str, cwd: Path, env: dict[str, str], what: str, shared: bool = True) -> None:
+    """Run ``cmd``; ``shared``: its build reads the shared chess scene, so it may reuse an
+    identical earlier build and be reused (a block that downloads its own data may not)."""
+    if shared:
+        _reuse_build(cmd, cwd)
     r = subprocess.run(["bash", "-c", cmd], cwd=cwd, env=_env(env), capture_output=True,
                        text=True, timeout=900)
     assert r.returncode == 0, (f"{what}: `{cmd}` exited {r.returncode}\n"
                                f"{r.stdout[-3000:]}\n{r.stderr[-5000:]}")
-    _remember_build(cmd, cwd)
+    if shared:
+        _remember_build(cmd, cwd)
 
 
 def _make_file(spec: list[str], cwd: Path) -> None:
@@ -202,7 +206,8 @@ def test_doc_block(block: Block, chess_workspace: Path, tmp_path: Path) -> None:
             short, env = shorten(cmd)
             # the demo writes under the workspace, not the checkout
             _run(short, cwd, {**env, "P2_DEMO_OUT": str(cwd / "out/demo"),
-                              "P2DATA_MIRROR": mirror.url}, block.name)
+                              "P2DATA_MIRROR": mirror.url}, block.name,
+                 shared=not block.mirror)
 
 
 def _mirror_files(specs: list[list[str]], tmp: Path) -> dict[str, bytes]:

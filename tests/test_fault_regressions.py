@@ -313,3 +313,42 @@ def test_a_png_failing_its_crc_is_one_line_before_libpng_speaks(real_copy):
     lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
     assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
     assert "frame-000001.color.png: PNG chunk 'IDAT'" in r.stderr and "fails its CRC" in r.stderr
+
+
+def test_a_scannet_export_without_depth_images_is_one_line(tmp_path):
+    # found: the exported scan's size probe read its first frame with cv2.imread, which
+    # printed OpenCV's own "[ WARN ...] imread_(...)" on stderr before our error line
+    from p2data.config import SynthConfig
+    from p2data.synth import synth_scene
+
+    synth_scene(SynthConfig(out_dir=tmp_path / "scans", scene="synth", num_sequences=1,
+                            frames_per_sequence=3, seed=4, layout="scannet"))
+    scan = next(p for p in (tmp_path / "scans").iterdir() if p.is_dir())
+    for f in (scan / "depth").iterdir():
+        f.unlink()
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--dataset",
+                        "scannet", "--root", str(tmp_path / "scans"), "--scene", scan.name,
+                        "--split", "all", "--out", str(tmp_path / "out"), "-q"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert "depth/0.png: file is missing" in lines[0]
+
+
+def test_a_pose_with_a_huge_number_is_one_line_without_numpy_warnings(real_copy):
+    # found: a pose entry of 1e308 made R^T R overflow: numpy printed "RuntimeWarning:
+    # overflow encountered in matmul" (two lines) before our error, whose det was printed
+    # with 300 digits
+    p = real_copy / "stairs/seq-02/frame-000001.pose.txt"
+    words = p.read_text().split()
+    words[2] = "1e308"
+    p.write_text(" ".join(words) + "\n")
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
+                        str(real_copy), "--scene", "stairs", "--split", "all", "--out",
+                        str(real_copy.parent / "out"), "-q"], capture_output=True, text=True,
+                       timeout=300, cwd=REPO)
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
+    assert len(lines) == 1 and "frame-000001.pose.txt: rotation is not orthonormal" in lines[0]
+    assert len(lines[0]) < 400, lines[0]

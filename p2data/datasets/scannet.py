@@ -49,6 +49,7 @@ from p2data.datasets.images import decode_jpeg, decode_png
 from p2data.errors import DatasetError, UnusableFrame
 from p2data.geometry.transforms import (
     compose,
+    determinant,
     invert_rigid,
     orthonormalize_rotation,
     rotation_deviation,
@@ -214,7 +215,7 @@ def _pose(T: np.ndarray, path: str) -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise UnusableFrame(path, "invalid_pose", "pose is -inf/NaN: the reconstruction has "
                             "no pose for this frame", "it is left out")
-    if rotation_deviation(T[:3, :3]) > MAX_ROTATION_DEVIATION or np.linalg.det(T[:3, :3]) <= 0:
+    if rotation_deviation(T[:3, :3]) > MAX_ROTATION_DEVIATION or not determinant(T[:3, :3]) > 0:
         raise DatasetError(path, "invalid_pose", "rotation is not orthonormal", "drop this frame")
     T = T.copy()
     T[:3, :3] = orthonormalize_rotation(T[:3, :3])
@@ -271,11 +272,12 @@ class ScanNetScene(Scene):
             if not first:
                 raise DatasetError(folder / "color", "missing_sequence", "no colour frames",
                                    "re-export the scan")
-            probe = cv2.imread(str(folder / "color" / f"{first[0]}.jpg"), cv2.IMREAD_COLOR)
-            dprobe = cv2.imread(str(folder / "depth" / f"{first[0]}.png"), cv2.IMREAD_UNCHANGED)
-            if probe is None or dprobe is None:
-                raise DatasetError(folder, "corrupt_file", f"frame {first[0]} cannot be read",
-                                   "re-export the scan")
+            # The first frame's sizes, read as every frame is (cv2.imread of a missing file
+            # prints OpenCV's own warning on stderr and returns None)
+            cpath = folder / "color" / f"{first[0]}.jpg"
+            dpath = folder / "depth" / f"{first[0]}.png"
+            probe = decode_jpeg(self._read(cpath), str(cpath))
+            dprobe = decode_png(self._read(dpath), str(dpath), cv2.IMREAD_UNCHANGED)
             self.height, self.width = probe.shape[:2]
             self.depth_hw, self.depth_shift = dprobe.shape[:2], 1000.0
         self.depth_units_per_m = float(self.depth_shift)

@@ -36,6 +36,7 @@ from p2data.errors import DatasetError
 from p2data.geometry import kernels
 from p2data.geometry.transforms import (
     compose,
+    determinant,
     invert_rigid,
     orthonormalize_rotation,
     rotation_deviation,
@@ -75,12 +76,12 @@ def parse_pose(data: bytes, path: str, max_rotation_deviation: float) -> np.ndar
     if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:
         raise DatasetError(path, "invalid_pose", f"pose bottom row is {T[3].tolist()}, not 0 0 0 1")
     dev = rotation_deviation(T[:3, :3])
-    if dev > max_rotation_deviation or np.linalg.det(T[:3, :3]) <= 0:
+    if dev > max_rotation_deviation or not determinant(T[:3, :3]) > 0:
         raise DatasetError(
             path,
             "invalid_pose",
             f"rotation is not orthonormal: max|R^T R - I| = {dev:.3g} "
-            f"(limit {max_rotation_deviation:g}), det = {np.linalg.det(T[:3, :3]):.4f}",
+            f"(limit {max_rotation_deviation:g}), det = {determinant(T[:3, :3]):.4g}",
             "drop this frame",
         )
     T[:3, :3] = orthonormalize_rotation(T[:3, :3])

@@ -21,7 +21,21 @@ def rotation_deviation(R: np.ndarray) -> float:
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"R must have shape (3, 3), got {R.shape}")
-    return float(np.abs(R.T @ R - np.eye(3)).max())
+    # Damaged poses hold huge numbers (bench/faults.py: 1e308): their products overflow to
+    # inf, which is the answer, without numpy's warning on stderr
+    with np.errstate(over="ignore", invalid="ignore"):
+        dev = float(np.abs(compose(R.T, R) - np.eye(3)).max())
+    return dev if np.isfinite(dev) else float("inf")
+
+
+def determinant(R: np.ndarray) -> float:
+    """det of a (3, 3) matrix, written out (no LAPACK; inf or nan for huge entries, without
+    a warning)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _det3(R)
 
 
 def orthonormalize_rotation(R: np.ndarray) -> np.ndarray:
@@ -161,7 +175,7 @@ def rigid_error(T: np.ndarray) -> float:
         return float("inf")
     R = T[:3, :3]
     bottom = np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max()
-    return float(max(rotation_deviation(R), abs(np.linalg.det(R) - 1.0), bottom))
+    return float(max(rotation_deviation(R), abs(determinant(R) - 1.0), bottom))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:

@@ -59,10 +59,12 @@ def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
     if len(T) == 0:
         return np.zeros(0, bool)
     R = T[:, :3, :3]
-    dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).reshape(len(T), -1).max(axis=1)
-    bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # a damaged pose: inf, no warning
+        dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).reshape(len(T), -1).max(axis=1)
+        bottom = np.abs(T[:, 3] - [0, 0, 0, 1]).max(axis=1)
+        det = np.linalg.det(R)
     return np.isfinite(T).reshape(len(T), -1).all(1) & (dev < tol) & (bottom < tol) & (
-        np.linalg.det(R) > 0)
+        det > 0)
 
 
 def manifest_problems(path: str | Path) -> list[str]:
