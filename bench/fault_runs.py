@@ -345,6 +345,9 @@ def concurrent_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> 
     clean = work / "kills" / "clean" / slug("build-pairs (1 worker)")
     if not (clean / "manifest.json").exists():
         clean_run(build(clean), clean)
+    shards = cmds["export"]["needs"]  # what the exports read (made by kills, when it ran)
+    if not (shards / "manifest.json").exists():
+        clean_run(build(shards), shards)
     rng = random.Random(f"{seed}:concurrent")
     records = []
     for k in range(sizes["concurrent"]):
