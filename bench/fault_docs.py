@@ -59,6 +59,13 @@ def section(doc: dict, source: Path) -> list[str]:
     return lines
 
 
+def _extra(x: dict) -> str:
+    """What a row of the bytes class ran on: the kernel OpenBLAS reported, the shards."""
+    if "blas_core" in x:
+        return f" (OpenBLAS core {x['blas_core']}, {x['shards']} shards)"
+    return ""
+
+
 def _commit(res: dict) -> str:
     return f" (at {res['commit']})" if res.get("commit") else ""
 
@@ -119,5 +126,6 @@ def _plain(name: str, title: str, cases: list[dict]) -> list[str]:
             rows.append(f"| {n} consecutive steps into one --out ({kills} killed) | "
                         f"{Counter(x['outcome'] for x in cases[:-1])} | {bad} |")
             cases = cases[-1:]
-        rows += [f"| {x['case']} | {x['outcome']} | {len(x['violations'])} |" for x in cases]
+        rows += [f"| {x['case']} | {x['outcome']}{_extra(x)} | {len(x['violations'])} |"
+                 for x in cases]
     return rows + [""]

@@ -593,7 +593,8 @@ def _fsize_limit(limit: int):
 
 #: The kernels compared: OpenBLAS's own choice on this CPU, an FMA core, cores without FMA,
 #: and the numpy reference of our compiled kernels (on a core without FMA too).
-KERNEL_ENVS = {"default (SkylakeX here)": {}, "Haswell (FMA)": {"OPENBLAS_CORETYPE": "Haswell"},
+KERNEL_ENVS = {"default (OpenBLAS's own choice)": {},
+               "Haswell (FMA)": {"OPENBLAS_CORETYPE": "Haswell"},
                "Prescott (SSE3, no FMA)": {"OPENBLAS_CORETYPE": "Prescott"},
                "P2DATA_KERNELS=numpy": {"P2DATA_KERNELS": "numpy"},
                "numpy + Prescott": {"P2DATA_KERNELS": "numpy", "OPENBLAS_CORETYPE": "Prescott"},
@@ -601,7 +602,7 @@ KERNEL_ENVS = {"default (SkylakeX here)": {}, "Haswell (FMA)": {"OPENBLAS_CORETY
                    "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL",
                    "NUMBA_CPU_NAME": "generic", "OPENBLAS_CORETYPE": "Prescott"}}
 #: The long run's (each a full bench/content_hashes.py set); the short one builds one scene.
-LONG_KERNELS = ("default (SkylakeX here)", "Haswell (FMA)", "Prescott (SSE3, no FMA)",
+LONG_KERNELS = ("default (OpenBLAS's own choice)", "Haswell (FMA)", "Prescott (SSE3, no FMA)",
                 "numpy + Prescott",
                 "an old CPU (numpy SIMD x86-64-v2 only, numba generic, Prescott)")
 
@@ -621,7 +622,7 @@ CORENAME = ("import ctypes, glob, os, numpy\n"
 def bytes_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> dict:
     """bench/content_hashes.py's builds (long) or one build (short) under each kernel."""
     records, ref = [], None
-    names = ("default (SkylakeX here)", "Prescott (SSE3, no FMA)", "P2DATA_KERNELS=numpy",
+    names = ("default (OpenBLAS's own choice)", "Prescott (SSE3, no FMA)", "P2DATA_KERNELS=numpy",
              "Haswell (FMA)") if sizes.get("short_bytes") else LONG_KERNELS
     envs = {k: KERNEL_ENVS[k] for k in names}
     for name, env in envs.items():
