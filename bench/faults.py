@@ -175,14 +175,21 @@ def judged(judge) -> tuple[str, list[str]]:
         return "judge raised", [f"judging raised {type(e).__name__}: {e}"]
 
 
+def drawn(n: int, seed: int):
+    """A case drawing its damage from hypothesis: n examples from ``seed``, generated
+    only (a failing case is recorded and the run goes on, not shrunk)."""
+    def wrap(case):
+        return settings(max_examples=n, database=None, deadline=None,
+                        phases=[Phase.generate], suppress_health_check=list(HealthCheck))(
+            hypothesis_seed(seed)(given(st.data())(case)))
+    return wrap
+
+
 def inputs_class(work: Path, n: int, seed: int) -> dict:
     """Builds on scenes damaged by hypothesis: n examples over every layout and file kind."""
     records: list[dict] = []
 
-    @settings(max_examples=n, database=None, deadline=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @hypothesis_seed(seed)
-    @given(st.data())
+    @drawn(n, seed)
     def case(data):
         layout = data.draw(st.sampled_from(LAYOUTS), label="layout")
         on_error = data.draw(st.sampled_from(["fail", "skip"]), label="on_error")
@@ -307,10 +314,7 @@ def shards_class(work: Path, n: int, seed: int) -> dict:
     base, ckpt = shard_base(work)
     records: list[dict] = []
 
-    @settings(max_examples=n, database=None, deadline=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @hypothesis_seed(seed)
-    @given(st.data())
+    @drawn(n, seed)
     def case(data):
         command = data.draw(st.sampled_from(SHARD_COMMANDS), label="command")
         c = work / "shards" / "case"

@@ -295,24 +295,27 @@ def test_a_folder_frame_without_its_colour_image_is_reported_not_dropped(tmp_pat
     assert [d["frame_index"] for d in entry["dropped"]] == [1]
 
 
+def _refused_stairs(root: Path) -> list[str]:
+    """build-pairs on the (damaged) stairs copy in a subprocess, as a user runs it: it
+    exits 2; its stderr lines less our own warnings (3 of the sample's 500 frames)."""
+    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
+                        str(root), "--scene", "stairs", "--split", "all", "--out",
+                        str(root.parent / "out"), "-q"], capture_output=True, text=True,
+                       timeout=300, cwd=REPO)
+    assert r.returncode == 2, r.stderr
+    return [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
+
+
 def test_a_png_failing_its_crc_is_one_line_before_libpng_speaks(real_copy):
     # found: a flipped byte in a PNG's image data made libpng print "libpng error: ..."
     # on stderr beside our error line; every chunk's CRC is checked first now
-    import subprocess
-
     p = real_copy / "stairs/seq-02/frame-000001.color.png"
     raw = bytearray(p.read_bytes())
     raw[85] ^= 0x93
     p.write_bytes(bytes(raw))
-    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
-                        str(real_copy), "--scene", "stairs", "--split", "all", "--out",
-                        str(real_copy.parent / "out"), "-q"], capture_output=True, text=True,
-                       timeout=300, cwd=REPO)
-    assert r.returncode == 2
-    # our warnings (3 of the sample's 500 frames) and the error line: nothing from libpng
-    lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
-    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
-    assert "frame-000001.color.png: PNG chunk 'IDAT'" in r.stderr and "fails its CRC" in r.stderr
+    lines = _refused_stairs(real_copy)
+    assert len(lines) == 1 and lines[0].startswith("error:"), lines
+    assert "frame-000001.color.png: PNG chunk 'IDAT'" in lines[0] and "fails its CRC" in lines[0]
 
 
 def test_a_scannet_export_without_depth_images_is_one_line(tmp_path):
@@ -344,11 +347,6 @@ def test_a_pose_with_a_huge_number_is_one_line_without_numpy_warnings(real_copy)
     words = p.read_text().split()
     words[2] = "1e308"
     p.write_text(" ".join(words) + "\n")
-    r = subprocess.run([sys.executable, "-m", "p2data_cli.main", "build-pairs", "--root",
-                        str(real_copy), "--scene", "stairs", "--split", "all", "--out",
-                        str(real_copy.parent / "out"), "-q"], capture_output=True, text=True,
-                       timeout=300, cwd=REPO)
-    assert r.returncode == 2
-    lines = [line for line in r.stderr.splitlines() if "WARNING p2data" not in line]
+    lines = _refused_stairs(real_copy)
     assert len(lines) == 1 and "frame-000001.pose.txt: rotation is not orthonormal" in lines[0]
     assert len(lines[0]) < 400, lines[0]
