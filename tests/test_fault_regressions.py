@@ -350,3 +350,44 @@ def test_a_pose_with_a_huge_number_is_one_line_without_numpy_warnings(real_copy)
     lines = _refused_stairs(real_copy)
     assert len(lines) == 1 and "frame-000001.pose.txt: rotation is not orthonormal" in lines[0]
     assert len(lines[0]) < 400, lines[0]
+
+
+def _listed(out: Path) -> set[str]:
+    doc = json.loads((out / "manifest.json").read_text())
+    return {s["path"] for by_split in doc["scenes"].values() for e in by_split.values()
+            for s in e["shards"]}
+
+
+def test_a_build_with_another_partition_leaves_no_shard_in_no_manifest(synth_root,
+                                                                       build_copy):
+    # found by the soak: a build with another --frames-per-shard (or preset, or with
+    # --overwrite) wrote its shards and entry and left the earlier build's files beside
+    # them, listed by no manifest, where `--shards out/synth` read them too
+    args = ["-q", "build-pairs", "--root", str(synth_root), "--scene", "synth", "--split",
+            "all", "--out", str(build_copy), "--frames-per-shard", "5"]
+    before = {p.name: p.read_bytes() for p in (build_copy / "synth").glob("*.h5")}
+    r = CliRunner().invoke(main, args)
+    _one_line(r, Path("seq-01.h5"))
+    assert "would be listed in no manifest" in r.output and "--overwrite" in r.output
+    assert {p.name: p.read_bytes() for p in (build_copy / "synth").glob("*.h5")} == before
+    r = CliRunner().invoke(main, [*args, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    on_disk = {f"synth/{p.name}" for p in (build_copy / "synth").glob("*.h5")}
+    assert on_disk == _listed(build_copy) == {
+        f"synth/seq-0{s}-part00{k}.h5" for s in (1, 2) for k in (0, 1)}
+
+
+def test_a_stray_shard_in_the_scene_folder_is_named_not_kept_silently(synth_root,
+                                                                      build_copy):
+    # a complete shard the manifest does not list (a killed build's, a copy) is refused by
+    # name; --overwrite removes it; a file that is no p2data shard is never touched
+    shutil.copy(build_copy / "synth/seq-01.h5", build_copy / "synth/seq-09.h5")
+    (build_copy / "synth/notes.h5").write_bytes(b"not a shard")
+    args = ["-q", "build-pairs", "--root", str(synth_root), "--scene", "synth", "--split",
+            "all", "--out", str(build_copy)]
+    _one_line(CliRunner().invoke(main, args), Path("seq-09.h5"))
+    r = CliRunner().invoke(main, [*args, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert not (build_copy / "synth/seq-09.h5").exists()
+    assert (build_copy / "synth/notes.h5").read_bytes() == b"not a shard"
+    assert _listed(build_copy) == {"synth/seq-01.h5", "synth/seq-02.h5"}

@@ -5,7 +5,11 @@ from this source root (:func:`existing_result`, :func:`other_build`, :func:`sour
 and its inputs did not change: the lines of its ``input_digest`` (one per frame read,
 ``Frame.id:source_sha256``) computed again from the frames' files (:func:`current_lines`,
 :func:`inputs_changed`). A shard of another build (another config or source root) is never
-replaced without ``--overwrite`` (:func:`refuse_other_builds`).
+replaced without ``--overwrite`` (:func:`refuse_other_builds`), nor left behind in no
+manifest: a build that would leave complete shards in its scene folder that the manifest no
+longer lists (another partition or config of the same scene and split, a killed build's
+shards it does not rewrite) refuses, or with ``--overwrite`` removes them once its manifest
+is written (:func:`unlisted_shards`, :func:`remove_unlisted`).
 
 The lines come from the files' bytes where the reader can (``Scene.source_digest``: 7-Scenes,
 12-Scenes, a described folder), else from reading the frames. A frame the shard records as
@@ -21,6 +25,8 @@ import logging
 import os
 import time
 from pathlib import Path
+
+import h5py
 
 from p2data import build_manifest, schema
 from p2data.config import BuildPairsConfig
@@ -157,6 +163,64 @@ def refuse_other_builds(cfg: BuildPairsConfig, units: list[Unit], out_scene: Pat
             + (f" (and {len(others) - 1} more)" if len(others) > 1 else "")
             + "; build into another --out (each preset's default is its own folder), or "
               "pass --overwrite to replace them")
+
+
+def unlisted_shards(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path) -> list[Path]:
+    """The complete p2data shards in ``out_scene`` that the manifest will list nowhere once
+    this build has written its entry: not this build's units, not listed by another build
+    (another split of the scene), not carried over from the earlier build of this scene and
+    split (which keeps its shards only when made with this config:
+    :func:`p2data.build_manifest.write`). Files that are not p2data shards are left alone."""
+    out = Path(cfg.out_dir)
+    mine = {u.filename for u in units}
+    listed: set[Path] = set()
+    path = out / build_manifest.MANIFEST
+    if path.exists():
+        try:
+            doc = build_manifest.read(path)
+        except ValueError:
+            doc = {}
+        for scene, split, entry in build_manifest.builds(doc):
+            if scene == cfg.scene and split == cfg.split and \
+                    entry.get("config") != cfg.data_dict():
+                continue  # the entry this build replaces, none of it carried over
+            listed.update((out / s["path"]).resolve() for s in entry.get("shards", []))
+    return [p for p in sorted(out_scene.glob("*.h5"))
+            if not p.name.startswith(".") and p.name not in mine
+            and p.resolve() not in listed and _is_shard(p)]
+
+
+def refuse_unlisted(cfg: BuildPairsConfig, stale: list[Path], out_scene: Path) -> None:
+    """Without ``--overwrite``, refuse a build that would leave ``stale``
+    (:func:`unlisted_shards`) in its folder, listed by no manifest."""
+    if stale and not cfg.overwrite:
+        raise InputError(
+            f"{len(stale)} shard(s) in {out_scene} would be listed in no manifest after this "
+            f"build ({', '.join(p.name for p in stale[:3])}{', ...' if len(stale) > 3 else ''}"
+            "): another partition or config of this scene and split, or left by a killed "
+            "build; build into another --out, run the build that made them, or pass "
+            "--overwrite to replace them (they are removed)")
+
+
+def remove_unlisted(stale: list[Path], manifest: Path) -> None:
+    """Remove the shards an ``--overwrite`` build replaced and its manifest no longer lists
+    (after the manifest is written: a kill before leaves them, and a re-run removes them)."""
+    for p in stale:
+        p.unlink(missing_ok=True)
+    if stale:
+        log.warning("removed %d shard(s) that %s no longer lists (replaced by this "
+                    "--overwrite build): %s", len(stale), manifest,
+                    ", ".join(p.name for p in stale))
+
+
+def _is_shard(path: Path) -> bool:
+    """Whether ``path`` opens as a p2data shard (its ``format`` attribute)."""
+    try:
+        with h5py.File(path, "r") as f:
+            fmt = f.attrs.get("format")
+    except OSError:
+        return False
+    return (fmt.decode() if isinstance(fmt, bytes) else fmt) == schema.FORMAT
 
 
 def existing_result(path: Path, cfg: BuildPairsConfig, unit: Unit,

@@ -31,7 +31,15 @@ from p2data.geometry import kernels
 from p2data.stages.locks import output_lock
 from p2data.stages.pairs.chunks import Fragment, fragments_of_sequence_part, new_dropped
 from p2data.stages.pairs.context import BuildContext, open_build, open_scene_of
-from p2data.stages.pairs.keep import inputs_changed, kept_shards, pool_digest, pool_of
+from p2data.stages.pairs.keep import (
+    inputs_changed,
+    kept_shards,
+    pool_digest,
+    pool_of,
+    refuse_unlisted,
+    remove_unlisted,
+    unlisted_shards,
+)
 from p2data.stages.pairs.manifest_entry import write_manifest
 from p2data.stages.pairs.plan import Unit, frame_counts, plan_units
 from p2data.stages.pairs.run import (
@@ -92,6 +100,8 @@ def _build_locked(ctx: BuildContext, counts: list[dict], units: list[Unit], out_
     cfg = ctx.cfg
     for stale in out_scene.glob(f".*{atomic.SUFFIX}"):
         stale.unlink()  # left by a killed run
+    unlisted = unlisted_shards(cfg, units, out_scene)
+    refuse_unlisted(cfg, unlisted, out_scene)
     results, lines = kept_shards(ctx, units, out_scene)
     if len(results) < len(units):
         # Compiled once per machine (on-disk cache), here before any worker starts: the
@@ -107,6 +117,7 @@ def _build_locked(ctx: BuildContext, counts: list[dict], units: list[Unit], out_
     with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
         manifest = write_manifest(cfg, ctx.scene, ordered, cross_drops, counts,
                                   time.time() - t0)
+        remove_unlisted(unlisted, manifest)
     log.info("wrote %d shards (%d pairs, %d correspondences) and %s",
              len(ordered), sum(r.n_pairs for r in ordered),
              sum(r.n_correspondences for r in ordered), manifest)
