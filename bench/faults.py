@@ -424,7 +424,8 @@ def merged(paths: list[Path]) -> dict:
             raise SystemExit(f"--from: runs of other seeds: {[str(p) for p in paths]}")
         for name, res in d["classes"].items():  # each class keeps the commit it ran at
             out["classes"][name] = {**res, "commit": d["commit"]}
-    out["commit"] = ", ".join(sorted({d["commit"] for d in docs}))
+    # the commits of the classes kept (a class run again in a later file replaces it)
+    out["commit"] = ", ".join(sorted({c["commit"] for c in out["classes"].values()}))
     return out
 
 
