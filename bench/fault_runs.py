@@ -622,8 +622,10 @@ CORENAME = ("import ctypes, glob, os, numpy\n"
 def bytes_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> dict:
     """bench/content_hashes.py's builds (long) or one build (short) under each kernel."""
     records, ref = [], None
-    names = ("default (OpenBLAS's own choice)", "Prescott (SSE3, no FMA)", "P2DATA_KERNELS=numpy",
-             "Haswell (FMA)") if sizes.get("short_bytes") else LONG_KERNELS
+    # short: OpenBLAS's choice and a core without FMA (tests/test_fault_regressions.py
+    # builds real frames under Haswell, Prescott and P2DATA_KERNELS=numpy)
+    names = ("default (OpenBLAS's own choice)", "Prescott (SSE3, no FMA)") \
+        if sizes.get("short_bytes") else LONG_KERNELS
     envs = {k: KERNEL_ENVS[k] for k in names}
     for name, env in envs.items():
         d = work / "bytes" / slug(name)

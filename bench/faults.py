@@ -54,8 +54,10 @@ CLASSES = ("inputs", "shards", "kills", "concurrent", "resources", "bytes", "soa
 #: Cases per class: the long bench and CI's short, seeded version.
 LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent": 6,
         "disk_points": 20, "soak": 200, "resource_frames": 1000, "eval_pairs": 200}
-SHORT = {"inputs": 12, "shards": 6, "kills": 1, "ray_kills": 0, "concurrent": 1,
-         "short_bytes": True, "disk_points": 2, "soak": 6, "resource_frames": 0,
+# CI's: every class, a few cases (the suite's 10-minute aim); tests/test_fault_regressions.py
+# holds the plain tests of what the long runs found, the BLAS kernels on real frames among them
+SHORT = {"inputs": 6, "shards": 4, "kills": 1, "ray_kills": 0, "concurrent": 1,
+         "short_bytes": True, "disk_points": 2, "soak": 4, "resource_frames": 0,
          "eval_pairs": 0}
 
 

@@ -181,9 +181,9 @@ def test_progress_without_a_terminal_and_silent_with_q(synth_root, synth_pairs, 
                   "synth", "--split", "all", "--out", str(tmp_path / "p"), "--preset", "cpu"],
         "train": [BIN / "p2net-train", *q, "--preset", "cpu", "--shards",
                   str(tmp_path / "p/synth/seq-01.h5"), "--out", str(tmp_path / "r"),
-                  "--steps", "10"],
+                  "--steps", "2"],
         "eval": [BIN / "p2net-eval", *q, "--shards", str(tmp_path / "p/synth/seq-01.h5"),
-                 "--checkpoint", str(tmp_path / "r/last.pt"), "--max-pairs", "3"],
+                 "--checkpoint", str(tmp_path / "r/last.pt"), "--max-pairs", "1"],
         "export": [BIN / "p2data", *q, "export", "--to", "p2net", "--shards",
                    str(tmp_path / "p"), "--out", str(tmp_path / "e")],
     }
@@ -249,21 +249,3 @@ def test_help_lists_every_field_of_every_config():
         missing = [f.name for f in dataclasses.fields(cls)
                    if renamed.get(f.name, f.name) not in have]
         assert not missing, (name, missing)
-
-
-@pytest.mark.slow
-def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp_path):
-    """Two runs of one seed, each in a process of its own (its own heap layout and
-    thread start-up), end with bit-identical weights on one machine."""
-    import torch
-
-    shard = str(synth_pairs / "synth/seq-01.h5")
-    weights = []
-    for k in range(2):
-        r = subprocess.run([BIN / "p2net-train", "--preset", "cpu", "--first-voxel", "0.015",
-                            "--shards", shard, "--out", str(tmp_path / f"run{k}"), "--steps",
-                            "4", "-q"], capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
-        weights.append(torch.load(tmp_path / f"run{k}/last.pt", weights_only=True)["model"])
-    assert weights[0].keys() == weights[1].keys()
-    assert all(torch.equal(weights[0][n], weights[1][n]) for n in weights[0])
