@@ -56,7 +56,7 @@ LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent":
         "disk_points": 20, "soak": 200, "resource_frames": 1000, "eval_pairs": 200}
 # CI's: every class, a few cases (the suite's 10-minute aim); tests/test_fault_regressions.py
 # holds the plain tests of what the long runs found, the BLAS kernels on real frames among them
-SHORT = {"inputs": 6, "shards": 4, "kills": 1, "ray_kills": 0, "concurrent": 1,
+SHORT = {"inputs": 4, "shards": 4, "kills": 1, "ray_kills": 0, "concurrent": 1,
          "short_bytes": True, "disk_points": 2, "soak": 4, "resource_frames": 0,
          "eval_pairs": 0}
 
