@@ -77,7 +77,7 @@ def main() -> None:
     t, out = best(lambda: kernels.voxel_downsample(pts, v, None)[0])
     rows.append(("numba: hash of voxel keys, one pass", t, len(out), verdict(out)))
     T = np.asarray(Ts).reshape(-1, 4, 4)
-    args_ = (kernel_voxel._cloud_list(clouds), np.ascontiguousarray(T[:, :3, :3]),
+    args_ = (*kernel_voxel._packed(clouds), np.ascontiguousarray(T[:, :3, :3]),
              np.ascontiguousarray(T[:, :3, 3]))
     t, out = best(lambda: kernel_voxel._finish_voxels(kernel_voxel._voxel_kernel(
         *args_, True, cfg.depth_max_m, v, np.zeros((0, 0))), v, False)[0])

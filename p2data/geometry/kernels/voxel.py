@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from p2data.geometry.kernels.jit import jit, numba
+from p2data.geometry.kernels.jit import jit
 
 #: Bits per axis of the sort key (numpy's voxel_downsample: 21).
 _KEY_BITS = 21
@@ -72,17 +72,15 @@ def _grown(cells, sums, counts, vsums, vcounts, nv, cap):
 
 
 @jit
-def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
+def _voxel_kernel(pts, starts, R, t, transform, depth_max, voxel, values):
     """Group points by voxel (``floor(p / voxel)``), summing in input order.
 
-    Cloud f (a list of (N_f, 3) arrays, no copy into one) is first cut at ``z <= depth_max``
+    Cloud f (rows ``starts[f]:starts[f + 1]`` of ``pts``) is first cut at ``z <= depth_max``
     and moved by ``R[f], t[f]`` when ``transform``; ``values`` rows follow the clouds' rows.
     Returns the occupied voxels' cells (V, 3), point sums (V, 3), counts (V,), value sums
     (V, C) over finite rows and their counts.
     """
-    n = 0
-    for f in range(len(clouds)):
-        n += clouds[f].shape[0]
+    n = pts.shape[0]
     nc = values.shape[1]
     cap = 1024
     while cap < 2 * min(n, 1 << 17):
@@ -98,8 +96,8 @@ def _voxel_kernel(clouds, R, t, transform, depth_max, voxel, values):
     nv = 0
     last, la, lb, lc = -1, np.int64(0), np.int64(0), np.int64(0)
     i = -1
-    for f in range(len(clouds)):
-        points = clouds[f]
+    for f in range(starts.shape[0] - 1):
+        points = pts[starts[f]:starts[f + 1]]
         m = _frame_transform(R, t, f)
         for row in range(points.shape[0]):
             i += 1
@@ -239,7 +237,7 @@ def _fuse_rows(points, row, m, depth_max, voxel, keys, acc, table, bits, bricks,
 
 
 @jit
-def _fuse_kernel(clouds, R, t, depth_max, voxel):
+def _fuse_kernel(pts, starts, R, t, depth_max, voxel):
     """``_voxel_kernel``'s grouping with a transform and no values, faster: voxels are
     found through bricks of 4 x 4 x 4 (a hash of bricks, each a dense block of 64 voxel
     numbers), so neighbouring points, which mostly fall in one brick, touch the same few
@@ -248,9 +246,7 @@ def _fuse_kernel(clouds, R, t, depth_max, voxel):
     Returns the occupied voxels' packed keys (V,) (cell + 2^20 on each axis, 21 bits each)
     and [sum x, sum y, sum z, count] (V, 4), or ``ok`` False when a cell is outside the
     key's range (the caller falls back)."""
-    n = 0
-    for f in range(len(clouds)):
-        n += clouds[f].shape[0]
+    n = pts.shape[0]
     room = 1024
     while room < min(n, 1 << 17):
         room *= 2
@@ -261,15 +257,16 @@ def _fuse_kernel(clouds, R, t, depth_max, voxel):
     bricks = np.full((1024, 64), -1, np.int32)
     bkeys = np.empty(1024, np.int64)
     st = np.array([0, 0, -1, 0], np.int64)  # voxels, bricks, last brick key, its number
-    for f in range(len(clouds)):
+    for f in range(starts.shape[0] - 1):
+        cloud = pts[starts[f]:starts[f + 1]]
         m = _frame_transform(R, t, f)
         row = 0
         while True:
-            row = _fuse_rows(clouds[f], row, m, depth_max, voxel, keys, acc, table, bits,
+            row = _fuse_rows(cloud, row, m, depth_max, voxel, keys, acc, table, bits,
                              bricks, bkeys, st)
             if row < 0:
                 return keys[:0], acc[:0], False
-            if row == clouds[f].shape[0]:
+            if row == cloud.shape[0]:
                 break
             nv, nb = st[0], st[1]  # full: twice the room
             if nv == keys.shape[0]:
@@ -311,12 +308,18 @@ def _finish_voxels(out, voxel_size_m: float, with_values: bool):
     return centroids, means
 
 
-def _cloud_list(clouds):
-    """A numba typed list of C-contiguous float64 (N, 3) arrays (views where possible)."""
-    out = numba.typed.List()
-    for c in clouds:
-        out.append(np.ascontiguousarray(c, np.float64))
-    return out
+def _packed(clouds) -> tuple[np.ndarray, np.ndarray]:
+    """The clouds as one C-contiguous float64 (N, 3) array (one cloud: itself, where it is
+    one already) and the first row of each, then N. Not a numba typed list: its methods
+    compile in every process (0.9 s of every build's start), the kernels are cached."""
+    if len(clouds) == 1:
+        pts = np.ascontiguousarray(clouds[0], np.float64).reshape(-1, 3)
+    else:
+        pts = np.ascontiguousarray(np.concatenate(
+            [np.asarray(c, np.float64).reshape(-1, 3) for c in clouds]))
+    starts = np.zeros(len(clouds) + 1, np.int64)
+    np.cumsum([len(c) for c in clouds], out=starts[1:])
+    return pts, starts
 
 
 _EYE = np.eye(3)[None]
@@ -327,7 +330,7 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float,
                      values: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`p2data.geometry.voxel.voxel_downsample` on checked float64 input."""
     vals = np.zeros((len(points), 0)) if values is None else values
-    out = _voxel_kernel(_cloud_list([points]), _EYE, _ZERO, False, np.inf, float(voxel_size_m),
+    out = _voxel_kernel(*_packed([points]), _EYE, _ZERO, False, np.inf, float(voxel_size_m),
                         np.ascontiguousarray(vals))
     return _finish_voxels(out, voxel_size_m, values is not None)
 
@@ -338,7 +341,7 @@ def fuse_voxels(clouds: list[np.ndarray], transforms: list[np.ndarray], depth_ma
     voxel-downsample the union: :func:`p2data.geometry.fusion.backproject_fuse`'s work in
     one pass (points beyond +-2^20 voxels of the origin: the general kernel)."""
     T = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
-    args = (_cloud_list(clouds), np.ascontiguousarray(T[:, :3, :3]),
+    args = (*_packed(clouds), np.ascontiguousarray(T[:, :3, :3]),
             np.ascontiguousarray(T[:, :3, 3]))
     keys, acc, ok = _fuse_kernel(*args, float(depth_max_m), float(voxel_size_m))
     if not ok:
