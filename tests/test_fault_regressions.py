@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from p2data import schema
+from p2data import build_manifest, schema
 from p2data.geometry.transforms import compose, invert_rigid, orthonormalize_rotation
 from p2data_cli.main import main
 
@@ -353,9 +353,8 @@ def test_a_pose_with_a_huge_number_is_one_line_without_numpy_warnings(real_copy)
 
 
 def _listed(out: Path) -> set[str]:
-    doc = json.loads((out / "manifest.json").read_text())
-    return {s["path"] for by_split in doc["scenes"].values() for e in by_split.values()
-            for s in e["shards"]}
+    return {p.relative_to(out).as_posix()
+            for p in build_manifest.shard_paths(out / "manifest.json")}
 
 
 def test_a_build_with_another_partition_leaves_no_shard_in_no_manifest(synth_root,

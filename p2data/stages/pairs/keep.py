@@ -81,18 +81,23 @@ def current_lines(ctx: BuildContext, unit: Unit, skipped: set[int]) -> list[byte
     return lines
 
 
-def recorded_roots(cfg: BuildPairsConfig) -> dict[str, str]:
-    """Shard path (relative to ``--out``) -> the resolved source root of the build that the
-    manifest says wrote it (shards it does not list are absent)."""
+def _manifest_of(cfg: BuildPairsConfig) -> dict:
+    """``--out``'s build manifest as it is before this build writes (empty: none, or not
+    readable: :func:`p2data.build_manifest.write` then writes a new one)."""
     path = Path(cfg.out_dir) / build_manifest.MANIFEST
     if not path.exists():
         return {}
     try:
-        doc = build_manifest.read(path)
+        return build_manifest.read(path)
     except ValueError:
         return {}
+
+
+def recorded_roots(cfg: BuildPairsConfig) -> dict[str, str]:
+    """Shard path (relative to ``--out``) -> the resolved source root of the build that the
+    manifest says wrote it (shards it does not list are absent)."""
     out = {}
-    for _, _, entry in build_manifest.builds(doc):
+    for _, _, entry in build_manifest.builds(_manifest_of(cfg)):
         run = entry.get("run", {})
         root = run.get("root_resolved")
         if root is None and run.get("root") is not None:
@@ -174,17 +179,10 @@ def unlisted_shards(cfg: BuildPairsConfig, units: list[Unit], out_scene: Path) -
     out = Path(cfg.out_dir)
     mine = {u.filename for u in units}
     listed: set[Path] = set()
-    path = out / build_manifest.MANIFEST
-    if path.exists():
-        try:
-            doc = build_manifest.read(path)
-        except ValueError:
-            doc = {}
-        for scene, split, entry in build_manifest.builds(doc):
-            if scene == cfg.scene and split == cfg.split and \
-                    entry.get("config") != cfg.data_dict():
-                continue  # the entry this build replaces, none of it carried over
-            listed.update((out / s["path"]).resolve() for s in entry.get("shards", []))
+    for scene, split, entry in build_manifest.builds(_manifest_of(cfg)):
+        if scene == cfg.scene and split == cfg.split and entry.get("config") != cfg.data_dict():
+            continue  # the entry this build replaces, none of it carried over
+        listed.update((out / s["path"]).resolve() for s in entry.get("shards", []))
     return [p for p in sorted(out_scene.glob("*.h5"))
             if not p.name.startswith(".") and p.name not in mine
             and p.resolve() not in listed and _is_shard(p)]
