@@ -22,6 +22,17 @@ def temporary_path(final: str | Path) -> Path:
     return final.with_name(f".{final.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}{SUFFIX}")
 
 
+def remove_stale(folder: str | Path, final_name: str = "") -> list[Path]:
+    """Remove the temporary files killed writers left in ``folder``: those of the output
+    ``final_name`` only, when given, or every one. Only while holding the lock that every
+    writer of them holds (a live writer's temporary file looks the same)."""
+    pattern = f".{final_name}.*{SUFFIX}" if final_name else f".*{SUFFIX}"
+    stale = sorted(Path(folder).glob(pattern))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def _fsync(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

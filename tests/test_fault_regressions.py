@@ -390,3 +390,21 @@ def test_a_stray_shard_in_the_scene_folder_is_named_not_kept_silently(synth_root
     assert not (build_copy / "synth/seq-09.h5").exists()
     assert (build_copy / "synth/notes.h5").read_bytes() == b"not a shard"
     assert _listed(build_copy) == {"synth/seq-01.h5", "synth/seq-02.h5"}
+
+
+def test_a_build_killed_while_writing_the_manifest_leaves_nothing_after_its_rerun(
+        synth_root, build_copy):
+    # found by the kills class (a 2-worker build killed at 4.86 s of 5.02): the re-run left
+    # the killed run's temporary manifest beside manifest.json (only the scene folder's
+    # temporary files were removed)
+    stale = build_copy / ".manifest.json.4242-0badf00d.tmp"
+    stale.write_text('{"format": "p2data-')
+    other = build_copy / ".notes.txt.4242-0badf00d.tmp"  # not the manifest's: not ours
+    other.write_text("x")
+    shards = {p.name: p.read_bytes() for p in (build_copy / "synth").glob("*.h5")}
+    r = CliRunner().invoke(main, ["-q", "build-pairs", "--root", str(synth_root), "--scene",
+                                  "synth", "--split", "all", "--out", str(build_copy)])
+    assert r.exit_code == 0, r.output
+    assert not stale.exists() and other.exists()
+    assert {p.name: p.read_bytes() for p in (build_copy / "synth").glob("*.h5")} == shards
+    assert _listed(build_copy) == {"synth/seq-01.h5", "synth/seq-02.h5"}

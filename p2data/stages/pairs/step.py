@@ -22,7 +22,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from p2data import atomic
+from p2data import atomic, build_manifest
 from p2data.config import BuildPairsConfig
 from p2data.datasets.base import Scene
 from p2data.datasets.registry import selected_sequences
@@ -98,8 +98,7 @@ def default_split(scene: Scene) -> str:
 def _build_locked(ctx: BuildContext, counts: list[dict], units: list[Unit], out_scene: Path,
                   t0: float) -> list[Path]:
     cfg = ctx.cfg
-    for stale in out_scene.glob(f".*{atomic.SUFFIX}"):
-        stale.unlink()  # left by a killed run
+    atomic.remove_stale(out_scene)  # left by a killed run
     unlisted = unlisted_shards(cfg, units, out_scene)
     refuse_unlisted(cfg, unlisted, out_scene)
     results, lines = kept_shards(ctx, units, out_scene)
@@ -115,6 +114,8 @@ def _build_locked(ctx: BuildContext, counts: list[dict], units: list[Unit], out_
     ordered = [built[u] for u in units]
     # The manifest is shared by every scene of --out: builds of other scenes wait their turn.
     with output_lock(Path(cfg.out_dir), ".manifest.lock", wait_s=120):
+        # a run killed while it wrote the manifest left its temporary copy beside it
+        atomic.remove_stale(cfg.out_dir, build_manifest.MANIFEST)
         manifest = write_manifest(cfg, ctx.scene, ordered, cross_drops, counts,
                                   time.time() - t0)
         remove_unlisted(unlisted, manifest)
