@@ -294,9 +294,10 @@ def ray_stop() -> None:
 def kills_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> dict:
     """kill -9 of each command at times drawn from ``seed``; the re-run equals a clean run."""
     records = []
+    chosen = sizes.get("kill_commands")  # None: every command
     for name, c in kill_commands(work, layout, make_scene).items():
         n = sizes["ray_kills"] if c.get("ray") else sizes["kills"]
-        if n == 0:
+        if n == 0 or (chosen is not None and name not in chosen):
             continue
         clean = work / "kills" / "clean" / slug(name)
         if "needs" in c and not (c["needs"] / "manifest.json").exists():

@@ -55,8 +55,12 @@ CLASSES = ("inputs", "shards", "kills", "concurrent", "resources", "bytes", "soa
 LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent": 6,
         "disk_points": 20, "soak": 200, "resource_frames": 1000, "eval_pairs": 200}
 # CI's: every class, a few cases (the suite's 10-minute aim); tests/test_fault_regressions.py
-# holds the plain tests of what the long runs found, the BLAS kernels on real frames among them
+# holds the plain tests of what the long runs found, the BLAS kernels on real frames among them.
+# Its kills: the 2-worker build (the pipeline with the most parts), export and report; a
+# killed 1-worker build and a killed training are tests of their own in CI
+# (tests/test_build_pairs.py's resume after a kill, tests/test_checkpoints.py).
 SHORT = {"inputs": 4, "shards": 4, "kills": 1, "ray_kills": 0, "concurrent": 1,
+         "kill_commands": ("build-pairs (2 workers)", "export", "report"),
          "short_bytes": True, "disk_points": 2, "soak": 4, "resource_frames": 0,
          "eval_pairs": 0}
 

@@ -67,7 +67,7 @@ def _steps_once(run: Path, total: int) -> list[dict]:
 @pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
     shard = str(synth_pairs / "synth/seq-01.h5")
-    total = 20
+    total = 11  # a kill inside the first epoch, resumed across the epoch's end
     base = [sys.executable, "-m", "p2data_cli.p2net_train", "--shards", shard, "--steps",
             str(total), *ARGS]
     ref = subprocess.run([*base, "--out", str(tmp_path / "ref"), "--keep-every", "7"], env=ENV,
@@ -75,9 +75,9 @@ def test_killed_run_resumes_to_the_uninterrupted_weights(synth_pairs, tmp_path):
     assert ref.returncode == 0, ref.stderr[-2000:]
     # --keep-every keeps a curve's checkpoints: every 7 steps and the last one.
     kept = sorted(p.name for p in (tmp_path / "ref").glob("step-*.pt"))
-    assert kept == ["step-14.pt", "step-20.pt", "step-7.pt"]
-    assert load_checkpoint(tmp_path / "ref/step-14.pt")["state"]["step"] == 14
-    _same_weights(tmp_path / "ref/step-20.pt", tmp_path / "ref/last.pt")
+    assert kept == ["step-11.pt", "step-7.pt"]
+    assert load_checkpoint(tmp_path / "ref/step-7.pt")["state"]["step"] == 7
+    _same_weights(tmp_path / "ref/step-11.pt", tmp_path / "ref/last.pt")
     run = tmp_path / "cut"
     killed_at = _kill_after_mid_epoch_checkpoint(_launch([*base, "--out", str(run)]), run,
                                                  epoch_steps=8, total=total)
