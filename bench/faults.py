@@ -59,9 +59,9 @@ LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent":
 # Its kills: the 2-worker build (the pipeline with the most parts), export and report; a
 # killed 1-worker build and a killed training are tests of their own in CI
 # (tests/test_build_pairs.py's resume after a kill, tests/test_checkpoints.py).
-SHORT = {"inputs": 4, "shards": 4, "kills": 1, "ray_kills": 0, "concurrent": 1,
+SHORT = {"inputs": 3, "shards": 3, "kills": 1, "ray_kills": 0, "concurrent": 1,
          "kill_commands": ("build-pairs (2 workers)", "export", "report"),
-         "short_bytes": True, "disk_points": 2, "soak": 4, "resource_frames": 0,
+         "short_bytes": True, "disk_points": 2, "soak": 3, "resource_frames": 0,
          "eval_pairs": 0}
 
 

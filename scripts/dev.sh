@@ -92,6 +92,10 @@ run_tests() {
   # Two test processes (P2_TEST_WORKERS; 0: one, in this process), each on one math thread
   # (tests/conftest.py); the scenes and shards many tests read are built once per process.
   local workers="${P2_TEST_WORKERS:-2}"
+  # The geometry kernels compiled once before the test processes start: a fresh clone has
+  # no numba cache yet, and every process that builds before it is written compiles them
+  # itself (10 s each here).
+  "$PY" -c "from p2data.geometry import kernels; kernels.ensure_compiled()"
   if [ "$workers" = 0 ]; then
     "$PY" -m pytest -q "$@"
   else

@@ -38,13 +38,13 @@ def test_sampler_gives_each_rank_its_slice_of_the_global_batch():
     assert len(EpochSampler(10, 1, world=2, rank=1, batch_size=2, start=4)) == 2
 
 
-def _train(shard: str, out, nproc: int, steps: int, resume: bool) -> None:
+def _train(shard: str, out, nproc: int, steps: int) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                 "--nproc_per_node", str(nproc)] if nproc > 1 else [sys.executable]
     r = subprocess.run([*launcher, "-m", "p2data_cli.p2net_train", "--shards", shard, "--out",
                         str(out), "--batch-size", str(2 // nproc), "--steps", str(steps),
-                        *(["--resume"] if resume else []), *ARGS],
+                        "--keep-every", "1", *ARGS],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
 
@@ -65,21 +65,21 @@ def test_two_gloo_processes_equal_one_process_with_the_whole_batch(synth_root, t
         "cpu", root=synth_root, scene="synth", out_dir=tmp_path / "pairs",
         sequences=("seq-01",)))[0])
     for name, nproc in (("ddp", 2), ("one", 1)):
-        _train(shard, tmp_path / name, nproc, 1, False)
-    a = load_checkpoint(tmp_path / "ddp/last.pt")
-    b = load_checkpoint(tmp_path / "one/last.pt")
+        _train(shard, tmp_path / name, nproc, 3)
+    # after one step (the checkpoint kept at step 1): Adam's first moment is the gradient
+    a = load_checkpoint(tmp_path / "ddp/step-1.pt")
+    b = load_checkpoint(tmp_path / "one/step-1.pt")
     ga, gb = _moment(a), _moment(b)
     rel = float((ga - gb).norm() / gb.norm())
     assert float(gb.norm()) > 0 and rel < STEP1_GRADIENT_TOLERANCE, rel
     assert json.loads((tmp_path / "ddp/config.json").read_text())["world_size"] == 2
-    for name, nproc in (("ddp", 2), ("one", 1)):  # resumed: the same run as 3 steps at once
-        _train(shard, tmp_path / name, nproc, 3, True)
     la = [r["loss"] for r in _rows(tmp_path / "ddp")]
     lb = [r["loss"] for r in _rows(tmp_path / "one")]
     assert len(la) == len(lb) == 3 and abs(la[0] - lb[0]) <= 1e-5 * abs(lb[0])
     assert max(abs(x - y) / abs(y) for x, y in zip(la, lb, strict=True)) < LOSS_TOLERANCE
     print(f"step-1 gradients: relative difference {rel:.1e}; losses {la} and {lb}")
-    # Only rank 0 wrote: one metrics line per step, not two.
+    # Only rank 0 wrote: one metrics line per step, not two. (A killed gloo run resumed on
+    # every rank: tests/test_checkpoints.py.)
     assert len((tmp_path / "ddp/metrics.jsonl").read_text().splitlines()) == 3
     assert (tmp_path / "ddp/init.pt").exists()
 
