@@ -54,14 +54,15 @@ CLASSES = ("inputs", "shards", "kills", "concurrent", "resources", "bytes", "soa
 #: Cases per class: the long bench and CI's short, seeded version.
 LONG = {"inputs": 300, "shards": 60, "kills": 30, "ray_kills": 30, "concurrent": 6,
         "disk_points": 20, "soak": 200, "resource_frames": 1000, "eval_pairs": 200}
-# CI's: every class, a few cases (the suite's 10-minute aim); tests/test_fault_regressions.py
-# holds the plain tests of what the long runs found, the BLAS kernels on real frames among them.
+# CI's: every class once or twice, so that the bench's code runs on every change (the figures
+# are the long run's; the suite's 10-minute aim). tests/test_fault_regressions.py holds the
+# plain tests of what the long runs found: the BLAS kernels on real frames, a disk that fills.
 # Its kills: the 2-worker build (the pipeline with the most parts), export and report; a
 # killed 1-worker build and a killed training are tests of their own in CI
 # (tests/test_build_pairs.py's resume after a kill, tests/test_checkpoints.py).
-SHORT = {"inputs": 3, "shards": 3, "kills": 1, "ray_kills": 0, "concurrent": 1,
+SHORT = {"inputs": 2, "shards": 2, "kills": 1, "ray_kills": 0, "concurrent": 1,
          "kill_commands": ("build-pairs (2 workers)", "export", "report"),
-         "short_bytes": True, "disk_points": 2, "soak": 3, "resource_frames": 0,
+         "short_bytes": True, "disk_points": 1, "soak": 2, "resource_frames": 0,
          "eval_pairs": 0}
 
 

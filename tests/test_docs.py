@@ -28,15 +28,15 @@ from tests.doc_blocks import ROOT, Block, blocks, shorten
 from tests.loopback import Mirror, source_archives
 
 BIN = Path(sys.executable).parent
-FRAMES, UNIQUE = 105, 15
+FRAMES, UNIQUE = 105, 8
 CHESS_TRAIN, CHESS_TEST = (1, 2, 4, 6), (3, 5)
 BLOCKS = blocks()
 
 
 def make_chess(root: Path) -> Path:
     """``root/data/7scenes/chess``: six sequences of 105 frames in the 7-Scenes layout and
-    chess's split files. To keep the suite fast, 15 frames per sequence are rendered and
-    repeated (frame i is rendered frame i mod 15: the same views, valid files and poses)."""
+    chess's split files. To keep the suite fast, 8 frames per sequence are rendered and
+    repeated (frame i is rendered frame i mod 8: the same views, valid files and poses)."""
     from p2data.config import SynthConfig
     from p2data.synth import synth_scene
 

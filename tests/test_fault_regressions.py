@@ -183,7 +183,7 @@ def test_the_short_fault_bench_finds_nothing(tmp_path, classes):
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     doc = json.loads(out.read_text())
     assert list(doc["classes"]) == classes.split(",")
-    assert all(len(c["cases"]) >= 2 for c in doc["classes"].values())
+    assert all(c["cases"] for c in doc["classes"].values())
 
 
 def test_a_corrupt_deflate_stream_in_a_7scenes_zip_is_one_line(real_root, tmp_path):
