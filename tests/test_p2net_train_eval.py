@@ -118,6 +118,41 @@ def test_a_fixed_seed_gives_the_same_weights_in_fresh_processes(synth_pairs, tmp
         assert torch.equal(wa[k], wb[k]), k
 
 
+def test_training_runs_on_deterministic_kernels_without_loading_inductor(monkeypatch):
+    """train() switches torch's deterministic kernels on (warn only) for the run and back
+    after it, without the import of torch._inductor that the public call makes."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    import p2net.train.run as run_mod  # noqa: PLC0415
+
+    code = ("import sys, torch; from p2net.train.run import deterministic_algorithms; "
+            "deterministic_algorithms(True, warn_only=True); "
+            "print(torch.are_deterministic_algorithms_enabled(), "
+            "torch.is_deterministic_algorithms_warn_only_enabled(), "
+            "'torch._inductor' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.stdout.split() == ["True", "True", "False"], r.stderr[-2000:]
+    seen = []
+
+    class Recorder:
+        def __init__(self, cfg, dist) -> None:
+            pass
+
+        def run(self) -> Path:
+            seen.append((torch.are_deterministic_algorithms_enabled(),
+                         torch.is_deterministic_algorithms_warn_only_enabled()))
+            return Path("last.pt")
+
+    monkeypatch.setattr(run_mod, "Trainer", Recorder)
+    before = (torch.are_deterministic_algorithms_enabled(),
+              torch.is_deterministic_algorithms_warn_only_enabled())
+    run_mod.train(None)
+    assert seen == [(True, True)]
+    assert (torch.are_deterministic_algorithms_enabled(),
+            torch.is_deterministic_algorithms_warn_only_enabled()) == before
+
+
 @pytest.mark.slow
 def test_validation_and_best_checkpoint(synth_pairs, tmp_path):
     # seq-02 is the fixture's test sequence: validating on it needs the flag.
