@@ -294,8 +294,12 @@ def ray_stop() -> None:
 def kills_class(work: Path, sizes: dict, seed: int, layout, make_scene) -> dict:
     """kill -9 of each command at times drawn from ``seed``; the re-run equals a clean run."""
     records = []
+    commands = kill_commands(work, layout, make_scene)
     chosen = sizes.get("kill_commands")  # None: every command
-    for name, c in kill_commands(work, layout, make_scene).items():
+    unknown = sorted(set(chosen or ()) - set(commands))
+    if unknown:
+        raise ValueError(f"kill_commands: no such command {unknown} (of {sorted(commands)})")
+    for name, c in commands.items():
         n = sizes["ray_kills"] if c.get("ray") else sizes["kills"]
         if n == 0 or (chosen is not None and name not in chosen):
             continue
