@@ -11,6 +11,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from p2data.settings import env_choice
+
 #: What temporary names end with (a build removes those a killed run left).
 SUFFIX = ".tmp"
 
@@ -33,7 +35,16 @@ def remove_stale(folder: str | Path, final_name: str = "") -> list[Path]:
     return stale
 
 
+def flushes() -> bool:
+    """Whether a commit flushes to disk: yes, unless ``P2DATA_FSYNC=0`` (for scratch
+    outputs that need not survive a power cut, such as the test suite's: a killed process
+    leaves the same whole-or-absent files either way, since the rename alone is atomic)."""
+    return env_choice("P2DATA_FSYNC", "1", ("1", "0")) == "1"
+
+
 def _fsync(path: Path) -> None:
+    if not flushes():
+        return
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)

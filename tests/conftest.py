@@ -18,21 +18,50 @@ from p2data.synth.layouts import pack_7scenes_zip
 DATA = Path(__file__).parent / "data"
 
 
+def _module_fixtures(item) -> bool:
+    """Whether the test uses a fixture built once per module."""
+    info = getattr(item, "_fixtureinfo", None)
+    return info is not None and any(
+        defs and defs[-1].scope == "module" for defs in info.name2fixturedefs.values())
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     """The doc blocks first, then the other slow tests, each part in file order: with two
-    test processes the longest work starts first and the short tests fill in at the end."""
-    def rank(item) -> int:
+    test processes the longest work starts first and the short tests fill in at the end.
+
+    The tests of one module that share a module fixture run together, in one test process
+    (their own xdist group, ranked with its earliest test): split between processes or
+    between the slow and the fast part, each part built the fixture again (seven builds of
+    two synthetic 12-Scenes / ScanNet scenes, 11 s each, in tests/test_sources.py)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None and _module_fixtures(item):
+            item.add_marker(pytest.mark.xdist_group(f"module-{item.module.__name__}"))
+
+    def own_rank(item) -> int:
         group = item.get_closest_marker("xdist_group")
         if group is not None and group.args == ("doc-blocks",):
             return 0
         return 1 if item.get_closest_marker("slow") is not None else 2
 
-    items.sort(key=rank)  # stable: file order kept within each part
+    def group(item) -> str | None:
+        mark = item.get_closest_marker("xdist_group")
+        return mark.args[0] if mark is not None else None
+
+    first: dict[str, int] = {}
+    for item in items:
+        g = group(item)
+        if g is not None:
+            first[g] = min(first.get(g, 2), own_rank(item))
+    items.sort(key=lambda item: first[group(item)] if group(item) else own_rank(item))
 
 
 def pytest_configure(config) -> None:
     config.addinivalue_line("markers", "slow: builds scenes, trains or runs a documented "
                                        "command (left out of the fast tier)")
+    # The suite's outputs are scratch: renamed into place whole, not flushed to disk (a
+    # flush per exported file cost an export of the doc scene half its time); the test
+    # processes and the commands they start inherit it. tests/test_atomic.py sets its own.
+    os.environ.setdefault("P2DATA_FSYNC", "0")
     if os.environ.get("PYTEST_XDIST_WORKER"):
         # Several test processes share the cores: one math thread each (two OpenMP threads
         # per process on 2 cores stall each other), in the subprocesses they start too.
