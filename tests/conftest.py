@@ -1,9 +1,11 @@
 """Shared fixtures: the real 7-Scenes sample and small synthetic scenes built in code, each
-built once per test run (per worker with pytest-xdist) and read-only; and the ``slow``
+built once per test run (by the first pytest-xdist worker that needs them: made_once) and
+read-only; and the ``slow``
 marker (``bash scripts/dev.sh test -m "not slow"``: the fast tier)."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 from pathlib import Path
@@ -88,13 +90,29 @@ def real_copy(tmp_path: Path, real_root: Path) -> Path:
     return dst
 
 
+def made_once(tmp_path_factory, name: str, make) -> Path:
+    """``make(folder)`` once per test run, for every test process: with pytest-xdist the
+    first process to ask makes it in the run's shared temporary folder (under a lock) and
+    the others wait and read it. For read-only data only."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the folder every worker's own one lies in
+    folder, made = base / f"shared-{name}", base / f"shared-{name}.made"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not made.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            made.write_text("")
+    return folder
+
+
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory) -> Path:
     """A small synthetic scene ``synth``: 2 sequences x 8 frames, seed 0 (read-only)."""
-    root = tmp_path_factory.mktemp("synth")
-    synth_scene(SynthConfig(out_dir=root, scene="synth", num_sequences=2, frames_per_sequence=8,
-                            seed=0))
-    return root
+    return made_once(tmp_path_factory, "synth", lambda root: synth_scene(SynthConfig(
+        out_dir=root, scene="synth", num_sequences=2, frames_per_sequence=8, seed=0)))
 
 
 @pytest.fixture(scope="session")
@@ -104,10 +122,9 @@ def synth_pairs(synth_root, tmp_path_factory) -> Path:
     from p2data.config import BuildPairsConfig
     from p2data.stages.pairs import build_pairs
 
-    out = tmp_path_factory.mktemp("pairs")
-    build_pairs(BuildPairsConfig.from_preset("p2net", root=synth_root, scene="synth",
-                                             out_dir=out, split="all"))
-    return out
+    return made_once(tmp_path_factory, "pairs", lambda out: build_pairs(
+        BuildPairsConfig.from_preset("p2net", root=synth_root, scene="synth", out_dir=out,
+                                     split="all")))
 
 
 # The 7-Scenes zips as Microsoft ships them (p2data.synth.layouts.pack_7scenes_zip).
@@ -122,18 +139,14 @@ RGBDSCENES = "rgbd-scenes-v2"
 def rgbdscenes_root(tmp_path_factory) -> Path:
     """A synthetic RGB-D Scenes v2 release (read-only): two train videos (scene_01,
     scene_02) and one test video (scene_11), 8 frames each."""
-    root = tmp_path_factory.mktemp("rgbdscenes")
-    synth_scene(SynthConfig(out_dir=root, scene=RGBDSCENES, num_sequences=3, frames_per_sequence=8,
-                            seed=5,
-                            layout="rgbdscenes"))
-    return root
+    return made_once(tmp_path_factory, "rgbdscenes", lambda root: synth_scene(SynthConfig(
+        out_dir=root, scene=RGBDSCENES, num_sequences=3, frames_per_sequence=8, seed=5,
+        layout="rgbdscenes")))
 
 
 @pytest.fixture(scope="session")
 def rgbdscenes_pairs(rgbdscenes_root, tmp_path_factory) -> Path:
     """build-pairs (preset p2net, split all) on ``rgbdscenes_root`` (read-only)."""
-    out = tmp_path_factory.mktemp("rgbd-pairs")
-    build_pairs(BuildPairsConfig.from_preset("p2net", dataset="rgbdscenes",
-                                             root=rgbdscenes_root, scene=RGBDSCENES,
-                                             out_dir=out, split="all"))
-    return out
+    return made_once(tmp_path_factory, "rgbd-pairs", lambda out: build_pairs(
+        BuildPairsConfig.from_preset("p2net", dataset="rgbdscenes", root=rgbdscenes_root,
+                                     scene=RGBDSCENES, out_dir=out, split="all")))

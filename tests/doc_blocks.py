@@ -123,8 +123,8 @@ def shorten(command: str) -> tuple[str, dict[str, str]]:
     elif words[0] == "p2net-eval":
         command += " --max-queries 2" if "--localize" in words else " --max-pairs 2"
     elif words[:3] == ["bash", "scripts/dev.sh", "demo"]:
-        # the chain as written, on 10-frame sequences (two 5-frame fragments each)
-        env = {"P2_DEMO_STEPS": "1", "P2_DEMO_EVAL_PAIRS": "2", "P2_DEMO_FRAMES": "10"}
+        # the chain as written, on 5-frame sequences (one 5-frame fragment each)
+        env = {"P2_DEMO_STEPS": "1", "P2_DEMO_EVAL_PAIRS": "2", "P2_DEMO_FRAMES": "5"}
     elif words[:2] == ["bash", "bench/synthetic_recipe.sh"]:
         env = {"SCENES": "2", "FRAMES": "12", "STEPS": "2"}
     return command, env

@@ -172,7 +172,7 @@ def test_the_same_bytes_under_blas_kernels_with_and_without_fma(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("classes", ["inputs,shards,soak", "kills,concurrent,resources,bytes"])
+@pytest.mark.parametrize("classes", ["inputs,shards", "kills,concurrent,resources,bytes,soak"])
 def test_the_short_fault_bench_finds_nothing(tmp_path, classes):
     """CI's version of bench/faults.py: a few seeded cases of every class, run as written
     (in two halves, which the suite's two processes run side by side)."""
