@@ -348,3 +348,37 @@ def test_a_pairs_file_of_100000_lines_resolves_by_dictionary(tmp_path):
     path.write_text("\n".join(lines) + "\n")
     got = retrieval.read_pairs(path, queries, database)
     assert len(lines) == 100_000 and got == want
+
+
+def test_overlap_counts_are_the_points_seen_at_their_depth(synth_pairs):
+    """localize.overlap_counts (written out per coordinate for speed) against the direct
+    definition: every 7th map point moved into the camera, projected to its nearest pixel,
+    counted where the query's depth there is within 5 cm; also from a pose that leaves part
+    of every fragment behind the camera."""
+    from p2data.geometry.transforms import transform_points
+    from p2net.eval.localize import overlap_counts, read_map
+    from p2net.eval.pairs import nearest_pixel
+
+    frags = read_map([synth_pairs])
+    data = EvalPairs([synth_pairs / "synth/seq-02.h5"])
+    it = data[0]
+    back = dict(it)
+    T = it["T_world_camera"].copy()
+    T[:3, 3] += T[:3, 2] * 1.5  # 1.5 m forward: part of the room behind the camera
+    back["T_world_camera"] = T
+    for item in (it, back):
+        h, w = item["depth"].shape
+        want = []
+        for fr in frags:
+            cam = transform_points(invert_rigid(item["T_world_camera"]) @ fr.T_world_fragment,
+                                   fr.points[::7])
+            front = cam[:, 2] > 1e-6
+            cam = cam[front]
+            uv = cam[:, :2] / cam[:, 2:] * np.diag(item["K"])[:2] + item["K"][:2, 2]
+            px = nearest_pixel(uv)
+            ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+            d = item["depth"][px[ok, 1], px[ok, 0]]
+            want.append(int(((d > 0) & (np.abs(d - cam[ok, 2]) < 0.05)).sum()))
+        got = overlap_counts(item, frags)
+        assert got.tolist() == want and sum(want) > 0
+    assert not (overlap_counts(back, frags) == overlap_counts(it, frags)).all()

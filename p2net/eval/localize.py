@@ -50,7 +50,7 @@ from p2net.eval.config import LocalizeConfig, Thresholds
 from p2net.eval.extract import load_models
 from p2net.eval.matching import mutual_nn
 from p2net.eval.metrics import pnp_pose, pose_errors, top_keypoints
-from p2net.eval.pairs import EvalPairs, NetworkInput, nearest_pixel
+from p2net.eval.pairs import EvalPairs, NetworkInput
 from p2net.eval.retrieval import ORACLE
 from p2net.eval.tables import summarize_localization
 from p2net.model.config import ModelConfig, keypoint_budget
@@ -75,6 +75,15 @@ class MapFragment:
     T_world_fragment: np.ndarray
     shard: str
     feats: dict = field(default_factory=dict)  # method -> (xyz_world, desc)
+    _sample: tuple | None = field(default=None, repr=False, compare=False)
+
+    def overlap_sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, z (each contiguous) of every _OVERLAP_STRIDE-th point, made once: what
+        :func:`overlap_counts` projects into every query."""
+        if self._sample is None:
+            pts = self.points[::_OVERLAP_STRIDE]
+            self._sample = tuple(np.ascontiguousarray(pts[:, i], np.float64) for i in range(3))
+        return self._sample
 
 
 def read_map(shards, first_voxel_m: float | None = None) -> list[MapFragment]:
@@ -115,14 +124,25 @@ def overlap_counts(item: dict, frags: list[MapFragment]) -> np.ndarray:
     h, w = depth.shape
     counts = np.zeros(len(frags), np.int64)
     for i, fr in enumerate(frags):
-        cam = transform_points(T_cw @ fr.T_world_fragment, fr.points[::_OVERLAP_STRIDE])
-        z = cam[:, 2]
-        front = z > 1e-6
-        uv = cam[front, :2] / z[front, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        px = nearest_pixel(uv)
-        inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-        d = depth[px[inside, 1], px[inside, 0]]
-        counts[i] = int(((d > 0) & (np.abs(d - z[front][inside]) < _OVERLAP_DEPTH_M)).sum())
+        # transform_points, projection and nearest_pixel written out per coordinate on
+        # contiguous columns, the same operations in the same order (the same counts),
+        # without the (N, 3) copies: 2x faster on the doc scene's 210 x 126 pairs
+        x, y, z = fr.overlap_sample()
+        T = T_cw @ fr.T_world_fragment
+        cam = []
+        for r in range(3):
+            c = x * T[r, 0] + y * T[r, 1] + z * T[r, 2]
+            c += T[r, 3]
+            cam.append(c)
+        cx, cy, cz = cam
+        front = cz > 1e-6
+        if not front.all():
+            cx, cy, cz = cx[front], cy[front], cz[front]
+        pu = np.floor(cx / cz * K[0, 0] + K[0, 2] + 0.5).astype(np.int64)
+        pv = np.floor(cy / cz * K[1, 1] + K[1, 2] + 0.5).astype(np.int64)
+        inside = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+        d = depth[pv[inside], pu[inside]]
+        counts[i] = int(((d > 0) & (np.abs(d - cz[inside]) < _OVERLAP_DEPTH_M)).sum())
     return counts
 
 
