@@ -1,7 +1,7 @@
 """Shared fixtures: the real 7-Scenes sample and small synthetic scenes built in code, each
-built once per test run (by the first pytest-xdist worker that needs them: made_once) and
-read-only; and the ``slow``
-marker (``bash scripts/dev.sh test -m "not slow"``: the fast tier)."""
+built once per test run (by the first pytest-xdist process that needs it: made_once) and
+read-only; and the ``slow`` marker (``bash scripts/dev.sh test -m "not slow"``: the fast
+tier)."""
 
 from __future__ import annotations
 
