@@ -5,7 +5,6 @@ tier)."""
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 from pathlib import Path
@@ -16,6 +15,7 @@ from p2data.config import BuildPairsConfig, SynthConfig
 from p2data.stages.pairs import build_pairs
 from p2data.synth import synth_scene
 from p2data.synth.layouts import pack_7scenes_zip
+from tests.scenes import made_once
 
 DATA = Path(__file__).parent / "data"
 
@@ -41,7 +41,7 @@ def pytest_collection_modifyitems(config, items) -> None:
 
     def own_rank(item) -> int:
         group = item.get_closest_marker("xdist_group")
-        if group is not None and group.args == ("doc-blocks",):
+        if group is not None and group.args[0].startswith("doc-"):
             return 0
         return 1 if item.get_closest_marker("slow") is not None else 2
 
@@ -88,24 +88,6 @@ def real_copy(tmp_path: Path, real_root: Path) -> Path:
     dst = tmp_path / "real"
     shutil.copytree(real_root, dst)
     return dst
-
-
-def made_once(tmp_path_factory, name: str, make) -> Path:
-    """``make(folder)`` once per test run, for every test process: with pytest-xdist the
-    first process to ask makes it in the run's shared temporary folder (under a lock) and
-    the others wait and read it. For read-only data only."""
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent  # the folder every worker's own one lies in
-    folder, made = base / f"shared-{name}", base / f"shared-{name}.made"
-    with open(base / f"shared-{name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not made.exists():
-            shutil.rmtree(folder, ignore_errors=True)
-            folder.mkdir()
-            make(folder)
-            made.write_text("")
-    return folder
 
 
 @pytest.fixture(scope="session")

@@ -1,9 +1,12 @@
 """Scenes the tests build from the session's synthetic scene, shared by several test
-modules (a test module never imports another)."""
+modules (a test module never imports another), and made_once: read-only data made once per
+test run for every test process."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -58,3 +61,21 @@ def folder_scene(synth_root: Path, dst: Path, scale: float = 1000.0) -> Path:
     for f in ("TrainSplit.txt", "TestSplit.txt"):
         (dst / "capture" / f).unlink()
     return dst
+
+
+def made_once(tmp_path_factory, name: str, make) -> Path:
+    """``make(folder)`` once per test run, for every test process: with pytest-xdist the
+    first process to ask makes it in the run's shared temporary folder (under a lock) and
+    the others wait and read it. For read-only data only."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the folder every worker's own one lies in
+    folder, made = base / f"shared-{name}", base / f"shared-{name}.made"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not made.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            made.write_text("")
+    return folder

@@ -26,6 +26,7 @@ import pytest
 
 from tests.doc_blocks import ROOT, Block, blocks, shorten
 from tests.loopback import Mirror, source_archives
+from tests.scenes import made_once
 
 BIN = Path(sys.executable).parent
 FRAMES, UNIQUE = 105, 8
@@ -60,9 +61,7 @@ def make_chess(root: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def chess_workspace(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("chess")
-    make_chess(root)
-    return root
+    return made_once(tmp_path_factory, "chess", make_chess)
 
 
 def _workspace(base: Path, tmp: Path, with_data: bool = True) -> Path:
@@ -183,11 +182,22 @@ def _parses(cmd: str, block: Block) -> None:
         assert (ROOT / words[1]).is_file(), f"{block.name}: {words[1]} does not exist"
 
 
-# One test process runs every block (pytest-xdist's loadgroup): the chess scene is made
-# once and each build once.
-@pytest.mark.xdist_group("doc-blocks")
+def doc_group(block: Block) -> str:
+    """The test process group of a block (pytest-xdist's loadgroup): the blocks that build
+    chess's train split with the default preset (four of them, one build) run in one
+    process, the others in another; the chess scene is made once for both (made_once)."""
+    for cmd in [*block.setup, *block.commands]:
+        words = shlex.split(cmd)
+        if words[:2] == ["p2data", "build-pairs"] and "--preset" not in words and \
+                "chess" in words and ("--split" not in words or
+                                      words[words.index("--split") + 1] == "train"):
+            return "doc-chess-train"
+    return "doc-other"
+
+
 @pytest.mark.parametrize("block", [
-    pytest.param(b, marks=() if b.parse_only is not None else pytest.mark.slow)
+    pytest.param(b, marks=(pytest.mark.xdist_group(doc_group(b)),
+                           *(() if b.parse_only is not None else (pytest.mark.slow,))))
     for b in BLOCKS], ids=[b.name for b in BLOCKS])
 def test_doc_block(block: Block, chess_workspace: Path, tmp_path: Path) -> None:
     assert block.commands, f"{block.name}: an empty command block"
@@ -219,7 +229,7 @@ def _mirror_files(specs: list[list[str]], tmp: Path) -> dict[str, bytes]:
     return files
 
 
-@pytest.mark.xdist_group("doc-blocks")
+@pytest.mark.xdist_group("doc-other")
 def test_every_doc_block_is_found_and_the_fixture_is_shaped_like_chess(chess_workspace):
     names = {b.path.name for b in BLOCKS}
     assert {"README.md", "p2net.md", "export.md", "scale.md", "sources.md"} <= names
