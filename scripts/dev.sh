@@ -89,9 +89,13 @@ demo() {
 
 run_tests() {
   "$VENV/bin/ruff" check p2data p2net cli tests bench
-  # Two test processes (P2_TEST_WORKERS; 0: one, in this process), each on one math thread
-  # (tests/conftest.py); the scenes and shards many tests read are built once per process.
-  local workers="${P2_TEST_WORKERS:-2}"
+  # One test process more than cores, at most 8 (P2_TEST_WORKERS; 0: one, in this process),
+  # each on one math thread (tests/conftest.py): on 2 cores a third process fills the time
+  # the others wait (files, starting commands): 587 s against 634 s with two (docs/
+  # benchmarks.md). The scenes and shards many tests read are made once per run.
+  local cores workers
+  cores="$(nproc 2>/dev/null || echo 2)"
+  workers="${P2_TEST_WORKERS:-$(( cores + 1 < 8 ? cores + 1 : 8 ))}"
   # The geometry kernels compiled once before the test processes start: a fresh clone has
   # no numba cache yet, and every process that builds before it is written compiles them
   # itself (10 s each here).

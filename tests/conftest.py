@@ -28,8 +28,8 @@ def _module_fixtures(item) -> bool:
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """The doc blocks first, then the other slow tests, each part in file order: with two
-    test processes the longest work starts first and the short tests fill in at the end.
+    """The doc blocks first, then the other slow tests, each part in file order: with
+    several test processes the longest work starts first and the short tests fill in at the end.
 
     The tests of one module that share a module fixture run together, in one test process
     (their own xdist group, ranked with its earliest test): split between processes or

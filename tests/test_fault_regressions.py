@@ -175,7 +175,7 @@ def test_the_same_bytes_under_blas_kernels_with_and_without_fma(tmp_path):
 @pytest.mark.parametrize("classes", ["inputs,shards", "kills,concurrent,resources,bytes,soak"])
 def test_the_short_fault_bench_finds_nothing(tmp_path, classes):
     """CI's version of bench/faults.py: a few seeded cases of every class, run as written
-    (in two halves, which the suite's two processes run side by side)."""
+    (in two halves, which the suite's test processes run side by side)."""
     out = tmp_path / "faults.json"
     r = subprocess.run([sys.executable, "bench/faults.py", "--work", str(tmp_path / "w"),
                         "--out", str(out), "--short", "--seed", "0", "--only", classes],
