@@ -91,8 +91,8 @@ run_tests() {
   "$VENV/bin/ruff" check p2data p2net cli tests bench
   # One test process more than cores, at most 8 (P2_TEST_WORKERS; 0: one, in this process),
   # each on one math thread (tests/conftest.py): on 2 cores a third process fills the time
-  # the others wait (files, starting commands): 587 s against 634 s with two (docs/
-  # benchmarks.md). The scenes and shards many tests read are made once per run.
+  # the others wait (files, starting commands; docs/benchmarks.md, "The test suite"). The
+  # scenes and shards many tests read are made once per run.
   local cores workers
   cores="$(nproc 2>/dev/null || echo 2)"
   workers="${P2_TEST_WORKERS:-$(( cores + 1 < 8 ? cores + 1 : 8 ))}"
