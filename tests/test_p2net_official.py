@@ -6,6 +6,7 @@ point-branch normalisation (docs/p2net.md, "Where this differs from the official
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -173,21 +174,25 @@ def test_detector_health_logs():
 @pytest.mark.slow
 def test_descriptor_only_warm_up(synth_pairs, tmp_path):
     shard = synth_pairs / "synth" / "seq-01.h5"
+    # a quarter of an epoch of descriptors alone (the paper preset's whole first epoch is
+    # the same rule, det_warmup_epochs 1.0), then two steps of both
     n = len(ShardPairDataset([shard], DataConfig()))
+    warm = math.ceil(0.25 * n)
     cfg = TrainConfig.from_preset(
-        "cpu", shards=(str(shard),), out_dir=tmp_path / "run", steps=n + 2,
-        epochs=10, det_warmup_epochs=1.0, checkpoint_minutes=None, **{
+        "cpu", shards=(str(shard),), out_dir=tmp_path / "run", steps=warm + 2,
+        epochs=10, det_warmup_epochs=0.25, checkpoint_minutes=None, **{
             "model.first_voxel_m": 0.015, "val_every": None})
     train(cfg)
     rows = [r for r in read_metrics(tmp_path / "run") if "det_loss" in r and "val_loss"
             not in r]
+    assert 0 < warm < n
     for r in rows:
-        if r["step"] <= n:  # the first epoch: descriptors alone
+        if r["step"] <= warm:  # the warm-up: descriptors alone
             assert r["loss"] == pytest.approx(r["desc_loss"], rel=1e-6)
         else:
             assert r["loss"] == pytest.approx(r["desc_loss"] + r["det_loss"], rel=1e-5)
             assert r["det_loss"] != 0
-    assert max(r["step"] for r in rows) == n + 2
+    assert max(r["step"] for r in rows) == warm + 2
 
 
 def test_per_image_standardisation(synth_pairs):
