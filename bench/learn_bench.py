@@ -195,7 +195,7 @@ def run_variant(name: str, setup: dict, shards: dict, work: Path, steps: int | N
                                run / f"eval-{mark}-{key}")
         points.append({"step": mark, "train_wall_s": wall, "train_cpu_s": cpu,
                        # the steps' own seconds from metrics.jsonl: the same across resumes
-                       "train_step_s": sum(r["step_s"] + r["data_s"] for r in rows),
+                       "train_step_s": step_seconds(rows),
                        "views": views})
         print(table(name, points[-1:], setup), flush=True)
     with_pairs = 0
@@ -218,6 +218,27 @@ def same_run(run: Path, cfg: TrainConfig) -> bool:
     new = json.loads(json.dumps(cfg.to_dict()))
     skip = {"steps", "resume", "overwrite", "out_dir", "world_size", "trained_on"}
     return all(old.get(k) == v for k, v in new.items() if k not in skip)
+
+
+#: A step this many times the run's median step is a paused process (the queue stops a run
+#: with SIGSTOP while something is timed; the step's wall clock holds the pause).
+PAUSED = 20.0
+
+
+def step_seconds(rows: list[dict]) -> float:
+    """The training steps' own seconds (step and data time) from metrics.jsonl rows: the
+    same however often the run was resumed, with a paused step counted at the median."""
+    took = np.array([r["step_s"] + r["data_s"] for r in rows], dtype=float)
+    if not len(took):
+        return 0.0
+    med = float(np.median(took))
+    return float(np.where(took > PAUSED * med, med, took).sum())
+
+
+def train_seconds(point: dict) -> float:
+    """A point's training seconds: its steps' own time when recorded (a resumed run's
+    process saw only the steps since its resume), else this process's wall clock."""
+    return point.get("train_step_s", point["train_wall_s"])
 
 
 #: Steps per row of a result's training log (the mean of each logged value over them).
@@ -261,7 +282,7 @@ def table(name: str, points: list[dict], setup: dict) -> str:
                     continue
                 loc = (f"{m['loc_recall']:.3f} | {m['loc_median_cm']:.1f}"
                        if "loc_recall" in m else "- | -")
-                rows.append(f"| {name} | {p['step']} ({p['train_wall_s'] / 60:.1f}) | "
+                rows.append(f"| {name} | {p['step']} ({train_seconds(p) / 60:.1f}) | "
                             f"({key}) {setup['views'][key]['name']} | {model} | "
                             + " | ".join(f"{m[k]:.3f}" for k in METRICS) + f" | {loc} |")
     return "\n".join(rows)
@@ -279,7 +300,7 @@ def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
     keys = [k for k in setup["views"] if k != "a"] or list(setup["views"])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for r in results:
-        x = [p.get("train_step_s", p["train_wall_s"]) / 60 for p in r["points"]]
+        x = [train_seconds(p) / 60 for p in r["points"]]
         for key in keys:
             style = "-" if key == "b" else "--"
             for ax, metric in ((axes[0], "inlier_ratio"), (axes[1], "keypoint_repeatability"),
@@ -319,7 +340,7 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
                             work / f"eval-{ck.parent.parent.name}-{ck.stem}-{key}")
                  for key, view in setup["views"].items()}
         points.append({"step": step, "checkpoint": str(ck), "views": views,
-                       "train_wall_s": sum(r["step_s"] + r["data_s"] for r in rows),
+                       "train_wall_s": step_seconds(rows), "train_step_s": step_seconds(rows),
                        "train_cpu_s": float("nan")})
         print(table(ck.parent.parent.name, points[-1:], setup), flush=True)
     name = cks[0].parent.parent.name

@@ -71,3 +71,18 @@ def test_health_logs_refuses_results_without_logs(tmp_path):
     with pytest.raises(subprocess.CalledProcessError) as e:
         run("health_logs.py", str(tmp_path / "old.json"))
     assert "health log" in e.value.stderr
+
+
+def test_step_seconds_survive_resumes_and_pauses(monkeypatch):
+    """A curve's training time is the sum of its steps' own seconds (the same however often
+    the run resumed), with a step the queue held stopped counted at the median step."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    import learn_bench
+
+    rows = [{"step": i, "step_s": 0.3, "data_s": 0.1} for i in range(1, 100)]
+    assert learn_bench.step_seconds(rows) == pytest.approx(99 * 0.4)
+    rows.append({"step": 100, "step_s": 900.0, "data_s": 0.1})  # SIGSTOP for 15 minutes
+    assert learn_bench.step_seconds(rows) == pytest.approx(100 * 0.4)
+    resumed = {"step": 100, "train_wall_s": 12.0, "train_step_s": 40.0}
+    assert learn_bench.train_seconds(resumed) == 40.0
+    assert learn_bench.train_seconds({"step": 100, "train_wall_s": 12.0}) == 12.0
