@@ -22,13 +22,21 @@ VIEWS = {"b": "(b) far TUM", "c": "(c) 7-Scenes"}
 
 
 def load(paths: list[Path]) -> list[dict]:
-    """The variant results (each with its points) of the files."""
+    """The runs of the files, each with its points and a label: a queue job's variants (a
+    training job: a list, labelled by the job's name, variant and seed), a queue job of
+    ``--evaluate`` (checkpoints rescored: one run, labelled by the job's name), or a bare
+    list of variant results."""
     out = []
     for p in paths:
         data = json.loads(p.read_text())
-        data = data.get("results", data) if isinstance(data, dict) else data
-        for r in data:
-            out.append({**r, "file": p.name})
+        name = data.get("name", p.stem) if isinstance(data, dict) else p.stem
+        res = data.get("results", data) if isinstance(data, dict) else data
+        if isinstance(res, dict):  # an --evaluate record: its points are one run's
+            out.append({"label": name, "points": res["points"], "file": p.name})
+            continue
+        for r in res:
+            out.append({**r, "label": f"{name} ({r['variant']} s{r.get('seed', 0)})",
+                        "file": p.name})
     return out
 
 
@@ -41,7 +49,7 @@ def table(runs: list[dict]) -> str:
                 det, rnd = view["trained"], view["trained (random keypoints)"]
                 cells = [f"{det[m]:.3f} / {rnd[m]:.3f} ({det[m] - rnd[m]:+.3f})"
                          for m, _ in METRICS]
-                rows.append(f"| {r['variant']} s{r['seed']} | {p['step']} | "
+                rows.append(f"| {r['label']} | {p['step']} | "
                             f"{VIEWS.get(key, key)} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -53,6 +61,7 @@ def plot(runs: list[dict], png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    drawn = set()  # random keypoints: the same draws in every run of one checkpoint
     for r in runs:
         steps = [p["step"] for p in r["points"]]
         for key in r["points"][0]["views"]:
@@ -60,13 +69,19 @@ def plot(runs: list[dict], png: Path) -> None:
                 det = [p["views"][key]["trained"][m] for p in r["points"]]
                 rnd = [p["views"][key]["trained (random keypoints)"][m] for p in r["points"]]
                 style = "-" if key == "b" else "--"
+                ax.set_title(name)
                 ax.plot(steps, det, style, marker="o",
-                        label=f"{r['variant']} s{r['seed']} {VIEWS.get(key, key)}: detector")
+                        label=f"{r['label']} {VIEWS.get(key, key)}: detector")
+                if (key, m, tuple(steps), tuple(rnd)) in drawn:
+                    continue
+                drawn.add((key, m, tuple(steps), tuple(rnd)))
                 ax.plot(steps, rnd, style, marker="x", color="grey", alpha=0.7,
                         label=f"{VIEWS.get(key, key)}: random keypoints")
-                ax.set_title(name)
+    marks = sorted({p["step"] for r in runs for p in r["points"]})
     for ax in axes:
         ax.set_xscale("log", base=2)
+        ax.set_xticks(marks, [f"{m:,}" for m in marks])
+        ax.minorticks_off()
         ax.set_xlabel("training steps (log scale)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)

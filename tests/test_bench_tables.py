@@ -86,3 +86,27 @@ def test_step_seconds_survive_resumes_and_pauses(monkeypatch):
     resumed = {"step": 100, "train_wall_s": 12.0, "train_step_s": 40.0}
     assert learn_bench.train_seconds(resumed) == 40.0
     assert learn_bench.train_seconds({"step": 100, "train_wall_s": 12.0}) == 12.0
+
+
+def test_curve_plot_reads_training_and_rescoring_jobs(tmp_path):
+    """curve_plot tables a training job's curve (a list of variants) and an --evaluate job's
+    (one run of rescored checkpoints) side by side, each labelled by its job, with the
+    detector's margin over random keypoints; and draws them."""
+    def pt(step, trained, random):
+        return {"step": step, "views": {"b": {"trained": view(*trained),
+                                              "trained (random keypoints)": view(*random)}}}
+    train_job = {"name": "curve", "commit": "0", "results": [
+        {"variant": "cpu-x8", "seed": 0, "log": [],
+         "points": [pt(100, (0.5, 0.2, 0.6), (0.4, 0.3, 0.6)),
+                    pt(200, (0.6, 0.3, 0.7), (0.5, 0.3, 0.6))]}]}
+    eval_job = {"name": "curve-spread", "commit": "0", "results": {
+        "checkpoints": [], "points": [pt(100, (0.55, 0.35, 0.8), (0.4, 0.3, 0.6))]}}
+    (tmp_path / "a.json").write_text(json.dumps(train_job))
+    (tmp_path / "b.json").write_text(json.dumps(eval_job))
+    pytest.importorskip("matplotlib")
+    out = run("curve_plot.py", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
+              "--png", str(tmp_path / "c.png"))
+    assert "| curve (cpu-x8 s0) | 200 | (b) far TUM | 0.600 / 0.500 (+0.100) |" in out
+    assert "| curve-spread | 100 | (b) far TUM | 0.550 / 0.400 (+0.150) | 0.350 / 0.300 " \
+           "(+0.050) | 0.800 / 0.600 (+0.200) |" in out
+    assert (tmp_path / "c.png").stat().st_size > 1000
