@@ -325,6 +325,11 @@ def plot(results: list[dict], setup: dict, path: Path) -> Path | None:
     return path
 
 
+def run_name(ck: Path) -> str:
+    """A checkpoint's run as ``PARENT-RUN`` (e.g. ``shared-run-cpu-x8``)."""
+    return f"{ck.parent.parent.name}-{ck.parent.name}"
+
+
 def evaluate_only(args, setup: dict, work: Path) -> None:
     """Score given checkpoints (e.g. bench/synthetic_recipe.sh's step-N.pt) on the views of
     a setup, without training: one table, and with several a curve (its time axis: the sum
@@ -336,14 +341,16 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
     for k, ck in enumerate(cks):
         step = load_checkpoint(ck)["state"]["step"]
         rows = [r for r in read_metrics(ck.parent) if "step_s" in r and r["step"] <= step]
+        # named by the run's folder and its parent: two runs' step-N.pt under one WORK
+        # (the queue's WORK/shared/run-*/) must not share an eval folder
         views = {key: score(ck, view, shards, args.keypoints, k == 0,
-                            work / f"eval-{ck.parent.parent.name}-{ck.stem}-{key}")
+                            work / f"eval-{run_name(ck)}-{ck.stem}-{key}")
                  for key, view in setup["views"].items()}
         points.append({"step": step, "checkpoint": str(ck), "views": views,
                        "train_wall_s": step_seconds(rows), "train_step_s": step_seconds(rows),
                        "train_cpu_s": float("nan")})
-        print(table(ck.parent.parent.name, points[-1:], setup), flush=True)
-    name = cks[0].parent.parent.name
+        print(table(run_name(ck), points[-1:], setup), flush=True)
+    name = run_name(cks[0])
     print("\n" + table(name, points, setup))
     out = work / f"learn_bench-evaluate-{name}-{args.train}.json"
     record = {"checkpoints": list(map(str, cks)), "points": points,

@@ -110,3 +110,6 @@ def test_curve_plot_reads_training_and_rescoring_jobs(tmp_path):
     assert "| curve-spread | 100 | (b) far TUM | 0.550 / 0.400 (+0.150) | 0.350 / 0.300 " \
            "(+0.050) | 0.800 / 0.600 (+0.200) |" in out
     assert (tmp_path / "c.png").stat().st_size > 1000
+    # two runs' checkpoints under one WORK are scored into different eval folders
+    a, b = Path("/w/shared/run-cpu/step-5000.pt"), Path("/w/shared/run-cpu-x8/step-5000.pt")
+    assert learn_bench.run_name(a) != learn_bench.run_name(b)
