@@ -75,7 +75,8 @@ def test_health_logs_refuses_results_without_logs(tmp_path):
 
 def test_step_seconds_survive_resumes_and_pauses(monkeypatch):
     """A curve's training time is the sum of its steps' own seconds (the same however often
-    the run resumed), with a step the queue held stopped counted at the median step."""
+    the run resumed), with a step the queue held stopped counted at the median step; and a
+    rescored checkpoint's eval folder names its run."""
     monkeypatch.syspath_prepend(str(BENCH))
     import learn_bench
 
