@@ -87,6 +87,9 @@ def test_step_seconds_survive_resumes_and_pauses(monkeypatch):
     resumed = {"step": 100, "train_wall_s": 12.0, "train_step_s": 40.0}
     assert learn_bench.train_seconds(resumed) == 40.0
     assert learn_bench.train_seconds({"step": 100, "train_wall_s": 12.0}) == 12.0
+    # two runs' checkpoints under one WORK are scored into different eval folders
+    a, b = Path("/w/shared/run-cpu/step-5000.pt"), Path("/w/shared/run-cpu-x8/step-5000.pt")
+    assert learn_bench.run_name(a) != learn_bench.run_name(b)
 
 
 def test_curve_plot_reads_training_and_rescoring_jobs(tmp_path):
@@ -111,6 +114,3 @@ def test_curve_plot_reads_training_and_rescoring_jobs(tmp_path):
     assert "| curve-spread | 100 | (b) far TUM | 0.550 / 0.400 (+0.150) | 0.350 / 0.300 " \
            "(+0.050) | 0.800 / 0.600 (+0.200) |" in out
     assert (tmp_path / "c.png").stat().st_size > 1000
-    # two runs' checkpoints under one WORK are scored into different eval folders
-    a, b = Path("/w/shared/run-cpu/step-5000.pt"), Path("/w/shared/run-cpu-x8/step-5000.pt")
-    assert learn_bench.run_name(a) != learn_bench.run_name(b)
