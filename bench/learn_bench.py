@@ -346,8 +346,9 @@ def evaluate_only(args, setup: dict, work: Path) -> None:
         views = {key: score(ck, view, shards, args.keypoints, k == 0,
                             work / f"eval-{run_name(ck)}-{ck.stem}-{key}")
                  for key, view in setup["views"].items()}
+        took = step_seconds(rows)
         points.append({"step": step, "checkpoint": str(ck), "views": views,
-                       "train_wall_s": step_seconds(rows), "train_step_s": step_seconds(rows),
+                       "train_wall_s": took, "train_step_s": took,
                        "train_cpu_s": float("nan")})
         print(table(run_name(ck), points[-1:], setup), flush=True)
     name = run_name(cks[0])
