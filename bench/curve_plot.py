@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 METRICS = (("inlier_ratio", "IR"), ("keypoint_repeatability", "KRep"),
@@ -26,18 +27,39 @@ def load(paths: list[Path]) -> list[dict]:
     training job: a list, labelled by the job's name, variant and seed), a queue job of
     ``--evaluate`` (checkpoints rescored: one run, labelled by the job's name), or a bare
     list of variant results."""
-    out = []
+    out, rescored = [], {}
     for p in paths:
         data = json.loads(p.read_text())
         name = data.get("name", p.stem) if isinstance(data, dict) else p.stem
         res = data.get("results", data) if isinstance(data, dict) else data
         if isinstance(res, dict):  # an --evaluate record: its points are one run's
-            out.append({"label": name, "points": res["points"], "file": p.name})
+            # Jobs that rescored checkpoints of one run under the same thresholds (one
+            # rescoring the early points, a later one the last) are one series.
+            ck = res["points"][0].get("checkpoint")
+            run = str(Path(ck).parent) if ck else str(p)  # no checkpoint: its own series
+            key = (run, json.dumps(res.get("thresholds", {}), sort_keys=True))
+            if key in rescored:
+                series = rescored[key]
+                series["names"].append(name)
+                series["points"] = sorted(series["points"] + res["points"],
+                                          key=lambda q: q["step"])
+                series["label"] = joined_label(series["names"])
+                continue
+            rescored[key] = {"label": name, "names": [name], "points": list(res["points"]),
+                             "file": p.name}
+            out.append(rescored[key])
             continue
         for r in res:
             out.append({**r, "label": f"{name} ({r['variant']} s{r.get('seed', 0)})",
                         "file": p.name})
     return out
+
+
+def joined_label(names: list[str]) -> str:
+    """One label for jobs joined into a series: their common name prefix (``a-spread-20k``
+    and ``a-spread-40k``: ``a-spread``), else the names side by side."""
+    prefix = os.path.commonprefix(names).rstrip("-_ ")
+    return prefix if prefix else " + ".join(names)
 
 
 def table(runs: list[dict]) -> str:
@@ -60,7 +82,7 @@ def plot(runs: list[dict], png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 5.2))
     drawn = set()  # random keypoints: the same draws in every run of one checkpoint
     for r in runs:
         steps = [p["step"] for p in r["points"]]
@@ -74,9 +96,14 @@ def plot(runs: list[dict], png: Path) -> None:
                         label=f"{r['label']} {VIEWS.get(key, key)}: detector")
                 if (key, m, tuple(steps), tuple(rnd)) in drawn:
                     continue
+                # A second draw (another job, other keypoint counts) is labelled as its
+                # run's: the spread between two draws is the baseline's own noise.
+                again = any(d[:2] == (key, m) for d in drawn)
                 drawn.add((key, m, tuple(steps), tuple(rnd)))
-                ax.plot(steps, rnd, style, marker="x", color="grey", alpha=0.7,
-                        label=f"{VIEWS.get(key, key)}: random keypoints")
+                ax.plot(steps, rnd, style, marker="x", color="grey",
+                        alpha=0.4 if again else 0.7,
+                        label=f"{VIEWS.get(key, key)}: random keypoints"
+                              + (f" ({r['label']}'s draws)" if again else ""))
     marks = sorted({p["step"] for r in runs for p in r["points"]})
     for ax in axes:
         ax.set_xscale("log", base=2)
@@ -84,10 +111,12 @@ def plot(runs: list[dict], png: Path) -> None:
         ax.minorticks_off()
         ax.set_xlabel("training steps (log scale)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    rows = -(-len(labels) // 2)
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.suptitle("The learned detector beside random keypoints on views it never saw",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.035 * rows + 0.02, 1, 1))
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
 

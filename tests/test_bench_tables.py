@@ -114,3 +114,12 @@ def test_curve_plot_reads_training_and_rescoring_jobs(tmp_path):
     assert "| curve-spread | 100 | (b) far TUM | 0.550 / 0.400 (+0.150) | 0.350 / 0.300 " \
            "(+0.050) | 0.800 / 0.600 (+0.200) |" in out
     assert (tmp_path / "c.png").stat().st_size > 1000
+    # two rescoring jobs of one run's checkpoints under the same thresholds are one series
+    def ck(step, trained):
+        return {**pt(step, trained, (0.4, 0.3, 0.6)), "checkpoint": f"/w/run-a/step-{step}.pt"}
+    for name, step, other in (("a-spread-20k", 100, "d"), ("a-spread-40k", 400, "e")):
+        (tmp_path / f"{other}.json").write_text(json.dumps({"name": name, "results": {
+            "thresholds": {"nms_3d_m": 0.0375}, "points": [ck(step, (0.5, 0.2, 0.6))]}}))
+    out = run("curve_plot.py", str(tmp_path / "e.json"), str(tmp_path / "d.json"))
+    rows = [line for line in out.splitlines() if line.startswith("| a-spread |")]
+    assert [line.split(" | ")[1] for line in rows] == ["100", "400"], out
