@@ -274,7 +274,7 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     out = tmp_path / "eval.json"
     r = CliRunner().invoke(eval_main, [
         "-q", "--shards", str(synth_pairs / "synth/seq-02.h5"), "--checkpoint",
-        str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "1", "--results", str(out),
+        str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "2", "--results", str(out),
         "--compare-untrained", "--compare-random-scores"])
     assert r.exit_code == 0, r.output
     assert "FMR" in r.output and "untrained (random keypoints)" in r.output
@@ -287,7 +287,18 @@ def test_cli_train_then_eval(synth_pairs, tmp_path):
     det, ctl = res["pairs"]["trained"][0], res["pairs"]["trained (rules, random scores)"][0]
     assert ctl["keypoint_budget"] == det["keypoint_budget"] == 500
     assert 0 < ctl["keypoints_3d"] <= 500
-    assert res["summary"]["trained"]["synth"]["pairs"] == 1
+    assert res["summary"]["trained"]["synth"]["pairs"] == 2
+    # the trained network's random keypoints are the same draws without the untrained one
+    # and the random-score control (they drew from one stream, which shifted the draws of
+    # every pair after the first)
+    alone = tmp_path / "alone.json"
+    r = CliRunner().invoke(eval_main, [
+        "-q", "--shards", str(synth_pairs / "synth/seq-02.h5"), "--checkpoint",
+        str(run / "last.pt"), "--keypoints", "500", "--max-pairs", "2", "--results",
+        str(alone)])
+    assert r.exit_code == 0, r.output
+    key = "trained (random keypoints)"
+    assert json.loads(alone.read_text())["pairs"][key] == res["pairs"][key]
     for model in ("trained", "untrained"):  # the random baseline draws as many keypoints
         det, rnd = res["pairs"][model][0], res["pairs"][f"{model} (random keypoints)"][0]
         assert (det["keypoints_2d"], det["keypoints_3d"]) == (rnd["keypoints_2d"],

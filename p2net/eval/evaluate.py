@@ -74,8 +74,11 @@ def evaluate(cfg: EvalConfig) -> dict:
     rows: dict[str, list[dict]] = defaultdict(list)
     matches = MatchesWriter(cfg.export_matches) if cfg.export_matches else None
     missing: list[str] = []
-    rng = np.random.default_rng(cfg.seed)
-    # its own stream, so that the random keypoints are the same draws with and without it
+    # Each network's random keypoints, and the random scores, draw from their own streams:
+    # the trained network's random keypoints are the same draws with and without the
+    # untrained one and the random-score control beside it.
+    rngs = {name: np.random.default_rng(cfg.seed if i == 0 else [cfg.seed, 1 + i])
+            for i, (name, _) in enumerate(models)}
     rng_scores = np.random.default_rng([cfg.seed, 1])
     written: set[str] = set()
     try:
@@ -98,7 +101,7 @@ def evaluate(cfg: EvalConfig) -> dict:
                     sim, sfr = mf.random_scores(item, rng_scores)
                     sname = f"{name} (rules, random scores)"
                     rows[sname].append(score_features(sim, sfr, item, cfg.thresholds, k))
-                rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rng)
+                rim, rfr = mf.random(item, len(im.keypoints), len(fr.indices), rngs[name])
                 rname = f"{name} (random keypoints)"
                 sink = {} if matches else None
                 rows[rname].append(score_features(rim, rfr, item, cfg.thresholds, k, sink))
