@@ -25,8 +25,9 @@ VIEWS = {"b": "(b) far TUM", "c": "(c) 7-Scenes"}
 def load(paths: list[Path]) -> list[dict]:
     """The runs of the files, each with its points and a label: a queue job's variants (a
     training job: a list, labelled by the job's name, variant and seed), a queue job of
-    ``--evaluate`` (checkpoints rescored: one run, labelled by the job's name), or a bare
-    list of variant results."""
+    ``--evaluate`` (checkpoints rescored: one run, labelled by the job's name; jobs that
+    rescored one run's checkpoints under the same thresholds join as one series), or a
+    bare list of variant results."""
     out, rescored = [], {}
     for p in paths:
         data = json.loads(p.read_text())
@@ -83,7 +84,7 @@ def plot(runs: list[dict], png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 5.2))
-    drawn = set()  # random keypoints: the same draws in every run of one checkpoint
+    drawn = set()  # random keypoints: drawn once where two runs' draws agree
     for r in runs:
         steps = [p["step"] for p in r["points"]]
         for key in r["points"][0]["views"]:
@@ -96,8 +97,8 @@ def plot(runs: list[dict], png: Path) -> None:
                         label=f"{r['label']} {VIEWS.get(key, key)}: detector")
                 if (key, m, tuple(steps), tuple(rnd)) in drawn:
                     continue
-                # A second draw (another job, other keypoint counts) is labelled as its
-                # run's: the spread between two draws is the baseline's own noise.
+                # A second draw (another job: another stream or other keypoint counts) is
+                # labelled as its run's: the spread between two draws is the baseline's noise.
                 again = any(d[:2] == (key, m) for d in drawn)
                 drawn.add((key, m, tuple(steps), tuple(rnd)))
                 ax.plot(steps, rnd, style, marker="x", color="grey",
