@@ -28,12 +28,17 @@ VARIANTS: dict[str, dict] = {
     # the cpu preset: quarter-resolution images, a 2.5 cm pyramid (the best 20-minute
     # recipe measured on (b) and (c))
     "cpu": {},
-    # the cpu preset for 60 minutes (6600 steps): its decay stretched by the same 3x, so the
-    # learning rate ends where the 20-minute recipe's does (x0.1 per 6000 steps, not 2000)
+    # the cpu preset before issue 51 (x0.1 per 2000 steps): what i51-cpu-s* and every
+    # result before them trained with (their commits' `cpu` variant)
+    "cpu-decay2000": {"lr_decay_steps": 2000},
+    # the earlier cpu preset for 60 minutes (6600 steps): its 2000-step decay stretched by
+    # the same 3x, so the learning rate ended where the 20-minute recipe's did
     "cpu-60": {"lr_decay_steps": 6000},
-    # Issue 51's long curve: the cpu preset for 8x its steps (40,000), its decay stretched by
-    # the same 8x so the learning rate ends where the 5000-step recipe's does (x0.1 per
-    # 16,000 steps, not 2000: at 2000 the rate is 1e-8 by step 10,000 and nothing moves)
+    # Issue 51's long curve: the earlier cpu preset for 8x its steps (40,000), its decay
+    # stretched by the same 8x (x0.1 per 16,000 steps: at 2000 the rate is 1e-8 by step
+    # 10,000 and nothing moves). Run for 5000 steps on 3 seeds it beat the 2000-step decay
+    # on every seed and became `cpu`'s decay (docs/benchmarks.md); the name stays for the
+    # results that carry it.
     "cpu-x8": {"lr_decay_steps": 16000},
     # the cpu preset before it: half-resolution images on 1.5 cm shards
     "half": {"data.resize": 0.5, "model.first_voxel_m": 0.015},
@@ -70,7 +75,8 @@ VARIANTS: dict[str, dict] = {
     # loss, its masked negatives and detector term, one epoch of descriptors then both,
     # per-image colour, uniform jitter, biases only in the point branch, the official pixel
     # biases, point blocks and neighbour caps; evaluation detects as the official code by
-    # default) ...
+    # default), at the cpu preset's learning rate and decay (x0.1 per 2000 steps for the
+    # committed i51-cpu-official-s* and pieces runs, 16,000 since) ...
     "cpu-official": OFFICIAL,
     # ... and each official piece left out in turn (its cpu value back)
     **{f"cpu-official-no-{name}": {**OFFICIAL, **back} for name, back in LEAVE_OUT.items()},

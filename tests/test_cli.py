@@ -180,3 +180,5 @@ def test_train_preset_choices_are_the_presets():
     preset = next(p for p in train_main.params if p.name == "preset")
     assert sorted(preset.type.choices) == sorted(TRAIN_PRESETS)
     assert TRAIN_PRESETS["transfer"]["keep_every"] == 550
+    # the transfer recipe keeps the decay it was measured with when cpu's changes
+    assert TRAIN_PRESETS["transfer"]["lr_decay_steps"] == 2000

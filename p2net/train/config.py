@@ -31,7 +31,10 @@ _CPU_NETWORK = {"model.pixel_bias": "all", "model.point_layout": "slim",
 #: The cpu preset's values (the transfer preset is the same network and regime).
 _CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
         "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
-        "lr_decay_steps": 2000, "steps": 5000, "val_every": 500, **_CPU_NETWORK,
+        # x0.1 per 16,000 steps: at 5000 steps the rate is still half its start (x0.1 per
+        # 2000, the earlier value, had cut it to 0.3 %); 3 seeds each on far views, IR 0.637
+        # against 0.526 (docs/p2net.md, "Recipes")
+        "lr_decay_steps": 16000, "steps": 5000, "val_every": 500, **_CPU_NETWORK,
         # fragment keypoints spread (no two within 1.5 first voxels before the rest) and off
         # the fragment's cut: the official ranking crowds them where the 3D score is high
         # (docs/p2net.md, "What the detector's score knows"); evaluation only
@@ -64,7 +67,9 @@ TRAIN_PRESETS: dict[str, dict] = {
     # "Transfer"): the cpu network and regime trained on varied synthetic rooms, with
     # checkpoints kept every 550 steps for its learning curve. Of the mixes measured, the one
     # that scores best per CPU hour on a source the run never saw.
-    "transfer": {**_CPU, "steps": 2200, "val_every": 550, "keep_every": 550},
+    # Its decay is the one it was measured with (x0.1 per 2000 steps, cpu's before issue 51).
+    "transfer": {**_CPU, "lr_decay_steps": 2000, "steps": 2200, "val_every": 550,
+                 "keep_every": 550},
     # The cpu preset before it: half-resolution images on 1.5 cm shards, 320 steps of ~3 s
     # (510 steps in the same 20 minutes after the faster step). Kept for comparison.
     "cpu-half": {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
