@@ -33,7 +33,7 @@ _CPU = {"model.point_width": 32, "model.pixel_channels": CPU_PIXEL_CHANNELS,
         "data.resize": 0.25, "model.first_voxel_m": 0.025, "lr": 1e-3,
         # x0.1 per 16,000 steps: at 5000 steps the rate is still half its start (x0.1 per
         # 2000, the earlier value, had cut it to 0.3 %); 3 seeds each on far views, IR 0.637
-        # against 0.526 (docs/p2net.md, "Recipes")
+        # against 0.526 (docs/p2net.md, "Which recipe ships as `cpu`")
         "lr_decay_steps": 16000, "steps": 5000, "val_every": 500, **_CPU_NETWORK,
         # fragment keypoints spread (no two within 1.5 first voxels before the rest) and off
         # the fragment's cut: the official ranking crowds them where the 3D score is high
